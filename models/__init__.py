@@ -1,0 +1,1 @@
+"""Plain PyTorch predictors (no Lightning, no Hydra): tensors in, tensors out."""

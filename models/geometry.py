@@ -1,0 +1,53 @@
+"""The one place that moves poses between the world frame and an agent frame.
+
+Conventions used everywhere in the project:
+- positions in metres, headings in radians, counter-clockwise from the world +x axis (east),
+  wrapped to (-pi, pi];
+- the agent frame at time t has its origin at the agent's centre at t and its +x axis along
+  the agent's heading at t. A pose ``origin`` is ``[..., 3] = (x, y, heading)`` in the world.
+
+All functions broadcast over leading dimensions and work on any device.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Wrap radians to (-pi, pi]."""
+    return angle - 2.0 * math.pi * torch.ceil((angle - math.pi) / (2.0 * math.pi))
+
+
+def world_to_agent(xy: Tensor, origin: Tensor) -> Tensor:
+    """World points ``xy [..., 2]`` into the frame of ``origin [..., 3]`` (broadcast over the
+    leading dims of ``xy``: pass ``origin[:, None]`` to map ``[B, K, 2]`` points)."""
+    c, s = torch.cos(origin[..., 2]), torch.sin(origin[..., 2])
+    dx = xy[..., 0] - origin[..., 0]
+    dy = xy[..., 1] - origin[..., 1]
+    return torch.stack((c * dx + s * dy, -s * dx + c * dy), dim=-1)
+
+
+def agent_to_world(xy: Tensor, origin: Tensor) -> Tensor:
+    """Inverse of :func:`world_to_agent`."""
+    c, s = torch.cos(origin[..., 2]), torch.sin(origin[..., 2])
+    x, y = xy[..., 0], xy[..., 1]
+    return torch.stack((c * x - s * y + origin[..., 0], s * x + c * y + origin[..., 1]), dim=-1)
+
+
+def heading_to_agent(heading: Tensor, origin: Tensor) -> Tensor:
+    """World heading [...] into the agent frame of ``origin [..., 3]``."""
+    return wrap_angle(heading - origin[..., 2])
+
+
+def heading_to_world(heading: Tensor, origin: Tensor) -> Tensor:
+    """Agent-frame heading [...] back into the world frame."""
+    return wrap_angle(heading + origin[..., 2])
+
+
+def rotate(vec: Tensor, angle: Tensor) -> Tensor:
+    """Rotate vectors ``[..., 2]`` by ``angle [...]`` (radians, counter-clockwise)."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    return torch.stack((c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]), dim=-1)

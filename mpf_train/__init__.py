@@ -1,0 +1,1 @@
+"""The training / evaluation framework: data sources, store, DataModule, LightningModules."""

@@ -1,0 +1,1 @@
+"""STL robustness, traffic rules and the rule hierarchy (plain PyTorch)."""
