@@ -1,0 +1,450 @@
+"""A Trajectron++-style CVAE predictor (Salzmann et al. 2020) on :class:`models.batch.AgentBatch`.
+
+Encoder ``x [B, 96]`` = history LSTM (read at the last observed step) ++ attention over
+per-neighbour LSTM encodings ++ attention over a vector lane encoding, all with the agent's
+history encoding as query. One categorical latent ``z`` with ``K`` values: ``p(z|x)`` (MLP)
+and ``q(z|x, y)`` (bidirectional LSTM over the future positions). A GRU decoder, one stream per
+latent value, emits a 2-D Gaussian over the controls (heading rate rad/s, acceleration m/s^2)
+per step; unicycle dynamics (:mod:`models.dynamics`) turn controls into positions/headings.
+
+Likelihood over positions, not controls. The ground truth is given as positions (``batch.fut``,
+and ``log_prob`` takes a future of positions); controls would have to be recovered from it by
+differentiating noisy positions, and the metrics and the fuser live in position space. As in
+Trajectron++, the per-step control Gaussians are propagated through the dynamics linearised at
+the mean controls, ``P_k = sum_{s<=k} J_ks Sigma_s J_ks^T`` (exact Jacobians of the closed-form
+step), plus an isotropic floor ``pos_std_floor**2`` that keeps ``P_k`` invertible at zero speed.
+
+Decoder feedback: the decoder is fed its own *mean* control of the previous step (the current
+heading rate and acceleration estimated from the history at the first step), in training, in
+``log_prob`` and in sampling. The control Gaussians given ``(x, z)`` are therefore
+deterministic, so the training loss and ``log_prob`` are exact and deterministic (no sampled
+feedback), a sample is ``mean + Cholesky * noise`` integrated by the dynamics (exactly the
+process whose linearisation gives the likelihood), and the decoder runs once per
+``(agent, latent)`` rather than once per sample.
+
+Training loss (Trajectron++): for every step, ``log sum_z q(z|x,y) N(y_k; mu_kz, P_kz)``
+(all K latents enumerated, no sampling of z), capped at ``log_p_yt_max`` per step and summed over
+observed steps; ``KL(q||p)`` averaged over the batch and floored at ``kl_min`` with a
+sigmoid-annealed weight; plus the mutual information ``I(x; z)`` of ``p(z|x)`` over the batch.
+Latent logits are made mean-zero and clipped at an annealed ``+-logit_clip``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from models.batch import AgentBatch, Prediction, STATE_DIM
+from models.dynamics import (
+    linearised_position_covariance,
+    scale_tril_2d,
+    unicycle_position_jacobian,
+    unicycle_rollout,
+)
+from models.geometry import wrap_angle
+
+SAMPLE_MODES = ("full", "z_sample", "most_likely", "per_z")
+
+
+def sigmoid_anneal(step: float, start: float, final: float, center: float, width: float) -> float:
+    """``start + (final - start) * sigmoid((step - center) / width)``."""
+    return start + (final - start) / (1.0 + math.exp(-(float(step) - center) / width))
+
+
+def gaussian2d_log_prob(value: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
+    """Log density of ``N(mean, cov)`` at ``value``: ``[..., 2]``, ``[..., 2]``, ``[..., 2, 2]`` -> ``[...]``."""
+    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    det = a * c - b * b
+    d = value - mean
+    maha = (c * d[..., 0] ** 2 - 2.0 * b * d[..., 0] * d[..., 1] + a * d[..., 1] ** 2) / det
+    return -0.5 * maha - 0.5 * torch.log(det) - math.log(2.0 * math.pi)
+
+
+def _compact(seq: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Move the observed steps of ``seq [R, S, D]`` (``mask [R, S]``) to the front, in order,
+    zero the rest; returns the compacted sequence and the number of observed steps ``[R]``."""
+    S = mask.shape[-1]
+    key = (~mask).to(torch.int64) * S + torch.arange(S, device=mask.device)
+    order = key.argsort(dim=-1)
+    seq = torch.where(mask[..., None], seq, torch.zeros((), dtype=seq.dtype, device=seq.device))
+    seq = seq.gather(-2, order[..., None].expand_as(seq))
+    return seq, mask.sum(-1)
+
+
+def _read_last(outputs: Tensor, count: Tensor) -> Tensor:
+    """``outputs [R, S, H]`` at step ``count - 1`` (zeros where ``count == 0``) -> ``[R, H]``."""
+    idx = (count - 1).clamp(min=0)
+    last = outputs.gather(1, idx[:, None, None].expand(-1, 1, outputs.shape[-1])).squeeze(1)
+    return last * (count > 0)[:, None].to(last.dtype)
+
+
+class _Attention(nn.Module):
+    """Single-head dot-product attention of one query over a masked set: ``query [B, Dq]``,
+    ``items [B, M, Di]``, ``mask [B, M]`` -> ``[B, E]`` (zeros when no item is present)."""
+
+    def __init__(self, query_dim: int, item_dim: int, embed_dim: int):
+        super().__init__()
+        self.q = nn.Linear(query_dim, embed_dim)
+        self.k = nn.Linear(item_dim, embed_dim)
+        self.v = nn.Linear(item_dim, embed_dim)
+        self.embed_dim = embed_dim
+
+    def forward(self, query: Tensor, items: Tensor, mask: Tensor) -> Tensor:
+        if items.shape[1] == 0:
+            return query.new_zeros(query.shape[0], self.embed_dim)
+        scores = (self.k(items) @ self.q(query)[..., None]).squeeze(-1) / math.sqrt(self.embed_dim)
+        scores = scores.masked_fill(~mask, torch.finfo(scores.dtype).min)
+        weights = torch.softmax(scores, dim=-1) * mask.to(scores.dtype)
+        return (weights[..., None] * self.v(items)).sum(1)
+
+
+class Trajectron(nn.Module):
+    """Trajectron++-style CVAE (see the module doc). Defaults are the Trajectron++ sizes.
+
+    Sizes: ``hist_hidden`` (history LSTM 8 -> 32), ``neigh_hidden`` (neighbour LSTM 16 -> 32),
+    ``attn_dim`` (neighbour attention embedding), ``lane_hidden`` (lane point MLP and lane
+    attention), ``num_latents`` K, ``p_hidden`` (p(z|x) MLP), ``fut_hidden`` (future
+    bi-LSTM 2 -> 32), ``dec_hidden`` (GRUCell(K + 96 + 2 -> 128)). Input normalisation:
+    positions / ``pos_scale`` m, velocities / ``vel_scale`` m/s, accelerations / ``acc_scale``,
+    future positions / ``fut_scale`` m, speed limits / ``speed_scale`` m/s.
+    ``hist_noise_std``: std of Gaussian noise added to the normalised agent and neighbour
+    history inputs in training mode (0 disables).
+    """
+
+    def __init__(
+        self,
+        hist_hidden: int = 32,
+        neigh_hidden: int = 32,
+        attn_dim: int = 32,
+        lane_hidden: int = 32,
+        num_latents: int = 25,
+        p_hidden: int = 32,
+        fut_hidden: int = 32,
+        dec_hidden: int = 128,
+        hist_dropout: float = 0.25,
+        hist_noise_std: float = 0.05,
+        kl_min: float = 0.07,
+        kl_weight_start: float = 0.0,
+        kl_weight_final: float = 100.0,
+        kl_center_step: float = 400.0,
+        kl_width_steps: float = 100.0,
+        logit_clip_start: float = 0.05,
+        logit_clip_final: float = 5.0,
+        logit_clip_center_step: float = 300.0,
+        logit_clip_width_steps: float = 60.0,
+        mi_weight: float = 1.0,
+        log_p_yt_max: float = 6.0,
+        log_sigma_min: float = -7.0,
+        log_sigma_max: float = 3.0,
+        pos_std_floor: float = 0.01,
+        pos_scale: float = 10.0,
+        vel_scale: float = 10.0,
+        acc_scale: float = 3.0,
+        fut_scale: float = 20.0,
+        speed_scale: float = 20.0,
+    ):
+        super().__init__()
+        self.num_latents = K = num_latents
+        self.hist_noise_std = hist_noise_std
+        self.kl_min = kl_min
+        self.kl_anneal = (kl_weight_start, kl_weight_final, kl_center_step, kl_width_steps)
+        self.clip_anneal = (logit_clip_start, logit_clip_final, logit_clip_center_step, logit_clip_width_steps)
+        self.mi_weight = mi_weight
+        self.log_p_yt_max = log_p_yt_max
+        self.log_sigma_range = (log_sigma_min, log_sigma_max)
+        self.pos_std_floor = pos_std_floor
+        self.fut_scale = fut_scale
+        self.speed_scale = speed_scale
+        self.pos_scale = pos_scale
+        self.register_buffer(
+            "state_scale",
+            torch.tensor([pos_scale, pos_scale, vel_scale, vel_scale, acc_scale, acc_scale, 1.0, 1.0]),
+            persistent=False,
+        )
+        # the current logit clip (annealed by `loss`, saved with the weights)
+        self.register_buffer("logit_clip", torch.tensor(float(logit_clip_start)))
+
+        self.hist_lstm = nn.LSTM(STATE_DIM, hist_hidden, batch_first=True)
+        self.hist_dropout = nn.Dropout(hist_dropout)
+        self.neigh_lstm = nn.LSTM(2 * STATE_DIM, neigh_hidden, batch_first=True)
+        self.neigh_attention = _Attention(hist_hidden, neigh_hidden, attn_dim)
+        self.lane_point_mlp = nn.Sequential(
+            nn.Linear(5, lane_hidden), nn.ReLU(), nn.Linear(lane_hidden, lane_hidden)
+        )
+        self.lane_attention = _Attention(hist_hidden, lane_hidden, lane_hidden)
+        self.x_dim = x_dim = hist_hidden + attn_dim + lane_hidden
+
+        self.p_z = nn.Sequential(nn.Linear(x_dim, p_hidden), nn.ReLU(), nn.Linear(p_hidden, K))
+        self.fut_lstm = nn.LSTM(2, fut_hidden, batch_first=True, bidirectional=True)
+        self.q_z = nn.Linear(x_dim + 4 * fut_hidden, K)
+
+        self.dec_hidden = dec_hidden
+        self.decoder_init = nn.Linear(K + x_dim, dec_hidden)
+        self.decoder_cell = nn.GRUCell(K + x_dim + 2, dec_hidden)
+        self.decoder_out = nn.Linear(dec_hidden, 5)  # mu (2), log sigma (2), rho (1)
+
+    # ------------------------------------------------------------------ encoder
+    def _normalise(self, states: Tensor, mask: Tensor) -> Tensor:
+        s = torch.where(mask[..., None], states, torch.zeros((), dtype=states.dtype, device=states.device))
+        s = s / self.state_scale
+        if self.training and self.hist_noise_std > 0:
+            s = s + self.hist_noise_std * torch.randn_like(s)
+        return s
+
+    def encode(self, batch: AgentBatch) -> Tensor:
+        """Conditioning ``x [B, x_dim]`` of a flat batch."""
+        B, S = batch.hist_mask.shape
+        hist = self._normalise(batch.hist, batch.hist_mask)
+        seq, count = _compact(hist, batch.hist_mask)
+        h_hist = _read_last(self.hist_lstm(seq)[0], count)
+        h_hist = self.hist_dropout(h_hist)
+
+        M = batch.neigh_mask.shape[1]
+        if M > 0:
+            neigh = self._normalise(batch.neigh_hist, batch.neigh_hist_mask)
+            joint = torch.cat((hist[:, None].expand(-1, M, -1, -1), neigh), -1).reshape(B * M, S, 2 * STATE_DIM)
+            seq, count = _compact(joint, batch.neigh_hist_mask.reshape(B * M, S))
+            h_neigh = _read_last(self.neigh_lstm(seq)[0], count).reshape(B, M, -1)
+            present = batch.neigh_mask & (count.reshape(B, M) > 0)
+        else:
+            h_neigh = hist.new_zeros(B, 0, self.neigh_lstm.hidden_size)
+            present = batch.neigh_mask
+        h_neigh = self.neigh_attention(h_hist, h_neigh, present)
+
+        L = batch.lane_mask.shape[1]
+        if L > 0 and batch.lanes.shape[2] > 0:
+            lanes = torch.where(batch.lane_mask[:, :, None, None], batch.lanes, torch.zeros((), dtype=hist.dtype, device=hist.device))
+            limit = torch.where(batch.lane_mask, batch.lane_speed_limit, torch.zeros((), dtype=hist.dtype, device=hist.device))
+            limit = torch.nan_to_num(limit, nan=0.0, posinf=0.0) / self.speed_scale
+            P = lanes.shape[2]
+            feats = torch.cat(
+                (
+                    lanes[..., :2] / self.pos_scale,
+                    torch.sin(lanes[..., 2:3]),
+                    torch.cos(lanes[..., 2:3]),
+                    limit[:, :, None, None].expand(-1, -1, P, 1),
+                ),
+                -1,
+            )
+            h_lanes = self.lane_point_mlp(feats).amax(dim=2)
+        else:
+            h_lanes = hist.new_zeros(B, 0, self.lane_attention.v.in_features)
+        h_lanes = self.lane_attention(h_hist, h_lanes, batch.lane_mask)
+        return torch.cat((h_hist, h_neigh, h_lanes), -1)
+
+    def _clip_logits(self, logits: Tensor) -> Tensor:
+        logits = logits - logits.mean(-1, keepdim=True)
+        clip = self.logit_clip.to(logits.dtype)
+        return torch.maximum(torch.minimum(logits, clip), -clip)
+
+    def p_z_log_probs(self, x: Tensor) -> Tensor:
+        """``log p(z|x) [B, K]``."""
+        return torch.log_softmax(self._clip_logits(self.p_z(x)), -1)
+
+    def q_z_log_probs(self, x: Tensor, future_xy: Tensor, mask: Tensor) -> Tensor:
+        """``log q(z|x, y) [B, K]`` from future positions ``[B, T, 2]`` (unobserved steps
+        take the last observed position, or zero before any)."""
+        T = mask.shape[-1]
+        idx = torch.where(mask, torch.arange(T, device=mask.device), torch.zeros_like(mask, dtype=torch.long))
+        idx = idx.cummax(-1).values
+        filled = future_xy.gather(1, idx[..., None].expand(-1, -1, 2))
+        seen = mask.cummax(-1).values
+        filled = torch.where(seen[..., None], filled, torch.zeros((), dtype=filled.dtype, device=filled.device))
+        _, (h, c) = self.fut_lstm(filled / self.fut_scale)
+        enc = torch.cat((h[0], h[1], c[0], c[1]), -1)
+        return torch.log_softmax(self._clip_logits(self.q_z(torch.cat((x, enc), -1))), -1)
+
+    # ------------------------------------------------------------------ decoder
+    @staticmethod
+    def initial_state(batch: AgentBatch) -> tuple[Tensor, Tensor]:
+        """Unicycle state ``[B, 4]`` (x, y, heading, speed) at t, and the controls ``[B, 2]``
+        (heading rate, acceleration) over the last observed history step (zero if unknown)."""
+        cur = batch.hist[:, -1]
+        heading = torch.atan2(cur[:, 6], cur[:, 7])
+        speed = torch.linalg.vector_norm(cur[:, 2:4], dim=-1)
+        state = torch.stack((cur[:, 0], cur[:, 1], heading, speed), -1)
+        prev = batch.hist[:, -2] if batch.hist.shape[1] > 1 else cur
+        both = batch.hist_mask[:, -1] & (batch.hist_mask[:, -2] if batch.hist.shape[1] > 1 else batch.hist_mask[:, -1])
+        rate = wrap_angle(heading - torch.atan2(prev[:, 6], prev[:, 7])) / batch.dt
+        acc = (speed - torch.linalg.vector_norm(prev[:, 2:4], dim=-1)) / batch.dt
+        controls = torch.where(both[:, None], torch.stack((rate, acc), -1), torch.zeros_like(state[:, :2]))
+        state = torch.where(batch.hist_mask[:, -1:], state, torch.zeros_like(state))
+        return torch.nan_to_num(state), torch.nan_to_num(controls)
+
+    def decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Control Gaussians for latent values ``z [B, Z]`` (long): ``mu [B, Z, T, 2]``,
+        ``log_sigma [B, Z, T, 2]``, ``rho [B, Z, T]``. One GRU stream per (agent, latent);
+        the z and x parts of the GRU input projection are computed once."""
+        B, Z = z.shape
+        K, D, H = self.num_latents, self.x_dim, self.dec_hidden
+        w_ih = self.decoder_cell.weight_ih  # [3H, K + D + 2]
+        gi_x = F.linear(x, w_ih[:, K : K + D], self.decoder_cell.bias_ih)  # [B, 3H]
+        gi_const = (gi_x[:, None] + w_ih[:, :K].t()[z]).reshape(B * Z, 3 * H)
+        w_a = w_ih[:, K + D :].t()  # [2, 3H]
+        h0_x = F.linear(x, self.decoder_init.weight[:, K:], self.decoder_init.bias)
+        h = (h0_x[:, None] + self.decoder_init.weight[:, :K].t()[z]).reshape(B * Z, H)
+        w_hh, b_hh = self.decoder_cell.weight_hh.t(), self.decoder_cell.bias_hh
+        action = control0[:, None].expand(B, Z, 2).reshape(B * Z, 2)
+        outs = []
+        for _ in range(horizon):
+            gi = torch.addmm(gi_const, action, w_a)
+            gh = torch.addmm(b_hh, h, w_hh)
+            i_r, i_u, i_n = gi.chunk(3, -1)
+            h_r, h_u, h_n = gh.chunk(3, -1)
+            r = torch.sigmoid(i_r + h_r)
+            u = torch.sigmoid(i_u + h_u)
+            n = torch.tanh(torch.addcmul(i_n, r, h_n))
+            h = torch.lerp(n, h, u)  # (1 - u) n + u h
+            out = self.decoder_out(h)
+            action = out[:, :2]
+            outs.append(out)
+        out = torch.stack(outs, 1).reshape(B, Z, horizon, 5)
+        log_sigma = out[..., 2:4].clamp(*self.log_sigma_range)
+        rho = 0.999 * torch.tanh(out[..., 4])
+        return out[..., :2], log_sigma, rho
+
+    def future_distribution(self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None) -> dict[str, Tensor]:
+        """Per-latent Gaussians over future positions for a flat batch, all K latents:
+        ``mean [B, K, T, 2]`` (m), ``cov [B, K, T, 2, 2]`` (m^2), ``heading [B, K, T]`` (rad,
+        mean controls), ``log_pz [B, K]``, plus ``x``."""
+        x = self.encode(batch) if x is None else x
+        T = batch.horizon if horizon is None else horizon
+        B, K = x.shape[0], self.num_latents
+        state0, control0 = self.initial_state(batch)
+        z = torch.arange(K, device=x.device).expand(B, K)
+        mu, log_sigma, rho = self.decode(x, z, control0, T)
+        states, jac = unicycle_position_jacobian(state0[:, None], mu, batch.dt)
+        cov = linearised_position_covariance(jac, scale_tril_2d(log_sigma, rho))
+        cov = cov + (self.pos_std_floor**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
+        return {"mean": states[..., :2], "cov": cov, "heading": states[..., 2], "log_pz": self.p_z_log_probs(x), "x": x}
+
+    # ------------------------------------------------------------------ training
+    def annealed(self, step: int) -> tuple[float, float]:
+        """``(kl_weight, logit_clip)`` at optimiser step ``step``."""
+        return sigmoid_anneal(step, *self.kl_anneal), sigmoid_anneal(step, *self.clip_anneal)
+
+    def loss(self, batch: AgentBatch, step: int) -> dict[str, Tensor]:
+        """Trajectron++ loss at optimiser ``step`` (see the module doc). Returns scalars ``loss``,
+        ``nll`` (minus the capped, q-weighted log-likelihood per sample), ``kl`` (floored),
+        ``kl_raw``, ``mi``, ``kl_weight``, ``logit_clip``."""
+        batch = batch.flatten() if len(batch.batch_shape) != 1 else batch
+        kl_weight, clip = self.annealed(step)
+        self.logit_clip.fill_(clip)
+        dist = self.future_distribution(batch)
+        fut_xy = torch.nan_to_num(batch.fut[..., :2])
+        mask = batch.fut_mask
+        log_q = self.q_z_log_probs(dist["x"], fut_xy, mask)
+        log_p = dist["log_pz"]
+
+        log_n = gaussian2d_log_prob(fut_xy[:, None], dist["mean"], dist["cov"])  # [B, K, T]
+        log_yt = torch.logsumexp(log_n + log_q[..., None], dim=1).clamp(max=self.log_p_yt_max)  # [B, T]
+        log_y = torch.where(mask, log_yt, torch.zeros((), dtype=log_yt.dtype, device=log_yt.device)).sum(-1)
+        valid = mask.any(-1).to(log_y.dtype)
+        log_likelihood = (log_y * valid).sum() / valid.sum().clamp(min=1.0)
+
+        kl_raw = (log_q.exp() * (log_q - log_p)).sum(-1).mean()
+        kl = kl_raw.clamp(min=self.kl_min)
+        p = log_p.exp()
+        mean_p = p.mean(0)
+        mi = -(mean_p * torch.log(mean_p.clamp(min=1e-12))).sum() + (p * log_p).sum(-1).mean()
+        loss = -(log_likelihood - kl_weight * kl + self.mi_weight * mi)
+        return {
+            "loss": loss,
+            "nll": -log_likelihood.detach(),
+            "kl": kl.detach(),
+            "kl_raw": kl_raw.detach(),
+            "mi": mi.detach(),
+            "kl_weight": loss.new_tensor(kl_weight),
+            "logit_clip": loss.new_tensor(clip),
+        }
+
+    # ------------------------------------------------------------------ inference
+    def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Log-likelihood ``[*b]`` of future positions ``future [*b, T, 2 or 3]`` (headings are
+        ignored; ``T`` may be shorter than the batch's horizon), marginalising z with p(z|x):
+        ``log sum_z p(z|x) prod_k N(y_k; mu_kz, P_kz)`` over the steps in ``mask [*b, T]``
+        (default all). No per-step cap (that is a training device)."""
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        T = future.shape[-2]
+        future = torch.nan_to_num(future.reshape(-1, T, future.shape[-1])[..., :2])
+        dist = self.future_distribution(flat, horizon=T)
+        log_n = gaussian2d_log_prob(future[:, None], dist["mean"], dist["cov"])  # [B, K, T]
+        if mask is not None:
+            log_n = torch.where(mask.reshape(-1, 1, T), log_n, torch.zeros((), dtype=log_n.dtype, device=log_n.device))
+        return torch.logsumexp(dist["log_pz"] + log_n.sum(-1), dim=-1).reshape(shape)
+
+    def sample(
+        self,
+        batch: AgentBatch,
+        num_samples: int,
+        mode: str = "full",
+        gmm_mode: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> Prediction:
+        """``num_samples`` futures per agent over ``batch.horizon`` steps of ``batch.dt``.
+
+        Modes (``N = num_samples``):
+
+        - ``"full"``: the full mixture; each sample draws its own ``z ~ p(z|x)`` and then a
+          trajectory from that component (i.i.d. samples of the model's marginal).
+        - ``"z_sample"``: alias of ``"full"`` (Trajectron++'s name for "z drawn from p(z|x)";
+          with one Gaussian per z the two are the same distribution here).
+        - ``"most_likely"``: every sample uses ``argmax_z p(z|x)``.
+        - ``"per_z"``: one sample per latent value, the ``N`` most likely values in decreasing
+          ``p(z|x)`` (all K distinct values when ``N == K``; ``N > K`` raises). ``log_weights``
+          holds ``log p(z|x)`` renormalised over the chosen values.
+
+        ``gmm_mode=True`` takes the mean controls instead of a draw (so ``most_likely`` gives N
+        identical copies). Returns positions ``[*b, N, T, 2]`` and wrapped headings
+        ``[*b, N, T]`` in the agent frame.
+        """
+        if mode not in SAMPLE_MODES:
+            raise ValueError(f"unknown sample mode {mode!r}; expected one of {SAMPLE_MODES}")
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        N, K, T = num_samples, self.num_latents, flat.horizon
+        x = self.encode(flat)
+        B = x.shape[0]
+        log_pz = self.p_z_log_probs(x)
+        log_weights = None
+        if mode in ("full", "z_sample"):
+            z = torch.multinomial(log_pz.exp(), N, replacement=True, generator=generator)  # [B, N]
+        elif mode == "most_likely":
+            z = log_pz.argmax(-1, keepdim=True)  # [B, 1]
+        else:
+            if N > K:
+                raise ValueError(f"per_z gives one sample per latent value: num_samples {N} > K = {K}")
+            top = log_pz.topk(N, dim=-1)
+            z = top.indices
+            log_weights = torch.log_softmax(top.values, -1)
+
+        state0, control0 = self.initial_state(flat)
+        if z.shape[1] >= K:  # decode every latent value once, then pick per sample
+            mu, log_sigma, rho = self.decode(x, torch.arange(K, device=x.device).expand(B, K), control0, T)
+            pick = z[..., None, None].expand(-1, -1, T, 2)
+            mu, log_sigma, rho = mu.gather(1, pick), log_sigma.gather(1, pick), rho.gather(1, pick[..., 0])
+        else:
+            mu, log_sigma, rho = self.decode(x, z, control0, T)
+        if mode == "most_likely":
+            mu, log_sigma, rho = mu.expand(B, N, T, 2), log_sigma.expand(B, N, T, 2), rho.expand(B, N, T)
+
+        controls = mu
+        if not gmm_mode:
+            eps = torch.randn((B, N, T, 2), generator=generator, device=x.device, dtype=x.dtype)
+            controls = mu + (scale_tril_2d(log_sigma, rho) @ eps[..., None]).squeeze(-1)
+        states = unicycle_rollout(state0[:, None], controls, flat.dt)
+        positions = states[..., :2].reshape(*shape, N, T, 2)
+        headings = wrap_angle(states[..., 2]).reshape(*shape, N, T)
+        if log_weights is not None:
+            log_weights = log_weights.reshape(*shape, N)
+        return Prediction(positions, headings, log_weights)
+
+    def forward(self, batch: AgentBatch, num_samples: int = 20, mode: str = "full", gmm_mode: bool = False) -> Prediction:
+        """Same as :meth:`sample`."""
+        return self.sample(batch, num_samples, mode=mode, gmm_mode=gmm_mode)
+
+
+__all__ = ["Trajectron", "SAMPLE_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]
