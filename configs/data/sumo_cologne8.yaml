@@ -1,0 +1,52 @@
+# SUMO on the real Cologne network of sumo-rl's RESCO set (the embedded default).
+# Splits are disjoint windows of simulated time (seconds after the .sumocfg begin), with
+# 60 s gaps (> history + future), so no frame is shared between splits.
+# Larger recipe: data.source.network=ingolstadt21 (4,281 vehicles, 2.1 M agent-steps / hour).
+_target_: mpf_train.data.datamodule.MPFDataModule
+source:
+  _target_: mpf_train.data.sumo.SumoSource
+  network: cologne8
+  net_file: null
+  route_files: null
+  begin: null
+  duration: 3600.0
+  step_length: 0.1
+  dt: 0.5
+  splits:
+    train: [0.0, 2400.0]
+    val: [2460.0, 3000.0]
+    test: [3060.0, 3600.0]
+  seed: ${seed}
+  lanechange_duration: 3.0
+  sigma: 0.5
+  speed_dev: 0.1
+  obs_noise_std: 0.05
+  max_accel: 9.0
+  jump_slack: 1.0
+  default_speed_limit: 13.89
+store_dir: ${paths.data_dir}/store
+store:
+  history_steps: 4
+  horizon: 8
+  min_history_steps: 1
+  max_episode_len: 40
+  segment_length: 20.0
+  lane_points: 20
+  max_successors: 4
+  lane_radius: 50.0
+  lane_forward_offset: 15.0
+  grid_cell: 10.0
+  grid_candidates: 96
+sample:
+  max_neighbors: 16
+  neighbor_radius: 30.0
+  max_lanes: 48
+batch_size: 256
+eval_batch_size: 256
+episodes_per_batch: 16
+num_workers: 0
+pin_memory: false
+seed: ${seed}
+verify_cache: true
+limit_train_samples: null
+limit_eval_samples: null

@@ -1,0 +1,184 @@
+"""Datasets over the store and the LightningDataModule.
+
+- :class:`SampleDataset`: agent-centric samples; a DataLoader with ``batch_size=B`` hands
+  the whole index list to ``__getitems__`` so a batch is assembled in one vectorised call and
+  arrives as an :class:`AgentBatch` (shuffled for training, in order for evaluation).
+- :class:`EpisodeDataset`: whole episodes in order; batches are :class:`EpisodeBatch`
+  ``[B, W]`` (``W`` the longest episode in the batch), for the fuser and the evaluation.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, RandomSampler, SequentialSampler
+
+from models.batch import AgentBatch, EpisodeBatch
+from mpf_train.data.raw import Source
+from mpf_train.data.samples import SampleAssembler, SampleParams
+from mpf_train.data.store import Store, StoreParams, StoreSplit, get_or_build
+
+log = logging.getLogger(__name__)
+
+
+def _passthrough(batch):
+    """DataLoader collate for datasets whose ``__getitems__`` already returns a batch."""
+    return batch
+
+
+class SampleDataset(Dataset):
+    """Samples of one split (optionally a subset ``ids`` of the split's sample ids)."""
+
+    def __init__(self, split: StoreSplit, params: SampleParams | None = None, ids: np.ndarray | None = None) -> None:
+        self.assembler = SampleAssembler(split, params)
+        self.ids = None if ids is None else np.asarray(ids, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.assembler) if self.ids is None else len(self.ids)
+
+    def _ids(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        return idx if self.ids is None else self.ids[idx]
+
+    def __getitems__(self, indices) -> AgentBatch:
+        return self.assembler.assemble(self._ids(indices))
+
+    def __getitem__(self, index: int) -> AgentBatch:
+        return self.assembler.assemble(self._ids([index]))
+
+
+class EpisodeDataset(Dataset):
+    """Episodes of one split, each a run of consecutive samples of one agent."""
+
+    def __init__(self, split: StoreSplit, params: SampleParams | None = None) -> None:
+        self.assembler = SampleAssembler(split, params)
+        self.split = split
+
+    def __len__(self) -> int:
+        return self.split.num_episodes
+
+    def __getitems__(self, indices) -> EpisodeBatch:
+        ep = np.asarray(indices, dtype=np.int64)
+        rows = self.split["episodes"][ep]
+        start, length = rows[:, 0], rows[:, 1]
+        W = int(length.max())
+        step = np.arange(W)
+        mask = step[None] < length[:, None]
+        ids = start[:, None] + np.minimum(step[None], length[:, None] - 1)  # pad repeats the last sample
+        samples = self.assembler.assemble(ids.ravel()).reshape(len(ep), W)
+        return EpisodeBatch(samples=samples, mask=torch.from_numpy(mask), episode=torch.from_numpy(ep))
+
+    def __getitem__(self, index: int) -> EpisodeBatch:
+        return self.__getitems__([index])
+
+
+class MPFDataModule(L.LightningDataModule):
+    """Builds (or reuses) the store of ``source`` and serves samples and episodes.
+
+    Args:
+        source: a data source (``mpf_train.data.raw.Source``), e.g. ``SumoSource``.
+        store_dir: folder of cached stores.
+        store: :class:`StoreParams` keyword arguments (history, horizon, lanes, episodes).
+        sample: :class:`SampleParams` keyword arguments (neighbours, lanes per sample).
+        batch_size / eval_batch_size: samples per training / evaluation batch.
+        episodes_per_batch: episodes per :class:`EpisodeBatch`.
+        num_workers: DataLoader worker processes (0: assemble in the main process).
+        seed: shuffling seed (training order is deterministic for a seed).
+        verify_cache: check every file's CRC32 when opening a cached store.
+        limit_train_samples / limit_eval_samples: use only the first n samples (fast runs).
+    """
+
+    def __init__(
+        self,
+        source: Source,
+        store_dir: str = "data/store",
+        store: dict | None = None,
+        sample: dict | None = None,
+        batch_size: int = 256,
+        eval_batch_size: int = 256,
+        episodes_per_batch: int = 16,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        seed: int = 0,
+        verify_cache: bool = True,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "test",
+        limit_train_samples: int | None = None,
+        limit_eval_samples: int | None = None,
+    ) -> None:
+        super().__init__()
+        self.source = source
+        self.store_dir = Path(store_dir)
+        self.store_params = StoreParams(**(store or {}))
+        self.sample_params = SampleParams(**(sample or {}))
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size
+        self.episodes_per_batch = episodes_per_batch
+        self.num_workers = num_workers
+        self.pin_memory = pin_memory
+        self.seed = seed
+        self.verify_cache = verify_cache
+        self.split_names = {"train": train_split, "val": val_split, "test": test_split}
+        self.limit_train_samples = limit_train_samples
+        self.limit_eval_samples = limit_eval_samples
+        self.store: Store | None = None
+
+    # ------------------------------------------------------------------ store
+    def prepare_data(self) -> None:
+        get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.store is None:
+            self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
+
+    def split(self, which: str) -> StoreSplit:
+        self.setup()
+        return self.store.split(self.split_names.get(which, which))
+
+    def stats(self) -> dict[str, dict]:
+        self.setup()
+        return self.store.stats()
+
+    # ------------------------------------------------------------------ datasets
+    def sample_dataset(self, which: str, limit: int | None = None) -> SampleDataset:
+        split = self.split(which)
+        ids = None if limit is None else np.arange(min(limit, split.num_samples))
+        return SampleDataset(split, self.sample_params, ids)
+
+    def episode_dataset(self, which: str) -> EpisodeDataset:
+        return EpisodeDataset(self.split(which), self.sample_params)
+
+    def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
+        sampler = (
+            RandomSampler(dataset, generator=torch.Generator().manual_seed(self.seed)) if shuffle else SequentialSampler(dataset)
+        )
+        return DataLoader(
+            dataset,
+            batch_size=batch_size,
+            sampler=sampler,
+            drop_last=shuffle,
+            collate_fn=_passthrough,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        ds = self.sample_dataset("train", self.limit_train_samples)
+        return self._loader(ds, min(self.batch_size, len(ds)), shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.sample_dataset("val", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.sample_dataset("test", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
+
+    def episode_dataloader(self, which: str = "val") -> DataLoader:
+        return self._loader(self.episode_dataset(which), self.episodes_per_batch, shuffle=False)
+
+    def transfer_batch_to_device(self, batch, device, dataloader_idx: int):
+        return batch.to(device)

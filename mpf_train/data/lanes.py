@@ -1,0 +1,131 @@
+"""Lane maps as fixed-size segments, and a grid that finds the segments near a point fast.
+
+Each lane polyline is cut into ``ceil(length / segment_length)`` equal pieces, each resampled
+to ``P`` points (x, y, heading). Successors link piece k to piece k + 1 of the same lane and
+the last piece to the first piece of each successor lane. A uniform grid (``cell`` metres)
+stores, per cell, up to ``C`` candidate segments nearest to the cell centre among those
+within ``radius + cell / sqrt(2)``, so an exact query within ``radius`` of any point of the
+cell only looks at ``C`` candidates.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpf_train.data.raw import RawLanes
+
+
+@dataclass
+class LaneSegments:
+    """``points [Ls, P, 3]`` (x, y, heading), ``speed_limit [Ls]``, ``width [Ls]``,
+    ``succ [Ls, S]`` (segment index, -1 none), ``lane_index [Ls]`` (source lane),
+    ``succ_truncated``: number of successor links dropped because a lane had more than S."""
+
+    points: np.ndarray
+    speed_limit: np.ndarray
+    width: np.ndarray
+    succ: np.ndarray
+    lane_index: np.ndarray
+    succ_truncated: int
+
+
+def _resample(poly: np.ndarray, n_pieces: int, P: int) -> np.ndarray:
+    """``[n, 2]`` polyline -> ``[n_pieces, P, 2]`` equal arc-length pieces."""
+    d = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(d)])
+    total = s[-1]
+    u = np.linspace(0.0, 1.0, P)
+    q = (np.arange(n_pieces)[:, None] + u[None]) / n_pieces * total
+    if total <= 0:
+        return np.broadcast_to(poly[0], (n_pieces, P, 2)).copy()
+    x = np.interp(q, s, poly[:, 0])
+    y = np.interp(q, s, poly[:, 1])
+    return np.stack((x, y), -1)
+
+
+def segment_lanes(lanes: RawLanes, segment_length: float, P: int, S: int) -> LaneSegments:
+    pts, lane_idx, first = [], [], []
+    for i, poly in enumerate(lanes.polylines):
+        poly = np.asarray(poly, dtype=np.float64)
+        length = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
+        n = max(1, int(np.ceil(length / segment_length - 1e-9)))
+        xy = _resample(poly, n, P)
+        d = np.gradient(xy, axis=1)
+        heading = np.arctan2(d[..., 1], d[..., 0])
+        degenerate = np.linalg.norm(d, axis=-1) < 1e-6
+        if degenerate.any():  # zero-length piece: use the polyline's overall direction
+            v = poly[-1] - poly[0]
+            heading[degenerate] = np.arctan2(v[1], v[0])
+        first.append(len(lane_idx))
+        pts.append(np.concatenate((xy, heading[..., None]), -1))
+        lane_idx.extend([i] * n)
+    points = np.concatenate(pts, 0).astype(np.float32)
+    lane_index = np.asarray(lane_idx, dtype=np.int32)
+    Ls = len(lane_index)
+    succ = np.full((Ls, S), -1, dtype=np.int32)
+    truncated = 0
+    nxt = np.arange(1, Ls + 1)
+    same_lane = np.zeros(Ls, dtype=bool)
+    same_lane[:-1] = lane_index[1:] == lane_index[:-1]
+    succ[same_lane, 0] = nxt[same_lane]
+    last = np.nonzero(~same_lane)[0]
+    for seg in last:
+        targets = [first[j] for j in lanes.successors[lane_index[seg]]]
+        truncated += max(0, len(targets) - S)
+        succ[seg, : min(S, len(targets))] = targets[:S]
+    return LaneSegments(
+        points=points,
+        speed_limit=np.asarray(lanes.speed_limit, dtype=np.float32)[lane_index],
+        width=np.asarray(lanes.width, dtype=np.float32)[lane_index],
+        succ=succ,
+        lane_index=lane_index,
+        succ_truncated=truncated,
+    )
+
+
+@dataclass
+class LaneGrid:
+    """``origin (x0, y0)``, ``cell`` (m), ``shape (nx, ny)``, ``cand [nx * ny, C]`` segment
+    indices (nearest to the cell centre first, -1 padding)."""
+
+    origin: np.ndarray
+    cell: float
+    shape: tuple[int, int]
+    cand: np.ndarray
+
+
+def build_grid(points: np.ndarray, radius: float, cell: float, C: int) -> LaneGrid:
+    xy = points[..., :2].astype(np.float64)
+    lo = xy.reshape(-1, 2).min(0) - radius - cell
+    hi = xy.reshape(-1, 2).max(0) + radius + cell
+    nx, ny = (np.ceil((hi - lo) / cell).astype(int) + 1).tolist()
+    reach = radius + cell * np.sqrt(0.5)
+    seg_lo = xy.min(1) - reach
+    seg_hi = xy.max(1) + reach
+    i0 = np.floor((seg_lo - lo) / cell).astype(int)
+    i1 = np.floor((seg_hi - lo) / cell).astype(int)
+    counts = (i1[:, 0] - i0[:, 0] + 1) * (i1[:, 1] - i0[:, 1] + 1)
+    seg_of = np.repeat(np.arange(len(xy)), counts)
+    # enumerate cells of each segment's box without a Python loop over cells
+    offs = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    w = np.repeat(i1[:, 1] - i0[:, 1] + 1, counts)
+    cx = np.repeat(i0[:, 0], counts) + offs // w
+    cy = np.repeat(i0[:, 1], counts) + offs % w
+    centre = lo + (np.stack((cx, cy), -1) + 0.5) * cell
+    dist = np.full(len(seg_of), np.inf)
+    chunk = 1 << 18
+    for a in range(0, len(seg_of), chunk):  # bounded memory, vectorised within the chunk
+        sl = slice(a, a + chunk)
+        dist[sl] = np.linalg.norm(xy[seg_of[sl]] - centre[sl, None], axis=-1).min(-1)
+    keep = dist <= reach
+    cell_id = (cx * ny + cy)[keep]
+    seg_of, dist = seg_of[keep], dist[keep]
+    order = np.lexsort((dist, cell_id))
+    cell_id, seg_of = cell_id[order], seg_of[order]
+    starts = np.searchsorted(cell_id, cell_id, side="left")
+    rank = np.arange(len(cell_id)) - starts
+    ok = rank < C
+    cand = np.full((nx * ny, C), -1, dtype=np.int32)
+    cand[cell_id[ok], rank[ok]] = seg_of[ok]
+    return LaneGrid(origin=lo.astype(np.float64), cell=float(cell), shape=(int(nx), int(ny)), cand=cand)

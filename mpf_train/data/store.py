@@ -1,0 +1,416 @@
+"""The on-disk store: memory-mapped, atomically written, cached under a key of its config.
+
+Layout: ``<root>/<name>-<key>/`` holds ``manifest.json`` and one folder per split with
+``.npy`` arrays. All recordings of a split are packed into flat pools so that a batch of
+samples from many recordings is gathered in one vectorised step:
+
+- ``track [cells, 4]`` float32 ``x, y, heading, speed`` (NaN where absent); recording r's
+  frame t, agent a is row ``rec[r, CELL_OFF] + t * rec[r, A] + a``.
+- ``rec [R, 6]`` int64: ``CELL_OFF, T, A, AGENT_OFF, MAP, FRAME_OFF``.
+- ``agent_extent [agents, 2]``, ``agent_type [agents]`` (split-global agent index
+  ``rec[r, AGENT_OFF] + a``).
+- ``frame_ptr``/``frame_agents``: per recording frame, the agents present (CSR), for
+  neighbour queries.
+- ``samples [S, 3]`` int32 ``(recording, agent, t)``, sorted, so an agent's consecutive
+  samples are adjacent; ``episodes [E, 2]`` int64 ``(first sample, length)``.
+- lanes of every map: ``lane_points [Ls, P, 3]``, ``lane_speed [Ls]``, ``lane_width [Ls]``,
+  ``lane_succ [Ls, S]`` (pool indices); ``maps [n, 8]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
+  CELL, NX, NY, GRID_OFF``; ``grid_cand [cells, C]`` (pool indices, -1 padding).
+
+Writing happens in a temporary folder that is renamed into place only once complete, with the
+manifest (shapes, dtypes, CRC32 of every file) written last; a store whose manifest is
+missing, unreadable or disagrees with any file is rebuilt, never used.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mpf_train.data.lanes import build_grid, segment_lanes
+from mpf_train.data.raw import DataError, SplitData, Source
+
+log = logging.getLogger(__name__)
+
+STORE_VERSION = 1
+CELL_OFF, T_COL, A_COL, AGENT_OFF, MAP_COL, FRAME_OFF = range(6)
+SEG_OFF, N_SEG, X0, Y0, CELL, NX, NY, GRID_OFF = range(8)
+
+
+class CorruptStoreError(RuntimeError):
+    """A store on disk is partial or corrupt (the message names the file)."""
+
+
+@dataclass
+class StoreParams:
+    """Store-side parameters (part of the cache key).
+
+    history_steps: H past steps besides the current one (H + 1 = 5 -> 2 s at 0.5 s).
+    horizon: T future steps a sample must have (8 -> 4 s).
+    min_history_steps: past steps a sample's agent must be observed for (>= 1 gives a velocity).
+    max_episode_len: episodes longer than this are cut into consecutive pieces (counted).
+    segment_length, lane_points, max_successors: lane segmentation (m, P, S).
+    lane_radius, lane_forward_offset: lanes within ``lane_radius`` of the point
+        ``lane_forward_offset`` metres ahead of the agent are candidates for its sample.
+    grid_cell, grid_candidates: lane grid cell (m) and candidates per cell.
+    """
+
+    history_steps: int = 4
+    horizon: int = 8
+    min_history_steps: int = 1
+    max_episode_len: int = 40
+    segment_length: float = 20.0
+    lane_points: int = 20
+    max_successors: int = 4
+    lane_radius: float = 50.0
+    lane_forward_offset: float = 15.0
+    grid_cell: float = 10.0
+    grid_candidates: int = 96
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1 or self.history_steps < 0 or self.min_history_steps < 0:
+            raise DataError(f"invalid store params: {self}")
+        if self.min_history_steps > self.history_steps:
+            raise DataError(f"min_history_steps ({self.min_history_steps}) > history_steps ({self.history_steps})")
+        if self.max_episode_len < 1 or self.lane_points < 2 or self.segment_length <= 0:
+            raise DataError(f"invalid store params: {self}")
+
+
+def cache_key(description: dict, params: StoreParams) -> str:
+    blob = json.dumps({"v": STORE_VERSION, "source": description, "params": asdict(params)}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _crc32(path: Path) -> int:
+    crc = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 24):
+            crc = zlib.crc32(chunk, crc)
+    return crc
+
+
+def _runs(present: np.ndarray, reverse: bool) -> np.ndarray:
+    """Length of the run of consecutive True ending (or, reversed, starting) at each frame."""
+    out = np.zeros(present.shape, dtype=np.int32)
+    rng = range(present.shape[0] - 1, -1, -1) if reverse else range(present.shape[0])
+    prev = np.zeros(present.shape[1], dtype=np.int32)
+    for t in rng:  # a loop over frames, vectorised over agents
+        prev = np.where(present[t], prev + 1, 0)
+        out[t] = prev
+    return out
+
+
+def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndarray], dict, dict]:
+    """Pack one split into arrays + names + statistics."""
+    if not data.recordings:
+        raise DataError("a split has no recordings")
+    map_names = sorted({r.map_name for r in data.recordings})
+    missing = [m for m in map_names if m not in data.maps]
+    if missing:
+        raise DataError(f"recordings refer to maps that the source did not provide: {missing}")
+    # ---- maps
+    seg_pts, seg_speed, seg_width, seg_succ, map_rows, grids = [], [], [], [], [], []
+    seg_off = grid_off = 0
+    stats_lanes = lanes_total = 0
+    fallbacks: dict[str, int] = {}
+    for name in map_names:
+        lanes = data.maps[name]
+        lanes.validate(f"map {name!r}")
+        segs = segment_lanes(lanes, params.segment_length, params.lane_points, params.max_successors)
+        grid = build_grid(segs.points, params.lane_radius, params.grid_cell, params.grid_candidates)
+        n = len(segs.points)
+        seg_pts.append(segs.points)
+        seg_speed.append(segs.speed_limit)
+        seg_width.append(segs.width)
+        seg_succ.append(np.where(segs.succ >= 0, segs.succ + seg_off, -1).astype(np.int32))
+        grids.append(np.where(grid.cand >= 0, grid.cand + seg_off, -1).astype(np.int32))
+        map_rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off])
+        seg_off += n
+        grid_off += len(grid.cand)
+        lanes_total += len(lanes)
+        stats_lanes += n
+        for k, v in lanes.fallbacks.items():
+            fallbacks[k] = fallbacks.get(k, 0) + int(v)
+        fallbacks["successor_links_truncated"] = fallbacks.get("successor_links_truncated", 0) + segs.succ_truncated
+    map_id = {name: i for i, name in enumerate(map_names)}
+
+    # ---- tracks and index
+    tracks, rec_rows, extents, types, frame_ptrs, frame_agents, samples = [], [], [], [], [], [], []
+    agent_names, rec_names = [], []
+    cell_off = agent_off = frame_off = fa_off = 0
+    counts: dict[str, int] = {}
+    H, T, hmin = params.history_steps, params.horizon, params.min_history_steps
+    one_sample_tracks = 0
+    for r, rec in enumerate(data.recordings):
+        rec.validate()
+        if abs(rec.dt - data.recordings[0].dt) > 1e-9:
+            raise DataError(f"recording {rec.name!r}: dt {rec.dt} differs from {data.recordings[0].dt} in the same split")
+        Tr, Ar = rec.num_frames, rec.num_agents
+        present = np.isfinite(rec.xy).all(-1) & np.isfinite(rec.heading)
+        speed = np.where(present, np.nan_to_num(rec.speed, nan=0.0), np.nan)
+        trk = np.concatenate((rec.xy, rec.heading[..., None], speed[..., None]), -1).astype(np.float32)
+        trk[~present] = np.nan
+        tracks.append(trk.reshape(Tr * Ar, 4))
+        back = _runs(present, reverse=False)
+        fwd = _runs(present, reverse=True)
+        valid = present & (back >= hmin + 1) & (fwd >= T + 1)
+        a_idx, t_idx = np.nonzero(valid.T)  # sorted by agent, then time
+        samples.append(np.stack((np.full_like(a_idx, r), a_idx, t_idx), -1).astype(np.int32))
+        t_p, a_p = np.nonzero(present)  # sorted by frame
+        frame_ptrs.append(fa_off + np.concatenate([[0], np.cumsum(present.sum(1))]))
+        frame_agents.append(a_p.astype(np.int32))
+        rec_rows.append([cell_off, Tr, Ar, agent_off, map_id[rec.map_name], frame_off])
+        extents.append(rec.extent.astype(np.float32))
+        types.append(rec.agent_type.astype(np.int8))
+        agent_names.extend(rec.agent_ids)
+        rec_names.append(rec.name)
+        one_sample_tracks += int(((present.sum(0) == 1)).sum())
+        for k, v in rec.counts.items():
+            counts[k] = counts.get(k, 0) + int(v)
+        cell_off += Tr * Ar
+        agent_off += Ar
+        frame_off += Tr + 1
+        fa_off += len(a_p)
+    samples_arr = np.concatenate(samples, 0)
+    rec_arr = np.asarray(rec_rows, dtype=np.int64)
+    # episodes: maximal runs of consecutive samples of one agent, cut at max_episode_len
+    if len(samples_arr):
+        s = samples_arr.astype(np.int64)
+        brk = np.ones(len(s), dtype=bool)
+        brk[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1]) | (s[1:, 2] != s[:-1, 2] + 1)
+        run_id = np.cumsum(brk) - 1
+        run_start = np.nonzero(brk)[0]
+        pos_in_run = np.arange(len(s)) - run_start[run_id]
+        ep_brk = brk | (pos_in_run % params.max_episode_len == 0)
+        ep_start = np.nonzero(ep_brk)[0]
+        ep_len = np.diff(np.concatenate([ep_start, [len(s)]]))
+        episodes = np.stack((ep_start, ep_len), -1).astype(np.int64)
+        n_runs = len(run_start)
+    else:
+        episodes = np.zeros((0, 2), dtype=np.int64)
+        n_runs = 0
+
+    track_all = np.concatenate(tracks, 0)
+    arrays = {
+        "track": track_all,
+        "rec": rec_arr,
+        "agent_extent": np.concatenate(extents, 0),
+        "agent_type": np.concatenate(types, 0),
+        "frame_ptr": np.concatenate(frame_ptrs, 0).astype(np.int64),
+        "frame_agents": np.concatenate(frame_agents, 0),
+        "samples": samples_arr,
+        "episodes": episodes,
+        "lane_points": np.concatenate(seg_pts, 0),
+        "lane_speed": np.concatenate(seg_speed, 0),
+        "lane_width": np.concatenate(seg_width, 0),
+        "lane_succ": np.concatenate(seg_succ, 0),
+        "maps": np.asarray(map_rows, dtype=np.float64),
+        "grid_cand": np.concatenate(grids, 0),
+    }
+    # ---- statistics
+    if len(samples_arr):
+        cells = rec_arr[samples_arr[:, 0], CELL_OFF] + samples_arr[:, 2].astype(np.int64) * rec_arr[samples_arr[:, 0], A_COL] + samples_arr[:, 1]
+        st = track_all[cells]
+        mean_speed = float(np.mean(st[:, 3]))
+        no_lane = _samples_without_lanes(st, rec_arr[samples_arr[:, 0], MAP_COL], arrays, params)
+        agents_with = int(len(np.unique(samples_arr[:, 0].astype(np.int64) << 32 | samples_arr[:, 1])))
+    else:
+        mean_speed, no_lane, agents_with = float("nan"), 0, 0
+    stats = {
+        "recordings": len(data.recordings),
+        "agents": int(agent_off),
+        "agents_with_samples": agents_with,
+        "agent_steps": int(fa_off),
+        "scenes": int(len(samples_arr)),
+        "episodes": int(len(episodes)),
+        "episodes_cut_at_max_len": int(len(episodes) - n_runs),
+        "lanes": int(lanes_total),
+        "lane_segments": int(stats_lanes),
+        "mean_speed": mean_speed,
+        "samples_without_lanes": int(no_lane),
+        "one_sample_tracks": int(one_sample_tracks),
+        "duration_s": float(sum(r.num_frames for r in data.recordings) * data.recordings[0].dt),
+        **counts,
+        **fallbacks,
+    }
+    names = {"recordings": rec_names, "agents": agent_names, "maps": map_names, "dt": data.recordings[0].dt}
+    return arrays, names, stats
+
+
+def _samples_without_lanes(state: np.ndarray, map_idx: np.ndarray, arrays: dict, params: StoreParams) -> int:
+    """Samples whose lane-query cell has no lane segment within reach (see lanes.py)."""
+    m = arrays["maps"][map_idx]
+    qx = state[:, 0] + params.lane_forward_offset * np.cos(state[:, 2])
+    qy = state[:, 1] + params.lane_forward_offset * np.sin(state[:, 2])
+    cx = np.floor((qx - m[:, X0]) / m[:, CELL]).astype(np.int64)
+    cy = np.floor((qy - m[:, Y0]) / m[:, CELL]).astype(np.int64)
+    inside = (cx >= 0) & (cy >= 0) & (cx < m[:, NX]) & (cy < m[:, NY])
+    cell = m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * m[:, NY].astype(np.int64) + np.clip(cy, 0, None)
+    cell = np.clip(cell, 0, len(arrays["grid_cand"]) - 1)
+    has = inside & (arrays["grid_cand"][cell, 0] >= 0)
+    return int((~has).sum())
+
+
+# ---------------------------------------------------------------------------- disk I/O
+def _write_store(final: Path, description: dict, params: StoreParams, splits: dict[str, SplitData]) -> None:
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{time.time_ns()}"
+    tmp.mkdir()
+    try:
+        manifest = {"version": STORE_VERSION, "source": description, "params": asdict(params), "splits": {}}
+        for split, data in splits.items():
+            arrays, names, stats = _pack_split(data, params)
+            d = tmp / split
+            d.mkdir()
+            files = {}
+            for name, arr in arrays.items():
+                path = d / f"{name}.npy"
+                np.save(path, np.ascontiguousarray(arr))
+                files[name] = {"shape": list(arr.shape), "dtype": str(arr.dtype), "crc32": _crc32(path)}
+            with open(d / "names.json", "w") as f:
+                json.dump(names, f)
+            files["names.json"] = {"crc32": _crc32(d / "names.json")}
+            manifest["splits"][split] = {"files": files, "stats": stats}
+        with open(tmp / "manifest.json.part", "w") as f:
+            json.dump(manifest, f, indent=1, default=float)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp / "manifest.json.part", tmp / "manifest.json")
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if not (final / "manifest.json").exists():  # someone else's corrupt leftover: replace it
+                shutil.rmtree(final, ignore_errors=True)
+                os.rename(tmp, final)
+            # else: another process finished the same store first; ours is discarded
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+class StoreSplit:
+    """Memory-mapped arrays of one split (opened lazily, picklable for DataLoader workers)."""
+
+    def __init__(self, path: Path, files: dict, stats: dict, params: StoreParams) -> None:
+        self.path = Path(path)
+        self.files = files
+        self.stats = stats
+        self.params = params
+        self._arrays: dict[str, np.ndarray] | None = None
+        self._names: dict | None = None
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_arrays"] = None  # workers re-open the memory maps instead of copying them
+        return state
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self._arrays is None:
+            self._arrays = {k: np.load(self.path / f"{k}.npy", mmap_mode="r") for k in self.files if k != "names.json"}
+        return self._arrays
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+    @property
+    def names(self) -> dict:
+        if self._names is None:
+            with open(self.path / "names.json") as f:
+                self._names = json.load(f)
+        return self._names
+
+    @property
+    def dt(self) -> float:
+        return float(self.names["dt"])
+
+    @property
+    def num_samples(self) -> int:
+        return int(self.files["samples"]["shape"][0])
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.files["episodes"]["shape"][0])
+
+
+class Store:
+    """An opened store: ``store.split("train")`` gives a :class:`StoreSplit`."""
+
+    def __init__(self, path: Path, manifest: dict) -> None:
+        self.path = Path(path)
+        self.manifest = manifest
+        self.params = StoreParams(**manifest["params"])
+
+    @property
+    def split_names(self) -> list[str]:
+        return list(self.manifest["splits"])
+
+    def split(self, name: str) -> StoreSplit:
+        if name not in self.manifest["splits"]:
+            raise KeyError(f"store {self.path} has no split {name!r}; it has {self.split_names}")
+        info = self.manifest["splits"][name]
+        return StoreSplit(self.path / name, info["files"], info["stats"], self.params)
+
+    def stats(self) -> dict[str, dict]:
+        return {k: v["stats"] for k, v in self.manifest["splits"].items()}
+
+    @classmethod
+    def open(cls, path: Path, verify: bool = True) -> "Store":
+        """Open and check a store; raise :class:`CorruptStoreError` naming what is wrong."""
+        path = Path(path)
+        mpath = path / "manifest.json"
+        try:
+            with open(mpath) as f:
+                manifest = json.load(f)
+        except FileNotFoundError as exc:
+            raise CorruptStoreError(f"{mpath} is missing (partial store)") from exc
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CorruptStoreError(f"{mpath} is unreadable: {exc}") from exc
+        if manifest.get("version") != STORE_VERSION:
+            raise CorruptStoreError(f"{mpath}: store version {manifest.get('version')} != {STORE_VERSION}")
+        for split, info in manifest.get("splits", {}).items():
+            for name, meta in info["files"].items():
+                fpath = path / split / (name if name.endswith(".json") else f"{name}.npy")
+                if not fpath.is_file():
+                    raise CorruptStoreError(f"{fpath} is missing")
+                if "shape" in meta:
+                    try:
+                        arr = np.load(fpath, mmap_mode="r")
+                    except Exception as exc:
+                        raise CorruptStoreError(f"{fpath} is unreadable: {exc}") from exc
+                    if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
+                        raise CorruptStoreError(f"{fpath}: shape/dtype {arr.shape}/{arr.dtype} != manifest {meta['shape']}/{meta['dtype']}")
+                if verify and _crc32(fpath) != meta["crc32"]:
+                    raise CorruptStoreError(f"{fpath}: checksum mismatch (corrupt file)")
+        return cls(path, manifest)
+
+
+def store_path(root: str | Path, name: str, description: dict, params: StoreParams) -> Path:
+    return Path(root) / f"{name}-{cache_key(description, params)}"
+
+
+def get_or_build(source: Source, root: str | Path, params: StoreParams | None = None, verify: bool = True, name: str | None = None) -> Store:
+    """Open the cached store for ``source`` + ``params``, building (or rebuilding) it if needed."""
+    params = params or StoreParams()
+    description = source.describe()
+    name = name or str(getattr(source, "name", description.get("source", "data")))
+    path = store_path(root, name, description, params)
+    if path.exists():
+        try:
+            return Store.open(path, verify=verify)
+        except CorruptStoreError as exc:
+            log.warning("rebuilding corrupt store: %s", exc)
+            shutil.rmtree(path, ignore_errors=True)
+    t0 = time.perf_counter()
+    splits = source.build()
+    _write_store(path, description, params, splits)
+    log.info("built store %s in %.1f s", path, time.perf_counter() - t0)
+    return Store.open(path, verify=False)

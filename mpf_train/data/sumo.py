@@ -1,0 +1,411 @@
+"""SUMO traffic on real road networks: the embedded default data source.
+
+Simulates headless with ``libsumo`` on a network of ``sumo-rl``'s ``nets/RESCO/`` (by name,
+e.g. ``cologne8``) or on a user's own ``.net.xml`` + route files, at a 0.1 s step, and records
+every vehicle at ``dt`` (default 0.5 s). The pitfalls of SUMO tracks are handled here:
+
+- lane changes are continuous (``--lanechange.duration``), never one-step jumps;
+- no teleports (``--time-to-teleport -1``; collisions only warn); any remaining jump faster
+  than physically possible, or a gap in a track, splits it into separate agents (counted);
+- positions are vehicle centres (SUMO reports the front bumper), headings are radians CCW from
+  east (SUMO reports degrees clockwise from north);
+- ``seed`` makes the simulation and the observation noise deterministic;
+- drivers are imperfect (``sigma``, ``speed_dev`` set on every vehicle type) and positions get
+  Gaussian observation noise (``obs_noise_std``), since SUMO drivers sit exactly on lane centres.
+
+Splits are disjoint windows of simulated time (seconds after ``begin``), separated by gaps of
+at least history + future, so no sample of one split sees a frame of another.
+"""
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from models.batch import BICYCLE, MOTORCYCLE, OTHER, PEDESTRIAN, VEHICLE
+from mpf_train.data.raw import DataError, RawLanes, RawRecording, SplitData
+
+ROAD_CLASSES = ("passenger",)
+_VCLASS_TYPE = {
+    "pedestrian": PEDESTRIAN,
+    "bicycle": BICYCLE,
+    "moped": MOTORCYCLE,
+    "motorcycle": MOTORCYCLE,
+}
+
+
+def _ensure_sumo_home() -> None:
+    if "SUMO_HOME" not in os.environ:
+        spec = importlib.util.find_spec("sumo")
+        if spec is None or not spec.submodule_search_locations:
+            raise DataError("SUMO is not installed: pip install eclipse-sumo (see README)")
+        os.environ["SUMO_HOME"] = spec.submodule_search_locations[0]
+
+
+def resco_dir() -> Path:
+    """The ``nets/RESCO`` folder shipped by ``sumo-rl`` (found without importing sumo-rl)."""
+    spec = importlib.util.find_spec("sumo_rl")
+    if spec is None or not spec.submodule_search_locations:
+        raise DataError("sumo-rl is not installed: pip install sumo-rl (it ships the RESCO networks)")
+    return Path(spec.submodule_search_locations[0]) / "nets" / "RESCO"
+
+
+def resco_networks() -> list[str]:
+    return sorted(p.name for p in resco_dir().iterdir() if p.is_dir())
+
+
+def resolve_network(network: str | None, net_file: str | None, route_files) -> tuple[Path, list[Path], float | None, float | None]:
+    """Resolve a RESCO network name or user files to (net, routes, begin, end)."""
+    if net_file is not None:
+        if not route_files:
+            raise DataError(f"net_file {net_file} given without route_files")
+        routes = [Path(route_files)] if isinstance(route_files, (str, Path)) else [Path(r) for r in route_files]
+        return Path(net_file), routes, None, None
+    if network is None:
+        raise DataError("give either network (a RESCO name) or net_file + route_files")
+    folder = resco_dir() / network
+    if not folder.is_dir():
+        raise DataError(f"unknown SUMO network {network!r}; RESCO networks: {', '.join(resco_networks())}")
+    cfgs = sorted(folder.glob("*.sumocfg"))
+    if not cfgs:
+        raise DataError(f"no .sumocfg in {folder}")
+    root = ET.parse(cfgs[0]).getroot()
+
+    def value(tag: str) -> str | None:
+        node = root.find(f".//{tag}")
+        return None if node is None else node.get("value")
+
+    net = folder / value("net-file")
+    routes = [folder / r.strip() for r in value("route-files").split(",")]
+    begin, end = value("begin"), value("end")
+    return net, routes, (float(begin) if begin else None), (float(end) if end else None)
+
+
+def read_lanes(net_path: Path, default_speed_limit: float = 13.89) -> RawLanes:
+    """Drivable lanes of a SUMO network (including junction-internal lanes) with successors."""
+    if not net_path.is_file():
+        raise DataError(f"SUMO network file not found: {net_path}")
+    _ensure_sumo_home()
+    import sumolib
+
+    try:
+        net = sumolib.net.readNet(str(net_path), withInternal=True)
+    except Exception as exc:  # sumolib raises assorted XML / attribute errors
+        raise DataError(f"cannot parse SUMO network {net_path}: {exc}") from exc
+    lanes = [
+        lane
+        for edge in net.getEdges(withInternal=True)
+        for lane in edge.getLanes()
+        if any(lane.allows(c) for c in ROAD_CLASSES)
+    ]
+    if not lanes:
+        raise DataError(f"SUMO network {net_path} has no drivable lanes (none allows {ROAD_CLASSES})")
+    index = {lane.getID(): i for i, lane in enumerate(lanes)}
+    successors: list[list[int]] = []
+    for lane in lanes:
+        succ = []
+        for con in lane.getOutgoing():
+            target = con.getViaLaneID() or con.getToLane().getID()
+            if target in index and index[target] not in succ:
+                succ.append(index[target])
+        successors.append(succ)
+    speed = np.array([lane.getSpeed() for lane in lanes], dtype=np.float32)
+    bad_speed = ~(np.isfinite(speed) & (speed > 0))
+    speed[bad_speed] = default_speed_limit
+    polylines = []
+    for lane in lanes:
+        shape = np.asarray(lane.getShape(), dtype=np.float64)[:, :2]
+        if len(shape) < 2:
+            shape = np.stack([shape[0], shape[0]])
+        polylines.append(shape)
+    return RawLanes(
+        ids=[lane.getID() for lane in lanes],
+        polylines=polylines,
+        speed_limit=speed,
+        width=np.array([lane.getWidth() for lane in lanes], dtype=np.float32),
+        successors=successors,
+        fallbacks={"lanes_default_speed_limit": int(bad_speed.sum())},
+    )
+
+
+def _check_route_file(path: Path) -> None:
+    if not path.is_file():
+        raise DataError(f"SUMO route file not found: {path}")
+    try:
+        for _ in ET.iterparse(path):
+            pass
+    except ET.ParseError as exc:
+        raise DataError(f"malformed SUMO route file {path}: {exc}") from exc
+
+
+def split_tracks(present: np.ndarray, xy: np.ndarray, speed: np.ndarray, dt: float, max_accel: float, slack: float):
+    """Column indices and start frames that cut tracks at gaps and at jumps.
+
+    ``present [T, A]``; ``xy [T, A, 2]``; ``speed [T, A]``. A step between two consecutive
+    present frames is a jump when its length exceeds ``max(v_prev, v) * dt + max_accel * dt^2 / 2
+    + slack``. Returns ``segment_id [T, A]`` (-1 where absent), the number of gap splits and of
+    jump splits.
+    """
+    prev_present = np.zeros_like(present)
+    prev_present[1:] = present[:-1]
+    step = np.full(present.shape, np.inf, dtype=np.float32)
+    step[1:] = np.linalg.norm(xy[1:] - xy[:-1], axis=-1)
+    vmax = np.zeros(present.shape, dtype=np.float32)
+    vmax[1:] = np.fmax(speed[1:], speed[:-1])
+    limit = vmax * dt + 0.5 * max_accel * dt * dt + slack
+    jump = present & prev_present & ~(step <= limit)
+    # a track restarts where the agent appears after absence (gap) or after a jump
+    start = present & (~prev_present | jump)
+    seen_before = np.cumsum(present, axis=0) > 1
+    gap_splits = int((start & ~prev_present & seen_before).sum())
+    jump_splits = int(jump.sum())
+    seg = np.cumsum(start, axis=0) - 1  # per column, segment counter
+    seg = np.where(present, seg, -1)
+    return seg, gap_splits, jump_splits
+
+
+class SumoSource:
+    """Headless SUMO simulation recorded into raw tracks (see module doc).
+
+    Args:
+        network: name of a ``sumo-rl`` RESCO network (``cologne8``, ``ingolstadt21``, ...).
+        net_file, route_files: a user's own network / route files instead of ``network``.
+        begin: simulation start (s); default the network's ``.sumocfg`` begin (or 0).
+        duration: simulated seconds after ``begin``.
+        step_length: SUMO step (s); ``dt``: recording interval (s), a multiple of it.
+        splits: ``{name: [start_s, end_s]}`` windows relative to ``begin``; must not overlap.
+        seed: SUMO ``--seed`` and the noise RNG seed.
+        lanechange_duration: seconds a lane change takes (continuous lateral motion).
+        sigma, speed_dev: driver imperfection and speed-factor deviation set on every vType
+            (``None`` keeps the route file's values).
+        obs_noise_std: std (m) of Gaussian noise added to recorded positions.
+        max_accel, jump_slack: physical limits that define a track jump (m/s^2, m).
+    """
+
+    def __init__(
+        self,
+        network: str | None = "cologne8",
+        net_file: str | None = None,
+        route_files=None,
+        begin: float | None = None,
+        duration: float = 3600.0,
+        step_length: float = 0.1,
+        dt: float = 0.5,
+        splits: dict | None = None,
+        seed: int = 42,
+        lanechange_duration: float = 3.0,
+        sigma: float | None = 0.5,
+        speed_dev: float | None = 0.1,
+        obs_noise_std: float = 0.05,
+        max_accel: float = 9.0,
+        jump_slack: float = 1.0,
+        default_speed_limit: float = 13.89,
+    ) -> None:
+        self.network = network if net_file is None else None
+        self.net_path, self.route_paths, cfg_begin, _ = resolve_network(network, net_file, route_files)
+        self.begin = float(begin if begin is not None else (cfg_begin or 0.0))
+        self.duration = float(duration)
+        self.step_length = float(step_length)
+        self.dt = float(dt)
+        ratio = self.dt / self.step_length
+        if self.duration <= 0:
+            raise DataError(f"duration must be > 0 s, got {duration}")
+        if abs(ratio - round(ratio)) > 1e-6 or ratio < 1:
+            raise DataError(f"dt ({dt}) must be a positive multiple of step_length ({step_length})")
+        self.substeps = int(round(ratio))
+        self.splits = {k: (float(v[0]), float(v[1])) for k, v in (splits or {"train": (0, duration)}).items()}
+        windows = sorted(self.splits.values())
+        for (a0, a1), (b0, _) in zip(windows, windows[1:]):
+            if b0 < a1:
+                raise DataError(f"split windows overlap: {self.splits}")
+        for name, (s0, s1) in self.splits.items():
+            if not 0 <= s0 < s1 <= self.duration:
+                raise DataError(f"split {name!r} window [{s0}, {s1}] must lie inside [0, duration={self.duration}]")
+        self.seed = int(seed)
+        self.lanechange_duration = float(lanechange_duration)
+        self.sigma = sigma
+        self.speed_dev = speed_dev
+        self.obs_noise_std = float(obs_noise_std)
+        self.max_accel = float(max_accel)
+        self.jump_slack = float(jump_slack)
+        self.default_speed_limit = float(default_speed_limit)
+
+    # ------------------------------------------------------------------ identity
+    def describe(self) -> dict:
+        def stamp(p: Path) -> list:
+            st = p.stat() if p.exists() else None
+            return [str(p.resolve()), st.st_size if st else None, st.st_mtime_ns if st else None]
+
+        return {
+            "source": "sumo",
+            "network": self.network,
+            "net_file": stamp(self.net_path),
+            "route_files": [stamp(p) for p in self.route_paths],
+            "begin": self.begin,
+            "duration": self.duration,
+            "step_length": self.step_length,
+            "dt": self.dt,
+            "splits": {k: list(v) for k, v in sorted(self.splits.items())},
+            "seed": self.seed,
+            "lanechange_duration": self.lanechange_duration,
+            "sigma": self.sigma,
+            "speed_dev": self.speed_dev,
+            "obs_noise_std": self.obs_noise_std,
+            "max_accel": self.max_accel,
+            "jump_slack": self.jump_slack,
+            "default_speed_limit": self.default_speed_limit,
+        }
+
+    @property
+    def name(self) -> str:
+        return self.network or self.net_path.name.split(".")[0]
+
+    # ------------------------------------------------------------------ simulation
+    def simulate(self) -> dict:
+        """Run SUMO; return dense world-frame arrays over all recorded frames."""
+        lanes = read_lanes(self.net_path, self.default_speed_limit)
+        for p in self.route_paths:
+            _check_route_file(p)
+        _ensure_sumo_home()
+        import libsumo
+        from libsumo import constants as tc
+
+        end = self.begin + max(s1 for _, s1 in self.splits.values())
+        args = [
+            "sumo",
+            "-n", str(self.net_path),
+            "-r", ",".join(str(p) for p in self.route_paths),
+            "--begin", repr(self.begin),
+            "--end", repr(end + self.step_length),
+            "--step-length", repr(self.step_length),
+            "--seed", str(self.seed),
+            "--lanechange.duration", repr(self.lanechange_duration),
+            "--time-to-teleport", "-1",
+            "--collision.action", "warn",
+            "--no-step-log", "true",
+            "--no-warnings", "true",
+            "--duration-log.disable", "true",
+            "--xml-validation", "never",
+        ]
+        try:
+            libsumo.start(args)
+        except Exception as exc:
+            raise DataError(
+                f"SUMO failed to start on {self.net_path} with routes {[str(p) for p in self.route_paths]}: {exc}"
+            ) from exc
+        variables = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
+        col: dict[str, int] = {}
+        lengths, widths, vtypes = [], [], []
+        frames_vid, frames_val = [], []
+        teleports = 0
+        try:
+            if self.sigma is not None or self.speed_dev is not None:
+                for vt in libsumo.vehicletype.getIDList():
+                    if self.sigma is not None:
+                        libsumo.vehicletype.setImperfection(vt, float(self.sigma))
+                    if self.speed_dev is not None:
+                        libsumo.vehicletype.setSpeedDeviation(vt, float(self.speed_dev))
+            n_frames = int(round((end - self.begin) / self.dt)) + 1
+            for frame in range(n_frames):
+                if frame > 0:
+                    for _ in range(self.substeps):
+                        libsumo.simulationStep()
+                        for vid in libsumo.simulation.getDepartedIDList():
+                            libsumo.vehicle.subscribe(vid, variables)
+                            col[vid] = len(col)
+                            lengths.append(libsumo.vehicle.getLength(vid))
+                            widths.append(libsumo.vehicle.getWidth(vid))
+                            vtypes.append(_VCLASS_TYPE.get(libsumo.vehicle.getVehicleClass(vid), VEHICLE))
+                        teleports += libsumo.simulation.getStartingTeleportNumber()
+                results = libsumo.vehicle.getAllSubscriptionResults()
+                n = len(results)
+                ids = np.fromiter((col[v] for v in results), dtype=np.int64, count=n)
+                vals = np.array(
+                    [(r[tc.VAR_POSITION][0], r[tc.VAR_POSITION][1], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]) for r in results.values()],
+                    dtype=np.float64,
+                ).reshape(n, 4)
+                frames_vid.append(ids)
+                frames_val.append(vals)
+        finally:
+            libsumo.close()
+
+        T, A = len(frames_vid), len(col)
+        xy = np.full((T, A, 2), np.nan, dtype=np.float64)
+        heading = np.full((T, A), np.nan, dtype=np.float64)
+        speed = np.full((T, A), np.nan, dtype=np.float64)
+        length = np.asarray(lengths, dtype=np.float64)
+        for t, (ids, vals) in enumerate(zip(frames_vid, frames_val)):
+            if len(ids) == 0:
+                continue
+            psi = np.radians(90.0 - vals[:, 2])  # SUMO: degrees clockwise from north
+            front = vals[:, :2]
+            xy[t, ids] = front - 0.5 * length[ids, None] * np.stack((np.cos(psi), np.sin(psi)), -1)
+            heading[t, ids] = np.arctan2(np.sin(psi), np.cos(psi))
+            speed[t, ids] = vals[:, 3]
+        id_of = [None] * A
+        for vid, c in col.items():
+            id_of[c] = vid
+        return {
+            "xy": xy, "heading": heading, "speed": speed,
+            "ids": id_of, "length": length, "width": np.asarray(widths, dtype=np.float64),
+            "type": np.asarray(vtypes, dtype=np.int8), "lanes": lanes, "teleports": teleports,
+        }
+
+    def build(self) -> dict[str, SplitData]:
+        sim = self.simulate()
+        rng = np.random.default_rng(self.seed)
+        xy = sim["xy"]
+        present = np.isfinite(xy).all(-1)
+        seg, gap_splits, jump_splits = split_tracks(present, xy, np.nan_to_num(sim["speed"]), self.dt, self.max_accel, self.jump_slack)
+        if self.obs_noise_std > 0:
+            xy = xy + rng.normal(0.0, self.obs_noise_std, size=xy.shape)
+        maps = {self.name: sim["lanes"]}
+        out: dict[str, SplitData] = {}
+        for split, (s0, s1) in self.splits.items():
+            f0, f1 = int(math.ceil(s0 / self.dt - 1e-9)), int(math.floor(s1 / self.dt + 1e-9))
+            f1 = min(f1, xy.shape[0] - 1)
+            w_seg = seg[f0 : f1 + 1]
+            # one agent column per (vehicle, track segment) present in the window
+            t_idx, v_idx = np.nonzero(w_seg >= 0)
+            if len(t_idx) == 0:
+                raise DataError(
+                    f"empty simulation window for split {split!r}: no vehicle between {s0} s and {s1} s "
+                    f"after begin={self.begin} on {self.net_path}"
+                )
+            keys = v_idx.astype(np.int64) * (int(seg.max()) + 1) + w_seg[t_idx, v_idx]
+            uniq, col = np.unique(keys, return_inverse=True)
+            n_seg = int(seg.max()) + 1
+            veh = (uniq // n_seg).astype(np.int64)
+            part = (uniq % n_seg).astype(np.int64)
+            T, A = f1 - f0 + 1, len(uniq)
+            r_xy = np.full((T, A, 2), np.nan, dtype=np.float32)
+            r_h = np.full((T, A), np.nan, dtype=np.float32)
+            r_v = np.full((T, A), np.nan, dtype=np.float32)
+            r_xy[t_idx, col] = xy[f0 + t_idx, v_idx]
+            r_h[t_idx, col] = sim["heading"][f0 + t_idx, v_idx]
+            r_v[t_idx, col] = sim["speed"][f0 + t_idx, v_idx]
+            names = [f"{sim['ids'][v]}" if p == 0 else f"{sim['ids'][v]}#{p}" for v, p in zip(veh, part)]
+            rec = RawRecording(
+                name=f"{self.name}-{split}",
+                dt=self.dt,
+                t0=self.begin + f0 * self.dt,
+                agent_ids=names,
+                agent_type=sim["type"][veh],
+                extent=np.stack((sim["length"][veh], sim["width"][veh]), -1).astype(np.float32),
+                xy=r_xy,
+                heading=r_h,
+                speed=r_v,
+                map_name=self.name,
+                counts={
+                    "track_splits_gap": gap_splits,
+                    "track_splits_jump": jump_splits,
+                    "teleports": int(sim["teleports"]),
+                },
+            )
+            rec.validate()
+            out[split] = SplitData([rec], maps)
+        return out

@@ -1,0 +1,117 @@
+"""``run(cfg)``: the modes behind ``python train.py experiment=...``."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+from rich.console import Console
+from rich.table import Table
+
+from mpf_train.report import plot_scene, print_stats, write_json_atomic
+
+log = logging.getLogger(__name__)
+
+
+def _console() -> Console:
+    return Console(width=150) if not Console().is_terminal else Console()
+
+
+def _output_dir(cfg: DictConfig) -> Path:
+    out = Path(cfg.paths.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def prepare_data(cfg: DictConfig) -> dict:
+    """Build (or reuse) the store, print the statistics table, save JSON and scene plots."""
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    stats = dm.stats()
+    name = getattr(dm.source, "name", "dataset")
+    print_stats(stats, title=f"Dataset statistics: {name} (dt = {dm.split('train').dt:g} s)", console=_console())
+    out = _output_dir(cfg)
+    write_json_atomic(stats, out / "dataset_stats.json")
+    plots = []
+    split = "val" if "val" in dm.store.split_names else dm.store.split_names[0]
+    ds = dm.sample_dataset(split)
+    if len(ds) and cfg.get("num_scene_plots", 0):
+        ids = np.linspace(0, len(ds) - 1, num=min(len(ds), 256)).astype(np.int64)
+        batch = ds.__getitems__(ids)
+        moving = torch.linalg.vector_norm(batch.fut[:, -1, :2], dim=-1) > 15.0
+        busy = (batch.neigh_mask.sum(-1) + batch.lane_mask.sum(-1)).float() * moving
+        for k, i in enumerate(torch.argsort(busy, descending=True)[: cfg.num_scene_plots].tolist()):
+            path = out / f"scene_{k}.png"
+            plot_scene(batch, i, path)
+            plots.append(str(path))
+        log.info("scene plots: %s", plots)
+    _console().print(f"statistics: {out / 'dataset_stats.json'}  plots: {', '.join(plots)}")
+    return {"stats": stats, "plots": plots}
+
+
+def _instantiate_list(cfg_group) -> list:
+    if not cfg_group:
+        return []
+    return [instantiate(c) for _, c in cfg_group.items() if c is not None and "_target_" in c]
+
+
+def results_table(metrics: dict[str, float], title: str) -> Table:
+    """Rows per predictor prefix (``val``, ``val_cv``), columns ADE/FDE/minADE/minFDE."""
+    cols = ("ADE", "FDE", "minADE", "minFDE")
+    rows: dict[str, dict[str, float]] = {}
+    for key, value in metrics.items():
+        if "/" in key:
+            prefix, name = key.split("/", 1)
+            if name in cols:
+                rows.setdefault(prefix, {})[name] = float(value)
+    table = Table(title=title)
+    table.add_column("predictor")
+    for c in cols:
+        table.add_column(f"{c} (m)", justify="right")
+    for prefix, vals in rows.items():
+        table.add_row(prefix, *[f"{vals[c]:.3f}" if c in vals else "-" for c in cols])
+    return table
+
+
+def train_learned(cfg: DictConfig) -> dict:
+    """Train the learned predictor alone; validate it next to the constant-velocity baseline."""
+    dm = instantiate(cfg.data)
+    model = instantiate(cfg.model)
+    callbacks = _instantiate_list(cfg.get("callbacks"))
+    loggers = _instantiate_list(cfg.get("logger"))
+    trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    for lg in loggers:
+        lg.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+    if cfg.get("train", True):
+        trainer.fit(model, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    val = trainer.validate(model, datamodule=dm, verbose=False)
+    metrics.update({k: float(v) for k, v in (val[0] if val else {}).items()})
+    if cfg.get("test"):
+        res = trainer.test(model, datamodule=dm, verbose=False)
+        metrics.update({k: float(v) for k, v in (res[0] if res else {}).items()})
+    out = _output_dir(cfg)
+    ckpt_cb = next((c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint)), None)
+    best = ckpt_cb.best_model_path if ckpt_cb else ""
+    write_json_atomic({"metrics": metrics, "best_checkpoint": best}, out / "metrics.json")
+    console = _console()
+    console.print(results_table({k: v for k, v in metrics.items() if k.startswith("val")}, "Validation (agent frame, N samples)"))
+    if cfg.get("test"):
+        console.print(results_table({k: v for k, v in metrics.items() if k.startswith("test")}, "Test"))
+    console.print(f"metrics: {out / 'metrics.json'}  best checkpoint: {best or '-'}")
+    return {"metrics": metrics, "best_checkpoint": best}
+
+
+TASKS = {"prepare_data": prepare_data, "train_learned": train_learned}
+
+
+def run(cfg: DictConfig) -> dict:
+    task = cfg.get("task")
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (experiment=<name>)")
+    L.seed_everything(cfg.seed, workers=True)
+    return TASKS[task](cfg)
