@@ -1,0 +1,213 @@
+"""The real trajdata path: an INTERACTION-layout fixture (tests/fixtures_interaction.py) loaded
+through trajdata 1.4.0's own INTERACTION loader by TrajdataSource, then into the store.
+
+Runs in the trajdata environment (.ci/trajdata_env.sh); in an environment without trajdata
+every test but the missing-extra message skips.
+
+Tolerances: positions 1e-3 m (the csv holds 6 decimals, trajdata resamples 0.1 s -> 0.5 s by
+taking every 5th frame), headings 1e-4 rad, speeds 1e-3 m/s, extents 1e-5 m; lane centre
+points within 5 cm of the true centre curve (lanelet2 computes the centreline from the two
+bounds; trajdata stores it in millimetre steps), lane ends within 5 cm, widths within 5 cm.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.batch import PEDESTRIAN, VEHICLE
+from mpf_train.data.raw import DataError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fixtures_interaction import FRAMES, NAME, write_interaction_fixture  # noqa: E402
+
+STRIDE = 5  # 0.5 s / 0.1 s
+
+
+def _source(data_dir: Path, cache: Path, **kw):
+    from mpf_train.data.trajdata_source import TrajdataSource
+
+    return TrajdataSource(
+        desired_data={"train": ["interaction_multi-train"], "val": ["interaction_multi-val"]},
+        data_dirs={"interaction_multi": str(data_dir)},
+        cache_location=str(cache),
+        name="trajdata_interaction",
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    pytest.importorskip("trajdata")
+    root = tmp_path_factory.mktemp("interaction")
+    truth = write_interaction_fixture(root / "data")
+    src = _source(root / "data", root / "cache")
+    return truth, src, src.build(), root
+
+
+def test_missing_extra_message(monkeypatch):
+    """Without trajdata (or with NumPy 2) the source names the extra instead of an ImportError."""
+    from mpf_train.data.trajdata_source import TrajdataSource
+
+    monkeypatch.setitem(sys.modules, "trajdata", None)  # import trajdata -> ImportError
+    with pytest.raises(DataError, match=r"data=trajdata_nuscenes needs the optional trajdata extra: see README 'Real datasets'"):
+        TrajdataSource(desired_data=["nusc_trainval-val"], data_dirs={"nusc_trainval": "/nowhere"}, name="trajdata_nuscenes")
+
+
+def test_tracks_round_trip(built):
+    truth, _, out, _ = built
+    assert sorted(out) == ["train", "val"]
+    for split, data in out.items():
+        assert len(data.recordings) == 2
+        for rec in data.recordings:
+            env, scene = rec.name.split("/")
+            assert env == "interaction_multi" and scene.startswith(f"{NAME}_{split}_")
+            assert rec.map_name == "interaction_multi:USA_Intersection_EP0" and rec.dt == 0.5
+            assert rec.num_frames == (FRAMES - 1) // STRIDE + 1
+            want = truth.tracks[scene]
+            assert sorted(rec.agent_ids) == sorted(want)
+            for a, agent in enumerate(rec.agent_ids):
+                exp = want[agent][::STRIDE][: rec.num_frames]
+                present = np.isfinite(exp[:, 0])
+                np.testing.assert_array_equal(np.isfinite(rec.xy[:, a, 0]), present, err_msg=agent)
+                np.testing.assert_allclose(rec.xy[present, a], exp[present, :2], atol=1e-3, err_msg=agent)
+                dh = np.angle(np.exp(1j * (rec.heading[present, a] - exp[present, 2])))
+                assert np.abs(dh).max() < 1e-4, agent
+                np.testing.assert_allclose(rec.speed[present, a], exp[present, 3], atol=1e-3, err_msg=agent)
+                if truth.types[agent] == "car":
+                    assert rec.agent_type[a] == VEHICLE
+                    np.testing.assert_allclose(rec.extent[a], truth.extents[agent], atol=1e-5)
+                else:  # trajdata's INTERACTION loader: "pedestrian/bicycle", fixed 0.75 m extent
+                    assert rec.agent_type[a] == PEDESTRIAN
+                    np.testing.assert_allclose(rec.extent[a], [0.75, 0.75])
+            assert rec.counts["agents_default_extent"] == 0
+            rec.validate()
+
+
+def _dist_to_curve(points: np.ndarray, curve: np.ndarray) -> np.ndarray:
+    a, b = curve[:-1], curve[1:]
+    ab = b - a
+    u = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / (ab**2).sum(-1)[None], 0, 1)
+    return np.linalg.norm(points[:, None] - (a[None] + u[..., None] * ab[None]), axis=-1).min(1)
+
+
+def test_lane_centrelines(built):
+    truth, src, out, _ = built
+    lanes = out["train"].maps["interaction_multi:USA_Intersection_EP0"]
+    lanes.validate("fixture")
+    assert sorted(lanes.ids) == sorted(truth.centrelines)
+    for i, lid in enumerate(lanes.ids):
+        poly, curve = lanes.polylines[i], truth.centrelines[lid]
+        assert _dist_to_curve(poly, curve).max() < 0.05, lid
+        np.testing.assert_allclose(poly[0], curve[0], atol=0.05, err_msg=lid)  # driving direction kept
+        np.testing.assert_allclose(poly[-1], curve[-1], atol=0.05, err_msg=lid)
+        assert sorted(lanes.ids[j] for j in lanes.successors[i]) == truth.successors[lid]
+    np.testing.assert_allclose(lanes.width, 3.5, atol=0.05)
+    np.testing.assert_allclose(lanes.speed_limit, src.default_speed_limit)
+    assert lanes.fallbacks["lanes_default_speed_limit"] == len(lanes)  # trajdata maps carry no speed limits
+    assert lanes.fallbacks["lanes_default_width"] == 0
+
+
+def test_store_from_trajdata(built, tmp_path):
+    """The imported scenes build the store and come back as agent-frame samples."""
+    import torch
+
+    from mpf_train.data.samples import SampleAssembler
+    from mpf_train.data.store import StoreParams, get_or_build
+
+    truth, src, _, _ = built
+    # INTERACTION cases are 4 s (8 frames at 0.5 s): 1 s of history, 2 s of future
+    params = StoreParams(history_steps=2, horizon=4, min_history_steps=1)
+    store = get_or_build(src, tmp_path, params)
+    assert store.path.name.startswith("trajdata_interaction-")
+    split = store.split("train")
+    assert split.num_samples > 0 and split.dt == 0.5
+    stats = store.stats()["train"]
+    assert stats["lanes_default_speed_limit"] == 3 and stats["recordings"] == 2
+    assert stats["samples_without_lanes"] == 0
+    batch = SampleAssembler(split).assemble(np.arange(split.num_samples))
+    names = split.names
+    samples = np.asarray(split["samples"])
+    for row, (r, a, t) in enumerate(samples):
+        scene = names["recordings"][r].split("/")[1]
+        agent = names["agents"][int(split["rec"][r, 3]) + a]
+        exp = truth.tracks[scene][agent][::STRIDE]
+        # origin = the agent's world pose at t; the future in the agent frame matches the truth
+        np.testing.assert_allclose(batch.origin[row, :2].numpy(), exp[t, :2], atol=1e-3)
+        c, s = math.cos(exp[t, 2]), math.sin(exp[t, 2])
+        d = exp[t + 1 : t + 1 + params.horizon, :2] - exp[t, :2]
+        local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
+        np.testing.assert_allclose(batch.fut[row, :, :2].numpy(), local, atol=2e-3)
+        assert bool(batch.lane_mask[row].any())
+    assert torch.isfinite(batch.hist[batch.hist_mask]).all()
+
+
+def test_missing_extents_fall_back(tmp_path):
+    """Cars without length / width in the csv get default_extent, counted."""
+    pytest.importorskip("trajdata")
+    truth = write_interaction_fixture(tmp_path / "data", splits=("val",), num_cases=1)
+    csv = tmp_path / "data" / "val" / f"{NAME}_val.csv"
+    lines = csv.read_text().splitlines()
+    lines = [ln if not ln.startswith("1,1,") else ",".join(ln.split(",")[:10] + ["", ""]) for ln in lines]
+    csv.write_text("\n".join(lines) + "\n")
+    from mpf_train.data.trajdata_source import TrajdataSource
+
+    src = TrajdataSource({"val": ["interaction_multi-val"]}, {"interaction_multi": str(tmp_path / "data")},
+                         cache_location=str(tmp_path / "cache"), default_extent=(4.0, 1.8))
+    (rec,) = src.build()["val"].recordings
+    a = rec.agent_ids.index("0_1")
+    np.testing.assert_allclose(rec.extent[a], [4.0, 1.8])
+    assert rec.counts["agents_default_extent"] == 1
+    assert len(truth.tracks) == 1
+
+
+@pytest.mark.parametrize("column, shift", [(5, 5000.0), (6, 60.0)])  # x far off; y just beside the map
+def test_lanes_not_near_agents(tmp_path, column, shift):
+    pytest.importorskip("trajdata")
+    write_interaction_fixture(tmp_path / "data", splits=("val",), num_cases=1)
+    csv = tmp_path / "data" / "val" / f"{NAME}_val.csv"
+    lines = csv.read_text().splitlines()
+    moved = [lines[0]]
+    for ln in lines[1:]:
+        f = ln.split(",")
+        f[column] = f"{float(f[column]) + shift:.6f}"
+        moved.append(",".join(f))
+    csv.write_text("\n".join(moved) + "\n")
+    from mpf_train.data.trajdata_source import TrajdataSource
+
+    src = TrajdataSource({"val": ["interaction_multi-val"]}, {"interaction_multi": str(tmp_path / "data")},
+                         cache_location=str(tmp_path / "cache"))
+    with pytest.raises(DataError, match=r"split 'val': .*the map has no lanes near the agents"):
+        src.build()
+
+
+def test_bad_inputs(tmp_path):
+    pytest.importorskip("trajdata")
+    from mpf_train.data.trajdata_source import TrajdataSource
+
+    tags = {"val": ["interaction_multi-val"]}
+    with pytest.raises(DataError, match=f"data_dir for interaction_multi does not exist: {tmp_path / 'nope'}"):
+        TrajdataSource(tags, {"interaction_multi": str(tmp_path / "nope")})
+    with pytest.raises(DataError, match=r"trajdata does not know the dataset 'nuscenes'; known datasets: nusc_trainval, "):
+        TrajdataSource({"val": ["nuscenes-val"]}, {"nuscenes": str(tmp_path)})
+    with pytest.raises(DataError, match="has no vector map"):
+        TrajdataSource({"val": ["eupeds_eth-val"]}, {"eupeds_eth": str(tmp_path)})
+    with pytest.raises(DataError, match=r"nusc_trainval at .* is incomplete \(partial download\?\): missing .*v1.0-trainval"):
+        TrajdataSource({"val": ["nusc_trainval-val"]}, {"nusc_trainval": str(tmp_path)})
+    # partial INTERACTION download: the map of a csv is missing
+    write_interaction_fixture(tmp_path / "data", splits=("val",), num_cases=1)
+    shutil.rmtree(tmp_path / "data" / "maps")
+    with pytest.raises(DataError, match=r"is incomplete \(partial download\?\): missing \['maps/DR_USA_Intersection_EP0.osm"):
+        TrajdataSource(tags, {"interaction_multi": str(tmp_path / "data")})
+    write_interaction_fixture(tmp_path / "data", splits=("val",), num_cases=1)
+    with pytest.raises(DataError, match="names none of the datasets"):
+        TrajdataSource({"val": ["nusc_mini-mini_val"]}, {"interaction_multi": str(tmp_path / "data")})
+    # a split tag trajdata does not know for this dataset
+    src = TrajdataSource({"val": ["interaction_multi-valid"]}, {"interaction_multi": str(tmp_path / "data")},
+                         cache_location=str(tmp_path / "cache"))
+    with pytest.raises(DataError, match=r"trajdata could not load \['interaction_multi-valid'\]"):
+        src.build()
