@@ -142,13 +142,22 @@ def _check_route_file(path: Path) -> None:
         raise DataError(f"malformed SUMO route file {path}: {exc}") from exc
 
 
+def sumo_pose_to_centre(front: np.ndarray, angle_deg: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SUMO's front-bumper position ``[n, 2]`` and angle (degrees clockwise from north) ->
+    the vehicle centre ``[n, 2]`` and heading (radians counter-clockwise from east)."""
+    psi = np.radians(90.0 - np.asarray(angle_deg, dtype=np.float64))
+    direction = np.stack((np.cos(psi), np.sin(psi)), -1)
+    centre = np.asarray(front, dtype=np.float64) - 0.5 * np.asarray(length, dtype=np.float64)[:, None] * direction
+    return centre, np.arctan2(direction[:, 1], direction[:, 0])
+
+
 def split_tracks(present: np.ndarray, xy: np.ndarray, speed: np.ndarray, dt: float, max_accel: float, slack: float):
-    """Column indices and start frames that cut tracks at gaps and at jumps.
+    """Cut tracks at gaps and at jumps faster than physically possible.
 
     ``present [T, A]``; ``xy [T, A, 2]``; ``speed [T, A]``. A step between two consecutive
     present frames is a jump when its length exceeds ``max(v_prev, v) * dt + max_accel * dt^2 / 2
-    + slack``. Returns ``segment_id [T, A]`` (-1 where absent), the number of gap splits and of
-    jump splits.
+    + slack``. Returns ``segment_id [T, A]`` (-1 where absent) and the ``[T, A]`` masks of
+    frames where a track restarts after a gap and after a jump.
     """
     prev_present = np.zeros_like(present)
     prev_present[1:] = present[:-1]
@@ -161,11 +170,10 @@ def split_tracks(present: np.ndarray, xy: np.ndarray, speed: np.ndarray, dt: flo
     # a track restarts where the agent appears after absence (gap) or after a jump
     start = present & (~prev_present | jump)
     seen_before = np.cumsum(present, axis=0) > 1
-    gap_splits = int((start & ~prev_present & seen_before).sum())
-    jump_splits = int(jump.sum())
-    seg = np.cumsum(start, axis=0) - 1  # per column, segment counter
-    seg = np.where(present, seg, -1)
-    return seg, gap_splits, jump_splits
+    gap = start & ~prev_present & seen_before
+    seg = np.cumsum(start, axis=0, dtype=np.int32) - 1  # per column, segment counter
+    seg = np.where(present, seg, np.int32(-1))
+    return seg, gap, jump
 
 
 class SumoSource:
@@ -300,8 +308,7 @@ class SumoSource:
         variables = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
         col: dict[str, int] = {}
         lengths, widths, vtypes = [], [], []
-        frames_vid, frames_val = [], []
-        teleports = 0
+        frames_vid, frames_val, teleports = [], [], []
         try:
             if self.sigma is not None or self.speed_dev is not None:
                 for vt in libsumo.vehicletype.getIDList():
@@ -311,6 +318,7 @@ class SumoSource:
                         libsumo.vehicletype.setSpeedDeviation(vt, float(self.speed_dev))
             n_frames = int(round((end - self.begin) / self.dt)) + 1
             for frame in range(n_frames):
+                teleports.append(0)
                 if frame > 0:
                     for _ in range(self.substeps):
                         libsumo.simulationStep()
@@ -320,8 +328,9 @@ class SumoSource:
                             lengths.append(libsumo.vehicle.getLength(vid))
                             widths.append(libsumo.vehicle.getWidth(vid))
                             vtypes.append(_VCLASS_TYPE.get(libsumo.vehicle.getVehicleClass(vid), VEHICLE))
-                        teleports += libsumo.simulation.getStartingTeleportNumber()
-                results = libsumo.vehicle.getAllSubscriptionResults()
+                        teleports[-1] += libsumo.simulation.getStartingTeleportNumber()
+                # libsumo keeps the last results of an earlier run in this process: filter them
+                results = {v: r for v, r in libsumo.vehicle.getAllSubscriptionResults().items() if v in col} if frame > 0 else {}
                 n = len(results)
                 ids = np.fromiter((col[v] for v in results), dtype=np.int64, count=n)
                 vals = np.array(
@@ -334,17 +343,15 @@ class SumoSource:
             libsumo.close()
 
         T, A = len(frames_vid), len(col)
-        xy = np.full((T, A, 2), np.nan, dtype=np.float64)
-        heading = np.full((T, A), np.nan, dtype=np.float64)
-        speed = np.full((T, A), np.nan, dtype=np.float64)
+        # float32 keeps ~2 mm resolution at 20 km from the origin and halves peak memory
+        xy = np.full((T, A, 2), np.nan, dtype=np.float32)
+        heading = np.full((T, A), np.nan, dtype=np.float32)
+        speed = np.full((T, A), np.nan, dtype=np.float32)
         length = np.asarray(lengths, dtype=np.float64)
         for t, (ids, vals) in enumerate(zip(frames_vid, frames_val)):
             if len(ids) == 0:
                 continue
-            psi = np.radians(90.0 - vals[:, 2])  # SUMO: degrees clockwise from north
-            front = vals[:, :2]
-            xy[t, ids] = front - 0.5 * length[ids, None] * np.stack((np.cos(psi), np.sin(psi)), -1)
-            heading[t, ids] = np.arctan2(np.sin(psi), np.cos(psi))
+            xy[t, ids], heading[t, ids] = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[ids])
             speed[t, ids] = vals[:, 3]
         id_of = [None] * A
         for vid, c in col.items():
@@ -352,20 +359,20 @@ class SumoSource:
         return {
             "xy": xy, "heading": heading, "speed": speed,
             "ids": id_of, "length": length, "width": np.asarray(widths, dtype=np.float64),
-            "type": np.asarray(vtypes, dtype=np.int8), "lanes": lanes, "teleports": teleports,
+            "type": np.asarray(vtypes, dtype=np.int8), "lanes": lanes,
+            "teleports": np.asarray(teleports, dtype=np.int64),
         }
 
     def build(self) -> dict[str, SplitData]:
         sim = self.simulate()
-        rng = np.random.default_rng(self.seed)
         xy = sim["xy"]
         present = np.isfinite(xy).all(-1)
-        seg, gap_splits, jump_splits = split_tracks(present, xy, np.nan_to_num(sim["speed"]), self.dt, self.max_accel, self.jump_slack)
-        if self.obs_noise_std > 0:
-            xy = xy + rng.normal(0.0, self.obs_noise_std, size=xy.shape)
+        seg, gap, jump = split_tracks(present, xy, np.nan_to_num(sim["speed"]), self.dt, self.max_accel, self.jump_slack)
+        del present
         maps = {self.name: sim["lanes"]}
         out: dict[str, SplitData] = {}
-        for split, (s0, s1) in self.splits.items():
+        for k, (split, (s0, s1)) in enumerate(sorted(self.splits.items(), key=lambda kv: kv[1])):
+            rng = np.random.default_rng([self.seed, k])
             f0, f1 = int(math.ceil(s0 / self.dt - 1e-9)), int(math.floor(s1 / self.dt + 1e-9))
             f1 = min(f1, xy.shape[0] - 1)
             w_seg = seg[f0 : f1 + 1]
@@ -386,6 +393,8 @@ class SumoSource:
             r_h = np.full((T, A), np.nan, dtype=np.float32)
             r_v = np.full((T, A), np.nan, dtype=np.float32)
             r_xy[t_idx, col] = xy[f0 + t_idx, v_idx]
+            if self.obs_noise_std > 0:  # observation noise, after the jump test on clean tracks
+                r_xy[t_idx, col] += rng.normal(0.0, self.obs_noise_std, size=(len(t_idx), 2)).astype(np.float32)
             r_h[t_idx, col] = sim["heading"][f0 + t_idx, v_idx]
             r_v[t_idx, col] = sim["speed"][f0 + t_idx, v_idx]
             names = [f"{sim['ids'][v]}" if p == 0 else f"{sim['ids'][v]}#{p}" for v, p in zip(veh, part)]
@@ -401,9 +410,9 @@ class SumoSource:
                 speed=r_v,
                 map_name=self.name,
                 counts={
-                    "track_splits_gap": gap_splits,
-                    "track_splits_jump": jump_splits,
-                    "teleports": int(sim["teleports"]),
+                    "track_splits_gap": int(gap[f0 + 1 : f1 + 1].sum()),
+                    "track_splits_jump": int(jump[f0 + 1 : f1 + 1].sum()),
+                    "teleports": int(sim["teleports"][f0 + 1 : f1 + 1].sum()),
                 },
             )
             rec.validate()

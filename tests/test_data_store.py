@@ -1,0 +1,235 @@
+"""Store: cache keys, atomic writes, corruption detection, sample index and episodes."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.geometry import agent_to_world, heading_to_agent, heading_to_world, world_to_agent
+from mpf_train.data.datamodule import EpisodeDataset, SampleDataset
+from mpf_train.data.raw import DataError, RawLanes
+from mpf_train.data.samples import SampleParams
+from mpf_train.data.store import Store, StoreParams, get_or_build
+from tests.conftest import FakeSource, make_recording, straight_lanes
+
+
+# ---------------------------------------------------------------------------- geometry
+def test_world_agent_round_trip():
+    g = torch.Generator().manual_seed(0)
+    origin = torch.rand(64, 3, generator=g) * torch.tensor([200.0, 200.0, 2 * math.pi]) - torch.tensor([100.0, 100.0, math.pi])
+    pts = torch.randn(64, 10, 2, generator=g) * 50
+    local = world_to_agent(pts, origin[:, None])
+    back = agent_to_world(local, origin[:, None])
+    assert torch.allclose(back, pts, atol=1e-4)
+    h = torch.rand(64, generator=g) * 6 - 3
+    assert torch.allclose(torch.cos(heading_to_world(heading_to_agent(h, origin), origin)), torch.cos(h), atol=1e-5)
+
+
+def test_world_to_agent_known_case():
+    origin = torch.tensor([1.0, 2.0, math.pi / 2])  # at (1, 2) facing north
+    ahead = world_to_agent(torch.tensor([1.0, 3.0]), origin)  # 1 m north = 1 m ahead
+    left = world_to_agent(torch.tensor([0.0, 2.0]), origin)  # 1 m west = 1 m to the left
+    assert torch.allclose(ahead, torch.tensor([1.0, 0.0]), atol=1e-6)
+    assert torch.allclose(left, torch.tensor([0.0, 1.0]), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------- cache
+def test_cache_reused_and_keyed(tmp_path, fake_source):
+    s1 = get_or_build(fake_source, tmp_path)
+    s2 = get_or_build(fake_source, tmp_path)
+    assert fake_source.builds == 1 and s1.path == s2.path
+    s3 = get_or_build(fake_source, tmp_path, StoreParams(horizon=6))
+    assert fake_source.builds == 2 and s3.path != s1.path
+    other = FakeSource(tag="v2")
+    assert get_or_build(other, tmp_path).path != s1.path
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "manifest", "no_manifest"])
+def test_corrupt_cache_is_rebuilt(tmp_path, fake_source, damage):
+    store = get_or_build(fake_source, tmp_path)
+    f = store.path / "train" / "track.npy"
+    if damage == "truncate":
+        data = f.read_bytes()
+        f.write_bytes(data[: len(data) // 2])
+    elif damage == "flip":
+        data = bytearray(f.read_bytes())
+        data[-5] ^= 0xFF
+        f.write_bytes(bytes(data))
+    elif damage == "manifest":
+        (store.path / "manifest.json").write_text("{ not json")
+    else:
+        (store.path / "manifest.json").unlink()
+    with pytest.raises(Exception):
+        Store.open(store.path)
+    rebuilt = get_or_build(fake_source, tmp_path)
+    assert fake_source.builds == 2
+    assert Store.open(rebuilt.path).split("train").num_samples == store.split("train").num_samples
+
+
+def test_failed_build_leaves_nothing_readable(tmp_path):
+    class Broken(FakeSource):
+        def build(self):
+            out = super().build()
+            out["train"].recordings[0].heading[3, 0] = np.nan  # position present, heading missing
+            return out
+
+    with pytest.raises(DataError, match="heading"):
+        get_or_build(Broken(), tmp_path)
+    assert not any(p.name.endswith("manifest.json") for p in tmp_path.rglob("*"))
+    assert list(tmp_path.iterdir()) == []  # the temporary folder was removed
+
+
+# ---------------------------------------------------------------------------- index
+def test_samples_need_history_and_future(tmp_path, fake_source):
+    split = get_or_build(fake_source, tmp_path).split("train")
+    s = np.asarray(split["samples"])
+    T, p = 60, split.params
+    a0 = s[s[:, 1] == 0, 2]
+    assert a0.min() == p.min_history_steps and a0.max() == T - 1 - p.horizon
+    a1 = s[s[:, 1] == 1, 2]
+    assert a1.min() == 5 + p.min_history_steps and a1.max() == T - 6 - p.horizon
+    assert not (s[:, 1] == 2).any()  # one-sample track yields no sample
+    assert split.stats["one_sample_tracks"] == 1
+
+
+def test_episodes_are_contiguous_and_cut(tmp_path, fake_source):
+    split = get_or_build(fake_source, tmp_path, StoreParams(max_episode_len=10)).split("train")
+    s, ep = np.asarray(split["samples"]), np.asarray(split["episodes"])
+    assert ep[:, 1].sum() == len(s) and ep[:, 1].max() <= 10
+    covered = np.zeros(len(s), dtype=int)
+    for start, n in ep:
+        rows = s[start : start + n]
+        assert (rows[:, :2] == rows[0, :2]).all()  # one agent
+        assert (np.diff(rows[:, 2]) == 1).all()  # consecutive steps
+        covered[start : start + n] += 1
+    assert (covered == 1).all()
+    assert split.stats["episodes_cut_at_max_len"] > 0
+    batch = EpisodeDataset(split).__getitems__([0, 1, 2])
+    assert batch.samples.batch_shape == batch.mask.shape
+    t = batch.samples.t
+    for b in range(3):
+        n = int(batch.lengths[b])
+        assert (torch.diff(t[b, :n]) == 1).all() and batch.mask[b, :n].all() and not batch.mask[b, n:].any()
+
+
+def test_statistics(tmp_path, fake_source):
+    stats = get_or_build(fake_source, tmp_path).stats()
+    tr = stats["train"]
+    assert tr["scenes"] == sum(1 for _ in range(1)) * tr["scenes"] and tr["scenes"] > 0
+    assert tr["lanes"] == 5 and tr["lane_segments"] >= 5
+    assert tr["samples_without_lanes"] > 0  # agent 3 is parked far from every lane
+    assert 0 < tr["mean_speed"] < 10.0
+    json.dumps(stats)
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_bad_inputs(tmp_path):
+    empty = RawLanes(ids=[], polylines=[], speed_limit=np.zeros(0), width=np.zeros(0), successors=[])
+    with pytest.raises(DataError, match="no drivable lanes"):
+        get_or_build(FakeSource(lanes=empty), tmp_path)
+    rec = make_recording()
+    rec.extent[1] = np.nan
+    with pytest.raises(DataError, match="extent"):
+        get_or_build(FakeSource({"train": [rec]}), tmp_path)
+    bad = straight_lanes()
+    bad.successors[0] = [17]
+    with pytest.raises(DataError, match="successor index 17"):
+        get_or_build(FakeSource(lanes=bad), tmp_path)
+    with pytest.raises(DataError, match="min_history_steps"):
+        StoreParams(history_steps=2, min_history_steps=3)
+
+
+# ---------------------------------------------------------------------------- samples
+def _batch(tmp_path, source, ids=None, params=None):
+    split = get_or_build(source, tmp_path).split("train")
+    ds = SampleDataset(split, params)
+    ids = np.arange(len(ds)) if ids is None else ids
+    return split, ds.__getitems__(ids)
+
+
+def test_sample_frames_and_velocities(tmp_path, fake_source):
+    split, b = _batch(tmp_path, fake_source)
+    b.validate()
+    a0 = b.agent == 0
+    full = a0 & b.hist_mask.all(-1)
+    # agent 0 drives east at 10 m/s: history behind it on the x axis, velocity (10, 0)
+    h = b.hist[full]
+    assert torch.allclose(h[:, :, 1], torch.zeros_like(h[:, :, 1]), atol=1e-4)
+    assert torch.allclose(h[:, :, 0], torch.tensor([-20.0, -15.0, -10.0, -5.0, 0.0]).expand_as(h[:, :, 0]), atol=1e-3)
+    assert torch.allclose(h[:, :, 2], torch.full_like(h[:, :, 2], 10.0), atol=1e-3)
+    assert torch.allclose(h[:, :, 4:6], torch.zeros_like(h[:, :, 4:6]), atol=1e-3)
+    assert torch.allclose(h[:, :, 7], torch.ones_like(h[:, :, 7]))
+    fut = b.fut[full]
+    assert torch.allclose(fut[:, :, 0], 5.0 * torch.arange(1, 9).float().expand_as(fut[:, :, 0]), atol=1e-3)
+    # agent frame -> world reproduces the recorded track
+    world = agent_to_world(b.fut[a0][..., :2], b.origin[a0][:, None])
+    t = b.t[a0]
+    expect_x = 10.0 * (t[:, None] + torch.arange(1, 9)) * 0.5 + 5.0
+    assert torch.allclose(world[..., 0], expect_x.float(), atol=1e-3)
+
+
+def test_masks_partial_history_neighbours_lanes(tmp_path, fake_source):
+    split, b = _batch(tmp_path, fake_source)
+    # agent 0 at its first sample (t = 1): only 2 history steps observed, zeros elsewhere
+    first = ((b.agent == 0) & (b.t == 1)).nonzero()[0, 0]
+    assert b.hist_mask[first].tolist() == [False, False, False, True, True]
+    assert (b.hist[first, :3] == 0).all()
+    # neighbours: agent 1 (3.5 m left) is the neighbour of agent 0 when both are present; nearest first
+    row = ((b.agent == 0) & (b.t == 10)).nonzero()[0, 0]
+    assert b.neigh_mask[row].sum() == 1
+    n = b.neigh_hist[row, 0, -1]
+    assert abs(float(n[1]) - 3.5) < 1e-3 and abs(float(n[0]) - 10.0) < 1e-3  # 65 m vs 55 m
+    assert not b.neigh_mask[row, 1:].any() and (b.neigh_hist[row, 1:] == 0).all()
+    # the parked agent far away sees no lanes and no neighbours: masks all False, values 0
+    far = (b.agent == 3).nonzero()[0, 0]
+    assert not b.lane_mask[far].any() and (b.lanes[far] == 0).all()
+    assert not b.neigh_mask[far].any()
+    # lanes: successors point to slots whose first point continues the predecessor's last one
+    lm = b.lane_mask[row]
+    assert lm.sum() >= 4
+    succ = b.lane_succ[row]
+    linked = (succ[:, 0] >= 0).nonzero()[:, 0]
+    assert len(linked) > 0
+    for l in linked.tolist():
+        s = int(succ[l, 0])
+        assert lm[s]
+        assert torch.allclose(b.lanes[row, l, -1, :2], b.lanes[row, s, 0, :2], atol=1e-3)
+    d = torch.linalg.vector_norm(b.lanes[row, lm, :, :2], dim=-1).min(-1).values
+    assert (torch.diff(d) >= -2.6).all()  # nearest first (within the documented ~2.5 m)
+
+
+def test_neighbour_radius_and_cap(tmp_path, fake_source):
+    split = get_or_build(fake_source, tmp_path).split("train")
+    b = SampleDataset(split, SampleParams(max_neighbors=1, neighbor_radius=2.0)).__getitems__(np.arange(split.num_samples))
+    assert not b.neigh_mask.any()  # the only neighbour is 3.5 m away
+    b0 = SampleDataset(split, SampleParams(max_neighbors=0, max_lanes=0)).__getitems__(np.arange(4))
+    assert b0.neigh_hist.shape[1] == 0 and b0.lanes.shape[1] == 0
+
+
+def test_changing_the_future_changes_no_input(tmp_path):
+    """Every input of a sample at t is a function of frames <= t only."""
+    t_star = 25
+    base = make_recording()
+    changed = make_recording()
+    g = np.random.default_rng(0)
+    present = np.isfinite(changed.xy[t_star + 1 :]).all(-1)
+    noise = g.normal(0, 5.0, changed.xy[t_star + 1 :].shape).astype(np.float32)
+    changed.xy[t_star + 1 :] += np.where(present[..., None], noise, 0)
+    changed.heading[t_star + 1 :] += np.where(present, g.normal(0, 0.5, present.shape), 0).astype(np.float32)
+    changed.speed[t_star + 1 :] = np.where(present, 3.0, np.nan)
+    s_a = get_or_build(FakeSource({"train": [base]}, tag="a"), tmp_path / "a").split("train")
+    s_b = get_or_build(FakeSource({"train": [changed]}, tag="b"), tmp_path / "b").split("train")
+    samples = np.asarray(s_a["samples"])
+    assert (samples == np.asarray(s_b["samples"])).all()
+    ids = np.nonzero(samples[:, 2] <= t_star)[0]
+    ba = SampleDataset(s_a).__getitems__(ids)
+    bb = SampleDataset(s_b).__getitems__(ids)
+    for name, va in ba.tensors():
+        if name in ("fut",):
+            continue
+        assert torch.equal(va, getattr(bb, name)), name
+    at = torch.from_numpy(samples[ids, 2] == t_star)
+    assert not torch.allclose(ba.fut[at], bb.fut[at])  # the future itself did change

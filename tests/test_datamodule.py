@@ -1,0 +1,105 @@
+"""DataModule: shuffled deterministic training batches, ordered evaluation, workers, episodes."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+
+from models.batch import AgentBatch, EpisodeBatch
+from mpf_train.data.datamodule import MPFDataModule
+from tests.conftest import FakeSource
+
+CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
+
+
+def _dm(tmp_path, **kw) -> MPFDataModule:
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), batch_size=16, eval_batch_size=16, episodes_per_batch=3, **kw)
+    dm.prepare_data()
+    dm.setup("fit")
+    return dm
+
+
+def test_training_batches_shuffled_and_seeded(tmp_path):
+    a = [b.t.clone() for b in _dm(tmp_path, seed=1).train_dataloader()]
+    b = [b.t.clone() for b in _dm(tmp_path, seed=1).train_dataloader()]
+    c = [b.t.clone() for b in _dm(tmp_path, seed=2).train_dataloader()]
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not all(torch.equal(x, y) for x, y in zip(a, c))
+    first = next(iter(_dm(tmp_path, seed=1).train_dataloader()))
+    assert isinstance(first, AgentBatch) and first.batch_shape == (16,)
+    assert not (torch.diff(first.t) == 1).all()  # not in order
+
+
+def test_evaluation_batches_in_order(tmp_path):
+    dm = _dm(tmp_path)
+    batches = list(dm.val_dataloader())
+    agent = torch.cat([b.agent for b in batches])
+    t = torch.cat([b.t for b in batches])
+    key = agent * 10_000 + t
+    assert (torch.diff(key) > 0).all()
+    assert len(key) == dm.split("val").num_samples
+
+
+def test_workers(tmp_path):
+    dm = _dm(tmp_path, num_workers=2)
+    seen = sum(len(b) for b in dm.val_dataloader())
+    assert seen == dm.split("val").num_samples
+    batch = next(iter(dm.train_dataloader()))
+    batch.validate()
+
+
+def test_episode_loader(tmp_path):
+    dm = _dm(tmp_path)
+    n = 0
+    for eb in dm.episode_dataloader("val"):
+        assert isinstance(eb, EpisodeBatch)
+        assert eb.samples.batch_shape == eb.mask.shape
+        for b in range(eb.num_episodes):
+            k = int(eb.lengths[b])
+            assert (eb.samples.agent[b, :k] == eb.samples.agent[b, 0]).all()
+            assert (torch.diff(eb.samples.t[b, :k]) == 1).all()
+        step, valid = eb.step(0)
+        assert step.batch_shape == (eb.num_episodes,) and valid.all()
+        n += int(eb.lengths.sum())
+    assert n == dm.split("val").num_samples
+    assert eb.to("cpu").samples.device.type == "cpu"
+
+
+def test_prepare_data_experiment(tmp_path):
+    """`python train.py experiment=prepare_data` on a short SUMO window: table, JSON, plots."""
+    from mpf_train.run import run
+
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        cfg = compose(
+            config_name="train",
+            overrides=[
+                "experiment=prepare_data",
+                "data.source.network=cologne1",
+                "data.source.duration=240",
+                "data.source.splits.train=[0,150]",
+                "data.source.splits.val=[160,240]",
+                "~data.source.splits.test",
+                f"paths.root_dir={tmp_path}",
+            ],
+            return_hydra_config=True,
+        )
+        with open_dict(cfg):
+            cfg.paths.output_dir = str(tmp_path / "out")
+            cfg.hydra.runtime.output_dir = str(tmp_path / "out")
+        HydraConfig().set_config(cfg)
+        out = run(cfg)
+    stats = json.loads((tmp_path / "out" / "dataset_stats.json").read_text())
+    assert set(stats) == {"train", "val"} and stats["train"]["scenes"] > 0
+    assert out["plots"] and all(Path(p).stat().st_size > 10_000 for p in out["plots"])
+    assert any((tmp_path / "data" / "store").iterdir())
+
+
+def test_config_typo_is_an_error():
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        with pytest.raises(Exception, match="max_neighbours"):
+            compose(config_name="train", overrides=["data.sample.max_neighbours=3"])
