@@ -228,3 +228,21 @@ def test_not_parquet(tmp_path):
     (tmp_path / "lanes.parquet").write_text("x")
     with pytest.raises(DataError, match="not a readable Parquet file"):
         FilesSource(path=tmp_path).build()
+
+
+def test_files_config(tmp_path, monkeypatch):
+    """data=files data.path=... composes and builds the source."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.utils import instantiate
+
+    tracks, lanes = make_tables()
+    write_files(tmp_path / "mine", tracks, lanes)
+    monkeypatch.setenv("MPF_ROOT", str(tmp_path))
+    config_dir = str(__import__("pathlib").Path(__file__).parents[1] / "configs")
+    with initialize_config_dir(config_dir=config_dir, version_base="1.3"):
+        cfg = compose("train", overrides=["data=files", f"data.path={tmp_path / 'mine'}"], return_hydra_config=True)
+        HydraConfig().set_config(cfg)
+    src = instantiate(cfg.data.source)
+    assert isinstance(src, FilesSource) and src.path == tmp_path / "mine"
+    assert sorted(src.build()) == ["train", "val"]

@@ -211,3 +211,29 @@ def test_bad_inputs(tmp_path):
                          cache_location=str(tmp_path / "cache"))
     with pytest.raises(DataError, match=r"trajdata could not load \['interaction_multi-valid'\]"):
         src.build()
+
+
+@pytest.mark.parametrize("config", ["trajdata_nuscenes", "trajdata_nuplan_mini", "trajdata_lyft_val", "trajdata_interaction"])
+def test_configs_compose(config, tmp_path, monkeypatch):
+    """Each trajdata config composes with data.data_dir set; the interaction one builds its source."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    monkeypatch.setenv("MPF_ROOT", str(tmp_path))
+    with initialize_config_dir(config_dir=str(Path(__file__).parents[1] / "configs"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"data={config}", f"data.data_dir={tmp_path / 'ds'}"], return_hydra_config=True)
+        HydraConfig().set_config(cfg)
+    src = OmegaConf.to_container(cfg.data.source, resolve=True)
+    assert src["_target_"] == "mpf_train.data.trajdata_source.TrajdataSource" and src["name"] == config
+    assert list(src["data_dirs"].values()) == [str(tmp_path / "ds")]
+    assert src["dt"] == 0.5 and src["cache_location"] == str(tmp_path / "data" / "trajdata_cache")
+    if config == "trajdata_lyft_val":
+        assert src["scene_fraction"] == 0.1
+    if config == "trajdata_interaction":
+        pytest.importorskip("trajdata")
+        from hydra.utils import instantiate
+
+        write_interaction_fixture(tmp_path / "ds", num_cases=1)
+        out = instantiate(cfg.data.source).build()
+        assert sorted(out) == ["train", "val"] and len(out["val"].recordings) == 1

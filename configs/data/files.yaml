@@ -1,0 +1,42 @@
+# Your own data: tracks + lanes as Parquet (schema: docs/data_format.md).
+# data.path: a folder with tracks.parquet + lanes.parquet, or with one sub-folder per split.
+_target_: mpf_train.data.datamodule.MPFDataModule
+path: ???
+source:
+  _target_: mpf_train.data.files_source.FilesSource
+  path: ${data.path}
+  dt: 0.5
+  default_split: test
+  split_fractions: null
+  default_extent: [4.5, 1.9]
+  default_speed_limit: 13.89
+  default_lane_width: 3.5
+  lane_radius: 20.0
+  min_lane_coverage: 0.5
+  name: null
+store_dir: ${paths.data_dir}/store
+store:
+  history_steps: 4
+  horizon: 8
+  min_history_steps: 1
+  max_episode_len: 40
+  segment_length: 20.0
+  lane_points: 20
+  max_successors: 4
+  lane_radius: 50.0
+  lane_forward_offset: 15.0
+  grid_cell: 10.0
+  grid_candidates: 96
+sample:
+  max_neighbors: 16
+  neighbor_radius: 30.0
+  max_lanes: 48
+batch_size: 256
+eval_batch_size: 256
+episodes_per_batch: 16
+num_workers: 0
+pin_memory: false
+seed: ${seed}
+verify_cache: true
+limit_train_samples: null
+limit_eval_samples: null

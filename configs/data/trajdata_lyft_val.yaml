@@ -1,0 +1,53 @@
+# Lyft Level 5 validation set through trajdata 1.4.0 (needs the trajdata extra + l5kit, which pins
+# torch < 2: a separate environment, see docs/real_datasets.md). Evaluation only (split `test`).
+# data_dir: .../lyft/scenes/validate.zarr (with ../../meta.json and ../../semantic_map/).
+# scene_fraction 0.1: the paper's 10 % subset of val (a fixed, seeded choice of scenes).
+_target_: mpf_train.data.datamodule.MPFDataModule
+# set on the command line: data.data_dir=/path/to/dataset
+data_dir: ???
+source:
+  _target_: mpf_train.data.trajdata_source.TrajdataSource
+  name: trajdata_lyft_val
+  desired_data:
+    test: [lyft_val]
+  data_dirs:
+    lyft_val: ${data.data_dir}
+  dt: 0.5
+  cache_location: ${paths.data_dir}/trajdata_cache
+  scene_fraction: 0.1
+  max_scenes: null
+  seed: 0
+  default_speed_limit: 13.89
+  default_lane_width: 3.5
+  default_extent: [4.5, 1.9]
+  lane_radius: 20.0
+  min_lane_coverage: 0.5
+  map_margin: 100.0
+  num_workers: 0
+  rebuild_cache: false
+store_dir: ${paths.data_dir}/store
+store:
+  history_steps: 4
+  horizon: 8
+  min_history_steps: 1
+  max_episode_len: 40
+  segment_length: 20.0
+  lane_points: 20
+  max_successors: 4
+  lane_radius: 50.0
+  lane_forward_offset: 15.0
+  grid_cell: 10.0
+  grid_candidates: 96
+sample:
+  max_neighbors: 16
+  neighbor_radius: 30.0
+  max_lanes: 48
+batch_size: 256
+eval_batch_size: 256
+episodes_per_batch: 16
+num_workers: 0
+pin_memory: false
+seed: ${seed}
+verify_cache: true
+limit_train_samples: null
+limit_eval_samples: null

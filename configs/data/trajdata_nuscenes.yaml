@@ -1,0 +1,54 @@
+# nuScenes through trajdata 1.4.0 (needs the trajdata extra + nuscenes-devkit; docs/real_datasets.md).
+# data_dir: the nuScenes root (v1.0-trainval/, samples/, sweeps/, maps/expansion/).
+# Splits: trajdata's prediction-challenge split (train / train_val / val); the paper evaluates val.
+_target_: mpf_train.data.datamodule.MPFDataModule
+# set on the command line: data.data_dir=/path/to/dataset
+data_dir: ???
+source:
+  _target_: mpf_train.data.trajdata_source.TrajdataSource
+  name: trajdata_nuscenes
+  desired_data:
+    train: [nusc_trainval-train]
+    val: [nusc_trainval-train_val]
+    test: [nusc_trainval-val]
+  data_dirs:
+    nusc_trainval: ${data.data_dir}
+  dt: 0.5
+  cache_location: ${paths.data_dir}/trajdata_cache
+  scene_fraction: null
+  max_scenes: null
+  seed: 0
+  default_speed_limit: 13.89
+  default_lane_width: 3.5
+  default_extent: [4.5, 1.9]
+  lane_radius: 20.0
+  min_lane_coverage: 0.5
+  map_margin: 100.0
+  num_workers: 0
+  rebuild_cache: false
+store_dir: ${paths.data_dir}/store
+store:
+  history_steps: 4
+  horizon: 8
+  min_history_steps: 1
+  max_episode_len: 40
+  segment_length: 20.0
+  lane_points: 20
+  max_successors: 4
+  lane_radius: 50.0
+  lane_forward_offset: 15.0
+  grid_cell: 10.0
+  grid_candidates: 96
+sample:
+  max_neighbors: 16
+  neighbor_radius: 30.0
+  max_lanes: 48
+batch_size: 256
+eval_batch_size: 256
+episodes_per_batch: 16
+num_workers: 0
+pin_memory: false
+seed: ${seed}
+verify_cache: true
+limit_train_samples: null
+limit_eval_samples: null
