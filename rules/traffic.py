@@ -1,0 +1,294 @@
+"""The paper's traffic rules as STL formulas over candidate trajectories, batched.
+
+Every rule is ``Always(predicate)`` over the horizon (optionally a step interval) with its
+robustness squashed into (-1, 1) by ``tanh(scale * rho)``; ``scale`` (1 / unit of the rule's
+margin) is a learnable parameter (stored as its log). Rules, most important first in the
+paper's hierarchy:
+
+- ``collision``: clearance to every other agent > ``margin`` (m). Other agents move at constant
+  velocity from their current state with a fixed heading. The agent is covered by
+  ``num_discs`` discs along its length (radius ``sqrt((l / 2n)^2 + (w / 2)^2)``), each other
+  agent is its exact oriented box; clearance = min over discs of the signed distance from a
+  disc centre to the box minus the disc radius (negative when overlapping). For speed the
+  exact distance is computed for the ``candidates`` nearest other agents by a bounding-circle
+  lower bound; the others enter through that lower bound (exact whenever the nearest exact
+  clearance is below the next bound, conservative otherwise).
+- ``lane_keeping``: ``|lateral offset|`` to the followed lane's centre polyline < ``threshold`` (m).
+- ``lane_heading``: ``|heading - lane heading|`` < ``threshold`` (rad).
+- ``speed_limit``: ``speed - lane speed limit`` < ``tolerance`` (m/s).
+
+Rules are registered by name in :data:`RULES` (``register_rule``) so that a hierarchy can be
+written in YAML (see :mod:`rules.hierarchy`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from models.geometry import wrap_angle
+from models.lane_route import project_to_polyline
+from rules.stl import Always, Formula, GreaterThan, LessThan
+
+FAR = 1e3  # clearance (m) when there is no other agent
+
+
+@dataclass
+class RuleContext:
+    """Scene context of ``B`` agents (agent frame, metres, radians, seconds).
+
+    - ``ego_extent [B, 2]`` length, width.
+    - ``neigh_xy [B, M, T, 2]`` other agents' centres at the horizon steps, ``neigh_heading
+      [B, M]``, ``neigh_extent [B, M, 2]``, ``neigh_valid [B, M]``.
+    - ``route_points [B, H, R, 3]`` followed-lane hypotheses (x, y, heading), ``route_speed_limit
+      [B, H, R]`` (m/s), ``route_valid [B, H]``; ``None`` when there is no lane at all.
+    """
+
+    ego_extent: Tensor
+    neigh_xy: Tensor
+    neigh_heading: Tensor
+    neigh_extent: Tensor
+    neigh_valid: Tensor
+    route_points: Tensor | None = None
+    route_speed_limit: Tensor | None = None
+    route_valid: Tensor | None = None
+
+    @staticmethod
+    def constant_velocity(neigh_state: Tensor, neigh_valid: Tensor, horizon: int, dt: float) -> tuple[Tensor, Tensor]:
+        """Constant-velocity futures from current states ``neigh_state [B, M, 8]``:
+        centres ``[B, M, T, 2]`` and headings ``[B, M]``."""
+        t = torch.arange(1, horizon + 1, device=neigh_state.device, dtype=neigh_state.dtype) * dt
+        xy = neigh_state[..., None, 0:2] + neigh_state[..., None, 2:4] * t[:, None]
+        heading = torch.atan2(neigh_state[..., 6], neigh_state[..., 7])
+        return xy, heading
+
+
+class TrajectorySignals:
+    """Per-step quantities of ``K`` candidate trajectories per agent, computed once on first
+    use and shared by the rules.
+
+    ``xy [B, K, T, 2]`` (m), ``heading [B, K, T]`` (rad), ``speed [B, K, T]`` (m/s, signed).
+    ``pieces`` (optional, e.g. a spline tree's stages): a list of ``(xy [B, N, n, 2], heading,
+    speed [B, N, n], first_step)`` whose parent-major expansion to ``K`` rows and concatenation
+    in time gives the trajectories; per-step signals are then computed once per unique sample
+    (a tree's shared stage-1 segment once for all its children).
+    """
+
+    def __init__(self, xy: Tensor, heading: Tensor, speed: Tensor, context: RuleContext,
+                 pieces: list[tuple[Tensor, Tensor, Tensor, int]] | None = None):
+        self.xy, self.heading, self.speed, self.context = xy, heading, speed, context
+        self.pieces = pieces if pieces is not None else [(xy, heading, speed, 0)]
+        self._clearance: dict[tuple[int, int], Tensor] = {}
+
+    @property
+    def num_branches(self) -> int:
+        return self.xy.shape[1]
+
+    def _assemble(self, parts: list[Tensor]) -> Tensor:
+        """Per-piece ``[B, *, N, n]`` -> ``[B, *, K, T]`` (parent-major expansion, time concat)."""
+        K = self.num_branches
+        out = []
+        for x in parts:
+            N = x.shape[-2]
+            out.append(x.unsqueeze(-2).expand(*x.shape[:-1], K // N, x.shape[-1]).reshape(*x.shape[:-2], K, x.shape[-1]))
+        return out[0] if len(out) == 1 else torch.cat(out, -1)
+
+    def clearance(self, num_discs: int = 3, candidates: int = 2) -> Tensor:
+        """``[B, K, T]`` distance (m) from the agent to the nearest other agent (``FAR`` if
+        none), with ``num_discs`` discs on the agent and the exact box distance for the
+        ``candidates`` nearest others per sample (see the module doc)."""
+        key = (num_discs, candidates)
+        if key not in self._clearance:
+            self._clearance[key] = self._compute_clearance(*key)
+        return self._clearance[key]
+
+    def _compute_clearance(self, num_discs: int, candidates: int) -> Tensor:
+        ctx = self.context
+        B, K, T, _ = self.xy.shape
+        M = ctx.neigh_xy.shape[1]
+        if M == 0:
+            return self.xy.new_full((B, K, T), FAR)
+        n = num_discs
+        length, width = ctx.ego_extent[:, 0], ctx.ego_extent[:, 1]
+        offsets = ((torch.arange(n, device=self.xy.device, dtype=self.xy.dtype) + 0.5) / n - 0.5) * length[:, None]
+        disc_r = torch.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)  # [B]
+        ego_bound = offsets[:, -1].abs() + disc_r  # [B]
+        nb_half = 0.5 * ctx.neigh_extent  # [B, M, 2]
+        nb_bound = torch.linalg.vector_norm(nb_half, dim=-1)  # [B, M]
+        nb_xy, nb_heading, nb_valid = ctx.neigh_xy, ctx.neigh_heading, ctx.neigh_valid
+        k = min(candidates, M)
+        cos_n, sin_n = nb_heading.cos(), nb_heading.sin()  # [B, M]
+
+        def piece_clearance(xy: Tensor, heading: Tensor, t0: int) -> Tensor:  # [B, N, n_s, 2] -> [B, N, n_s]
+            N, ns = xy.shape[1], xy.shape[2]
+            nxy = nb_xy[:, :, t0:t0 + ns].transpose(1, 2)[:, None]  # [B, 1, n_s, M, 2]
+            diff = xy[..., None, :] - nxy  # [B, N, n_s, M, 2]
+            centre = torch.linalg.vector_norm(diff, dim=-1)
+            lower = centre - (ego_bound[:, None, None, None] + nb_bound[:, None, None])
+            lower = torch.where(nb_valid[:, None, None], lower, torch.full_like(lower, FAR))
+            ranked = lower.topk(min(k + 1, M), dim=-1, largest=False)
+            idx = ranked.indices[..., :k]  # [B, N, n_s, k]
+            shape = (B, N, ns, M)
+            d = diff.gather(3, idx[..., None].expand(B, N, ns, k, 2))
+            cn = cos_n[:, None, None].expand(shape).gather(3, idx)
+            sn = sin_n[:, None, None].expand(shape).gather(3, idx)
+            half = nb_half[:, None, None].expand(*shape, 2).gather(3, idx[..., None].expand(B, N, ns, k, 2))
+            valid = nb_valid[:, None, None].expand(shape).gather(3, idx)
+            ce, se = heading.cos()[..., None], heading.sin()[..., None]
+            lx = cn * d[..., 0] + sn * d[..., 1]  # disc line in the other agent's box frame
+            ly = cn * d[..., 1] - sn * d[..., 0]
+            ux, uy = cn * ce + sn * se, cn * se - sn * ce  # cos / sin of the relative heading
+            off = offsets[:, None, None, None, :]  # [B, 1, 1, 1, n]
+            qx = (lx[..., None] + off * ux[..., None]).abs() - half[..., 0:1]
+            qy = (ly[..., None] + off * uy[..., None]).abs() - half[..., 1:2]
+            outside = torch.sqrt(qx.clamp_min(0).square() + qy.clamp_min(0).square())
+            inside = torch.maximum(qx, qy).clamp_max(0)
+            exact = (outside + inside).amin(-1) - disc_r[:, None, None, None]  # [B, N, n_s, k]
+            exact = torch.where(valid, exact, torch.full_like(exact, FAR)).amin(-1)
+            if M > k:
+                exact = torch.minimum(exact, ranked.values[..., k])
+            return exact
+
+        return self._assemble([piece_clearance(xy, h, t0) for xy, h, _, t0 in self.pieces])
+
+    @cached_property
+    def lane(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Lateral offset (m), heading error (rad) and speed limit (m/s) ``[B, K, T]`` w.r.t.
+        the followed lane; each branch follows the route hypothesis it stays closest to."""
+        ctx = self.context
+        B, K, T, _ = self.xy.shape
+        if ctx.route_points is None:
+            z = self.xy.new_zeros(B, K, T)
+            return z, z, self.xy.new_full((B, K, T), math.inf)
+        H = ctx.route_points.shape[1]
+        lat_p, err_p, lim_p = [], [], []
+        for xy, heading, _, _ in self.pieces:
+            N, ns = xy.shape[1], xy.shape[2]
+            lateral, _, lane_heading, seg = project_to_polyline(xy.reshape(B, N * ns, 2), ctx.route_points)
+            limit = ctx.route_speed_limit.gather(2, seg)  # [B, H, N n_s]
+            lat_p.append(lateral.reshape(B, H, N, ns))
+            err_p.append(wrap_angle(heading[:, None] - lane_heading.reshape(B, H, N, ns)))
+            lim_p.append(limit.reshape(B, H, N, ns))
+        lateral, error, limit = self._assemble(lat_p), self._assemble(err_p), self._assemble(lim_p)  # [B, H, K, T]
+        if H > 1:
+            cost = lateral.abs().mean(-1)
+            cost = torch.where(ctx.route_valid[..., None], cost, torch.full_like(cost, math.inf))
+            pick = cost.argmin(1)[:, None, :, None].expand(B, 1, K, T)
+            lateral, error, limit = (x.gather(1, pick) for x in (lateral, error, limit))
+        return lateral[:, 0], error[:, 0], limit[:, 0]
+
+
+class Rule(nn.Module):
+    """An ``Always`` traffic rule: ``forward(signals) -> [B, K]`` robustness in (-1, 1).
+
+    Subclasses set ``needs_lane`` and build ``self.formula`` over :class:`TrajectorySignals`.
+    ``interval`` is the step interval of the ``Always`` (default: the whole horizon)."""
+
+    name = "rule"
+    needs_lane = False
+
+    def __init__(self, scale: float = 1.0, interval: Sequence[int | None] | None = None):
+        super().__init__()
+        if scale <= 0:
+            raise ValueError(f"{type(self).__name__}: scale must be > 0, got {scale}")
+        self.log_scale = nn.Parameter(torch.tensor(math.log(scale)))
+        self.interval = interval
+        self.formula: Formula = Always(self.predicate(), interval)
+
+    @property
+    def scale(self) -> Tensor:
+        return self.log_scale.exp()
+
+    def predicate(self) -> Formula:
+        raise NotImplementedError
+
+    def raw_robustness(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
+        """``[B, K]`` STL robustness in the rule's own unit."""
+        return self.formula.robustness(signals, approx, temperature)
+
+    def forward(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
+        return torch.tanh(self.scale * self.raw_robustness(signals, approx, temperature))
+
+    def extra_repr(self) -> str:
+        return f"formula={self.formula!r}"
+
+
+RULES: dict[str, type[Rule]] = {}
+
+
+def register_rule(name: str):
+    """Class decorator: make a :class:`Rule` available to YAML hierarchies under ``name``."""
+
+    def deco(cls: type[Rule]) -> type[Rule]:
+        if name in RULES:
+            raise ValueError(f"rule {name!r} is already registered")
+        cls.name = name
+        RULES[name] = cls
+        return cls
+
+    return deco
+
+
+@register_rule("collision")
+class CollisionAvoidance(Rule):
+    """Clearance to other agents > ``margin`` (m); ``scale`` in 1/m."""
+
+    def __init__(self, margin: float = 0.0, scale: float = 1.0, num_discs: int = 3, candidates: int = 2,
+                 interval=None):
+        self.margin, self.num_discs, self.candidates = margin, num_discs, candidates
+        super().__init__(scale, interval)
+
+    def predicate(self) -> Formula:
+        return GreaterThan(lambda s: s.clearance(self.num_discs, self.candidates), self.margin, name="clearance")
+
+
+@register_rule("lane_keeping")
+class LaneKeeping(Rule):
+    """``|lateral offset|`` from the lane centre < ``threshold`` (m); ``scale`` in 1/m."""
+
+    needs_lane = True
+
+    def __init__(self, threshold: float = 1.0, scale: float = 1.0, interval=None):
+        self.threshold = threshold
+        super().__init__(scale, interval)
+
+    def predicate(self) -> Formula:
+        return LessThan(lambda s: s.lane[0].abs(), self.threshold, name="|lateral|")
+
+
+@register_rule("lane_heading")
+class LaneHeading(Rule):
+    """``|heading - lane heading|`` < ``threshold`` (rad); ``scale`` in 1/rad."""
+
+    needs_lane = True
+
+    def __init__(self, threshold: float = 0.3, scale: float = 4.0, interval=None):
+        self.threshold = threshold
+        super().__init__(scale, interval)
+
+    def predicate(self) -> Formula:
+        return LessThan(lambda s: s.lane[1].abs(), self.threshold, name="|heading error|")
+
+
+@register_rule("speed_limit")
+class SpeedLimit(Rule):
+    """``|speed| - speed limit`` < ``tolerance`` (m/s); ``scale`` in s/m."""
+
+    needs_lane = True
+
+    def __init__(self, tolerance: float = 0.0, scale: float = 0.5, interval=None):
+        self.tolerance = tolerance
+        super().__init__(scale, interval)
+
+    def predicate(self) -> Formula:
+        return LessThan(lambda s: s.speed.abs() - s.lane[2], self.tolerance, name="speed - limit")
+
+
+__all__ = [
+    "RuleContext", "TrajectorySignals", "Rule", "RULES", "register_rule", "CollisionAvoidance",
+    "LaneKeeping", "LaneHeading", "SpeedLimit", "FAR",
+]

@@ -1,0 +1,168 @@
+"""Traffic rules (rules/traffic.py): collision geometry, lane rules, speed limit, squashing."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from models.geometry import rotate
+from rules.traffic import (FAR, RULES, CollisionAvoidance, LaneHeading, LaneKeeping, RuleContext, SpeedLimit,
+                           TrajectorySignals)
+
+L_EGO, W_EGO = 4.5, 1.8
+DISC_R = math.sqrt((L_EGO / 6) ** 2 + (W_EGO / 2) ** 2)  # 3 discs
+
+
+def _straight_route(B: int, length: float = 100.0, R: int = 41) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.linspace(-10, length, R)
+    pts = torch.stack((x, torch.zeros_like(x), torch.zeros_like(x)), -1)
+    return pts.expand(B, 1, R, 3).clone(), torch.full((B, 1, R), 13.9)
+
+
+def _context(neigh_xy, neigh_heading, neigh_extent, neigh_valid=None, route=True):
+    B = neigh_xy.shape[0]
+    valid = torch.ones(neigh_xy.shape[:2], dtype=torch.bool) if neigh_valid is None else neigh_valid
+    pts, lim = _straight_route(B)
+    return RuleContext(
+        ego_extent=torch.tensor([L_EGO, W_EGO]).expand(B, 2), neigh_xy=neigh_xy, neigh_heading=neigh_heading,
+        neigh_extent=neigh_extent, neigh_valid=valid,
+        route_points=pts if route else None, route_speed_limit=lim if route else None,
+        route_valid=torch.ones(B, 1, dtype=torch.bool) if route else None,
+    )
+
+
+def _straight_branches(B, K, T, speed, lateral=0.0, dt=0.5):
+    t = torch.arange(1, T + 1) * dt
+    x = (speed * t).expand(B, K, T)
+    xy = torch.stack((x, torch.full_like(x, lateral)), -1)
+    return xy, torch.zeros(B, K, T), torch.full((B, K, T), float(speed))
+
+
+def test_registry_has_the_paper_rules():
+    assert {"collision", "lane_keeping", "lane_heading", "speed_limit"} <= set(RULES)
+    assert RULES["collision"] is CollisionAvoidance and not CollisionAvoidance.needs_lane
+    assert LaneKeeping.needs_lane and LaneHeading.needs_lane and SpeedLimit.needs_lane
+
+
+def test_collision_clearance_hand_computed():
+    T = 4
+    xy, h, v = _straight_branches(1, 1, T, speed=2.0)  # ego x = 1, 2, 3, 4
+    # a stopped box 20 m ahead, and one in the next lane (3.5 m left), both 4.5 x 1.8
+    nxy = torch.tensor([[20.0, 0.0], [2.0, 3.5]])[None, :, None].expand(1, 2, T, 2)
+    ctx = _context(nxy, torch.zeros(1, 2), torch.tensor([L_EGO, W_EGO]).expand(1, 2, 2))
+    sig = TrajectorySignals(xy, h, v, ctx)
+    c = sig.clearance(3, 2)[0, 0]
+    ahead = (20 - L_EGO / 2) - (xy[0, 0, :, 0] + L_EGO / 3) - DISC_R
+    side = torch.full((T,), 3.5 - W_EGO / 2 - DISC_R)
+    assert torch.allclose(c, torch.minimum(ahead, side), atol=1e-5)
+    # the collision rule: Always(clearance > margin), squashed by tanh(scale * rho)
+    rule = CollisionAvoidance(margin=0.5, scale=2.0)
+    assert torch.isclose(rule(sig)[0, 0], torch.tanh(2.0 * (c.min() - 0.5)), atol=1e-6)
+
+
+def test_collision_overlap_is_negative_and_rotated_boxes():
+    T = 2
+    xy, h, v = _straight_branches(1, 1, T, speed=0.0)  # ego stays at the origin
+    # a box rotated by 90 deg right on top of the ego: deep overlap
+    nxy = torch.zeros(1, 1, T, 2)
+    ctx = _context(nxy, torch.full((1, 1), math.pi / 2), torch.tensor([[[4.0, 2.0]]]))
+    c = TrajectorySignals(xy, h, v, ctx).clearance()
+    assert (c < -1.0).all()
+    # rotated box 10 m to the left, long axis pointing at the ego: distance = 10 - 2 (half length) - W/2... - disc
+    nxy = torch.tensor([0.0, 10.0]).expand(1, 1, T, 2)
+    ctx = _context(nxy, torch.full((1, 1), math.pi / 2), torch.tensor([[[4.0, 2.0]]]))
+    c = TrajectorySignals(xy, h, v, ctx).clearance()
+    assert torch.allclose(c, torch.full_like(c, 10 - 2.0 - DISC_R), atol=1e-4)
+
+
+def _brute_force_clearance(xy, heading, ctx, n=3):
+    """All neighbours, all discs, exact box distance (reference)."""
+    B, K, T, _ = xy.shape
+    length, width = ctx.ego_extent[:, 0], ctx.ego_extent[:, 1]
+    offs = ((torch.arange(n) + 0.5) / n - 0.5)[None] * length[:, None]  # [B, n]
+    r = torch.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)
+    centres = xy[..., None, :] + offs[:, None, None, :, None] * torch.stack((heading.cos(), heading.sin()), -1)[..., None, :]
+    rel = centres[:, :, :, None] - ctx.neigh_xy.transpose(1, 2)[:, None, :, :, None]  # [B, K, T, M, n, 2]
+    local = rotate(rel, -ctx.neigh_heading[:, None, None, :, None])
+    q = local.abs() - 0.5 * ctx.neigh_extent[:, None, None, :, None]
+    d = q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
+    d = d.amin(-1) - r[:, None, None, None]
+    d = torch.where(ctx.neigh_valid[:, None, None], d, torch.full_like(d, FAR))
+    return d.amin(-1)
+
+
+def test_collision_speedups_are_exact_or_conservative():
+    g = torch.Generator().manual_seed(0)
+    B, K, T, M = 6, 20, 8, 12
+    xy = torch.randn(B, K, T, 2, generator=g) * 8
+    heading = torch.randn(B, K, T, generator=g)
+    nxy = torch.randn(B, M, 1, 2, generator=g) * 12 + torch.randn(B, M, 1, 2, generator=g) * torch.arange(T)[:, None]
+    ctx = _context(nxy, torch.randn(B, M, generator=g) * 2, 1.5 + 3 * torch.rand(B, M, 2, generator=g),
+                   torch.rand(B, M, generator=g) > 0.2)
+    sig = TrajectorySignals(xy, heading, torch.zeros(B, K, T), ctx)
+    ref = _brute_force_clearance(xy, heading, ctx)
+    full = sig.clearance(3, M)
+    assert torch.allclose(full, ref, atol=1e-4)
+    fast = sig.clearance(3, 2)
+    assert (fast <= ref + 1e-4).all()  # never optimistic
+    assert (torch.isclose(fast, ref, atol=1e-4)).float().mean() > 0.9
+    # tree pieces give the same signal as the expanded trajectories
+    K1 = 4
+    a_xy, a_h = xy[:, :K1, :3], heading[:, :K1, :3]
+    b_xy, b_h = xy[:, :, 3:], heading[:, :, 3:]
+    full_xy = torch.cat((a_xy.repeat_interleave(K // K1, 1), b_xy), 2)
+    full_h = torch.cat((a_h.repeat_interleave(K // K1, 1), b_h), 2)
+    z = torch.zeros(B, K, T)
+    pieces = [(a_xy, a_h, z[:, :K1, :3], 0), (b_xy, b_h, z[:, :, 3:], 3)]
+    s1 = TrajectorySignals(full_xy, full_h, z, ctx, pieces)
+    s2 = TrajectorySignals(full_xy, full_h, z, ctx)
+    assert torch.allclose(s1.clearance(3, 2), s2.clearance(3, 2), atol=1e-5)
+    assert torch.allclose(s1.lane[0], s2.lane[0], atol=1e-5)
+
+
+def test_no_neighbours_is_far():
+    xy, h, v = _straight_branches(2, 3, 4, speed=5.0)
+    ctx = _context(torch.zeros(2, 3, 4, 2), torch.zeros(2, 3), torch.ones(2, 3, 2), torch.zeros(2, 3, dtype=torch.bool))
+    assert (TrajectorySignals(xy, h, v, ctx).clearance() == FAR).all()
+    assert torch.allclose(CollisionAvoidance()(TrajectorySignals(xy, h, v, ctx)), torch.ones(2, 3))
+
+
+def test_lane_rules_and_speed_limit():
+    B, K, T = 1, 3, 6
+    xy, h, v = _straight_branches(B, K, T, speed=10.0)
+    xy = xy.clone()
+    xy[0, 1, :, 1] = 1.5  # branch 1: 1.5 m left of the centre line
+    h = h.clone()
+    h[0, 2, 3] = 0.5  # branch 2: one step misoriented by 0.5 rad
+    v = v.clone()
+    v[0, 2, 4] = 16.0  # ... and one step over the 13.9 m/s limit
+    ctx = _context(torch.zeros(B, 1, T, 2), torch.zeros(B, 1), torch.ones(B, 1, 2), torch.zeros(B, 1, dtype=torch.bool))
+    sig = TrajectorySignals(xy, h, v, ctx)
+    lateral, err, limit = sig.lane
+    assert torch.allclose(lateral[0, 1], torch.full((T,), 1.5), atol=1e-5)
+    assert torch.allclose(lateral[0, 0], torch.zeros(T), atol=1e-5)
+    assert torch.isclose(err[0, 2, 3], torch.tensor(0.5)) and torch.allclose(limit, torch.full_like(limit, 13.9))
+    keep, head, speed = LaneKeeping(threshold=1.0, scale=1.0), LaneHeading(threshold=0.3, scale=4.0), SpeedLimit(scale=0.5)
+    rk, rh, rs = keep(sig)[0], head(sig)[0], speed(sig)[0]
+    assert torch.allclose(rk, torch.tanh(torch.tensor([1.0, -0.5, 1.0])), atol=1e-5)
+    assert torch.allclose(rh, torch.tanh(4 * torch.tensor([0.3, 0.3, -0.2])), atol=1e-5)
+    assert torch.allclose(rs, torch.tanh(0.5 * torch.tensor([3.9, 3.9, -2.1])), atol=1e-5)
+    for r in (rk, rh, rs):
+        assert (r.abs() < 1).all()
+    # a rule restricted to a step interval ignores violations outside it
+    assert torch.isclose(LaneHeading(interval=[4, None])(sig)[0, 2], torch.tanh(torch.tensor(4 * 0.3)))
+
+
+def test_rule_scale_is_learnable_and_positive():
+    rule = SpeedLimit(scale=0.5)
+    assert rule.log_scale.requires_grad and torch.isclose(rule.scale, torch.tensor(0.5))
+    with pytest.raises(ValueError):
+        SpeedLimit(scale=0.0)
+
+
+def test_constant_velocity_futures():
+    state = torch.tensor([[[1.0, 2.0, 3.0, -1.0, 0, 0, math.sin(0.3), math.cos(0.3)]]])
+    xy, heading = RuleContext.constant_velocity(state, torch.ones(1, 1, dtype=torch.bool), 3, 0.5)
+    assert torch.allclose(xy[0, 0], torch.tensor([[2.5, 1.5], [4.0, 1.0], [5.5, 0.5]]))
+    assert torch.isclose(heading[0, 0], torch.tensor(0.3))
