@@ -6,35 +6,43 @@ Conventions used everywhere in the project:
 - the agent frame at time t has its origin at the agent's centre at t and its +x axis along
   the agent's heading at t. A pose ``origin`` is ``[..., 3] = (x, y, heading)`` in the world.
 
-All functions broadcast over leading dimensions and work on any device.
+All functions broadcast over leading dimensions, work on any device, and accept either
+torch tensors or NumPy arrays (the data layer assembles batches in NumPy, single-threaded).
 """
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
 
+def _xp(x):
+    return torch if isinstance(x, Tensor) else np
+
+
 def wrap_angle(angle: Tensor) -> Tensor:
     """Wrap radians to (-pi, pi]."""
-    return angle - 2.0 * math.pi * torch.ceil((angle - math.pi) / (2.0 * math.pi))
+    return angle - 2.0 * math.pi * _xp(angle).ceil((angle - math.pi) / (2.0 * math.pi))
 
 
 def world_to_agent(xy: Tensor, origin: Tensor) -> Tensor:
     """World points ``xy [..., 2]`` into the frame of ``origin [..., 3]`` (broadcast over the
     leading dims of ``xy``: pass ``origin[:, None]`` to map ``[B, K, 2]`` points)."""
-    c, s = torch.cos(origin[..., 2]), torch.sin(origin[..., 2])
+    xp = _xp(xy)
+    c, s = xp.cos(origin[..., 2]), xp.sin(origin[..., 2])
     dx = xy[..., 0] - origin[..., 0]
     dy = xy[..., 1] - origin[..., 1]
-    return torch.stack((c * dx + s * dy, -s * dx + c * dy), dim=-1)
+    return xp.stack((c * dx + s * dy, -s * dx + c * dy), -1)
 
 
 def agent_to_world(xy: Tensor, origin: Tensor) -> Tensor:
     """Inverse of :func:`world_to_agent`."""
-    c, s = torch.cos(origin[..., 2]), torch.sin(origin[..., 2])
+    xp = _xp(xy)
+    c, s = xp.cos(origin[..., 2]), xp.sin(origin[..., 2])
     x, y = xy[..., 0], xy[..., 1]
-    return torch.stack((c * x - s * y + origin[..., 0], s * x + c * y + origin[..., 1]), dim=-1)
+    return xp.stack((c * x - s * y + origin[..., 0], s * x + c * y + origin[..., 1]), -1)
 
 
 def heading_to_agent(heading: Tensor, origin: Tensor) -> Tensor:
@@ -49,5 +57,6 @@ def heading_to_world(heading: Tensor, origin: Tensor) -> Tensor:
 
 def rotate(vec: Tensor, angle: Tensor) -> Tensor:
     """Rotate vectors ``[..., 2]`` by ``angle [...]`` (radians, counter-clockwise)."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    return torch.stack((c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]), dim=-1)
+    xp = _xp(vec)
+    c, s = xp.cos(angle), xp.sin(angle)
+    return xp.stack((c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]), -1)

@@ -36,8 +36,8 @@ class SampleParams:
             raise DataError(f"invalid sample params: {self}")
 
 
-def states_from_track(trk: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """World states from raw track rows.
+def states_from_track(trk: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """World states from raw track rows (NumPy, float32).
 
     ``trk [..., K, 4]`` (x, y, heading, speed; NaN where absent) over K consecutive frames ->
     ``state [..., K - 2, 6]`` (x, y, vx, vy, ax, ay; world frame) and ``present [..., K - 2]``
@@ -45,30 +45,30 @@ def states_from_track(trk: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch
     present, else (first frame of a track) the recorded speed along the heading; acceleration:
     ``(v_k - v_{k-1}) / dt`` when frame k - 1 is present, else 0. Only frames <= k are used.
     """
-    present = torch.isfinite(trk).all(-1)
-    p = torch.nan_to_num(trk[..., :2])
-    heading = torch.nan_to_num(trk[..., 2])
-    speed = torch.nan_to_num(trk[..., 3])
+    present = np.isfinite(trk).all(-1)
+    p = np.nan_to_num(trk[..., :2])
+    heading = np.nan_to_num(trk[..., 2])
+    speed = np.nan_to_num(trk[..., 3])
     both = present[..., 1:] & present[..., :-1]
-    diff_v = (p[..., 1:, :] - p[..., :-1, :]) / dt
-    own_v = speed[..., 1:, None] * torch.stack((torch.cos(heading[..., 1:]), torch.sin(heading[..., 1:])), -1)
-    v = torch.where(both[..., None], diff_v, own_v)  # frames 1..K-1
-    v = torch.where(present[..., 1:, None], v, torch.zeros_like(v))
-    acc = (v[..., 1:, :] - v[..., :-1, :]) / dt  # frames 2..K-1
-    acc = torch.where(present[..., 1:-1, None] & present[..., 2:, None], acc, torch.zeros_like(acc))
-    state = torch.cat((p[..., 2:, :], v[..., 1:, :], acc), -1)
+    diff_v = (p[..., 1:, :] - p[..., :-1, :]) / np.float32(dt)
+    own_v = speed[..., 1:, None] * np.stack((np.cos(heading[..., 1:]), np.sin(heading[..., 1:])), -1)
+    v = np.where(both[..., None], diff_v, own_v)  # frames 1..K-1
+    v = np.where(present[..., 1:, None], v, np.float32(0))
+    acc = (v[..., 1:, :] - v[..., :-1, :]) / np.float32(dt)  # frames 2..K-1
+    acc = np.where(present[..., 1:-1, None] & present[..., 2:, None], acc, np.float32(0))
+    state = np.concatenate((p[..., 2:, :], v[..., 1:, :], acc), -1)
     return state, present[..., 2:]
 
 
-def to_agent_frame(state: torch.Tensor, heading: torch.Tensor, mask: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+def to_agent_frame(state: np.ndarray, heading: np.ndarray, mask: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """World ``state [..., 6]`` + ``heading [...]`` -> agent-frame 8-channel states (zeros where
     ``mask`` is False). ``origin`` broadcasts against the leading dims of ``state[..., 0]``."""
     xy = world_to_agent(state[..., :2], origin)
     v = rotate(state[..., 2:4], -origin[..., 2])
     a = rotate(state[..., 4:6], -origin[..., 2])
     h = wrap_angle(heading - origin[..., 2])
-    out = torch.cat((xy, v, a, torch.sin(h)[..., None], torch.cos(h)[..., None]), -1)
-    return torch.where(mask[..., None], out, torch.zeros_like(out))
+    out = np.concatenate((xy, v, a, np.sin(h)[..., None], np.cos(h)[..., None]), -1)
+    return np.where(mask[..., None], out, np.float32(0)).astype(np.float32, copy=False)
 
 
 class SampleAssembler:
@@ -102,16 +102,14 @@ class SampleAssembler:
         cells = cell_off[:, None] + ttc * Ar[:, None] + a[:, None]
         trk = arr["track"][cells]
         trk[~inside] = np.nan
-        trk_t = torch.from_numpy(trk)
-        cur = trk_t[:, H + 2]  # [B, 4] world state at t
-        origin = cur[:, :3].clone()
-        state, present = states_from_track(trk_t[:, : H + 3], dt)
-        hist = to_agent_frame(state, torch.nan_to_num(trk_t[:, 2 : H + 3, 2]), present, origin[:, None])
-        fut_raw = trk_t[:, H + 3 :]
-        fut_mask = torch.isfinite(fut_raw).all(-1)
-        fut_xy = world_to_agent(torch.nan_to_num(fut_raw[..., :2]), origin[:, None])
-        fut_h = wrap_angle(torch.nan_to_num(fut_raw[..., 2]) - origin[:, None, 2])
-        fut = torch.where(fut_mask[..., None], torch.cat((fut_xy, fut_h[..., None]), -1), torch.zeros(()))
+        origin = trk[:, H + 2, :3].copy()  # [B, 3] world pose at t
+        state, present = states_from_track(trk[:, : H + 3], dt)
+        hist = to_agent_frame(state, np.nan_to_num(trk[:, 2 : H + 3, 2]), present, origin[:, None])
+        fut_raw = trk[:, H + 3 :]
+        fut_mask = np.isfinite(fut_raw).all(-1)
+        fut_xy = world_to_agent(np.nan_to_num(fut_raw[..., :2]), origin[:, None])
+        fut_h = wrap_angle(np.nan_to_num(fut_raw[..., 2]) - origin[:, None, 2])
+        fut = np.where(fut_mask[..., None], np.concatenate((fut_xy, fut_h[..., None]), -1), np.float32(0))
 
         # ---- neighbours present at t: nearest first within the radius
         M = P.max_neighbors
@@ -143,27 +141,25 @@ class SampleAssembler:
         ncells = cell_off[:, None, None] + hsteps[:, None, :] * Ar[:, None, None] + nb[:, :, None]
         ntrk = arr["track"][ncells]  # [B, M, H+3, 4]
         ntrk[~(nvalid[:, :, None] & inside[:, None, : H + 3])] = np.nan
-        ntrk_t = torch.from_numpy(ntrk)
-        nstate, npresent = states_from_track(ntrk_t, dt)
-        neigh_hist = to_agent_frame(nstate, torch.nan_to_num(ntrk_t[..., 2:, 2]), npresent, origin[:, None, None])
+        nstate, npresent = states_from_track(ntrk, dt)
+        neigh_hist = to_agent_frame(nstate, np.nan_to_num(ntrk[..., 2:, 2]), npresent, origin[:, None, None])
         gagent = rec[:, AGENT_OFF]
-        nvalid_t = torch.from_numpy(nvalid)
-        neigh_extent = torch.from_numpy(arr["agent_extent"][gagent[:, None] + nb]) * nvalid_t[..., None]
-        neigh_type = torch.from_numpy(arr["agent_type"][gagent[:, None] + nb].astype(np.int64)) * nvalid_t
+        neigh_extent = arr["agent_extent"][gagent[:, None] + nb] * nvalid[..., None]
+        neigh_type = arr["agent_type"][gagent[:, None] + nb].astype(np.int64) * nvalid
 
         # ---- lanes near the point ahead of the agent, nearest to the agent first
         lanes, lane_mask, lane_speed, lane_width, lane_succ = self._lanes(trk[:, H + 2], rec[:, MAP_COL].astype(np.int64), origin)
 
-        return AgentBatch(
+        fields = dict(
             hist=hist,
             hist_mask=present,
             fut=fut,
             fut_mask=fut_mask,
-            agent_extent=torch.from_numpy(arr["agent_extent"][gagent + a]),
-            agent_type=torch.from_numpy(arr["agent_type"][gagent + a].astype(np.int64)),
+            agent_extent=arr["agent_extent"][gagent + a],
+            agent_type=arr["agent_type"][gagent + a].astype(np.int64),
             neigh_hist=neigh_hist,
             neigh_hist_mask=npresent,
-            neigh_mask=nvalid_t,
+            neigh_mask=nvalid,
             neigh_extent=neigh_extent,
             neigh_type=neigh_type,
             lanes=lanes,
@@ -172,11 +168,11 @@ class SampleAssembler:
             lane_width=lane_width,
             lane_succ=lane_succ,
             origin=origin,
-            recording=torch.from_numpy(r),
-            agent=torch.from_numpy(a),
-            t=torch.from_numpy(t),
-            dt=dt,
+            recording=r,
+            agent=a,
+            t=t,
         )
+        return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
 
     def _coarse_lanes(self) -> np.ndarray:
         """``[Ls, Q, 2]`` every ~5th lane point (ends included): exact enough for distances."""
@@ -187,15 +183,15 @@ class SampleAssembler:
             self._coarse = np.ascontiguousarray(pts[:, idx, :2], dtype=np.float32)
         return self._coarse
 
-    def _lanes(self, cur: np.ndarray, map_idx: np.ndarray, origin: torch.Tensor):
+    def _lanes(self, cur: np.ndarray, map_idx: np.ndarray, origin: np.ndarray):
         sp, L = self.store_params, self.params.max_lanes
         arr = self.split.arrays
         B = len(cur)
         Pp = sp.lane_points
         S = arr["lane_succ"].shape[1]
         if L == 0:
-            z = torch.zeros
-            return z(B, 0, Pp, 3), z(B, 0, dtype=torch.bool), z(B, 0), z(B, 0), torch.full((B, 0, S), -1)
+            z = np.zeros
+            return z((B, 0, Pp, 3), np.float32), z((B, 0), bool), z((B, 0), np.float32), z((B, 0), np.float32), np.full((B, 0, S), -1, np.int64)
         m = arr["maps"][map_idx]
         q = cur[:, :2] + sp.lane_forward_offset * np.stack((np.cos(cur[:, 2]), np.sin(cur[:, 2])), -1)
         cx = np.floor((q[:, 0] - m[:, X0]) / m[:, CELL]).astype(np.int64)
@@ -238,11 +234,10 @@ class SampleAssembler:
         found = sorted_keys[pos] == look
         succ = np.where(found, order_k[pos] % max(L, 1), -1).reshape(succ_g.shape)
         succ = np.where(valid[:, :, None], succ, -1)
-        lp = torch.from_numpy(lpts)
-        lxy = world_to_agent(lp[..., :2], origin[:, None, None])
-        lh = wrap_angle(lp[..., 2] - origin[:, None, None, 2])
-        valid_t = torch.from_numpy(valid)
-        lanes = torch.cat((lxy, lh[..., None]), -1) * valid_t[..., None, None]
-        speed = torch.from_numpy(arr["lane_speed"][sel]) * valid_t
-        width = torch.from_numpy(arr["lane_width"][sel]) * valid_t
-        return lanes, valid_t, speed, width, torch.from_numpy(succ)
+        lanes = np.empty(lpts.shape, dtype=np.float32)
+        lanes[..., :2] = world_to_agent(lpts[..., :2], origin[:, None, None])
+        lanes[..., 2] = wrap_angle(lpts[..., 2] - origin[:, None, None, 2])
+        lanes[~valid] = 0.0
+        speed = arr["lane_speed"][sel] * valid
+        width = arr["lane_width"][sel] * valid
+        return lanes, valid, speed, width, succ
