@@ -169,3 +169,12 @@ def test_bad_config_values():
         SumoSource(network="cologne1", dt=0.25, step_length=0.1)
     with pytest.raises(DataError, match="inside"):
         SumoSource(network="cologne1", duration=100, splits={"train": [0, 200]})
+
+
+def test_user_network_files():
+    """A user's own .net.xml + route files by path (here: cologne1's, copied nowhere)."""
+    net, routes, begin, _ = resolve_network("cologne1", None, None)
+    src = SumoSource(net_file=str(net), route_files=[str(r) for r in routes], begin=begin, duration=120.0, splits={"train": [0.0, 120.0]})
+    assert src.name == "cologne1" and src.describe()["network"] is None
+    rec = src.build()["train"].recordings[0]
+    assert rec.num_agents > 5 and np.isfinite(rec.xy).any()

@@ -1,0 +1,36 @@
+# make run   : set up, then the main job on the embedded SUMO data (build the store, print its
+#              statistics, train the learned predictor briefly, print validation metrics)
+# make test  : set up, then the default test suite (under 10 minutes on 2 cores)
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+
+.PHONY: setup run test test-slow test-trajdata bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -c constraints.txt -e '.[dev]'
+	touch $@
+
+run: setup
+	$(PY) train.py experiment=train_learned
+
+test: setup
+	$(PY) -m pytest -q
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
+
+test-trajdata:
+	bash .ci/trajdata_env.sh
+
+bench: setup
+	$(PY) benchmarks/bench_data.py
+	$(PY) benchmarks/bench_learned.py
+	$(PY) benchmarks/bench_rules.py
+
+clean:
+	rm -rf data/store logs
