@@ -1,0 +1,248 @@
+"""The rule-hierarchy (RH) predictor (paper Section 3.2).
+
+Pipeline per batch of agents (everything batched, in the agent frame, on the batch's device):
+
+1. lane choice and route (:class:`models.lane_route.LaneRouter`): the nearest lane segment by
+   distance and orientation, extended through its successors to cover the horizon;
+   ``num_lane_hypotheses > 1`` also plans along the other branches at forks ahead;
+2. a spline trajectory tree (:class:`models.spline_tree.SplineTree`) from the agent's current
+   state, ``K`` leaves with a validity mask; agents with no lane in reach get a lane-free tree
+   (grid and fixed terminals only) and their lane rules are dropped;
+3. the rule hierarchy's robustness ``[B, K, n]`` and rank-preserving reward ``R [B, K]`` of each
+   branch, with the other agents at constant velocity;
+4. the Boltzmann distribution ``p = softmax(R / zeta)`` over the valid branches and ``N`` i.i.d.
+   samples (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
+
+``zeta`` and the rule scales are parameters (``log_zeta``, each rule's ``log_scale``): the path
+from them to ``log_probs`` is differentiable.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from models.batch import AgentBatch, Prediction
+from models.lane_route import LaneRouter, Route
+from models.spline_tree import FIXED_CONSTANT, SplineTree, TrajectoryTree
+from rules.hierarchy import RuleHierarchy
+from rules.traffic import RuleContext, TrajectorySignals
+
+
+@dataclass
+class BranchDistribution:
+    """The RH predictor's distribution over the ``K`` tree branches of each agent.
+
+    - ``trajectories [B, K, T, 3]`` x, y (m), heading (rad); ``speeds [B, K, T]`` (m/s).
+    - ``log_probs [B, K]`` (``-inf`` on invalid branches), ``valid [B, K]``.
+    - ``rewards [B, K]``, ``robustness [B, K, n]`` (squashed, rule order of ``rule_names``),
+      ``rule_mask [B, n]`` rules in force (lane rules are dropped for lane-free agents).
+    - ``lane_free [B]`` no lane in reach; ``no_feasible [B]`` no feasible branch (the
+      constant-speed branch is then used alone).
+    - ``route`` the followed lane hypotheses; ``tree`` the raw tree.
+    """
+
+    trajectories: Tensor
+    speeds: Tensor
+    log_probs: Tensor
+    valid: Tensor
+    rewards: Tensor
+    robustness: Tensor
+    rule_mask: Tensor
+    lane_free: Tensor
+    no_feasible: Tensor
+    rule_names: list[str]
+    route: Route
+    tree: TrajectoryTree
+
+    @property
+    def probs(self) -> Tensor:
+        return self.log_probs.exp()
+
+
+def _as_hierarchy(hierarchy) -> RuleHierarchy:
+    if hierarchy is None:
+        return RuleHierarchy.default()
+    if isinstance(hierarchy, RuleHierarchy):
+        return hierarchy
+    if isinstance(hierarchy, (str, Path)):
+        return RuleHierarchy.from_yaml(hierarchy)
+    if isinstance(hierarchy, (Mapping, Sequence)):
+        return RuleHierarchy.from_config(hierarchy)
+    raise TypeError(f"hierarchy: expected a RuleHierarchy, YAML path, mapping or list, got {type(hierarchy)}")
+
+
+class RHPredictor(nn.Module):
+    """Rule-hierarchy predictor with the shared ``sample(batch, num_samples)`` API.
+
+    Args (units: m, s, rad):
+        hierarchy: a :class:`RuleHierarchy`, a YAML path, a config mapping / rule list
+            (see :mod:`rules.hierarchy`), or ``None`` for the paper's four rules.
+        temperature: Boltzmann temperature ``zeta > 0`` (learnable unless ``learn_temperature``
+            is false).
+        num_lane_hypotheses: route hypotheses planned along (1 = the paper).
+        route_depth, route_points, route_back, lane_max_distance, lane_max_heading,
+            lane_heading_weight: see :class:`LaneRouter`.
+        num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels,
+            grid_heading_changes, brake_decel, feasibility limits, importance penalties:
+            see :class:`SplineTree`.
+        smooth_reward: use the smooth step in the reward (for gradients through the step).
+        gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
+        stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
+    """
+
+    def __init__(
+        self,
+        hierarchy: RuleHierarchy | str | Mapping | Sequence | None = None,
+        temperature: float = 0.5,
+        learn_temperature: bool = True,
+        num_lane_hypotheses: int = 1,
+        route_depth: int = 6,
+        route_points: int = 40,
+        route_back: float = 5.0,
+        lane_max_distance: float = 4.0,
+        lane_max_heading: float = 0.8,
+        lane_heading_weight: float = 2.0,
+        num_stages: int = 2,
+        max_children: int | Sequence[int] = 10,
+        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.5),
+        lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
+        grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
+        brake_decel: float = -6.0,
+        v_min: float = -2.0,
+        v_max: float = 30.0,
+        max_heading: float = 0.75 * math.pi,
+        a_min: float = -6.0,
+        a_max: float = 4.0,
+        max_yaw_rate: float = 8.0,
+        curvature_factor: float = 0.5,
+        accel_penalty: float = 0.3,
+        offset_penalty: float = 0.4,
+        heading_penalty: float = 2.0,
+        smooth_reward: bool = False,
+        gumbel_temperature: float = 1.0,
+        stl_approx: str = "true",
+        stl_temperature: float = 0.1,
+    ):
+        super().__init__()
+        if temperature <= 0:
+            raise ValueError(f"RHPredictor: temperature (zeta) must be > 0, got {temperature}")
+        self.hierarchy = _as_hierarchy(hierarchy)
+        log_zeta = torch.tensor(math.log(temperature))
+        if learn_temperature:
+            self.log_zeta = nn.Parameter(log_zeta)
+        else:
+            self.register_buffer("log_zeta", log_zeta)
+        self.router = LaneRouter(lane_max_distance, lane_max_heading, lane_heading_weight, route_depth,
+                                 num_lane_hypotheses, route_points, route_back)
+        self.tree = SplineTree(
+            num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels, grid_heading_changes,
+            brake_decel, v_min, v_max, max_heading, a_min, a_max, max_yaw_rate, curvature_factor,
+            accel_penalty, offset_penalty, heading_penalty,
+        )
+        self.a_max = a_max
+        self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
+        self.stl_approx, self.stl_temperature = stl_approx, stl_temperature
+        # running counters (on the module's device, no host sync)
+        self.register_buffer("agents_seen", torch.zeros((), dtype=torch.long), persistent=False)
+        self.register_buffer("lane_free_count", torch.zeros((), dtype=torch.long), persistent=False)
+        self.register_buffer("no_feasible_count", torch.zeros((), dtype=torch.long), persistent=False)
+
+    @property
+    def zeta(self) -> Tensor:
+        return self.log_zeta.exp()
+
+    @property
+    def num_lane_hypotheses(self) -> int:
+        return self.router.num_hypotheses
+
+    def reset_counters(self) -> None:
+        for b in (self.agents_seen, self.lane_free_count, self.no_feasible_count):
+            b.zero_()
+
+    # ------------------------------------------------------------------ the distribution
+    def branch_distribution(self, batch: AgentBatch) -> BranchDistribution:
+        """Tree, rewards and Boltzmann distribution for ``batch`` (``batch_shape [B]``)."""
+        if len(batch.batch_shape) != 1:
+            raise ValueError(f"RHPredictor expects batch_shape [B], got {tuple(batch.batch_shape)}; use batch.flatten()")
+        dev = batch.device
+        B, T, dt = batch.batch_shape[0], batch.horizon, float(batch.dt)
+        speed = batch.current_speed.float()
+        horizon_s = T * dt
+        reach = speed * horizon_s + 0.5 * self.a_max * horizon_s**2 + 10.0
+        route = self.router(batch, reach)
+        tree = self.tree.grow(speed, route, T, dt)
+
+        neigh_state = batch.neigh_hist[:, :, -1]
+        neigh_valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
+        neigh_xy, neigh_heading = RuleContext.constant_velocity(neigh_state, neigh_valid, T, dt)
+        context = RuleContext(
+            ego_extent=batch.agent_extent, neigh_xy=neigh_xy, neigh_heading=neigh_heading,
+            neigh_extent=batch.neigh_extent, neigh_valid=neigh_valid,
+            route_points=route.points, route_speed_limit=route.speed_limit, route_valid=route.valid,
+        )
+        signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces)
+        robustness = self.hierarchy.robustness(signals, self.stl_approx, self.stl_temperature)  # [B, K, n]
+        lane_free = route.lane_free
+        rule_mask = ~(lane_free[:, None] & self.hierarchy.needs_lane[None])  # [B, n]
+        rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=self.smooth_reward)
+
+        valid = tree.valid
+        no_feasible = ~valid.any(-1)
+        fallback = (tree.kinds == FIXED_CONSTANT).all(-1)  # the constant-speed branch
+        usable = valid | (no_feasible[:, None] & fallback)
+        logits = torch.where(usable, rewards / self.zeta, torch.full_like(rewards, -math.inf))
+        log_probs = torch.log_softmax(logits, -1)
+
+        self.agents_seen += B
+        self.lane_free_count += lane_free.sum()
+        self.no_feasible_count += no_feasible.sum()
+        return BranchDistribution(
+            trajectories=tree.states, speeds=tree.speeds, log_probs=log_probs, valid=valid, rewards=rewards,
+            robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible,
+            rule_names=self.hierarchy.names, route=route, tree=tree,
+        )
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch: AgentBatch, num_samples: int, generator: torch.Generator | None = None,
+               differentiable: bool = False) -> Prediction:
+        """``num_samples`` i.i.d. branches per agent: positions ``[B, N, T, 2]``, headings
+        ``[B, N, T]``. ``differentiable=True``: straight-through Gumbel-softmax (forward values
+        are exact branches, gradients reach ``zeta`` and the rule scales)."""
+        dist = self.branch_distribution(batch)
+        return self.sample_branches(dist, num_samples, generator, differentiable)
+
+    def sample_branches(self, dist: BranchDistribution, num_samples: int, generator: torch.Generator | None = None,
+                        differentiable: bool = False) -> Prediction:
+        """Draw from an already computed :class:`BranchDistribution` (Gumbel-max, any device)."""
+        log_probs = dist.log_probs
+        B, K = log_probs.shape
+        shape = (B, num_samples, K)
+        gen_device = generator.device if generator is not None else log_probs.device
+        u = torch.rand(shape, generator=generator, device=gen_device).to(log_probs.device)
+        gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
+        scores = log_probs[:, None] + gumbel  # -inf on unusable branches
+        index = scores.argmax(-1)  # [B, N]
+        traj = dist.trajectories
+        if not differentiable:
+            picked = traj.gather(1, index[..., None, None].expand(B, num_samples, *traj.shape[2:]))
+            return Prediction(positions=picked[..., :2], headings=picked[..., 2])
+        soft = torch.softmax(scores / self.gumbel_temperature, -1)
+        hard = torch.nn.functional.one_hot(index, K).to(soft.dtype)
+        weights = hard - soft.detach() + soft  # [B, N, K]
+        picked = torch.einsum("bnk,bktc->bntc", weights, traj)
+        # headings: forward value exactly the picked branch, gradient through the weights
+        return Prediction(positions=picked[..., :2], headings=picked[..., 2])
+
+    def forward(self, batch: AgentBatch, num_samples: int, generator: torch.Generator | None = None,
+                differentiable: bool = False) -> Prediction:
+        return self.sample(batch, num_samples, generator, differentiable)
+
+
+__all__ = ["RHPredictor", "BranchDistribution"]

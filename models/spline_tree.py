@@ -1,0 +1,297 @@
+"""A spline trajectory tree, batched over agents (the rule-hierarchy predictor's candidates).
+
+The tree has ``num_stages`` levels over the horizon of ``T`` steps of ``dt`` seconds (the steps
+are split as evenly as possible, earlier stages taking the remainder). Every node spawns
+candidate terminal states at the end of its stage; each edge is a cubic Hermite segment per
+axis between (position, velocity) states, velocity = ``v (cos psi, sin psi)``. Candidates:
+
+- two fixed terminals: constant speed straight ahead, and a hard brake at ``brake_decel``
+  (-6 m/s^2; the deceleration is reduced so that the speed stops at 0 within the stage);
+- lane terminals, per route hypothesis: at the arc length reached with each acceleration of
+  ``lane_accels`` (m/s^2) from the node's projection onto the route, offset laterally by each
+  of ``lane_offsets`` (m, positive left), with the route heading;
+- a body-frame grid: ``grid_offsets`` (m, lateral) x ``grid_accels`` x ``grid_heading_changes``
+  (rad), the all-zero combination left out (it equals the constant-speed terminal).
+
+Each candidate segment is checked at every sample by the feasibility filter (speed in
+``[v_min, v_max)`` m/s, ``|heading| <= max_heading`` rad in the agent frame, longitudinal
+acceleration in ``[a_min, a_max]`` m/s^2, ``|yaw rate| <= max_yaw_rate`` rad/s,
+``|curvature| <= curvature_factor * max(|v|, 0.5)`` 1/m); the top ``max_children`` candidates
+per node by an importance score (a fixed prior per candidate: fixed terminals first, then lane
+terminals, then the grid, each penalised by ``|accel|``, ``|offset|`` and ``|heading change|``;
+infeasible candidates last) become its children. So ``K = prod(max_children)`` leaves per agent
+with a validity mask (a leaf is valid when every segment on its branch is feasible).
+
+The root is the agent's current state: position (0, 0), heading 0 (the agent frame) and the
+current speed; every branch starts there.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+from models.geometry import wrap_angle
+from models.lane_route import Route, project_to_polyline
+
+FIXED_CONSTANT, FIXED_BRAKE, LANE, GRID = range(4)  # terminal kinds
+
+
+@dataclass
+class TrajectoryTree:
+    """Leaves of the tree, ``K`` per agent.
+
+    - ``positions [B, K, T, 2]`` (m), ``headings [B, K, T]`` (rad), ``speeds [B, K, T]``
+      (signed, m/s), ``accelerations [B, K, T]`` (longitudinal, m/s^2), ``yaw_rates [B, K, T]``.
+    - ``valid [B, K]`` every segment of the branch is feasible.
+    - ``kinds [B, K, num_stages]`` terminal kind per stage (``FIXED_CONSTANT`` ...),
+      ``hypothesis [B, K, num_stages]`` route hypothesis of lane terminals (-1 otherwise).
+    - ``num_children`` children per node, per stage.
+    - ``pieces``: per stage, the unique segment samples before expansion to the leaves:
+      ``(positions [B, N_s, n_s, 2], headings, speeds [B, N_s, n_s], first step)`` with
+      ``N_s`` nodes at the end of stage ``s`` (leaves in parent-major order share them).
+    """
+
+    positions: Tensor
+    headings: Tensor
+    speeds: Tensor
+    accelerations: Tensor
+    yaw_rates: Tensor
+    valid: Tensor
+    kinds: Tensor
+    hypothesis: Tensor
+    num_children: tuple[int, ...]
+    pieces: list[tuple[Tensor, Tensor, Tensor, int]]
+
+    @property
+    def num_leaves(self) -> int:
+        return self.valid.shape[-1]
+
+    @property
+    def states(self) -> Tensor:
+        """``[B, K, T, 3]`` x, y, heading."""
+        return torch.cat((self.positions, self.headings[..., None]), -1)
+
+
+def hermite_basis(num_steps: int, duration: float, device=None) -> Tensor:
+    """``[3, num_steps, 4]`` cubic Hermite basis (position, d/dt, d2/dt2) at ``t = j * duration /
+    num_steps``, ``j = 1..num_steps``, for the coefficients ``(p0, duration * v0, p1, duration * v1)``."""
+    u = torch.arange(1, num_steps + 1, dtype=torch.float32, device=device) / num_steps
+    pos = torch.stack((2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2), -1)
+    vel = torch.stack((6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u), -1) / duration
+    acc = torch.stack((12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2), -1) / duration**2
+    return torch.stack((pos, vel, acc))
+
+
+class SplineTree:
+    """Grows :class:`TrajectoryTree` s (see the module doc for every parameter's meaning)."""
+
+    def __init__(
+        self,
+        num_stages: int = 2,
+        max_children: int | Sequence[int] = 10,
+        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.5),
+        lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
+        grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
+        brake_decel: float = -6.0,
+        v_min: float = -2.0,
+        v_max: float = 30.0,
+        max_heading: float = 0.75 * math.pi,
+        a_min: float = -6.0,
+        a_max: float = 4.0,
+        max_yaw_rate: float = 8.0,
+        curvature_factor: float = 0.5,
+        accel_penalty: float = 0.3,
+        offset_penalty: float = 0.4,
+        heading_penalty: float = 2.0,
+    ):
+        if num_stages < 1:
+            raise ValueError("num_stages must be >= 1")
+        mc = [int(max_children)] * num_stages if isinstance(max_children, int) else [int(c) for c in max_children]
+        if len(mc) != num_stages or min(mc) < 1:
+            raise ValueError(f"max_children must be a positive int or {num_stages} positive ints, got {max_children}")
+        self.num_stages, self.max_children = num_stages, tuple(mc)
+        self.brake_decel = float(brake_decel)
+        self.limits = dict(v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
+                           max_yaw_rate=max_yaw_rate, curvature_factor=curvature_factor)
+        lane = list(itertools.product(lane_accels, lane_offsets))
+        grid = [c for c in itertools.product(grid_offsets, grid_accels, grid_heading_changes) if any(x != 0 for x in c)]
+        self.lane_accel = torch.tensor([a for a, _ in lane], dtype=torch.float32)
+        self.lane_offset = torch.tensor([o for _, o in lane], dtype=torch.float32)
+        self.grid_offset = torch.tensor([g[0] for g in grid], dtype=torch.float32)
+        self.grid_accel = torch.tensor([g[1] for g in grid], dtype=torch.float32)
+        self.grid_heading = torch.tensor([g[2] for g in grid], dtype=torch.float32)
+        self.lane_prior = 2.0 - accel_penalty * self.lane_accel.abs() - offset_penalty * self.lane_offset.abs()
+        self.grid_prior = (1.0 - accel_penalty * self.grid_accel.abs() - offset_penalty * self.grid_offset.abs()
+                           - heading_penalty * self.grid_heading.abs())
+
+    # ------------------------------------------------------------------ helpers
+    def stage_steps(self, horizon: int) -> list[int]:
+        """Steps per stage (sums to ``horizon``)."""
+        if horizon < self.num_stages:
+            raise ValueError(f"horizon {horizon} shorter than num_stages {self.num_stages}")
+        base, rem = divmod(horizon, self.num_stages)
+        return [base + (1 if i < rem else 0) for i in range(self.num_stages)]
+
+    def num_candidates(self, num_hypotheses: int) -> int:
+        return 2 + num_hypotheses * self.lane_accel.numel() + self.grid_offset.numel()
+
+    def _candidates(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float):
+        """Terminal states of every node: ``p [B, N, 2]``, ``h, v [B, N]`` -> end position
+        ``[B, N, C, 2]``, heading, speed ``[B, N, C]``, availability ``[B, N, C]`` (bool),
+        prior ``[B, N, C]``, kind ``[C]``, hypothesis ``[C]``."""
+        dev = p.device
+        B, N = h.shape
+        vp = v.clamp_min(0.0)
+        c, s = h.cos(), h.sin()
+
+        def travel(a: Tensor) -> tuple[Tensor, Tensor]:  # a [...]: distance, end speed [B, N, ...]
+            a_eff = torch.maximum(a, -vp[..., None] / tau)
+            return vp[..., None] * tau + 0.5 * a_eff * tau**2, vp[..., None] + a_eff * tau
+
+        ends, heads, speeds, avail, prior, kind, hyp = [], [], [], [], [], [], []
+        # fixed terminals
+        brake_d, brake_v = travel(torch.tensor([self.brake_decel], device=dev))
+        const_d = v[..., None] * tau
+        d = torch.cat((const_d, brake_d), -1)  # [B, N, 2]
+        ends.append(p[..., None, :] + d[..., None] * torch.stack((c, s), -1)[..., None, :])
+        heads.append(h[..., None].expand(B, N, 2))
+        speeds.append(torch.cat((v[..., None], brake_v), -1))
+        avail.append(torch.ones(B, N, 2, dtype=torch.bool, device=dev))
+        prior.append(torch.tensor([3.0, 2.9], device=dev).expand(B, N, 2))
+        kind.append(torch.tensor([FIXED_CONSTANT, FIXED_BRAKE], device=dev))
+        hyp.append(torch.full((2,), -1, device=dev))
+        # lane terminals
+        if route is not None:
+            H = route.num_hypotheses
+            la, lo = self.lane_accel.to(dev), self.lane_offset.to(dev)
+            Cl = la.numel()
+            dist, v1 = travel(la)  # [B, N, Cl]
+            s_node = self._route_position(p, route)  # [B, H, N]
+            s_end = s_node[..., None] + dist[:, None]  # [B, H, N, Cl]
+            pose = route.interpolate(s_end.reshape(B, H, N * Cl)).reshape(B, H, N, Cl, 3)
+            normal = torch.stack((-pose[..., 2].sin(), pose[..., 2].cos()), -1)
+            xy = pose[..., :2] + lo[..., None] * normal
+            ends.append(xy.permute(0, 2, 1, 3, 4).reshape(B, N, H * Cl, 2))
+            heads.append(pose[..., 2].permute(0, 2, 1, 3).reshape(B, N, H * Cl))
+            speeds.append(v1[:, :, None].expand(B, N, H, Cl).reshape(B, N, H * Cl))
+            avail.append(route.valid[:, None, :, None].expand(B, N, H, Cl).reshape(B, N, H * Cl))
+            # ties between hypotheses broken so that they interleave
+            tie = 1e-4 * torch.arange(H, device=dev, dtype=torch.float32)[:, None]
+            prior.append((self.lane_prior.to(dev)[None] - tie).reshape(-1).expand(B, N, H * Cl))
+            kind.append(torch.full((H * Cl,), LANE, device=dev))
+            hyp.append(torch.arange(H, device=dev).repeat_interleave(Cl))
+        # body-frame grid
+        go, ga, gh = self.grid_offset.to(dev), self.grid_accel.to(dev), self.grid_heading.to(dev)
+        dist, v1 = travel(ga)
+        local = torch.stack((dist, go.expand_as(dist)), -1)  # [B, N, Cg, 2]
+        rot = torch.stack((c[..., None] * local[..., 0] - s[..., None] * local[..., 1],
+                           s[..., None] * local[..., 0] + c[..., None] * local[..., 1]), -1)
+        ends.append(p[..., None, :] + rot)
+        heads.append(wrap_angle(h[..., None] + gh))
+        speeds.append(v1)
+        avail.append(torch.ones_like(v1, dtype=torch.bool))
+        prior.append(self.grid_prior.to(dev).expand_as(v1))
+        kind.append(torch.full((go.numel(),), GRID, device=dev))
+        hyp.append(torch.full((go.numel(),), -1, device=dev))
+        return (torch.cat(ends, 2), torch.cat(heads, 2), torch.cat(speeds, 2), torch.cat(avail, 2),
+                torch.cat(prior, 2), torch.cat(kind), torch.cat(hyp))
+
+    @staticmethod
+    def _route_position(p: Tensor, route: Route) -> Tensor:
+        """Arc length ``[B, H, N]`` of node positions ``p [B, N, 2]`` along each hypothesis."""
+        _, index, _, _ = project_to_polyline(p, route.points)
+        R = route.s.shape[-1]
+        s0, s1 = route.s[..., :1], route.s[..., -1:]
+        return s0 + index * (s1 - s0) / (R - 1)
+
+    def _segments(self, p0, h0, v0, p1, h1, v1, n: int, tau: float):
+        """Sample Hermite segments ``[B, N, C]`` at ``n`` steps: position ``[B, N, C, n, 2]``,
+        heading, signed speed, longitudinal acceleration, yaw rate, curvature ``[B, N, C, n]``."""
+        basis = hermite_basis(n, tau, p0.device).reshape(3 * n, 4)
+        m0 = v0[..., None] * torch.stack((h0.cos(), h0.sin()), -1)  # [B, N, 2]
+        m1 = v1[..., None] * torch.stack((h1.cos(), h1.sin()), -1)  # [B, N, C, 2]
+        shape = p1.shape
+        coeffs = torch.stack((p0[:, :, None].expand(shape), tau * m0[:, :, None].expand(shape), p1, tau * m1), 0)
+        out = (basis @ coeffs.reshape(4, -1)).reshape(3, n, *shape)  # [3, n, B, N, C, 2]
+        pos, vel, acc = (x.movedim(0, -2) for x in out)  # [B, N, C, n, 2]
+        u = torch.arange(1, n + 1, device=p0.device, dtype=torch.float32) / n
+        h_lin = h0[..., None, None] + u * wrap_angle(h1 - h0[..., None])[..., None]  # [B, N, C, n]
+        vx, vy = vel[..., 0], vel[..., 1]
+        speed_abs = torch.sqrt(vx * vx + vy * vy)
+        reverse = vx * h_lin.cos() + vy * h_lin.sin() < 0
+        h_vel = torch.atan2(vy, vx)
+        heading = torch.where(speed_abs < 0.1, wrap_angle(h_lin),
+                              torch.where(reverse, wrap_angle(h_vel + math.pi), h_vel))
+        speed = torch.where(reverse, -speed_abs, speed_abs)
+        accel = acc[..., 0] * heading.cos() + acc[..., 1] * heading.sin()
+        cross = vx * acc[..., 1] - vy * acc[..., 0]
+        v_safe = speed_abs.clamp_min(0.5)
+        return pos, heading, speed, accel, cross / v_safe**2, cross / v_safe**3
+
+    def feasible(self, heading: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
+        """Feasibility filter per sample (same shapes in, bool out); 1e-3 tolerance on bounds."""
+        lim, eps = self.limits, 1e-3
+        return ((speed >= lim["v_min"] - eps) & (speed < lim["v_max"]) & (heading.abs() <= lim["max_heading"] + eps)
+                & (accel >= lim["a_min"] - eps) & (accel <= lim["a_max"] + eps)
+                & (yaw_rate.abs() <= lim["max_yaw_rate"] + eps)
+                & (curvature.abs() <= lim["curvature_factor"] * speed.abs().clamp_min(0.5) + eps))
+
+    # ------------------------------------------------------------------ growing
+    def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
+        """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps."""
+        B = speed.shape[0]
+        dev = speed.device
+        p = torch.zeros(B, 1, 2, device=dev)
+        h = torch.zeros(B, 1, device=dev)
+        v = speed[:, None].float()
+        node_valid = torch.ones(B, 1, dtype=torch.bool, device=dev)
+        stages, kinds, hyps, children = [], [], [], []
+        for stage, n in enumerate(self.stage_steps(horizon)):
+            tau = n * dt
+            end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
+            pos, head, spd, acc, yaw, curv = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
+            ok = avail & self.feasible(head, spd, acc, yaw, curv).all(-1)
+            score = torch.where(ok, prior, prior - 1e3)
+            k = min(self.max_children[stage], score.shape[-1])
+            idx = score.topk(k, dim=-1).indices  # [B, N, k]
+            N = p.shape[1]
+
+            def pick(x: Tensor) -> Tensor:  # [B, N, C, ...] -> [B, N * k, ...]
+                ix = idx.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
+                return x.gather(2, ix).reshape(B, N * k, *x.shape[3:])
+
+            node_valid = (node_valid[..., None] & ok.gather(2, idx)).reshape(B, N * k)
+            stages.append(tuple(pick(x) for x in (pos, head, spd, acc, yaw)))
+            kinds.append(kind[idx].reshape(B, N * k))
+            hyps.append(hyp[idx].reshape(B, N * k))
+            children.append(k)
+            p, h, v = pick(end_p), pick(end_h), pick(end_v)
+
+        K = node_valid.shape[1]
+
+        def expand(x: Tensor, stage: int) -> Tensor:  # stage nodes -> leaves (parent-major order)
+            later = K // x.shape[1]
+            return x[:, :, None].expand(B, x.shape[1], later, *x.shape[2:]).reshape(B, K, *x.shape[2:])
+
+        fields = [torch.cat([expand(st[i], s) for s, st in enumerate(stages)], 2) for i in range(5)]
+        first = [0]
+        for st in stages[:-1]:
+            first.append(first[-1] + st[0].shape[2])
+        pieces = [(st[0], st[1], st[2], t0) for st, t0 in zip(stages, first)]
+        return TrajectoryTree(
+            positions=fields[0], headings=fields[1], speeds=fields[2], accelerations=fields[3],
+            yaw_rates=fields[4], valid=node_valid,
+            kinds=torch.stack([expand(x, s) for s, x in enumerate(kinds)], -1),
+            hypothesis=torch.stack([expand(x, s) for s, x in enumerate(hyps)], -1),
+            num_children=tuple(children), pieces=pieces,
+        )
+
+
+__all__ = ["SplineTree", "TrajectoryTree", "hermite_basis", "FIXED_CONSTANT", "FIXED_BRAKE", "LANE", "GRID"]
