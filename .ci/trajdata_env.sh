@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The trajdata environment (.venv-trajdata, NumPy 1) and the tests of the real-data path.
+#
+# trajdata 1.4.0 pins protobuf==3.19.4, which no tensorboard >= 2.14 accepts (they need
+# >= 3.19.6), so `pip install -e '.[trajdata]'` cannot resolve. trajdata is therefore installed
+# with --no-deps after its own dependencies (protobuf 3.20.3: same generated-code API, accepted
+# by tensorboard). pyarrow is pinned by pyproject.toml (libsumo's Arrow). Idempotent: an existing
+# environment is reused when pyproject.toml and this list are unchanged since its last install
+# (a stamp file in the venv) and it imports trajdata and the project.
+#
+# Usage: bash .ci/trajdata_env.sh [extra pytest args]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+VENV=${TRAJDATA_VENV:-.venv-trajdata}
+PY=${PYTHON:-python3}
+# trajdata 1.4.0's dependencies, pinned to a set that resolves beside torch 2.13 on Python 3.11
+TRAJDATA_DEPS=(
+  "numpy<2" "pandas<2.3" "zarr<3" "opencv-python<4.11" "geopandas<1.1"
+  "protobuf==3.20.3" "lanelet2==1.2.3"
+  "tqdm>=4.62" "matplotlib>=3.5" "dill>=0.3.4" "kornia>=0.6.4" "seaborn>=0.12" "bokeh>=3.0.3"
+  "scipy>=1.9.0" "shapely>=2.0.0"
+)
+
+STAMP="$VENV/.mpf-trajdata-stamp"
+WANT=$( { cat pyproject.toml; printf '%s\n' "${TRAJDATA_DEPS[@]}"; } | sha256sum | cut -d' ' -f1)
+
+ready() {
+  [ -x "$VENV/bin/python" ] && [ "$(cat "$STAMP" 2>/dev/null)" = "$WANT" ] && "$VENV/bin/python" - <<'EOF' 2>/dev/null
+import numpy, trajdata, lanelet2, torch, pyarrow, lightning, hydra  # noqa: F401
+import mpf_train.data.trajdata_source, mpf_train.data.datamodule  # noqa: F401
+from mpf_train.data import sumo
+sumo._ensure_sumo_home()
+import libsumo  # noqa: F401  (built against the Arrow version pyproject pins)
+from importlib.metadata import version
+assert int(numpy.__version__.split(".")[0]) == 1, numpy.__version__
+assert version("trajdata") == "1.4.0"
+EOF
+}
+
+if ready; then
+  echo "trajdata_env: reusing $VENV"
+else
+  echo "trajdata_env: creating $VENV"
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q "torch==2.13.0"
+  "$VENV/bin/python" -m pip install -q -e ".[dev]" "${TRAJDATA_DEPS[@]}"
+  "$VENV/bin/python" -m pip install -q --no-deps "trajdata==1.4.0"
+  echo "$WANT" > "$STAMP"
+  ready || { echo "trajdata_env: $VENV does not import trajdata + the project" >&2; exit 1; }
+fi
+
+"$VENV/bin/python" -m pytest tests/test_trajdata_source.py -q -m "not slow" "$@"
