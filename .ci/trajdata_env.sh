@@ -44,7 +44,9 @@ else
   echo "trajdata_env: creating $VENV"
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-  "$VENV/bin/python" -m pip install -q -e ".[dev]" "${TRAJDATA_DEPS[@]}"
+  CONSTRAINTS=()
+  [ -f constraints.txt ] && CONSTRAINTS=(-c constraints.txt)  # keeps the CPU torch build
+  "$VENV/bin/python" -m pip install -q "${CONSTRAINTS[@]}" -e ".[dev]" "${TRAJDATA_DEPS[@]}"
   "$VENV/bin/python" -m pip install -q --no-deps "trajdata==1.4.0"
   echo "$WANT" > "$STAMP"
   ready || { echo "trajdata_env: $VENV does not import trajdata + the project" >&2; exit 1; }
