@@ -99,14 +99,9 @@ def unicycle_rollout(state0: Tensor, controls: Tensor, dt: float) -> Tensor:
     return torch.cat((xy, next_heading[..., None], next_speed[..., None]), -1)
 
 
-def unicycle_position_jacobian(state0: Tensor, controls: Tensor, dt: float) -> tuple[Tensor, Tensor]:
-    """Rollout and the Jacobian of positions w.r.t. controls.
-
-    Returns ``states [..., T, 4]`` and ``jac [..., T, T, 2, 2]`` with ``jac[..., k, s, :, j] =
-    d position_k / d control_s[j]`` (zero for ``s > k``). Exact derivatives of the closed-form
-    step: a heading change at step ``s`` rotates the remaining path about the position where
-    step ``s`` ends; a speed change adds ``dt M_0``-weighted displacement to every later step.
-    """
+def _jacobian_columns(state0: Tensor, controls: Tensor, dt: float) -> tuple[Tensor, Tensor, Tensor]:
+    """States ``[..., T, 4]`` and the position Jacobian columns ``d p_k / d rate_s`` and
+    ``d p_k / d accel_s``, each ``[..., T(k), T(s), 2]`` (zero for ``s > k``)."""
     state0 = state0.expand(*controls.shape[:-2], 4)
     T = controls.shape[-2]
     heading, speed = _start_of_step(state0, controls, dt)
@@ -126,11 +121,51 @@ def unicycle_position_jacobian(state0: Tensor, controls: Tensor, dt: float) -> t
     rel = xy[..., :, None, :] - xy[..., None, :, :]  # p_k - p_s
     later_w = dt * torch.stack((-rel[..., 1], rel[..., 0]), -1)
     later_a = dt * (cum_g_speed[..., :, None, :] - cum_g_speed[..., None, :, :])
-    jw = d_disp_dw[..., None, :, :] + later_w
-    ja = d_disp_da[..., None, :, :] + later_a
-    causal = torch.ones(T, T, dtype=torch.bool, device=controls.device).tril()
-    jac = torch.stack((jw, ja), -1) * causal[:, :, None, None]
-    return states, jac
+    causal = torch.ones(T, T, dtype=controls.dtype, device=controls.device).tril()[:, :, None]
+    jw = (d_disp_dw[..., None, :, :] + later_w) * causal
+    ja = (d_disp_da[..., None, :, :] + later_a) * causal
+    return states, jw, ja
+
+
+def unicycle_position_jacobian(state0: Tensor, controls: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    """Rollout and the Jacobian of positions w.r.t. controls.
+
+    Returns ``states [..., T, 4]`` and ``jac [..., T, T, 2, 2]`` with ``jac[..., k, s, :, j] =
+    d position_k / d control_s[j]`` (zero for ``s > k``). Exact derivatives of the closed-form
+    step: a heading change at step ``s`` rotates the remaining path about the position where
+    step ``s`` ends; a speed change adds ``dt M_0``-weighted displacement to every later step.
+    """
+    states, jw, ja = _jacobian_columns(state0, controls, dt)
+    return states, torch.stack((jw, ja), -1)
+
+
+def _covariance_from_columns(jw: Tensor, ja: Tensor, control_scale_tril: Tensor) -> Tensor:
+    l00 = control_scale_tril[..., None, :, 0, 0, None]  # [..., 1, T(s), 1]
+    l10 = control_scale_tril[..., None, :, 1, 0, None]
+    l11 = control_scale_tril[..., None, :, 1, 1, None]
+    f0 = jw * l00 + ja * l10  # columns of J L, [..., T(k), T(s), 2]
+    f1 = ja * l11
+    pxx = (f0[..., 0] * f0[..., 0] + f1[..., 0] * f1[..., 0]).sum(-1)
+    pyy = (f0[..., 1] * f0[..., 1] + f1[..., 1] * f1[..., 1]).sum(-1)
+    pxy = (f0[..., 0] * f0[..., 1] + f1[..., 0] * f1[..., 1]).sum(-1)
+    return torch.stack((torch.stack((pxx, pxy), -1), torch.stack((pxy, pyy), -1)), -2)
+
+
+def linearised_position_covariance(jac: Tensor, control_scale_tril: Tensor) -> Tensor:
+    """Per-step position covariance ``[..., T, 2, 2]`` of ``positions(controls)`` linearised at
+    the mean controls, with independent control noise per step ``N(0, L_s L_s^T)``:
+    ``P_k = sum_{s <= k} J_ks L_s L_s^T J_ks^T``. ``jac [..., T, T, 2, 2]`` from
+    :func:`unicycle_position_jacobian`, ``control_scale_tril [..., T, 2, 2]`` (lower)."""
+    return _covariance_from_columns(jac[..., 0], jac[..., 1], control_scale_tril)
+
+
+def unicycle_position_gaussian(state0: Tensor, control_mean: Tensor, control_scale_tril: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+    """Mean rollout ``states [..., T, 4]`` and linearised position covariance ``[..., T, 2, 2]``
+    for controls ``N(control_mean [..., T, 2], L L^T)``, ``L = control_scale_tril [..., T, 2, 2]``
+    (the same as :func:`unicycle_position_jacobian` + :func:`linearised_position_covariance`,
+    without materialising the 2 x 2 Jacobian blocks)."""
+    states, jw, ja = _jacobian_columns(state0, control_mean, dt)
+    return states, _covariance_from_columns(jw, ja, control_scale_tril)
 
 
 def scale_tril_2d(log_sigma: Tensor, rho: Tensor) -> Tensor:
@@ -143,19 +178,11 @@ def scale_tril_2d(log_sigma: Tensor, rho: Tensor) -> Tensor:
     return torch.stack((row0, row1), -2)
 
 
-def linearised_position_covariance(jac: Tensor, control_scale_tril: Tensor) -> Tensor:
-    """Per-step position covariance ``[..., T, 2, 2]`` of ``positions(controls)`` linearised at
-    the mean controls, with independent control noise per step ``N(0, L_s L_s^T)``:
-    ``P_k = sum_{s <= k} J_ks L_s L_s^T J_ks^T``. ``jac [..., T, T, 2, 2]`` from
-    :func:`unicycle_position_jacobian`, ``control_scale_tril [..., T, 2, 2]``."""
-    f = jac @ control_scale_tril[..., None, :, :, :]  # [..., T, T, 2, 2]
-    return torch.einsum("...ksij,...ksmj->...kim", f, f)
-
-
 __all__ = [
     "unicycle_step",
     "unicycle_rollout",
     "unicycle_position_jacobian",
     "scale_tril_2d",
     "linearised_position_covariance",
+    "unicycle_position_gaussian",
 ]

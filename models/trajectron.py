@@ -37,12 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.batch import AgentBatch, Prediction, STATE_DIM
-from models.dynamics import (
-    linearised_position_covariance,
-    scale_tril_2d,
-    unicycle_position_jacobian,
-    unicycle_rollout,
-)
+from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_rollout
 from models.geometry import wrap_angle
 
 SAMPLE_MODES = ("full", "z_sample", "most_likely", "per_z")
@@ -315,8 +310,7 @@ class Trajectron(nn.Module):
         state0, control0 = self.initial_state(batch)
         z = torch.arange(K, device=x.device).expand(B, K)
         mu, log_sigma, rho = self.decode(x, z, control0, T)
-        states, jac = unicycle_position_jacobian(state0[:, None], mu, batch.dt)
-        cov = linearised_position_covariance(jac, scale_tril_2d(log_sigma, rho))
+        states, cov = unicycle_position_gaussian(state0[:, None], mu, scale_tril_2d(log_sigma, rho), batch.dt)
         cov = cov + (self.pos_std_floor**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
         return {"mean": states[..., :2], "cov": cov, "heading": states[..., 2], "log_pz": self.p_z_log_probs(x), "x": x}
 
@@ -434,7 +428,10 @@ class Trajectron(nn.Module):
         controls = mu
         if not gmm_mode:
             eps = torch.randn((B, N, T, 2), generator=generator, device=x.device, dtype=x.dtype)
-            controls = mu + (scale_tril_2d(log_sigma, rho) @ eps[..., None]).squeeze(-1)
+            sigma = log_sigma.exp()
+            noise0 = sigma[..., 0] * eps[..., 0]
+            noise1 = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho * rho) * eps[..., 1])
+            controls = mu + torch.stack((noise0, noise1), -1)  # mu + L eps, L = scale_tril_2d(...)
         states = unicycle_rollout(state0[:, None], controls, flat.dt)
         positions = states[..., :2].reshape(*shape, N, T, 2)
         headings = wrap_angle(states[..., 2]).reshape(*shape, N, T)
