@@ -4,8 +4,8 @@
 # trajdata 1.4.0 pins protobuf==3.19.4, which no tensorboard >= 2.14 accepts (they need
 # >= 3.19.6), so `pip install -e '.[trajdata]'` cannot resolve. trajdata is therefore installed
 # with --no-deps after its own dependencies (protobuf 3.20.3: same generated-code API, accepted
-# by tensorboard). pyarrow is pinned by pyproject.toml (libsumo's Arrow). Idempotent: an existing
-# environment is reused when pyproject.toml and this list are unchanged since its last install
+# by tensorboard); its other dependencies are the `trajdata` extra of pyproject.toml. Idempotent:
+# an existing environment is reused when pyproject.toml is unchanged since its last install
 # (a stamp file in the venv) and it imports trajdata and the project.
 #
 # Usage: bash .ci/trajdata_env.sh [extra pytest args]
@@ -14,16 +14,9 @@ cd "$(dirname "$0")/.."
 
 VENV=${TRAJDATA_VENV:-.venv-trajdata}
 PY=${PYTHON:-python3}
-# trajdata 1.4.0's dependencies, pinned to a set that resolves beside torch 2.13 on Python 3.11
-TRAJDATA_DEPS=(
-  "numpy<2" "pandas<2.3" "zarr<3" "opencv-python<4.11" "geopandas<1.1"
-  "protobuf==3.20.3" "lanelet2==1.2.3"
-  "tqdm>=4.62" "matplotlib>=3.5" "dill>=0.3.4" "kornia>=0.6.4" "seaborn>=0.12" "bokeh>=3.0.3"
-  "scipy>=1.9.0" "shapely>=2.0.0"
-)
 
 STAMP="$VENV/.mpf-trajdata-stamp"
-WANT=$( { cat pyproject.toml; printf '%s\n' "${TRAJDATA_DEPS[@]}"; } | sha256sum | cut -d' ' -f1)
+WANT=$(sha256sum pyproject.toml | cut -d' ' -f1)
 
 ready() {
   [ -x "$VENV/bin/python" ] && [ "$(cat "$STAMP" 2>/dev/null)" = "$WANT" ] && "$VENV/bin/python" - <<'EOF' 2>/dev/null
@@ -46,7 +39,7 @@ else
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
   CONSTRAINTS=()
   [ -f constraints.txt ] && CONSTRAINTS=(-c constraints.txt)  # keeps the CPU torch build
-  "$VENV/bin/python" -m pip install -q "${CONSTRAINTS[@]}" -e ".[dev]" "${TRAJDATA_DEPS[@]}"
+  "$VENV/bin/python" -m pip install -q "${CONSTRAINTS[@]}" -e ".[dev,trajdata]"  # trajdata's own dependencies
   "$VENV/bin/python" -m pip install -q --no-deps "trajdata==1.4.0"
   echo "$WANT" > "$STAMP"
   ready || { echo "trajdata_env: $VENV does not import trajdata + the project" >&2; exit 1; }

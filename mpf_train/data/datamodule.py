@@ -89,6 +89,8 @@ class MPFDataModule(L.LightningDataModule):
         seed: shuffling seed (training order is deterministic for a seed).
         verify_cache: check every file's CRC32 when opening a cached store.
         limit_train_samples / limit_eval_samples: use only the first n samples (fast runs).
+        data_dir, path: where a real dataset / a user's files live; only read by the source
+            config (``${data.data_dir}``), accepted here so the data configs stay flat.
     """
 
     def __init__(
@@ -109,6 +111,8 @@ class MPFDataModule(L.LightningDataModule):
         test_split: str = "test",
         limit_train_samples: int | None = None,
         limit_eval_samples: int | None = None,
+        data_dir: str | None = None,
+        path: str | None = None,
     ) -> None:
         super().__init__()
         self.source = source
