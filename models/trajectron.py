@@ -291,11 +291,12 @@ class Trajectron(nn.Module):
             r = torch.sigmoid(i_r + h_r)
             u = torch.sigmoid(i_u + h_u)
             n = torch.tanh(torch.addcmul(i_n, r, h_n))
-            h = torch.lerp(n, h, u)  # (1 - u) n + u h
+            h = torch.lerp(n, h.to(n.dtype), u.to(n.dtype))  # (1 - u) n + u h; .to: no-op unless autocast
             out = self.decoder_out(h)
             action = out[:, :2]
             outs.append(out)
         out = torch.stack(outs, 1).reshape(B, Z, horizon, 5)
+        out = out.to(torch.promote_types(out.dtype, torch.float32))  # dynamics at >= fp32 under autocast
         log_sigma = out[..., 2:4].clamp(*self.log_sigma_range)
         rho = 0.999 * torch.tanh(out[..., 4])
         return out[..., :2], log_sigma, rho
@@ -392,8 +393,8 @@ class Trajectron(nn.Module):
           holds ``log p(z|x)`` renormalised over the chosen values.
 
         ``gmm_mode=True`` takes the mean controls instead of a draw (so ``most_likely`` gives N
-        identical copies). Returns positions ``[*b, N, T, 2]`` and wrapped headings
-        ``[*b, N, T]`` in the agent frame.
+        identical copies). ``generator`` (on the batch's device) makes the draws reproducible.
+        Returns positions ``[*b, N, T, 2]`` and wrapped headings ``[*b, N, T]`` in the agent frame.
         """
         if mode not in SAMPLE_MODES:
             raise ValueError(f"unknown sample mode {mode!r}; expected one of {SAMPLE_MODES}")
