@@ -84,11 +84,15 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     vertex (long).
     """
     B, H, R, _ = poly.shape
+    Q = points.shape[1]
     xy = poly[..., :2]
     q = points[:, None]  # [B, 1, Q, 2]
-    # |q - r|^2 up to the per-query constant |q|^2: |r|^2 - 2 q.r
-    d2 = (xy * xy).sum(-1)[:, :, None, :] - 2.0 * torch.matmul(q, xy.transpose(-1, -2))
-    j = d2.argmin(-1)  # [B, H, Q]
+    # nearest vertex: |q - r|^2 up to the per-query constant |q|^2 is |r|^2 - 2 q.r, one bmm
+    # of the augmented vectors (-2 q, 1) . (r, |r|^2)
+    qa = torch.cat((-2.0 * points, torch.ones_like(points[..., :1])), -1)  # [B, Q, 3]
+    qa = qa if H == 1 else qa[:, None].expand(B, H, Q, 3).reshape(B * H, Q, 3)
+    ra = torch.cat((xy, (xy * xy).sum(-1, keepdim=True)), -1).reshape(B * H, R, 3)
+    j = torch.bmm(qa, ra.transpose(1, 2)).min(-1).indices.reshape(B, H, Q)
     best = None
     for start in (j - 1, j):  # the two segments adjacent to the nearest vertex
         a = start.clamp(0, R - 2)
@@ -272,7 +276,7 @@ class LaneRouter:
         heading_weight: float = 2.0,
         depth: int = 6,
         num_hypotheses: int = 1,
-        num_points: int = 40,
+        num_points: int = 32,
         back: float = 5.0,
     ):
         if num_hypotheses < 1 or depth < 1 or num_points < 2:

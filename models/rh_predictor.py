@@ -102,14 +102,14 @@ class RHPredictor(nn.Module):
         learn_temperature: bool = True,
         num_lane_hypotheses: int = 1,
         route_depth: int = 6,
-        route_points: int = 40,
+        route_points: int = 32,
         route_back: float = 5.0,
         lane_max_distance: float = 4.0,
         lane_max_heading: float = 0.8,
         lane_heading_weight: float = 2.0,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.5),
+        lane_accels: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
         lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
         grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
@@ -146,7 +146,7 @@ class RHPredictor(nn.Module):
             brake_decel, v_min, v_max, max_heading, a_min, a_max, max_yaw_rate, curvature_factor,
             accel_penalty, offset_penalty, heading_penalty,
         )
-        self.a_max = a_max
+        self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
         self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
         self.stl_approx, self.stl_temperature = stl_approx, stl_temperature
         # running counters (on the module's device, no host sync)
@@ -167,27 +167,30 @@ class RHPredictor(nn.Module):
             b.zero_()
 
     # ------------------------------------------------------------------ the distribution
-    def branch_distribution(self, batch: AgentBatch) -> BranchDistribution:
-        """Tree, rewards and Boltzmann distribution for ``batch`` (``batch_shape [B]``)."""
-        if len(batch.batch_shape) != 1:
-            raise ValueError(f"RHPredictor expects batch_shape [B], got {tuple(batch.batch_shape)}; use batch.flatten()")
-        dev = batch.device
-        B, T, dt = batch.batch_shape[0], batch.horizon, float(batch.dt)
+    def plan(self, batch: AgentBatch) -> tuple[Route, TrajectoryTree, TrajectorySignals]:
+        """Route hypotheses, the trajectory tree and the rules' per-step signals (no rewards)."""
+        T, dt = batch.horizon, float(batch.dt)
         speed = batch.current_speed.float()
         horizon_s = T * dt
-        reach = speed * horizon_s + 0.5 * self.a_max * horizon_s**2 + 10.0
+        reach = speed * horizon_s + 0.5 * self.max_terminal_accel * horizon_s**2 + 10.0
         route = self.router(batch, reach)
         tree = self.tree.grow(speed, route, T, dt)
-
-        neigh_state = batch.neigh_hist[:, :, -1]
         neigh_valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
-        neigh_xy, neigh_heading = RuleContext.constant_velocity(neigh_state, neigh_valid, T, dt)
+        neigh_xy, neigh_heading = RuleContext.constant_velocity(batch.neigh_hist[:, :, -1], neigh_valid, T, dt)
         context = RuleContext(
             ego_extent=batch.agent_extent, neigh_xy=neigh_xy, neigh_heading=neigh_heading,
             neigh_extent=batch.neigh_extent, neigh_valid=neigh_valid,
             route_points=route.points, route_speed_limit=route.speed_limit, route_valid=route.valid,
         )
         signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces)
+        return route, tree, signals
+
+    def branch_distribution(self, batch: AgentBatch) -> BranchDistribution:
+        """Tree, rewards and Boltzmann distribution for ``batch`` (``batch_shape [B]``)."""
+        if len(batch.batch_shape) != 1:
+            raise ValueError(f"RHPredictor expects batch_shape [B], got {tuple(batch.batch_shape)}; use batch.flatten()")
+        B = batch.batch_shape[0]
+        route, tree, signals = self.plan(batch)
         robustness = self.hierarchy.robustness(signals, self.stl_approx, self.stl_temperature)  # [B, K, n]
         lane_free = route.lane_free
         rule_mask = ~(lane_free[:, None] & self.hierarchy.needs_lane[None])  # [B, n]

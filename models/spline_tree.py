@@ -94,7 +94,7 @@ class SplineTree:
         self,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.5),
+        lane_accels: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
         lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
         grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
@@ -211,37 +211,50 @@ class SplineTree:
         s0, s1 = route.s[..., :1], route.s[..., -1:]
         return s0 + index * (s1 - s0) / (R - 1)
 
-    def _segments(self, p0, h0, v0, p1, h1, v1, n: int, tau: float):
-        """Sample Hermite segments ``[B, N, C]`` at ``n`` steps: position ``[B, N, C, n, 2]``,
-        heading, signed speed, longitudinal acceleration, yaw rate, curvature ``[B, N, C, n]``."""
+    def _segments(self, p0, h0, v0, p1, h1, v1, n: int, tau: float) -> dict[str, Tensor]:
+        """Sample the Hermite segments from the nodes ``(p0 [B, N, 2], h0, v0 [B, N])`` to their
+        candidates ``(p1 [B, N, C, 2], h1, v1 [B, N, C])`` at ``n`` steps. Time-first tensors
+        ``[n, B, N, C]``: ``x, y`` (m), unit heading vector ``cos, sin``, signed ``speed`` (m/s),
+        longitudinal ``accel`` (m/s^2), ``yaw_rate`` (rad/s), ``curvature`` (1/m)."""
         basis = hermite_basis(n, tau, p0.device).reshape(3 * n, 4)
         m0 = v0[..., None] * torch.stack((h0.cos(), h0.sin()), -1)  # [B, N, 2]
         m1 = v1[..., None] * torch.stack((h1.cos(), h1.sin()), -1)  # [B, N, C, 2]
         shape = p1.shape
         coeffs = torch.stack((p0[:, :, None].expand(shape), tau * m0[:, :, None].expand(shape), p1, tau * m1), 0)
-        out = (basis @ coeffs.reshape(4, -1)).reshape(3, n, *shape)  # [3, n, B, N, C, 2]
-        pos, vel, acc = (x.movedim(0, -2) for x in out)  # [B, N, C, n, 2]
-        u = torch.arange(1, n + 1, device=p0.device, dtype=torch.float32) / n
-        h_lin = h0[..., None, None] + u * wrap_angle(h1 - h0[..., None])[..., None]  # [B, N, C, n]
-        vx, vy = vel[..., 0], vel[..., 1]
+        coeffs = coeffs.movedim(-1, 1).reshape(4, -1)  # [4, 2 * B N C], coordinate-major
+        out = (basis @ coeffs).reshape(3, n, 2, *shape[:-1])  # [quantity, n, xy, B, N, C]
+        x, y = out[0, :, 0], out[0, :, 1]
+        vx, vy = out[1, :, 0], out[1, :, 1]
+        ax, ay = out[2, :, 0], out[2, :, 1]
+        u = (torch.arange(1, n + 1, device=p0.device, dtype=torch.float32) / n).reshape(n, 1, 1, 1)
+        h_lin = h0[None, ..., None] + u * wrap_angle(h1 - h0[..., None])[None]  # [n, B, N, C]
+        cl, sl = h_lin.cos(), h_lin.sin()
         speed_abs = torch.sqrt(vx * vx + vy * vy)
-        reverse = vx * h_lin.cos() + vy * h_lin.sin() < 0
-        h_vel = torch.atan2(vy, vx)
-        heading = torch.where(speed_abs < 0.1, wrap_angle(h_lin),
-                              torch.where(reverse, wrap_angle(h_vel + math.pi), h_vel))
-        speed = torch.where(reverse, -speed_abs, speed_abs)
-        accel = acc[..., 0] * heading.cos() + acc[..., 1] * heading.sin()
-        cross = vx * acc[..., 1] - vy * acc[..., 0]
+        sign = torch.where(vx * cl + vy * sl < 0, -1.0, 1.0)  # moving against the interpolated heading
+        slow = speed_abs < 0.1
+        inv = sign / speed_abs.clamp_min(1e-6)
+        c = torch.where(slow, cl, vx * inv)
+        s = torch.where(slow, sl, vy * inv)
         v_safe = speed_abs.clamp_min(0.5)
-        return pos, heading, speed, accel, cross / v_safe**2, cross / v_safe**3
+        yaw = (vx * ay - vy * ax) / (v_safe * v_safe)
+        return dict(x=x, y=y, cos=c, sin=s, speed=sign * speed_abs, accel=ax * c + ay * s, yaw_rate=yaw,
+                    curvature=yaw / v_safe)
 
-    def feasible(self, heading: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
-        """Feasibility filter per sample (same shapes in, bool out); 1e-3 tolerance on bounds."""
+    def _check(self, heading_ok: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
         lim, eps = self.limits, 1e-3
-        return ((speed >= lim["v_min"] - eps) & (speed < lim["v_max"]) & (heading.abs() <= lim["max_heading"] + eps)
+        return ((speed >= lim["v_min"] - eps) & (speed < lim["v_max"]) & heading_ok
                 & (accel >= lim["a_min"] - eps) & (accel <= lim["a_max"] + eps)
                 & (yaw_rate.abs() <= lim["max_yaw_rate"] + eps)
                 & (curvature.abs() <= lim["curvature_factor"] * speed.abs().clamp_min(0.5) + eps))
+
+    def feasible(self, heading: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
+        """Feasibility filter per sample (same shapes in, bool out); 1e-3 tolerance on bounds."""
+        return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, yaw_rate, curvature)
+
+    def _feasible_segments(self, seg: dict[str, Tensor]) -> Tensor:
+        """``[B, N, C]``: every sample of the segment passes the filter (heading via its cosine)."""
+        heading_ok = seg["cos"] >= math.cos(self.limits["max_heading"]) - 1e-6
+        return self._check(heading_ok, seg["speed"], seg["accel"], seg["yaw_rate"], seg["curvature"]).all(0)
 
     # ------------------------------------------------------------------ growing
     def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
@@ -256,8 +269,8 @@ class SplineTree:
         for stage, n in enumerate(self.stage_steps(horizon)):
             tau = n * dt
             end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
-            pos, head, spd, acc, yaw, curv = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
-            ok = avail & self.feasible(head, spd, acc, yaw, curv).all(-1)
+            seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
+            ok = avail & self._feasible_segments(seg)
             score = torch.where(ok, prior, prior - 1e3)
             k = min(self.max_children[stage], score.shape[-1])
             idx = score.topk(k, dim=-1).indices  # [B, N, k]
@@ -267,8 +280,13 @@ class SplineTree:
                 ix = idx.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
                 return x.gather(2, ix).reshape(B, N * k, *x.shape[3:])
 
+            def pick_t(x: Tensor) -> Tensor:  # time-first [n, B, N, C] -> [B, N * k, n]
+                return x.gather(3, idx[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
+
             node_valid = (node_valid[..., None] & ok.gather(2, idx)).reshape(B, N * k)
-            stages.append(tuple(pick(x) for x in (pos, head, spd, acc, yaw)))
+            pos = torch.stack((pick_t(seg["x"]), pick_t(seg["y"])), -1)
+            heading = torch.atan2(pick_t(seg["sin"]), pick_t(seg["cos"]))
+            stages.append((pos, heading, pick_t(seg["speed"]), pick_t(seg["accel"]), pick_t(seg["yaw_rate"])))
             kinds.append(kind[idx].reshape(B, N * k))
             hyps.append(hyp[idx].reshape(B, N * k))
             children.append(k)

@@ -119,26 +119,35 @@ class TrajectorySignals:
         ego_bound = offsets[:, -1].abs() + disc_r  # [B]
         nb_half = 0.5 * ctx.neigh_extent  # [B, M, 2]
         nb_bound = torch.linalg.vector_norm(nb_half, dim=-1)  # [B, M]
-        nb_xy, nb_heading, nb_valid = ctx.neigh_xy, ctx.neigh_heading, ctx.neigh_valid
+        nb_valid = ctx.neigh_valid
+        nb_xy = torch.where(nb_valid[:, :, None, None], ctx.neigh_xy, torch.zeros_like(ctx.neigh_xy))  # [B, M, T, 2]
+        # augmented neighbour vectors (-2 n, 1, |n|^2): (e, |e|^2, 1) . (-2 n, 1, |n|^2) = |e - n|^2
+        nb_aug = torch.cat((-2.0 * nb_xy, torch.ones_like(nb_xy[..., :1]), (nb_xy * nb_xy).sum(-1, keepdim=True)), -1)
+        nb_aug = nb_aug.transpose(1, 2)  # [B, T, M, 4]
+        # lower bound of the clearance = centre distance - reach; invalid slots pushed FAR away
+        reach = ego_bound[:, None] + torch.where(nb_valid, nb_bound, torch.full_like(nb_bound, -2 * FAR))  # [B, M]
         k = min(candidates, M)
-        cos_n, sin_n = nb_heading.cos(), nb_heading.sin()  # [B, M]
+        cos_n, sin_n = ctx.neigh_heading.cos(), ctx.neigh_heading.sin()  # [B, M]
 
         def piece_clearance(xy: Tensor, heading: Tensor, t0: int) -> Tensor:  # [B, N, n_s, 2] -> [B, N, n_s]
             N, ns = xy.shape[1], xy.shape[2]
-            nxy = nb_xy[:, :, t0:t0 + ns].transpose(1, 2)[:, None]  # [B, 1, n_s, M, 2]
-            diff = xy[..., None, :] - nxy  # [B, N, n_s, M, 2]
-            centre = torch.linalg.vector_norm(diff, dim=-1)
-            lower = centre - (ego_bound[:, None, None, None] + nb_bound[:, None, None])
-            lower = torch.where(nb_valid[:, None, None], lower, torch.full_like(lower, FAR))
+            e = xy.transpose(1, 2)  # [B, n_s, N, 2]
+            nt = nb_xy[:, :, t0:t0 + ns].transpose(1, 2)  # [B, n_s, M, 2]
+            # squared centre distances by one batched matmul of augmented vectors
+            ea = torch.cat((e, (e * e).sum(-1, keepdim=True), torch.ones_like(e[..., :1])), -1)  # [B, n_s, N, 4]
+            d2 = torch.bmm(ea.reshape(B * ns, N, 4), nb_aug[:, t0:t0 + ns].reshape(B * ns, M, 4).transpose(1, 2))
+            lower = d2.reshape(B, ns, N, M).clamp_min_(0).sqrt_() - reach[:, None, None]  # [B, n_s, N, M]
             ranked = lower.topk(min(k + 1, M), dim=-1, largest=False)
-            idx = ranked.indices[..., :k]  # [B, N, n_s, k]
-            shape = (B, N, ns, M)
-            d = diff.gather(3, idx[..., None].expand(B, N, ns, k, 2))
+            idx = ranked.indices[..., :k]  # [B, n_s, N, k]
+            shape = (B, ns, N, M)
+            idx2 = idx[..., None].expand(B, ns, N, k, 2)
+            d = e[..., None, :] - nt[:, :, None].expand(*shape, 2).gather(3, idx2)  # [B, n_s, N, k, 2]
             cn = cos_n[:, None, None].expand(shape).gather(3, idx)
             sn = sin_n[:, None, None].expand(shape).gather(3, idx)
-            half = nb_half[:, None, None].expand(*shape, 2).gather(3, idx[..., None].expand(B, N, ns, k, 2))
-            valid = nb_valid[:, None, None].expand(shape).gather(3, idx)
-            ce, se = heading.cos()[..., None], heading.sin()[..., None]
+            half = nb_half[:, None, None].expand(*shape, 2).gather(3, idx2)
+            far = ranked.values[..., :k] > FAR / 2  # invalid slots (fewer valid neighbours than k)
+            h = heading.transpose(1, 2)[..., None]  # [B, n_s, N, 1]
+            ce, se = h.cos(), h.sin()
             lx = cn * d[..., 0] + sn * d[..., 1]  # disc line in the other agent's box frame
             ly = cn * d[..., 1] - sn * d[..., 0]
             ux, uy = cn * ce + sn * se, cn * se - sn * ce  # cos / sin of the relative heading
@@ -147,11 +156,11 @@ class TrajectorySignals:
             qy = (ly[..., None] + off * uy[..., None]).abs() - half[..., 1:2]
             outside = torch.sqrt(qx.clamp_min(0).square() + qy.clamp_min(0).square())
             inside = torch.maximum(qx, qy).clamp_max(0)
-            exact = (outside + inside).amin(-1) - disc_r[:, None, None, None]  # [B, N, n_s, k]
-            exact = torch.where(valid, exact, torch.full_like(exact, FAR)).amin(-1)
+            exact = (outside + inside).amin(-1) - disc_r[:, None, None, None]  # [B, n_s, N, k]
+            exact = torch.where(far, torch.full_like(exact, FAR), exact).amin(-1)
             if M > k:
-                exact = torch.minimum(exact, ranked.values[..., k])
-            return exact
+                exact = torch.minimum(exact, ranked.values[..., k].clamp_max(FAR))
+            return exact.transpose(1, 2)  # [B, N, n_s]
 
         return self._assemble([piece_clearance(xy, h, t0) for xy, h, _, t0 in self.pieces])
 

@@ -130,3 +130,19 @@ def test_hydra_config_picks_hierarchy():
     assert model.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
     assert torch.isclose(model.zeta, torch.tensor(0.25))
     assert hydra is not None
+
+
+def test_rh_yaml_lists_every_parameter_with_the_code_defaults():
+    import inspect
+
+    import yaml
+
+    from models.rh_predictor import RHPredictor
+
+    cfg = yaml.safe_load((ROOT / "configs/model/rh.yaml").read_text())
+    params = {k: v.default for k, v in inspect.signature(RHPredictor).parameters.items() if k != "hierarchy"}
+    assert cfg["_target_"] == "models.rh_predictor.RHPredictor"
+    assert set(params) <= set(cfg), set(params) - set(cfg)
+    for name, default in params.items():
+        value = cfg[name]
+        assert (list(default) if isinstance(default, tuple) else default) == pytest.approx(value), name

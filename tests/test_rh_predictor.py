@@ -205,6 +205,20 @@ def test_lane_free_and_lane_agents_in_one_batch():
     assert (dist.tree.kinds[1] != LANE).all() and (dist.tree.kinds[0] == LANE).any()
 
 
+def test_masked_slots_with_garbage_do_not_leak():
+    b = make_synthetic_batch(3, seed=10, num_neighbors=4)
+    nh, nm, lm, lanes = b.neigh_hist.clone(), b.neigh_mask.clone(), b.lane_mask.clone(), b.lanes.clone()
+    nm[:, 2:] = False
+    nh[:, 2:] = float("nan")  # padded neighbour slots may hold anything
+    lm[:, -1] = False
+    lanes[:, -1] = float("nan")
+    b = dataclasses.replace(b, neigh_hist=nh, neigh_mask=nm, lane_mask=lm, lanes=lanes)
+    with torch.no_grad():
+        dist = RHPredictor().branch_distribution(b)
+    assert torch.isfinite(dist.rewards).all() and torch.isfinite(dist.trajectories).all()
+    assert not dist.lane_free.any()
+
+
 # ---------------------------------------------------------------------------- sampling
 def test_sample_api_and_boltzmann_frequencies(model):
     b = make_synthetic_batch(2, seed=4)

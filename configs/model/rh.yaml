@@ -18,14 +18,14 @@ temperature: 0.5            # Boltzmann zeta (learnable)
 learn_temperature: true
 num_lane_hypotheses: 1      # 1 = the paper; > 1 plans along the branches at forks ahead
 route_depth: 6              # lane segments followed from the chosen one
-route_points: 40            # resampled route points
+route_points: 32            # resampled route points
 route_back: 5.0             # m of route kept behind the agent
 lane_max_distance: 4.0      # m, lanes farther are out of reach (lane-free tree)
 lane_max_heading: 0.8       # rad, lanes misoriented by more are out of reach
 lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |heading diff|
 num_stages: 2
 max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
-lane_accels: [-3.0, -1.5, -0.5, 0.0, 0.5, 1.5]   # m/s^2
+lane_accels: [-2.0, -1.0, 0.0, 1.0, 2.0]        # m/s^2
 lane_offsets: [-2.0, 0.0, 2.0]                  # m, positive left
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
 grid_accels: [-2.0, 0.0, 2.0]                   # m/s^2
