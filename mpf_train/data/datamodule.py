@@ -183,6 +183,3 @@ class MPFDataModule(L.LightningDataModule):
 
     def episode_dataloader(self, which: str = "val") -> DataLoader:
         return self._loader(self.episode_dataset(which), self.episodes_per_batch, shuffle=False)
-
-    def transfer_batch_to_device(self, batch, device, dataloader_idx: int):
-        return batch.to(device)
