@@ -29,10 +29,12 @@ class LearnedPredictorModule(L.LightningModule):
       ``optimizer -> LRScheduler``, stepped after every optimiser step.
     - ``grad_clip_value``: gradients are clipped by value in :meth:`configure_gradient_clipping`
       unless the Trainer sets its own ``gradient_clip_val`` (then the Trainer's wins).
-    - ``baseline``: optional predictor evaluated on the same batches, logged as ``val_cv/...``.
+    - ``baselines``: ``{name: predictor}`` evaluated on the same batches with the same N,
+      logged as ``val_<name>/...`` (e.g. ``cv`` for constant velocity, ``rh`` for the
+      rule-hierarchy predictor); they are not trained here.
     - Logs ``train/loss|nll|kl|mi``, ``val/{ADE,FDE,minADE,minFDE}`` (N = ``num_samples``),
-      ``val_cv/...``, ``test/...``, ``test_cv/...``; with a TensorBoard logger, a figure
-      ``val/samples`` of the first ``num_plot_scenes`` validation scenes per epoch.
+      ``val_<name>/...``, ``test/...``, ``test_<name>/...``; with a TensorBoard logger, a
+      figure ``val/samples`` of the first ``num_plot_scenes`` validation scenes per epoch.
     """
 
     def __init__(
@@ -43,22 +45,22 @@ class LearnedPredictorModule(L.LightningModule):
         num_samples: int = 20,
         sample_mode: str = "full",
         grad_clip_value: float | None = 1.0,
-        baseline: nn.Module | None = None,
+        baselines: dict[str, nn.Module] | None = None,
         num_plot_scenes: int = 4,
     ):
         super().__init__()
         # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
         # live in the hydra config, and pickled callables would make `last.ckpt` unloadable with
         # torch.load(weights_only=True), the default that Lightning uses when resuming
-        self.save_hyperparameters(ignore=["net", "baseline", "optimizer", "scheduler"])
+        self.save_hyperparameters(ignore=["net", "baselines", "optimizer", "scheduler"])
         self.net = net
-        self.baseline = baseline
+        self.baselines = nn.ModuleDict(dict(baselines or {}))
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.val_metrics = _metric_dict()
-        self.val_baseline_metrics = _metric_dict()
+        self.val_baseline_metrics = nn.ModuleDict({k: _metric_dict() for k in self.baselines})
         self.test_metrics = _metric_dict()
-        self.test_baseline_metrics = _metric_dict()
+        self.test_baseline_metrics = nn.ModuleDict({k: _metric_dict() for k in self.baselines})
         self._plot_cache: tuple[AgentBatch, Prediction] | None = None
 
     @property
@@ -105,11 +107,11 @@ class LearnedPredictorModule(L.LightningModule):
         for name, metric in metrics.items():
             metric.update(prediction, batch)
             self.log(f"{stage}/{name}", metric, batch_size=B, prog_bar=name == "minADE")
-        if self.baseline is not None:
-            base = self.baseline.sample(batch, self.hparams.num_samples)
-            for name, metric in baseline_metrics.items():
+        for key, predictor in self.baselines.items():
+            base = predictor.sample(batch, self.hparams.num_samples)
+            for name, metric in baseline_metrics[key].items():
                 metric.update(base, batch)
-                self.log(f"{stage}_cv/{name}", metric, batch_size=B)
+                self.log(f"{stage}_{key}/{name}", metric, batch_size=B)
         return prediction
 
     def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:

@@ -48,7 +48,7 @@ def small_module(**kw):
         optimizer=functools.partial(torch.optim.Adam, lr=1e-3),
         scheduler=functools.partial(torch.optim.lr_scheduler.ExponentialLR, gamma=0.9999),
         num_samples=5,
-        baseline=ConstantVelocity(),
+        baselines={"cv": ConstantVelocity()},
         **kw,
     )
 
@@ -67,7 +67,7 @@ def test_fast_dev_run(tmp_path):
     assert "test/minFDE" in t.callback_metrics and "test_cv/ADE" in t.callback_metrics
     preds = t.predict(module, loader(1, seed=10))
     assert isinstance(preds[0], Prediction) and preds[0].positions.shape == (8, 5, 8, 2)
-    assert not {"net", "baseline", "optimizer", "scheduler"} & set(module.hparams)
+    assert not {"net", "baselines", "optimizer", "scheduler"} & set(module.hparams)
 
 
 def test_gradients_are_clipped_by_value(tmp_path):
@@ -145,6 +145,6 @@ def test_trajectron_config_has_the_default_sizes():
     module = instantiate(OmegaConf.load(CONFIGS / "trajectron.yaml"))
     ref = Trajectron()
     assert [p.shape for p in module.net.parameters()] == [p.shape for p in ref.parameters()]
-    assert isinstance(module.baseline, ConstantVelocity)
+    assert isinstance(module.baselines["cv"], ConstantVelocity)
     opt = module.configure_optimizers()
     assert opt["lr_scheduler"]["interval"] == "step" and opt["lr_scheduler"]["scheduler"].gamma == 0.9999

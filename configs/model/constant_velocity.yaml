@@ -12,4 +12,4 @@ net:
 
 optimizer: null
 scheduler: null
-baseline: null
+baselines: {}

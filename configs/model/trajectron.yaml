@@ -47,5 +47,7 @@ scheduler:
   _partial_: true
   gamma: 0.9999
 
-baseline:
-  _target_: models.constant_velocity.ConstantVelocity
+# predictors evaluated next to it on the same batches (logged as val_<name>/...)
+baselines:
+  cv:
+    _target_: models.constant_velocity.ConstantVelocity
