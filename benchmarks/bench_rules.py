@@ -27,13 +27,19 @@ from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
 from rules import stl  # noqa: E402
 
 
-def median_time(fn, repeats: int) -> float:
+def timings(fn, repeats: int) -> tuple[list[float], float]:
+    """Wall-clock seconds of each run, and the process CPU seconds per run (all threads)."""
     times = []
+    cpu0 = time.process_time()
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+    return times, (time.process_time() - cpu0) / repeats
+
+
+def median_time(fn, repeats: int) -> float:
+    return statistics.median(timings(fn, repeats)[0])
 
 
 def predicate_signals(model: RHPredictor, batch) -> dict[str, torch.Tensor]:
@@ -118,18 +124,23 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         model.sample(batch, N, generator=gen)  # warm-up
-        t_pred = median_time(lambda: model.sample(batch, N, generator=gen), args.repeats)
+        runs, cpu = timings(lambda: model.sample(batch, N, generator=gen), args.repeats)
+        t_pred, t_best = statistics.median(runs), min(runs)
         dist = model.branch_distribution(batch)
     result.update({
         "rh_batch_ms": 1e3 * t_pred,
+        "rh_batch_ms_best": 1e3 * t_best,
+        "rh_cpu_ms_per_batch": 1e3 * cpu,
         "rh_agents_per_s": B / t_pred,
+        "rh_agents_per_s_best": B / t_best,
         "rh_ms_per_agent": 1e3 * t_pred / B,
         "rh_num_branches": dist.valid.shape[1],
         "rh_valid_fraction": dist.valid.float().mean().item(),
         "rh_num_samples": N,
     })
     print(f"RH predictor, B={B}, K={dist.valid.shape[1]}, N={N}, {M} neighbours, "
-          f"{torch.get_num_threads()} threads: {1e3 * t_pred:.1f} ms per batch = {B / t_pred:.0f} agents/s")
+          f"{torch.get_num_threads()} threads: median {1e3 * t_pred:.1f} ms per batch = {B / t_pred:.0f} agents/s "
+          f"(best {B / t_best:.0f} agents/s; {1e3 * cpu:.0f} ms CPU per batch)")
     print(json.dumps(result))
 
 

@@ -6,13 +6,15 @@ margin) is a learnable parameter (stored as its log). Rules, most important firs
 paper's hierarchy:
 
 - ``collision``: clearance to every other agent > ``margin`` (m). Other agents move at constant
-  velocity from their current state with a fixed heading. The agent is covered by
-  ``num_discs`` discs along its length (radius ``sqrt((l / 2n)^2 + (w / 2)^2)``), each other
-  agent is its exact oriented box; clearance = min over discs of the signed distance from a
-  disc centre to the box minus the disc radius (negative when overlapping). For speed the
-  exact distance is computed for the ``candidates`` nearest other agents by a bounding-circle
-  lower bound; the others enter through that lower bound (exact whenever the nearest exact
-  clearance is below the next bound, conservative otherwise).
+  velocity from their current state with a fixed heading. Both agents are oriented boxes
+  (length x width); the clearance is a separating-axis distance: negative exactly when the
+  boxes overlap (the largest projection gap on the four box axes), otherwise the larger of
+  ``sqrt(gap_1^2 + gap_2^2)`` over each box's pair of axes, a lower bound of the Euclidean
+  box distance that is exact for parallel and perpendicular boxes (car ahead, car alongside)
+  and slightly low for diagonal offsets. For speed it is evaluated, per sample, for the
+  ``candidates`` nearest other agents by a bounding-circle lower bound; the others enter
+  through that bound (exact whenever the nearest clearance is below the next bound,
+  conservative otherwise).
 - ``lane_keeping``: ``|lateral offset|`` to the followed lane's centre polyline < ``threshold`` (m).
 - ``lane_heading``: ``|heading - lane heading|`` < ``threshold`` (rad).
 - ``speed_limit``: ``speed - lane speed limit`` < ``tolerance`` (m/s).
@@ -82,7 +84,7 @@ class TrajectorySignals:
                  pieces: list[tuple[Tensor, Tensor, Tensor, int]] | None = None):
         self.xy, self.heading, self.speed, self.context = xy, heading, speed, context
         self.pieces = pieces if pieces is not None else [(xy, heading, speed, 0)]
-        self._clearance: dict[tuple[int, int], Tensor] = {}
+        self._clearance: dict[int, Tensor] = {}
 
     @property
     def num_branches(self) -> int:
@@ -97,37 +99,34 @@ class TrajectorySignals:
             out.append(x.unsqueeze(-2).expand(*x.shape[:-1], K // N, x.shape[-1]).reshape(*x.shape[:-2], K, x.shape[-1]))
         return out[0] if len(out) == 1 else torch.cat(out, -1)
 
-    def clearance(self, num_discs: int = 3, candidates: int = 2) -> Tensor:
-        """``[B, K, T]`` distance (m) from the agent to the nearest other agent (``FAR`` if
-        none), with ``num_discs`` discs on the agent and the exact box distance for the
+    def clearance(self, candidates: int = 4) -> Tensor:
+        """``[B, K, T]`` separating-axis distance (m) between the agent's box and the nearest
+        other agent's box (``FAR`` if none; negative iff the boxes overlap), evaluated for the
         ``candidates`` nearest others per sample (see the module doc)."""
-        key = (num_discs, candidates)
-        if key not in self._clearance:
-            self._clearance[key] = self._compute_clearance(*key)
-        return self._clearance[key]
+        if candidates not in self._clearance:
+            self._clearance[candidates] = self._compute_clearance(candidates)
+        return self._clearance[candidates]
 
-    def _compute_clearance(self, num_discs: int, candidates: int) -> Tensor:
+    def _compute_clearance(self, candidates: int) -> Tensor:
         ctx = self.context
         B, K, T, _ = self.xy.shape
         M = ctx.neigh_xy.shape[1]
         if M == 0:
             return self.xy.new_full((B, K, T), FAR)
-        n = num_discs
-        length, width = ctx.ego_extent[:, 0], ctx.ego_extent[:, 1]
-        offsets = ((torch.arange(n, device=self.xy.device, dtype=self.xy.dtype) + 0.5) / n - 0.5) * length[:, None]
-        disc_r = torch.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)  # [B]
-        ego_bound = offsets[:, -1].abs() + disc_r  # [B]
+        ego_half = 0.5 * ctx.ego_extent  # [B, 2]
         nb_half = 0.5 * ctx.neigh_extent  # [B, M, 2]
+        ego_bound = torch.linalg.vector_norm(ego_half, dim=-1)  # bounding-circle radii
         nb_bound = torch.linalg.vector_norm(nb_half, dim=-1)  # [B, M]
         nb_valid = ctx.neigh_valid
         nb_xy = torch.where(nb_valid[:, :, None, None], ctx.neigh_xy, torch.zeros_like(ctx.neigh_xy))  # [B, M, T, 2]
         # augmented neighbour vectors (-2 n, 1, |n|^2): (e, |e|^2, 1) . (-2 n, 1, |n|^2) = |e - n|^2
         nb_aug = torch.cat((-2.0 * nb_xy, torch.ones_like(nb_xy[..., :1]), (nb_xy * nb_xy).sum(-1, keepdim=True)), -1)
         nb_aug = nb_aug.transpose(1, 2)  # [B, T, M, 4]
-        # lower bound of the clearance = centre distance - reach; invalid slots pushed FAR away
+        # lower bound of the clearance = centre distance - both bounding radii; invalid slots FAR away
         reach = ego_bound[:, None] + torch.where(nb_valid, nb_bound, torch.full_like(nb_bound, -2 * FAR))  # [B, M]
         k = min(candidates, M)
         cos_n, sin_n = ctx.neigh_heading.cos(), ctx.neigh_heading.sin()  # [B, M]
+        a1, a2 = ego_half[:, 0, None, None, None], ego_half[:, 1, None, None, None]  # [B, 1, 1, 1]
 
         def piece_clearance(xy: Tensor, heading: Tensor, t0: int) -> Tensor:  # [B, N, n_s, 2] -> [B, N, n_s]
             N, ns = xy.shape[1], xy.shape[2]
@@ -141,26 +140,31 @@ class TrajectorySignals:
             idx = ranked.indices[..., :k]  # [B, n_s, N, k]
             shape = (B, ns, N, M)
             idx2 = idx[..., None].expand(B, ns, N, k, 2)
-            d = e[..., None, :] - nt[:, :, None].expand(*shape, 2).gather(3, idx2)  # [B, n_s, N, k, 2]
+            d = nt[:, :, None].expand(*shape, 2).gather(3, idx2) - e[..., None, :]  # [B, n_s, N, k, 2]
             cn = cos_n[:, None, None].expand(shape).gather(3, idx)
             sn = sin_n[:, None, None].expand(shape).gather(3, idx)
             half = nb_half[:, None, None].expand(*shape, 2).gather(3, idx2)
-            far = ranked.values[..., :k] > FAR / 2  # invalid slots (fewer valid neighbours than k)
+            b1, b2 = half[..., 0], half[..., 1]
             h = heading.transpose(1, 2)[..., None]  # [B, n_s, N, 1]
             ce, se = h.cos(), h.sin()
-            lx = cn * d[..., 0] + sn * d[..., 1]  # disc line in the other agent's box frame
-            ly = cn * d[..., 1] - sn * d[..., 0]
-            ux, uy = cn * ce + sn * se, cn * se - sn * ce  # cos / sin of the relative heading
-            off = offsets[:, None, None, None, :]  # [B, 1, 1, 1, n]
-            qx = (lx[..., None] + off * ux[..., None]).abs() - half[..., 0:1]
-            qy = (ly[..., None] + off * uy[..., None]).abs() - half[..., 1:2]
-            outside = torch.sqrt(qx.clamp_min(0).square() + qy.clamp_min(0).square())
-            inside = torch.maximum(qx, qy).clamp_max(0)
-            exact = (outside + inside).amin(-1) - disc_r[:, None, None, None]  # [B, n_s, N, k]
-            exact = torch.where(far, torch.full_like(exact, FAR), exact).amin(-1)
+            c = (ce * cn + se * sn).abs()  # |cos|, |sin| of the relative heading
+            s_ = (ce * sn - se * cn).abs()
+            dx, dy = d[..., 0], d[..., 1]
+            # gaps between the projections on the 4 box axes (separating-axis theorem)
+            g_u1 = (dx * ce + dy * se).abs() - (a1 + b1 * c + b2 * s_)
+            g_u2 = (dy * ce - dx * se).abs() - (a2 + b1 * s_ + b2 * c)
+            g_v1 = (dx * cn + dy * sn).abs() - (b1 + a1 * c + a2 * s_)
+            g_v2 = (dy * cn - dx * sn).abs() - (b2 + a1 * s_ + a2 * c)
+            # separated: the gaps along one box's two axes bound the distance from below
+            lb_u = torch.sqrt(g_u1.clamp_min(0).square() + g_u2.clamp_min(0).square())
+            lb_v = torch.sqrt(g_v1.clamp_min(0).square() + g_v2.clamp_min(0).square())
+            gap = torch.maximum(torch.maximum(g_u1, g_u2), torch.maximum(g_v1, g_v2))  # <= 0 iff overlapping
+            dist = torch.where(gap > 0, torch.maximum(lb_u, lb_v), gap)
+            far = ranked.values[..., :k] > FAR / 2  # invalid slots (fewer valid neighbours than k)
+            dist = torch.where(far, torch.full_like(dist, FAR), dist).amin(-1)
             if M > k:
-                exact = torch.minimum(exact, ranked.values[..., k].clamp_max(FAR))
-            return exact.transpose(1, 2)  # [B, N, n_s]
+                dist = torch.minimum(dist, ranked.values[..., k].clamp_max(FAR))
+            return dist.transpose(1, 2)  # [B, N, n_s]
 
         return self._assemble([piece_clearance(xy, h, t0) for xy, h, _, t0 in self.pieces])
 
@@ -246,13 +250,12 @@ def register_rule(name: str):
 class CollisionAvoidance(Rule):
     """Clearance to other agents > ``margin`` (m); ``scale`` in 1/m."""
 
-    def __init__(self, margin: float = 0.0, scale: float = 1.0, num_discs: int = 3, candidates: int = 2,
-                 interval=None):
-        self.margin, self.num_discs, self.candidates = margin, num_discs, candidates
+    def __init__(self, margin: float = 0.0, scale: float = 1.0, candidates: int = 4, interval=None):
+        self.margin, self.candidates = margin, candidates
         super().__init__(scale, interval)
 
     def predicate(self) -> Formula:
-        return GreaterThan(lambda s: s.clearance(self.num_discs, self.candidates), self.margin, name="clearance")
+        return GreaterThan(lambda s: s.clearance(self.candidates), self.margin, name="clearance")
 
 
 @register_rule("lane_keeping")

@@ -11,7 +11,6 @@ from rules.traffic import (FAR, RULES, CollisionAvoidance, LaneHeading, LaneKeep
                            TrajectorySignals)
 
 L_EGO, W_EGO = 4.5, 1.8
-DISC_R = math.sqrt((L_EGO / 6) ** 2 + (W_EGO / 2) ** 2)  # 3 discs
 
 
 def _straight_route(B: int, length: float = 100.0, R: int = 41) -> tuple[torch.Tensor, torch.Tensor]:
@@ -52,9 +51,9 @@ def test_collision_clearance_hand_computed():
     nxy = torch.tensor([[20.0, 0.0], [2.0, 3.5]])[None, :, None].expand(1, 2, T, 2)
     ctx = _context(nxy, torch.zeros(1, 2), torch.tensor([L_EGO, W_EGO]).expand(1, 2, 2))
     sig = TrajectorySignals(xy, h, v, ctx)
-    c = sig.clearance(3, 2)[0, 0]
-    ahead = (20 - L_EGO / 2) - (xy[0, 0, :, 0] + L_EGO / 3) - DISC_R
-    side = torch.full((T,), 3.5 - W_EGO / 2 - DISC_R)
+    c = sig.clearance()[0, 0]
+    ahead = (20 - L_EGO / 2) - (xy[0, 0, :, 0] + L_EGO / 2)
+    side = torch.full((T,), 3.5 - W_EGO)
     assert torch.allclose(c, torch.minimum(ahead, side), atol=1e-5)
     # the collision rule: Always(clearance > margin), squashed by tanh(scale * rho)
     rule = CollisionAvoidance(margin=0.5, scale=2.0)
@@ -65,34 +64,54 @@ def test_collision_overlap_is_negative_and_rotated_boxes():
     T = 2
     xy, h, v = _straight_branches(1, 1, T, speed=0.0)  # ego stays at the origin
     # a box rotated by 90 deg right on top of the ego: deep overlap
-    nxy = torch.zeros(1, 1, T, 2)
-    ctx = _context(nxy, torch.full((1, 1), math.pi / 2), torch.tensor([[[4.0, 2.0]]]))
-    c = TrajectorySignals(xy, h, v, ctx).clearance()
-    assert (c < -1.0).all()
-    # rotated box 10 m to the left, long axis pointing at the ego: distance = 10 - 2 (half length) - W/2... - disc
+    ctx = _context(torch.zeros(1, 1, T, 2), torch.full((1, 1), math.pi / 2), torch.tensor([[[4.0, 2.0]]]))
+    assert (TrajectorySignals(xy, h, v, ctx).clearance() < -1.0).all()
+    # rotated 4 x 2 box 10 m to the left, its long axis pointing at the ego: 10 - 2 - W/2
     nxy = torch.tensor([0.0, 10.0]).expand(1, 1, T, 2)
     ctx = _context(nxy, torch.full((1, 1), math.pi / 2), torch.tensor([[[4.0, 2.0]]]))
     c = TrajectorySignals(xy, h, v, ctx).clearance()
-    assert torch.allclose(c, torch.full_like(c, 10 - 2.0 - DISC_R), atol=1e-4)
+    assert torch.allclose(c, torch.full_like(c, 10 - 2.0 - W_EGO / 2), atol=1e-4)
+    # diagonal offset (corner to corner, same heading): exact sqrt(gx^2 + gy^2)
+    nxy = torch.tensor([L_EGO + 3.0, W_EGO + 4.0]).expand(1, 1, T, 2)
+    ctx = _context(nxy, torch.zeros(1, 1), torch.tensor([[[L_EGO, W_EGO]]]))
+    c = TrajectorySignals(xy, h, v, ctx).clearance()
+    assert torch.allclose(c, torch.full_like(c, 5.0), atol=1e-4)
 
 
-def _brute_force_clearance(xy, heading, ctx, n=3):
-    """All neighbours, all discs, exact box distance (reference)."""
-    B, K, T, _ = xy.shape
-    length, width = ctx.ego_extent[:, 0], ctx.ego_extent[:, 1]
-    offs = ((torch.arange(n) + 0.5) / n - 0.5)[None] * length[:, None]  # [B, n]
-    r = torch.sqrt((length / (2 * n)) ** 2 + (width / 2) ** 2)
-    centres = xy[..., None, :] + offs[:, None, None, :, None] * torch.stack((heading.cos(), heading.sin()), -1)[..., None, :]
-    rel = centres[:, :, :, None] - ctx.neigh_xy.transpose(1, 2)[:, None, :, :, None]  # [B, K, T, M, n, 2]
-    local = rotate(rel, -ctx.neigh_heading[:, None, None, :, None])
-    q = local.abs() - 0.5 * ctx.neigh_extent[:, None, None, :, None]
-    d = q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
-    d = d.amin(-1) - r[:, None, None, None]
+def _corners(centre, heading, half):
+    """``[..., 4, 2]`` corners of boxes."""
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+    local = signs * half[..., None, :]
+    return centre[..., None, :] + rotate(local, heading[..., None])
+
+
+def _point_box_distance(p, centre, heading, half):
+    q = rotate(p - centre, -heading).abs() - half
+    return q.clamp_min(0).norm(dim=-1) + q.amax(-1).clamp_max(0)
+
+
+def _brute_force_clearance(xy, heading, ctx):
+    """Exact box-box distance for disjoint boxes (vertex of one box to the other box), all
+    neighbours; overlapping boxes marked by -inf (only the sign is compared there)."""
+    eh = 0.5 * ctx.ego_extent[:, None, None, None]  # [B, 1, 1, 1, 2]
+    nc = ctx.neigh_xy.transpose(1, 2)[:, None]  # [B, 1, T, M, 2]
+    nh = ctx.neigh_heading[:, None, None].expand(nc.shape[:-1])
+    nhalf = 0.5 * ctx.neigh_extent[:, None, None]
+    ec = xy[..., None, :].expand(*xy.shape[:3], nc.shape[3], 2)
+    eh_ = heading[..., None].expand(*xy.shape[:3], nc.shape[3])
+    nc, nh, nhalf = (x.expand(*xy.shape[:3], *x.shape[3:]) for x in (nc, nh, nhalf))
+    ehalf = eh.expand(*xy.shape[:3], nc.shape[3], 2)
+    d1 = _point_box_distance(_corners(ec, eh_, ehalf), nc[..., None, :], nh[..., None], nhalf[..., None, :]).amin(-1)
+    d2 = _point_box_distance(_corners(nc, nh, nhalf), ec[..., None, :], eh_[..., None], ehalf[..., None, :]).amin(-1)
+    d = torch.minimum(d1, d2)
+    # overlap: a vertex inside the other box, or centre inside (covers crossing boxes too)
+    overlap = (d <= 0) | (_point_box_distance(ec, nc, nh, nhalf) <= 0) | (_point_box_distance(nc, ec, eh_, ehalf) <= 0)
+    d = torch.where(overlap, torch.full_like(d, -math.inf), d)
     d = torch.where(ctx.neigh_valid[:, None, None], d, torch.full_like(d, FAR))
     return d.amin(-1)
 
 
-def test_collision_speedups_are_exact_or_conservative():
+def test_collision_lower_bound_and_fast_path():
     g = torch.Generator().manual_seed(0)
     B, K, T, M = 6, 20, 8, 12
     xy = torch.randn(B, K, T, 2, generator=g) * 8
@@ -102,11 +121,15 @@ def test_collision_speedups_are_exact_or_conservative():
                    torch.rand(B, M, generator=g) > 0.2)
     sig = TrajectorySignals(xy, heading, torch.zeros(B, K, T), ctx)
     ref = _brute_force_clearance(xy, heading, ctx)
-    full = sig.clearance(3, M)
-    assert torch.allclose(full, ref, atol=1e-4)
-    fast = sig.clearance(3, 2)
-    assert (fast <= ref + 1e-4).all()  # never optimistic
-    assert (torch.isclose(fast, ref, atol=1e-4)).float().mean() > 0.9
+    full = sig.clearance(M)  # every neighbour
+    # negative exactly when boxes overlap; otherwise a lower bound of the true distance, tight
+    assert torch.equal(full < 0, ref == -math.inf)
+    sep = ref > -math.inf
+    assert (full[sep] <= ref[sep] + 1e-4).all()
+    assert (full[sep] >= ref[sep] - 0.25 * ref[sep].abs() - 1e-4).float().mean() > 0.95
+    fast = sig.clearance(4)
+    assert (fast <= full + 1e-5).all()  # never optimistic
+    assert torch.isclose(fast, full, atol=1e-4).float().mean() > 0.9
     # tree pieces give the same signal as the expanded trajectories
     K1 = 4
     a_xy, a_h = xy[:, :K1, :3], heading[:, :K1, :3]
@@ -117,7 +140,7 @@ def test_collision_speedups_are_exact_or_conservative():
     pieces = [(a_xy, a_h, z[:, :K1, :3], 0), (b_xy, b_h, z[:, :, 3:], 3)]
     s1 = TrajectorySignals(full_xy, full_h, z, ctx, pieces)
     s2 = TrajectorySignals(full_xy, full_h, z, ctx)
-    assert torch.allclose(s1.clearance(3, 2), s2.clearance(3, 2), atol=1e-5)
+    assert torch.allclose(s1.clearance(), s2.clearance(), atol=1e-5)
     assert torch.allclose(s1.lane[0], s2.lane[0], atol=1e-5)
 
 

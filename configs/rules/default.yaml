@@ -7,8 +7,7 @@ rules:
   - name: collision       # clearance to other agents (constant velocity) > margin
     margin: 0.0           # m
     scale: 1.0            # 1/m, robustness squashed by tanh(scale * rho); learnable
-    num_discs: 3          # discs covering the agent (others: exact oriented boxes)
-    candidates: 2         # exact box distance to the nearest N others per sample
+    candidates: 4         # box distance evaluated for the nearest N others per sample (oriented boxes, separating axes)
   - name: lane_keeping    # |lateral offset to the lane centre polyline| < threshold
     threshold: 1.0        # m
     scale: 1.0            # 1/m

@@ -3,6 +3,6 @@
 base: 2.01
 step_sharpness: 30.0
 rules:
-  - {name: collision, margin: 0.0, scale: 1.0, num_discs: 3, candidates: 2}
+  - {name: collision, margin: 0.0, scale: 1.0, candidates: 4}
   - {name: lane_keeping, threshold: 1.0, scale: 1.0}
   - {name: lane_heading, threshold: 0.3, scale: 4.0}
