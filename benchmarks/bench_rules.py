@@ -104,8 +104,8 @@ def main() -> None:
     with torch.no_grad():
         mine, ref = run_ours(), run_theirs()
         max_diff = (mine - ref).abs().max().item()
-        t_ours = median_time(run_ours, max(args.repeats, 15))
-        t_trace = median_time(run_ours_trace, max(args.repeats, 15))
+        t_ours = median_time(run_ours, 51)
+        t_trace = median_time(run_ours_trace, 21)
         t_theirs = median_time(run_theirs, max(3, args.repeats // 2))
     result.update({
         "stl_branches": K,

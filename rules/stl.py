@@ -226,8 +226,21 @@ class _Temporal(Formula):
         return self._reduce(x[..., idx], -1, approx, temperature)  # [..., T, width] -> [..., T]
 
     def robustness(self, inputs, approx="true", temperature=1.0):
-        """Fast path for ``t = 0``: one reduction over the window ``[a, b]``."""
-        x = self.subformula.robustness_trace(inputs, approx, temperature)
+        """Fast path for ``t = 0``: one reduction over the window ``[a, b]``. Over a threshold
+        predicate the reduction runs on the raw signal (min/max commute with ``x - c`` and
+        ``c - x``, their smooth versions too), saving a pass over the signal."""
+        sub = self.subformula
+        if type(sub) in (GreaterThan, LessThan):
+            x = _signal(sub.fn, inputs)
+            if type(sub) is GreaterThan:
+                return self._window(x, self._reduce, approx, temperature) - sub.threshold
+            return sub.threshold - self._window(x, self._dual, approx, temperature)
+        return self._window(sub.robustness_trace(inputs, approx, temperature), self._reduce, approx, temperature)
+
+    def _dual(self, x, dim, approx, temperature, valid=None):
+        return -self._reduce(-x, dim, approx, temperature, valid)
+
+    def _window(self, x: Tensor, reduce, approx, temperature) -> Tensor:
         T = x.shape[-1]
         if self.a >= T:
             return x[..., -1]
@@ -237,7 +250,7 @@ class _Temporal(Formula):
             # held last value: the window repeats x[T-1]; matters for the smooth variants only
             reps = self.b + 1 - T
             window = torch.cat((window, x[..., -1:].expand(*x.shape[:-1], reps)), -1)
-        return self._reduce(window, -1, approx, temperature)
+        return reduce(window, -1, approx, temperature)
 
     def __repr__(self) -> str:
         b = "inf" if self.b is None else self.b

@@ -21,12 +21,12 @@ store:
   min_history_steps: 1
   max_episode_len: 40
   segment_length: 20.0
-  lane_points: 20
+  lane_points: 10
   max_successors: 4
   lane_radius: 50.0
   lane_forward_offset: 15.0
   grid_cell: 10.0
-  grid_candidates: 96
+  grid_candidates: 64
 sample:
   max_neighbors: 16
   neighbor_radius: 30.0

@@ -4,8 +4,8 @@ A sample ``(recording, agent, t)`` becomes one row of an :class:`models.batch.Ag
 history (``H + 1`` steps ending at t), the future (``T`` steps), the ``M`` nearest neighbours
 present at t within ``neighbor_radius`` (with their histories and extents) and the ``L``
 nearest lane segments among those within ``lane_radius`` of a point ``lane_forward_offset``
-ahead of the agent (distances to every ~5th point of a segment, i.e. within ~2.5 m, which is
-all a radius test and a nearest-first order need), all in the agent frame at t. Velocities and accelerations are backward
+ahead of the agent (distances to a segment's points at most ~5 m apart, i.e. within ~2.5 m,
+which is all a radius test and a nearest-first order need), all in the agent frame at t. Velocities and accelerations are backward
 differences of past positions: nothing after t enters any input.
 """
 from __future__ import annotations
@@ -69,6 +69,14 @@ def to_agent_frame(state: np.ndarray, heading: np.ndarray, mask: np.ndarray, ori
     h = wrap_angle(heading - origin[..., 2])
     out = np.concatenate((xy, v, a, np.sin(h)[..., None], np.cos(h)[..., None]), -1)
     return np.where(mask[..., None], out, np.float32(0)).astype(np.float32, copy=False)
+
+
+def _min_last(a: np.ndarray) -> np.ndarray:
+    """``a.min(-1)`` for a short last axis (NumPy reduces short trailing axes slowly)."""
+    out = np.minimum(a[..., 0], a[..., 1])
+    for i in range(2, a.shape[-1]):
+        np.minimum(out, a[..., i], out=out)
+    return out
 
 
 class SampleAssembler:
@@ -175,11 +183,14 @@ class SampleAssembler:
         return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
 
     def _coarse_lanes(self) -> np.ndarray:
-        """``[Ls, Q, 2]`` every ~5th lane point (ends included): exact enough for distances."""
+        """``[Ls, Q, 2]`` lane points at most ~5 m apart (ends included): distances to them are
+        within ~2.5 m of the exact ones, enough for a radius test and a nearest-first order."""
         if getattr(self, "_coarse", None) is None:
             pts = self.split.arrays["lane_points"]
             n = pts.shape[1]
-            idx = np.unique(np.r_[np.arange(0, n, 5), n - 1])
+            spacing = self.store_params.segment_length / max(n - 1, 1)
+            stride = max(1, int(5.0 // spacing))
+            idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
             self._coarse = np.ascontiguousarray(pts[:, idx, :2], dtype=np.float32)
         return self._coarse
 
@@ -206,17 +217,17 @@ class SampleAssembler:
         coarse = self._coarse_lanes()[candc]  # [B, C, Q, 2] float32
         dqx = coarse[..., 0] - q[:, None, None, 0].astype(np.float32)
         dqy = coarse[..., 1] - q[:, None, None, 1].astype(np.float32)
-        dq = (dqx * dqx + dqy * dqy).min(-1)  # to the coarse points: a radius test needs no more
+        dq = _min_last(dqx * dqx + dqy * dqy)  # to the coarse points: a radius test needs no more
         dax = coarse[..., 0] - cur[:, None, None, 0].astype(np.float32)
         day = coarse[..., 1] - cur[:, None, None, 1].astype(np.float32)
-        da = np.where(cok & (dq <= sp.lane_radius**2), (dax * dax + day * day).min(-1), np.inf)
+        da = np.where(cok & (dq <= sp.lane_radius**2), _min_last(dax * dax + day * day), np.inf)
         C = cand.shape[1]
         k = min(L, C)
         part = np.argpartition(da, k - 1, axis=1)[:, :k] if C > k else np.broadcast_to(np.arange(C), (B, C)).copy()
         order = np.take_along_axis(part, np.argsort(np.take_along_axis(da, part, 1), axis=1), 1)
         sel = np.take_along_axis(candc, order, 1)
         valid = np.isfinite(np.take_along_axis(da, order, 1))
-        lpts = arr["lane_points"][sel]  # [B, k, P, 3]
+        lpts = np.asarray(arr["lane_points"][sel])  # [B, k, P, 3]
         if k < L:
             pad = L - k
             sel = np.pad(sel, ((0, 0), (0, pad)))

@@ -68,12 +68,12 @@ class StoreParams:
     min_history_steps: int = 1
     max_episode_len: int = 40
     segment_length: float = 20.0
-    lane_points: int = 20
+    lane_points: int = 10
     max_successors: int = 4
     lane_radius: float = 50.0
     lane_forward_offset: float = 15.0
     grid_cell: float = 10.0
-    grid_candidates: int = 96
+    grid_candidates: int = 64
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.history_steps < 0 or self.min_history_steps < 0:
