@@ -121,11 +121,11 @@ def test_hydra_config_picks_hierarchy():
     from hydra.utils import instantiate
 
     with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose("model/rh")
-        assert [r["name"] for r in cfg.model.hierarchy.rules] == ["collision", "lane_keeping", "lane_heading", "speed_limit"]
-        # the same override works with the main config: `python train.py model=rh rules@model.hierarchy=...`
-        cfg2 = compose("model/rh", overrides=["rules@model.hierarchy=no_speed_limit", "model.temperature=0.25"])
-        model = instantiate(cfg2.model)
+        cfg = compose("predictor/rh")
+        assert [r["name"] for r in cfg.predictor.hierarchy.rules] == ["collision", "lane_keeping", "lane_heading", "speed_limit"]
+        # in the main config: `python train.py rules@model.baselines.rh.hierarchy=no_speed_limit`
+        main = compose("train", overrides=["rules@model.baselines.rh.hierarchy=no_speed_limit", "model.baselines.rh.temperature=0.25"])
+        model = instantiate(main.model.baselines.rh)
     assert type(model).__name__ == "RHPredictor"
     assert model.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
     assert torch.isclose(model.zeta, torch.tensor(0.25))
@@ -139,7 +139,7 @@ def test_rh_yaml_lists_every_parameter_with_the_code_defaults():
 
     from models.rh_predictor import RHPredictor
 
-    cfg = yaml.safe_load((ROOT / "configs/model/rh.yaml").read_text())
+    cfg = yaml.safe_load((ROOT / "configs/predictor/rh.yaml").read_text())
     params = {k: v.default for k, v in inspect.signature(RHPredictor).parameters.items() if k != "hierarchy"}
     assert cfg["_target_"] == "models.rh_predictor.RHPredictor"
     assert set(params) <= set(cfg), set(params) - set(cfg)

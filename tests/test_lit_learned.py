@@ -102,8 +102,20 @@ def test_validation_figure_is_logged_to_tensorboard(tmp_path):
     assert "val/minADE" in acc.Tags()["scalars"] and "val_cv/ADE" in acc.Tags()["scalars"]
 
 
+def _model_cfg(name: str):
+    """``configs/model/<name>.yaml`` composed by hydra (its defaults pull in configs/predictor)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONFIGS.parent), version_base="1.3"):
+        return compose(f"model/{name}").model
+
+
 def test_resume_from_last_checkpoint_continues_global_step(tmp_path):
-    cfg = OmegaConf.load(CONFIGS / "trajectron.yaml")
+    cfg = _model_cfg("trajectron")
+    OmegaConf.set_struct(cfg, False)
+    del cfg.baselines["rh"]
     cfg.net.update(SMALL)
     cfg.num_samples = 3
     ckpt_dir = tmp_path / "ckpt"
@@ -128,7 +140,7 @@ def test_resume_from_last_checkpoint_continues_global_step(tmp_path):
 
 
 def test_constant_velocity_config_evaluates_without_optimiser(tmp_path):
-    module = instantiate(OmegaConf.load(CONFIGS / "constant_velocity.yaml"))
+    module = instantiate(_model_cfg("constant_velocity"))
     assert module.configure_optimizers() is None
     val = loader(2, seed=20)
     t = trainer(tmp_path)
@@ -142,9 +154,10 @@ def test_constant_velocity_config_evaluates_without_optimiser(tmp_path):
 
 
 def test_trajectron_config_has_the_default_sizes():
-    module = instantiate(OmegaConf.load(CONFIGS / "trajectron.yaml"))
+    module = instantiate(_model_cfg("trajectron"))
     ref = Trajectron()
     assert [p.shape for p in module.net.parameters()] == [p.shape for p in ref.parameters()]
     assert isinstance(module.baselines["cv"], ConstantVelocity)
+    assert type(module.baselines["rh"]).__name__ == "RHPredictor"
     opt = module.configure_optimizers()
     assert opt["lr_scheduler"]["interval"] == "step" and opt["lr_scheduler"]["scheduler"].gamma == 0.9999

@@ -1,41 +1,18 @@
-# Trajectron++-style CVAE trained alone (sizes as in Trajectron++, see models/trajectron.py).
+# Trains the Trajectron++-style CVAE (configs/predictor/trajectron.yaml) alone and evaluates
+# it next to the baselines (configs/predictor/*.yaml; logged as val_<name>/...): constant
+# velocity (cv) and the rule-hierarchy predictor (rh). Drop one with `~model.baselines.rh`;
+# change the RH hierarchy with `rules@model.baselines.rh.hierarchy=no_speed_limit`.
+defaults:
+  - /predictor@net: trajectron
+  - /predictor@baselines.cv: constant_velocity
+  - /predictor@baselines.rh: rh
+  - _self_
+
 _target_: mpf_train.lit_learned.LearnedPredictorModule
 num_samples: 20
 sample_mode: full
 grad_clip_value: 1.0
 num_plot_scenes: 4
-
-net:
-  _target_: models.trajectron.Trajectron
-  hist_hidden: 32
-  neigh_hidden: 32
-  attn_dim: 32
-  lane_hidden: 32
-  num_latents: 25
-  p_hidden: 32
-  fut_hidden: 32
-  dec_hidden: 128
-  hist_dropout: 0.25
-  hist_noise_std: 0.05
-  kl_min: 0.07
-  kl_weight_start: 0.0
-  kl_weight_final: 100.0
-  kl_center_step: 400
-  kl_width_steps: 100
-  logit_clip_start: 0.05
-  logit_clip_final: 5.0
-  logit_clip_center_step: 300
-  logit_clip_width_steps: 60
-  mi_weight: 1.0
-  log_p_yt_max: 6.0
-  log_sigma_min: -7.0
-  log_sigma_max: 3.0
-  pos_std_floor: 0.01
-  pos_scale: 10.0
-  vel_scale: 10.0
-  acc_scale: 3.0
-  fut_scale: 20.0
-  speed_scale: 20.0
 
 optimizer:
   _target_: torch.optim.Adam
@@ -47,7 +24,3 @@ scheduler:
   _partial_: true
   gamma: 0.9999
 
-# predictors evaluated next to it on the same batches (logged as val_<name>/...)
-baselines:
-  cv:
-    _target_: models.constant_velocity.ConstantVelocity

@@ -1,0 +1,48 @@
+# Rule-hierarchy (RH) predictor: lane choice, spline trajectory tree, rule hierarchy,
+# Boltzmann distribution over the branches (models/rh_predictor.py).
+#
+# The hierarchy comes from the config group `rules` (configs/rules/*.yaml), composed into
+# `hierarchy`. Pick another one on the command line with
+#     python train.py rules@model.baselines.rh.hierarchy=no_speed_limit   (next to the learned one)
+#     python train.py model=rh rules@model.net.hierarchy=no_speed_limit    (evaluated alone)
+# or add a file to configs/rules/ (reorder / drop / add rules there, no code change). From
+# Python, RHPredictor(hierarchy="configs/rules/no_speed_limit.yaml") takes a path as well.
+# This node builds the bare nn.Module (tensors in, Prediction out).
+defaults:
+  - /rules@hierarchy: default
+  - _self_
+
+_target_: models.rh_predictor.RHPredictor
+_convert_: all
+
+temperature: 0.5            # Boltzmann zeta (learnable)
+learn_temperature: true
+num_lane_hypotheses: 1      # 1 = the paper; > 1 plans along the branches at forks ahead
+route_depth: 6              # lane segments followed from the chosen one
+route_points: 32            # resampled route points
+route_back: 5.0             # m of route kept behind the agent
+lane_max_distance: 4.0      # m, lanes farther are out of reach (lane-free tree)
+lane_max_heading: 0.8       # rad, lanes misoriented by more are out of reach
+lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |heading diff|
+num_stages: 2
+max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
+lane_accels: [-2.0, -1.0, 0.0, 1.0, 2.0]        # m/s^2
+lane_offsets: [-2.0, 0.0, 2.0]                  # m, positive left
+grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
+grid_accels: [-2.0, 0.0, 2.0]                   # m/s^2
+grid_heading_changes: [-0.3, 0.0, 0.3]          # rad
+brake_decel: -6.0           # m/s^2, the hard-brake terminal
+v_min: -2.0                 # feasibility: speed in [v_min, v_max) m/s
+v_max: 30.0
+max_heading: 2.356194490192345  # 0.75 pi rad
+a_min: -6.0                 # m/s^2
+a_max: 4.0
+max_yaw_rate: 8.0           # rad/s
+curvature_factor: 0.5       # |curvature| <= factor * max(|v|, 0.5)
+accel_penalty: 0.3          # importance score of a terminal: prior - penalties
+offset_penalty: 0.4
+heading_penalty: 2.0
+smooth_reward: false        # smooth step in the reward (gradients through the step)
+gumbel_temperature: 1.0     # differentiable sampling
+stl_approx: "true"          # true | logsumexp | softmax
+stl_temperature: 0.1
