@@ -27,6 +27,11 @@ class LearnedPredictorModule(L.LightningModule):
       ``trainer.test`` only: no optimiser is configured and training steps are skipped.
     - ``optimizer``: ``params -> Optimizer`` (a hydra ``_partial_``); ``scheduler``:
       ``optimizer -> LRScheduler``, stepped after every optimiser step.
+    - ``sample_mode``: passed as ``mode=`` to ``net.sample`` (``None`` for predictors without
+      modes, e.g. the RH predictor).
+    - ``eval_seed``: evaluation samples are drawn from generators seeded by
+      ``(eval_seed, batch index, predictor)``, so the metrics of a checkpoint do not depend on
+      what ran before (``None``: the global RNG).
     - ``grad_clip_value``: gradients are clipped by value in :meth:`configure_gradient_clipping`
       unless the Trainer sets its own ``gradient_clip_val`` (then the Trainer's wins).
     - ``baselines``: ``{name: predictor}`` evaluated on the same batches with the same N,
@@ -47,6 +52,7 @@ class LearnedPredictorModule(L.LightningModule):
         grad_clip_value: float | None = 1.0,
         baselines: dict[str, nn.Module] | None = None,
         num_plot_scenes: int = 4,
+        eval_seed: int | None = 0,
     ):
         super().__init__()
         # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
@@ -67,8 +73,15 @@ class LearnedPredictorModule(L.LightningModule):
     def trainable(self) -> bool:
         return hasattr(self.net, "loss") and any(p.requires_grad for p in self.net.parameters())
 
-    def forward(self, batch: AgentBatch) -> Prediction:
-        return self.net.sample(batch, self.hparams.num_samples, mode=self.hparams.sample_mode)
+    def forward(self, batch: AgentBatch, generator: torch.Generator | None = None) -> Prediction:
+        kwargs = {} if self.hparams.sample_mode is None else {"mode": self.hparams.sample_mode}
+        return self.net.sample(batch, self.hparams.num_samples, generator=generator, **kwargs)
+
+    def _generator(self, batch_idx: int, k: int) -> torch.Generator | None:
+        if self.hparams.eval_seed is None:
+            return None
+        seed = (int(self.hparams.eval_seed) * 1_000_003 + batch_idx) * 101 + k
+        return torch.Generator(device=self.device).manual_seed(seed)
 
     def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
         if isinstance(batch, (AgentBatch, EpisodeBatch)):
@@ -101,27 +114,27 @@ class LearnedPredictorModule(L.LightningModule):
         self.clip_gradients(optimizer, gradient_clip_val=gradient_clip_val, gradient_clip_algorithm=gradient_clip_algorithm)
 
     # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, batch: AgentBatch, stage: str, metrics: nn.ModuleDict, baseline_metrics: nn.ModuleDict) -> Prediction:
+    def _evaluate(self, batch: AgentBatch, batch_idx: int, stage: str, metrics: nn.ModuleDict, baseline_metrics: nn.ModuleDict) -> Prediction:
         B = len(batch)
-        prediction = self(batch)
+        prediction = self(batch, self._generator(batch_idx, 0))
         for name, metric in metrics.items():
             metric.update(prediction, batch)
             self.log(f"{stage}/{name}", metric, batch_size=B, prog_bar=name == "minADE")
-        for key, predictor in self.baselines.items():
-            base = predictor.sample(batch, self.hparams.num_samples)
+        for k, (key, predictor) in enumerate(self.baselines.items(), start=1):
+            base = predictor.sample(batch, self.hparams.num_samples, generator=self._generator(batch_idx, k))
             for name, metric in baseline_metrics[key].items():
                 metric.update(base, batch)
                 self.log(f"{stage}_{key}/{name}", metric, batch_size=B)
         return prediction
 
     def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:
-        prediction = self._evaluate(batch, "val", self.val_metrics, self.val_baseline_metrics)
+        prediction = self._evaluate(batch, batch_idx, "val", self.val_metrics, self.val_baseline_metrics)
         if batch_idx == 0 and self.hparams.num_plot_scenes > 0:
             n = min(self.hparams.num_plot_scenes, len(batch))
             self._plot_cache = (batch.index(slice(0, n)).to("cpu"), prediction_slice(prediction, n).to("cpu"))
 
     def test_step(self, batch: AgentBatch, batch_idx: int) -> None:
-        self._evaluate(batch, "test", self.test_metrics, self.test_baseline_metrics)
+        self._evaluate(batch, batch_idx, "test", self.test_metrics, self.test_baseline_metrics)
 
     def predict_step(self, batch: AgentBatch, batch_idx: int, dataloader_idx: int = 0) -> Prediction:
         return self(batch)

@@ -108,7 +108,49 @@ def train_learned(cfg: DictConfig) -> dict:
     return {"metrics": metrics, "best_checkpoint": best}
 
 
-TASKS = {"prepare_data": prepare_data, "train_learned": train_learned}
+def load_weights(module: L.LightningModule, ckpt_path: str) -> None:
+    """Initialise ``module`` from a checkpoint's weights (not its trainer state: that is resuming)."""
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        weights = state["state_dict"]
+    except Exception as exc:
+        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+    missing, unexpected = module.load_state_dict(weights, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"checkpoint {path} does not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+
+
+def evaluate(cfg: DictConfig) -> dict:
+    """Evaluate the model (and its baselines) on ``eval_split``; the learned predictor's weights
+    come from ``ckpt_path``. Prints ADE / FDE / minADE / minFDE per predictor."""
+    dm = instantiate(cfg.data)
+    model = instantiate(cfg.model)
+    if cfg.get("ckpt_path"):
+        load_weights(model, cfg.ckpt_path)
+    elif getattr(model, "trainable", False):
+        raise ValueError(
+            "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
+            "predictor; model=rh and model=constant_velocity need none"
+        )
+    loggers = _instantiate_list(cfg.get("logger"))
+    trainer: L.Trainer = instantiate(cfg.trainer, logger=loggers or False, enable_checkpointing=False)
+    split = cfg.get("eval_split", "test")
+    dm.setup("test")
+    loader = dm.val_dataloader() if split == "val" else dm.test_dataloader()
+    res = trainer.test(model, dataloaders=loader, verbose=False)
+    metrics = {k: float(v) for k, v in (res[0] if res else {}).items()}
+    out = _output_dir(cfg)
+    write_json_atomic({"metrics": metrics, "split": split, "ckpt_path": cfg.get("ckpt_path")}, out / "metrics.json")
+    console = _console()
+    console.print(results_table(metrics, f"Evaluation on the {split} split (N = {model.hparams.num_samples})"))
+    console.print(f"metrics: {out / 'metrics.json'}")
+    return {"metrics": metrics}
+
+
+TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "evaluate": evaluate}
 
 
 def run(cfg: DictConfig) -> dict:

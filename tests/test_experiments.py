@@ -79,3 +79,34 @@ def test_train_learned_ddp_spawn_two_cpu_processes(tmp_path):
     cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer=ddp_sim", "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limit_eval_samples=128", "logger=none"])
     out = run(cfg)
     assert out["metrics"]["val/minADE"] > 0
+
+
+def test_train_then_evaluate_metrics_agree(tmp_path):
+    """Validation metrics at the end of training equal those of evaluating the saved weights."""
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "data.limit_eval_samples=96", "logger=none"]
+    trained = run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=3", "trainer.val_check_interval=3"]))
+    last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    ev = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}"]))["metrics"]
+    for name in ("minADE", "ADE", "minFDE"):
+        assert ev[f"test/{name}"] == pytest.approx(trained["metrics"][f"val/{name}"], rel=1e-5), name
+        assert ev[f"test_rh/{name}"] == pytest.approx(trained["metrics"][f"val_rh/{name}"], rel=1e-5), name
+
+
+def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
+    from mpf_train.run import run
+
+    with pytest.raises(ValueError, match="needs ckpt_path"):
+        run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA]))
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.ckpt is unreadable or corrupt"):
+        run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, f"ckpt_path={bad}"]))
+
+
+def test_evaluate_rh_without_checkpoint(tmp_path):
+    from mpf_train.run import run
+
+    m = run(_cfg(tmp_path, ["experiment=evaluate", "model=rh", *TINY_DATA, "eval_split=val", "data.limit_eval_samples=64", "logger=none"]))["metrics"]
+    assert m["test/minADE"] > 0 and m["test/minADE"] <= m["test/ADE"]

@@ -6,7 +6,7 @@ defaults:
 
 _target_: mpf_train.lit_learned.LearnedPredictorModule
 num_samples: 20
-sample_mode: full
+sample_mode: null
 grad_clip_value: null
 num_plot_scenes: 4
 optimizer: null
