@@ -12,7 +12,7 @@ from models.geometry import agent_to_world, heading_to_agent, heading_to_world, 
 from mpf_train.data.datamodule import EpisodeDataset, SampleDataset
 from mpf_train.data.raw import DataError, RawLanes
 from mpf_train.data.samples import SampleParams
-from mpf_train.data.store import Store, StoreParams, get_or_build
+from mpf_train.data.store import CorruptStoreError, Store, StoreParams, get_or_build
 from tests.conftest import FakeSource, make_recording, straight_lanes
 
 
@@ -47,7 +47,7 @@ def test_cache_reused_and_keyed(tmp_path, fake_source):
     assert get_or_build(other, tmp_path).path != s1.path
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip", "manifest", "no_manifest"])
+@pytest.mark.parametrize("damage", ["truncate", "flip", "manifest", "no_manifest", "manifest_keys", "manifest_list", "file_entry"])
 def test_corrupt_cache_is_rebuilt(tmp_path, fake_source, damage):
     store = get_or_build(fake_source, tmp_path)
     f = store.path / "train" / "track.npy"
@@ -60,13 +60,43 @@ def test_corrupt_cache_is_rebuilt(tmp_path, fake_source, damage):
         f.write_bytes(bytes(data))
     elif damage == "manifest":
         (store.path / "manifest.json").write_text("{ not json")
+    elif damage in ("manifest_keys", "file_entry"):
+        m = json.loads((store.path / "manifest.json").read_text())
+        if damage == "manifest_keys":
+            del m["params"]
+        else:
+            del m["splits"]["train"]["files"]["track"]
+        (store.path / "manifest.json").write_text(json.dumps(m))
+    elif damage == "manifest_list":
+        (store.path / "manifest.json").write_text("[]")
     else:
         (store.path / "manifest.json").unlink()
-    with pytest.raises(Exception):
+    with pytest.raises(CorruptStoreError):
         Store.open(store.path)
     rebuilt = get_or_build(fake_source, tmp_path)
     assert fake_source.builds == 2
     assert Store.open(rebuilt.path).split("train").num_samples == store.split("train").num_samples
+
+
+def test_stale_temporary_folders_are_removed(tmp_path, fake_source):
+    from mpf_train.data.store import store_path
+
+    path = store_path(tmp_path, "fake", fake_source.describe(), StoreParams())
+    stale = tmp_path / f".{path.name}.tmp-99999-1"
+    (stale / "train").mkdir(parents=True)
+    get_or_build(fake_source, tmp_path)
+    assert not stale.exists() and path.exists()
+
+
+def test_lane_free_statistic_matches_the_samples(tmp_path):
+    """An agent whose query point is 53 m from every lane (beyond lane_radius = 50 m, inside the
+    grid reach of 50 + 10 / sqrt(2) m) gets no lane and is counted."""
+    rec = make_recording()
+    rec.xy[:, 3] = (100.0, -38.0)  # query point 15 m ahead (heading -pi/2): 53 m from the lane at y = 0
+    rec.heading[:, 3] = -math.pi / 2
+    split = get_or_build(FakeSource({"train": [rec]}, tag="far"), tmp_path).split("train")
+    b = SampleDataset(split).__getitems__(np.arange(split.num_samples))
+    assert int((~b.lane_mask.any(1)).sum()) == split.stats["samples_without_lanes"] > 0
 
 
 def test_failed_build_leaves_nothing_readable(tmp_path):
@@ -79,7 +109,7 @@ def test_failed_build_leaves_nothing_readable(tmp_path):
     with pytest.raises(DataError, match="heading"):
         get_or_build(Broken(), tmp_path)
     assert not any(p.name.endswith("manifest.json") for p in tmp_path.rglob("*"))
-    assert list(tmp_path.iterdir()) == []  # the temporary folder was removed
+    assert [p for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []  # the temporary folder was removed
 
 
 # ---------------------------------------------------------------------------- index

@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, RandomSampler, SequentialSampler
 
 from models.batch import AgentBatch, EpisodeBatch
-from mpf_train.data.raw import Source
+from mpf_train.data.raw import DataError, Source
 from mpf_train.data.samples import SampleAssembler, SampleParams
 from mpf_train.data.store import Store, StoreParams, StoreSplit, get_or_build
 
@@ -150,7 +150,8 @@ class MPFDataModule(L.LightningDataModule):
     # ------------------------------------------------------------------ datasets
     def sample_dataset(self, which: str, limit: int | None = None) -> SampleDataset:
         split = self.split(which)
-        ids = None if limit is None else np.arange(min(limit, split.num_samples))
+        # a limit takes samples evenly spread over the split (the index is sorted by agent)
+        ids = None if limit is None or limit >= split.num_samples else np.linspace(0, split.num_samples - 1, num=limit).astype(np.int64)
         return SampleDataset(split, self.sample_params, ids)
 
     def episode_dataset(self, which: str) -> EpisodeDataset:
@@ -173,6 +174,11 @@ class MPFDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         ds = self.sample_dataset("train", self.limit_train_samples)
+        if len(ds) == 0:
+            raise DataError(
+                f"the {self.split_names['train']!r} split of {self.store.path} has no samples: its tracks are shorter than "
+                f"{self.store_params.min_history_steps} history + {self.store_params.horizon} future steps"
+            )
         return self._loader(ds, min(self.batch_size, len(ds)), shuffle=True)
 
     def val_dataloader(self) -> DataLoader:

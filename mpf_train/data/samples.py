@@ -71,6 +71,38 @@ def to_agent_frame(state: np.ndarray, heading: np.ndarray, mask: np.ndarray, ori
     return np.where(mask[..., None], out, np.float32(0)).astype(np.float32, copy=False)
 
 
+def coarse_lane_points(lane_points: np.ndarray, segment_length: float) -> np.ndarray:
+    """``[Ls, Q, 2]`` lane points at most ~5 m apart (ends included): distances to them are
+    within ~2.5 m of the exact ones, enough for a radius test and a nearest-first order."""
+    n = lane_points.shape[1]
+    stride = max(1, int(5.0 // (segment_length / max(n - 1, 1))))
+    idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
+    return np.ascontiguousarray(lane_points[:, idx, :2], dtype=np.float32)
+
+
+def lane_candidates(cur: np.ndarray, map_idx: np.ndarray, maps: np.ndarray, grid_cand: np.ndarray, coarse: np.ndarray, sp):
+    """Grid candidates of each agent's lane query point.
+
+    ``cur [B, >=3]`` world (x, y, heading); returns ``cand [B, C]`` (pool indices, 0 where
+    unused), their coarse points ``[B, C, Q, 2]``, ``dq [B, C]`` squared distance from the
+    query point ``lane_forward_offset`` ahead, and ``ok [B, C]`` (a real candidate).
+    """
+    m = maps[map_idx]
+    q = cur[:, :2] + sp.lane_forward_offset * np.stack((np.cos(cur[:, 2]), np.sin(cur[:, 2])), -1)
+    cx = np.floor((q[:, 0] - m[:, X0]) / m[:, CELL]).astype(np.int64)
+    cy = np.floor((q[:, 1] - m[:, Y0]) / m[:, CELL]).astype(np.int64)
+    nxy = m[:, [NX, NY]].astype(np.int64)
+    inside = (cx >= 0) & (cy >= 0) & (cx < nxy[:, 0]) & (cy < nxy[:, 1])
+    cell = np.clip(m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * nxy[:, 1] + np.clip(cy, 0, None), 0, len(grid_cand) - 1)
+    cand = grid_cand[cell].astype(np.int64)
+    ok = (cand >= 0) & inside[:, None]
+    cand = np.where(ok, cand, 0)
+    pts = coarse[cand]
+    dqx = pts[..., 0] - q[:, None, None, 0].astype(np.float32)
+    dqy = pts[..., 1] - q[:, None, None, 1].astype(np.float32)
+    return cand, pts, _min_last(dqx * dqx + dqy * dqy), ok
+
+
 def _min_last(a: np.ndarray) -> np.ndarray:
     """``a.min(-1)`` for a short last axis (NumPy reduces short trailing axes slowly)."""
     out = np.minimum(a[..., 0], a[..., 1])
@@ -183,15 +215,8 @@ class SampleAssembler:
         return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
 
     def _coarse_lanes(self) -> np.ndarray:
-        """``[Ls, Q, 2]`` lane points at most ~5 m apart (ends included): distances to them are
-        within ~2.5 m of the exact ones, enough for a radius test and a nearest-first order."""
         if getattr(self, "_coarse", None) is None:
-            pts = self.split.arrays["lane_points"]
-            n = pts.shape[1]
-            spacing = self.store_params.segment_length / max(n - 1, 1)
-            stride = max(1, int(5.0 // spacing))
-            idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
-            self._coarse = np.ascontiguousarray(pts[:, idx, :2], dtype=np.float32)
+            self._coarse = coarse_lane_points(self.split.arrays["lane_points"], self.store_params.segment_length)
         return self._coarse
 
     def _lanes(self, cur: np.ndarray, map_idx: np.ndarray, origin: np.ndarray):
@@ -203,25 +228,11 @@ class SampleAssembler:
         if L == 0:
             z = np.zeros
             return z((B, 0, Pp, 3), np.float32), z((B, 0), bool), z((B, 0), np.float32), z((B, 0), np.float32), np.full((B, 0, S), -1, np.int64)
-        m = arr["maps"][map_idx]
-        q = cur[:, :2] + sp.lane_forward_offset * np.stack((np.cos(cur[:, 2]), np.sin(cur[:, 2])), -1)
-        cx = np.floor((q[:, 0] - m[:, X0]) / m[:, CELL]).astype(np.int64)
-        cy = np.floor((q[:, 1] - m[:, Y0]) / m[:, CELL]).astype(np.int64)
-        nxy = m[:, [NX, NY]].astype(np.int64)
-        inside = (cx >= 0) & (cy >= 0) & (cx < nxy[:, 0]) & (cy < nxy[:, 1])
-        gc = arr["grid_cand"]
-        cell = np.clip(m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * nxy[:, 1] + np.clip(cy, 0, None), 0, len(gc) - 1)
-        cand = gc[cell].astype(np.int64)  # [B, C]
-        cok = (cand >= 0) & inside[:, None]
-        candc = np.where(cok, cand, 0)
-        coarse = self._coarse_lanes()[candc]  # [B, C, Q, 2] float32
-        dqx = coarse[..., 0] - q[:, None, None, 0].astype(np.float32)
-        dqy = coarse[..., 1] - q[:, None, None, 1].astype(np.float32)
-        dq = _min_last(dqx * dqx + dqy * dqy)  # to the coarse points: a radius test needs no more
+        candc, coarse, dq, cok = lane_candidates(cur, map_idx, arr["maps"], arr["grid_cand"], self._coarse_lanes(), sp)
         dax = coarse[..., 0] - cur[:, None, None, 0].astype(np.float32)
         day = coarse[..., 1] - cur[:, None, None, 1].astype(np.float32)
         da = np.where(cok & (dq <= sp.lane_radius**2), _min_last(dax * dax + day * day), np.inf)
-        C = cand.shape[1]
+        C = candc.shape[1]
         k = min(L, C)
         part = np.argpartition(da, k - 1, axis=1)[:, :k] if C > k else np.broadcast_to(np.arange(C), (B, C)).copy()
         order = np.take_along_axis(part, np.argsort(np.take_along_axis(da, part, 1), axis=1), 1)

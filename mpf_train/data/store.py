@@ -23,6 +23,7 @@ missing, unreadable or disagrees with any file is rebuilt, never used.
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import logging
@@ -236,8 +237,9 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         "lane_segments": int(stats_lanes),
         "mean_speed": mean_speed,
         "samples_without_lanes": int(no_lane),
+        "grid_cells_saturated": int((arrays["grid_cand"][:, -1] >= 0).sum()),
         "one_sample_tracks": int(one_sample_tracks),
-        "duration_s": float(sum(r.num_frames for r in data.recordings) * data.recordings[0].dt),
+        "duration_s": float(sum(max(r.num_frames - 1, 0) for r in data.recordings) * data.recordings[0].dt),
         **counts,
         **fallbacks,
     }
@@ -245,18 +247,17 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
     return arrays, names, stats
 
 
-def _samples_without_lanes(state: np.ndarray, map_idx: np.ndarray, arrays: dict, params: StoreParams) -> int:
-    """Samples whose lane-query cell has no lane segment within reach (see lanes.py)."""
-    m = arrays["maps"][map_idx]
-    qx = state[:, 0] + params.lane_forward_offset * np.cos(state[:, 2])
-    qy = state[:, 1] + params.lane_forward_offset * np.sin(state[:, 2])
-    cx = np.floor((qx - m[:, X0]) / m[:, CELL]).astype(np.int64)
-    cy = np.floor((qy - m[:, Y0]) / m[:, CELL]).astype(np.int64)
-    inside = (cx >= 0) & (cy >= 0) & (cx < m[:, NX]) & (cy < m[:, NY])
-    cell = m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * m[:, NY].astype(np.int64) + np.clip(cy, 0, None)
-    cell = np.clip(cell, 0, len(arrays["grid_cand"]) - 1)
-    has = inside & (arrays["grid_cand"][cell, 0] >= 0)
-    return int((~has).sum())
+def _samples_without_lanes(state: np.ndarray, map_idx: np.ndarray, arrays: dict, params: StoreParams, chunk: int = 32768) -> int:
+    """Samples that get no lane segment: none within ``lane_radius`` of their query point,
+    by the same test as the sample assembly (``mpf_train.data.samples``)."""
+    from mpf_train.data.samples import coarse_lane_points, lane_candidates
+
+    coarse = coarse_lane_points(arrays["lane_points"], params.segment_length)
+    missing = 0
+    for a in range(0, len(state), chunk):  # bounded memory; vectorised within the chunk
+        _, _, dq, ok = lane_candidates(state[a : a + chunk], map_idx[a : a + chunk], arrays["maps"], arrays["grid_cand"], coarse, params)
+        missing += int((~(ok & (dq <= params.lane_radius**2)).any(1)).sum())
+    return missing
 
 
 # ---------------------------------------------------------------------------- disk I/O
@@ -284,13 +285,9 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp / "manifest.json.part", tmp / "manifest.json")
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if not (final / "manifest.json").exists():  # someone else's corrupt leftover: replace it
-                shutil.rmtree(final, ignore_errors=True)
-                os.rename(tmp, final)
-            # else: another process finished the same store first; ours is discarded
+        if final.exists():  # a corrupt leftover (get_or_build holds the lock): replace it
+            shutil.rmtree(final)
+        os.rename(tmp, final)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -341,6 +338,26 @@ class StoreSplit:
         return int(self.files["episodes"]["shape"][0])
 
 
+ARRAY_NAMES = (
+    "track", "rec", "agent_extent", "agent_type", "frame_ptr", "frame_agents", "samples", "episodes",
+    "lane_points", "lane_speed", "lane_width", "lane_succ", "maps", "grid_cand",
+)
+
+
+def _check_file(fpath: Path, meta: dict, verify: bool) -> None:
+    if not fpath.is_file():
+        raise CorruptStoreError(f"{fpath} is missing")
+    if "shape" in meta:
+        try:
+            arr = np.load(fpath, mmap_mode="r")
+        except Exception as exc:
+            raise CorruptStoreError(f"{fpath} is unreadable: {exc}") from exc
+        if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
+            raise CorruptStoreError(f"{fpath}: shape/dtype {arr.shape}/{arr.dtype} != manifest {meta['shape']}/{meta['dtype']}")
+    if verify and _crc32(fpath) != meta["crc32"]:
+        raise CorruptStoreError(f"{fpath}: checksum mismatch (corrupt file)")
+
+
 class Store:
     """An opened store: ``store.split("train")`` gives a :class:`StoreSplit`."""
 
@@ -374,22 +391,23 @@ class Store:
             raise CorruptStoreError(f"{mpath} is missing (partial store)") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CorruptStoreError(f"{mpath} is unreadable: {exc}") from exc
-        if manifest.get("version") != STORE_VERSION:
-            raise CorruptStoreError(f"{mpath}: store version {manifest.get('version')} != {STORE_VERSION}")
-        for split, info in manifest.get("splits", {}).items():
-            for name, meta in info["files"].items():
-                fpath = path / split / (name if name.endswith(".json") else f"{name}.npy")
-                if not fpath.is_file():
-                    raise CorruptStoreError(f"{fpath} is missing")
-                if "shape" in meta:
-                    try:
-                        arr = np.load(fpath, mmap_mode="r")
-                    except Exception as exc:
-                        raise CorruptStoreError(f"{fpath} is unreadable: {exc}") from exc
-                    if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
-                        raise CorruptStoreError(f"{fpath}: shape/dtype {arr.shape}/{arr.dtype} != manifest {meta['shape']}/{meta['dtype']}")
-                if verify and _crc32(fpath) != meta["crc32"]:
-                    raise CorruptStoreError(f"{fpath}: checksum mismatch (corrupt file)")
+        try:
+            if manifest.get("version") != STORE_VERSION:
+                raise CorruptStoreError(f"{mpath}: store version {manifest.get('version')} != {STORE_VERSION}")
+            StoreParams(**manifest["params"])
+            splits = manifest["splits"]
+            for split, info in splits.items():
+                files = info["files"]
+                absent = (set(ARRAY_NAMES) | {"names.json"}) - set(files)
+                if absent:
+                    raise CorruptStoreError(f"{mpath}: split {split!r} lists no {sorted(absent)}")
+                for name, meta in files.items():
+                    _check_file(path / split / (name if name.endswith(".json") else f"{name}.npy"), meta, verify)
+                info["stats"]["scenes"]
+        except CorruptStoreError:
+            raise
+        except (KeyError, TypeError, AttributeError, ValueError, OSError) as exc:
+            raise CorruptStoreError(f"{mpath} is malformed or its files are unreadable ({type(exc).__name__}: {exc})") from exc
         return cls(path, manifest)
 
 
@@ -403,14 +421,19 @@ def get_or_build(source: Source, root: str | Path, params: StoreParams | None = 
     description = source.describe()
     name = name or str(getattr(source, "name", description.get("source", "data")))
     path = store_path(root, name, description, params)
-    if path.exists():
-        try:
-            return Store.open(path, verify=verify)
-        except CorruptStoreError as exc:
-            log.warning("rebuilding corrupt store: %s", exc)
-            shutil.rmtree(path, ignore_errors=True)
-    t0 = time.perf_counter()
-    splits = source.build()
-    _write_store(path, description, params, splits)
-    log.info("built store %s in %.1f s", path, time.perf_counter() - t0)
-    return Store.open(path, verify=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.parent / f".{path.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one builder per store; others wait, then open it
+        if path.exists():
+            try:
+                return Store.open(path, verify=verify)
+            except CorruptStoreError as exc:
+                log.warning("rebuilding corrupt store: %s", exc)
+                shutil.rmtree(path, ignore_errors=True)
+        for stale in path.parent.glob(f".{path.name}.tmp-*"):  # left by a killed builder
+            shutil.rmtree(stale, ignore_errors=True)
+        t0 = time.perf_counter()
+        splits = source.build()
+        _write_store(path, description, params, splits)
+        log.info("built store %s in %.1f s", path, time.perf_counter() - t0)
+        return Store.open(path, verify=False)

@@ -46,6 +46,15 @@ def _ensure_sumo_home() -> None:
         os.environ["SUMO_HOME"] = spec.submodule_search_locations[0]
 
 
+def _sumo_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("libsumo")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def resco_dir() -> Path:
     """The ``nets/RESCO`` folder shipped by ``sumo-rl`` (found without importing sumo-rl)."""
     spec = importlib.util.find_spec("sumo_rl")
@@ -228,8 +237,8 @@ class SumoSource:
         self.splits = {k: (float(v[0]), float(v[1])) for k, v in (splits or {"train": (0, duration)}).items()}
         windows = sorted(self.splits.values())
         for (a0, a1), (b0, _) in zip(windows, windows[1:]):
-            if b0 < a1:
-                raise DataError(f"split windows overlap: {self.splits}")
+            if b0 <= a1:  # touching windows would share a frame; gaps >= history + future are advised
+                raise DataError(f"split windows overlap or touch: {self.splits}")
         for name, (s0, s1) in self.splits.items():
             if not 0 <= s0 < s1 <= self.duration:
                 raise DataError(f"split {name!r} window [{s0}, {s1}] must lie inside [0, duration={self.duration}]")
@@ -250,6 +259,7 @@ class SumoSource:
 
         return {
             "source": "sumo",
+            "sumo_version": _sumo_version(),
             "network": self.network,
             "net_file": stamp(self.net_path),
             "route_files": [stamp(p) for p in self.route_paths],
