@@ -39,7 +39,8 @@ class LearnedPredictorModule(L.LightningModule):
       rule-hierarchy predictor); they are not trained here.
     - Logs ``train/loss|nll|kl|mi``, ``val/{ADE,FDE,minADE,minFDE}`` (N = ``num_samples``),
       ``val_<name>/...``, ``test/...``, ``test_<name>/...``; with a TensorBoard logger, a
-      figure ``val/samples`` of the first ``num_plot_scenes`` validation scenes per epoch.
+      figure ``val/samples`` of the first ``num_plot_scenes`` validation scenes per epoch and,
+      for a planner baseline (one with ``branch_distribution``), ``val_<name>/tree``.
     """
 
     def __init__(
@@ -143,9 +144,20 @@ class LearnedPredictorModule(L.LightningModule):
         cache, self._plot_cache = self._plot_cache, None
         if cache is None or self.trainer.sanity_checking or not self.trainer.is_global_zero:
             return
-        for logger in self.loggers:
-            if isinstance(logger, TensorBoardLogger):
-                logger.experiment.add_figure("val/samples", plot_predictions(*cache), global_step=self.global_step)
+        writers = [lg.experiment for lg in self.loggers if isinstance(lg, TensorBoardLogger)]
+        if not writers:
+            return
+        figures = {"val/samples": plot_predictions(*cache)}
+        for key, predictor in self.baselines.items():
+            if hasattr(predictor, "branch_distribution"):  # a planner: its tree (the paper's Fig. 3)
+                from mpf_train.rh_plot import plot_rh_tree
+
+                with torch.no_grad():
+                    dist = predictor.branch_distribution(cache[0].to(self.device))
+                figures[f"val_{key}/tree"] = plot_rh_tree(cache[0], dist, 0)
+        for writer in writers:
+            for tag, fig in figures.items():
+                writer.add_figure(tag, fig, global_step=self.global_step)
 
 
 def prediction_slice(prediction: Prediction, n: int) -> Prediction:

@@ -33,18 +33,29 @@ def _cfg(tmp_path, overrides):
     return cfg
 
 
-def test_train_learned_fast_dev_run(tmp_path):
+def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
     from mpf_train.run import run
 
-    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limit_eval_samples=128"])
+    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limit_eval_samples=128"])
     out = run(cfg)
     m = out["metrics"]
     for key in ("val/ADE", "val/FDE", "val/minADE", "val/minFDE", "val_cv/ADE", "val_cv/minFDE"):
         assert key in m and m[key] == m[key] and m[key] > 0, key
     assert m["val/minADE"] <= m["val/ADE"] + 1e-6
     assert abs(m["val_cv/ADE"] - m["val_cv/minADE"]) < 1e-5  # N identical CV samples
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = next((tmp_path / "out" / "tensorboard").rglob("events.out.tfevents.*"))
+    assert {"val/samples", "val_rh/tree"} <= set(EventAccumulator(str(events.parent)).Reload().Tags()["images"])
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert saved["metrics"]["val/minADE"] == pytest.approx(m["val/minADE"])
+
+
+def test_train_learned_fast_dev_run(tmp_path):
+    from mpf_train.run import run
+
+    out = run(_cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limit_eval_samples=128"]))
+    assert out["metrics"]["val/minADE"] > 0
 
 
 def test_train_then_resume_and_evaluate_agree(tmp_path):
