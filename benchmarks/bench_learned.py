@@ -45,7 +45,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     B, N = args.batch_size, args.num_samples
-    batch = make_synthetic_batch(B, num_hist=5, horizon=8, num_neighbors=8, seed=0)
+    # the default data config's lane slots (48 segments of 10 points) and the reference's 8 neighbours
+    batch = make_synthetic_batch(B, num_hist=5, horizon=8, num_neighbors=8, num_lanes=48, lane_points=10, seed=0)
     model = Trajectron()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     results: dict[str, float | int | str] = {
