@@ -10,7 +10,15 @@ import torch
 from mpf_train.data.raw import RawLanes, RawRecording, SplitData
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Test tensors are small: one intra-op thread is faster, and far faster on a busy CPU."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def straight_lanes(length: float = 400.0) -> RawLanes:

@@ -1,19 +1,9 @@
 import math
 
-import pytest
 import torch
 
 from models.constant_velocity import ConstantVelocity
 from mpf_train.data.synthetic import make_synthetic_batch
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_straight_line_is_extrapolated_exactly():

@@ -1,4 +1,3 @@
-import pytest
 import torch
 
 from models.dynamics import (
@@ -8,15 +7,6 @@ from models.dynamics import (
     unicycle_rollout,
     unicycle_step,
 )
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _rk4_rollout(state0, controls, dt, substeps=1000):

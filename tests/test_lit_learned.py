@@ -18,14 +18,6 @@ from mpf_train.lit_learned import LearnedPredictorModule
 from mpf_train.metrics import displacement_errors
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "model"
 SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hidden=16, fut_hidden=16, dec_hidden=32)
 

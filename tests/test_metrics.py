@@ -8,15 +8,6 @@ from mpf_train.data.synthetic import make_synthetic_batch
 from mpf_train.metrics import ADE, FDE, MinADE, MinFDE, displacement_errors
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _case():
     """Two agents, N = 2 samples, T = 3; agent 1's last future step is unobserved."""
     batch = make_synthetic_batch(2, horizon=3)

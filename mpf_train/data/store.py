@@ -148,7 +148,7 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
     agent_names, rec_names = [], []
     cell_off = agent_off = frame_off = fa_off = 0
     counts: dict[str, int] = {}
-    H, T, hmin = params.history_steps, params.horizon, params.min_history_steps
+    T, hmin = params.horizon, params.min_history_steps
     one_sample_tracks = 0
     for r, rec in enumerate(data.recordings):
         rec.validate()

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.batch import BICYCLE, MOTORCYCLE, OTHER, PEDESTRIAN, VEHICLE
+from models.batch import BICYCLE, MOTORCYCLE, PEDESTRIAN, VEHICLE
 from mpf_train.data.raw import DataError, RawLanes, RawRecording, SplitData
 
 ROAD_CLASSES = ("passenger",)
