@@ -27,15 +27,21 @@ def _output_dir(cfg: DictConfig) -> Path:
     return out
 
 
-def prepare_data(cfg: DictConfig) -> dict:
-    """Build (or reuse) the store, print the statistics table, save JSON and scene plots."""
+def _prepare(cfg: DictConfig):
+    """Instantiate the DataModule, build (or reuse) its store, print and save its statistics."""
     dm = instantiate(cfg.data)
     dm.prepare_data()
     stats = dm.stats()
     name = getattr(dm.source, "name", "dataset")
-    print_stats(stats, title=f"Dataset statistics: {name} (dt = {dm.split('train').dt:g} s)", console=_console())
+    print_stats(stats, title=f"Dataset statistics: {name} (dt = {dm.split(dm.store.split_names[0]).dt:g} s)", console=_console())
+    write_json_atomic(stats, _output_dir(cfg) / "dataset_stats.json")
+    return dm, stats
+
+
+def prepare_data(cfg: DictConfig) -> dict:
+    """Build (or reuse) the store, print the statistics table, save JSON and scene plots."""
+    dm, stats = _prepare(cfg)
     out = _output_dir(cfg)
-    write_json_atomic(stats, out / "dataset_stats.json")
     plots = []
     split = "val" if "val" in dm.store.split_names else dm.store.split_names[0]
     ds = dm.sample_dataset(split)
@@ -79,7 +85,7 @@ def results_table(metrics: dict[str, float], title: str) -> Table:
 
 def train_learned(cfg: DictConfig) -> dict:
     """Train the learned predictor alone; validate it next to the constant-velocity baseline."""
-    dm = instantiate(cfg.data)
+    dm, _ = _prepare(cfg)
     model = instantiate(cfg.model)
     callbacks = _instantiate_list(cfg.get("callbacks"))
     loggers = _instantiate_list(cfg.get("logger"))
