@@ -12,6 +12,16 @@ Pipeline per batch of agents (everything batched, in the agent frame, on the bat
    branch, with the other agents at constant velocity;
 4. the Boltzmann distribution ``p = softmax(R / zeta)`` over the valid branches and ``N`` i.i.d.
    samples (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
+   ``importance_weight > 0`` adds the tree's importance prior as a base measure (off by default).
+
+Why the paper's design predicted hard brakes on real traffic (SUMO Cologne, and fixed here by
+defaults of the tree and of ``configs/rules/default.yaml``): (a) the mean-robustness term of eq. (1)
+rewarded margin without bound, and the speed-limit margin ``limit - speed`` is largest standing
+still; (b) the hard-brake terminal had the second-highest importance, so every node had a
+brake child, and every non-accelerating child of a stopped node repeated the same standstill
+(about 7 copies of the top branch per tree, each with its own Boltzmann weight); (c) followers
+at constant velocity and a zero speed-limit tolerance ranked many real trajectories below
+braking ones.
 
 ``zeta`` and the rule scales are parameters (``log_zeta``, each rule's ``log_scale``): the path
 from them to ``log_probs`` is differentiable.
@@ -90,6 +100,15 @@ class RHPredictor(nn.Module):
         num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels,
             grid_heading_changes, brake_decel, feasibility limits, importance penalties:
             see :class:`SplineTree`.
+        brake_prior: importance of the hard-brake terminal (the constant-speed one has 3, lane
+            terminals 2 - penalties, the grid 1 - penalties); 0 makes it an emergency option
+            that enters the tree only where fewer than ``max_children`` better candidates are
+            feasible (see :class:`SplineTree`).
+        dedup_tolerance: siblings whose segments coincide within this distance (m) are kept once.
+        importance_weight: ``w`` of an optional base measure, ``p ~ exp(R / zeta + w I)`` with
+            ``I`` the branch's summed tree importance (0 = the paper's ``softmax(R / zeta)``).
+            The defaults ``temperature = 4.4``, ``importance_weight = 1.0`` are the maximum-
+            likelihood fit (:mod:`models.rh_calibration`) on 4,096 SUMO Cologne training samples.
         smooth_reward: use the smooth step in the reward (for gradients through the step).
         gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
         stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
@@ -98,7 +117,7 @@ class RHPredictor(nn.Module):
     def __init__(
         self,
         hierarchy: RuleHierarchy | str | Mapping | Sequence | None = None,
-        temperature: float = 0.5,
+        temperature: float = 4.4,
         learn_temperature: bool = True,
         num_lane_hypotheses: int = 1,
         route_depth: int = 6,
@@ -109,10 +128,10 @@ class RHPredictor(nn.Module):
         lane_heading_weight: float = 2.0,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
+        lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
         lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
-        grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
         grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
         brake_decel: float = -6.0,
         v_min: float = -2.0,
@@ -125,6 +144,9 @@ class RHPredictor(nn.Module):
         accel_penalty: float = 0.3,
         offset_penalty: float = 0.4,
         heading_penalty: float = 2.0,
+        brake_prior: float = 0.0,
+        dedup_tolerance: float = 0.2,
+        importance_weight: float = 1.0,
         smooth_reward: bool = False,
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
@@ -144,8 +166,9 @@ class RHPredictor(nn.Module):
         self.tree = SplineTree(
             num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels, grid_heading_changes,
             brake_decel, v_min, v_max, max_heading, a_min, a_max, max_yaw_rate, curvature_factor,
-            accel_penalty, offset_penalty, heading_penalty,
+            accel_penalty, offset_penalty, heading_penalty, brake_prior, dedup_tolerance,
         )
+        self.register_buffer("importance_weight", torch.tensor(float(importance_weight)))
         self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
         self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
         self.stl_approx, self.stl_temperature = stl_approx, stl_temperature
@@ -181,6 +204,7 @@ class RHPredictor(nn.Module):
             ego_extent=batch.agent_extent, neigh_xy=neigh_xy, neigh_heading=neigh_heading,
             neigh_extent=batch.neigh_extent, neigh_valid=neigh_valid,
             route_points=route.points, route_speed_limit=route.speed_limit, route_valid=route.valid,
+            neigh_follower=RuleContext.followers(batch.neigh_hist[:, :, -1], batch.neigh_extent, batch.agent_extent),
         )
         signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces)
         return route, tree, signals
@@ -200,7 +224,8 @@ class RHPredictor(nn.Module):
         no_feasible = ~valid.any(-1)
         fallback = (tree.kinds == FIXED_CONSTANT).all(-1)  # the constant-speed branch
         usable = valid | (no_feasible[:, None] & fallback)
-        logits = torch.where(usable, rewards / self.zeta, torch.full_like(rewards, -math.inf))
+        energy = rewards / self.zeta + self.importance_weight * tree.importance
+        logits = torch.where(usable, energy, torch.full_like(rewards, -math.inf))
         log_probs = torch.log_softmax(logits, -1)
 
         self.agents_seen += B

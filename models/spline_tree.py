@@ -6,7 +6,10 @@ candidate terminal states at the end of its stage; each edge is a cubic Hermite 
 axis between (position, velocity) states, velocity = ``v (cos psi, sin psi)``. Candidates:
 
 - two fixed terminals: constant speed straight ahead, and a hard brake at ``brake_decel``
-  (-6 m/s^2; the deceleration is reduced so that the speed stops at 0 within the stage);
+  (-6 m/s^2; the deceleration is reduced so that the speed stops at 0 within the stage). The
+  brake's importance is ``brake_prior`` (default 0: an emergency option that becomes a child only
+  where fewer than ``max_children`` nominal candidates are feasible; with a high prior every node
+  had a brake child and a Boltzmann distribution over the leaves put a fixed share on stopping);
 - lane terminals, per route hypothesis: at the arc length reached with each acceleration of
   ``lane_accels`` (m/s^2) from the node's projection onto the route, offset laterally by each
   of ``lane_offsets`` (m, positive left), with the route heading;
@@ -21,6 +24,11 @@ per node by an importance score (a fixed prior per candidate: fixed terminals fi
 terminals, then the grid, each penalised by ``|accel|``, ``|offset|`` and ``|heading change|``;
 infeasible candidates last) become its children. So ``K = prod(max_children)`` leaves per agent
 with a validity mask (a leaf is valid when every segment on its branch is feasible).
+
+Siblings whose segments coincide within ``dedup_tolerance`` m (middle and end samples) are
+kept once: the more important one stays, the other is treated like an infeasible candidate, so
+no trajectory is weighted by its multiplicity in the tree. ``TrajectoryTree.importance`` is the
+summed prior of each leaf's terminals.
 
 The root is the agent's current state: position (0, 0), heading 0 (the agent frame) and the
 current speed; every branch starts there.
@@ -47,7 +55,9 @@ class TrajectoryTree:
 
     - ``positions [B, K, T, 2]`` (m), ``headings [B, K, T]`` (rad), ``speeds [B, K, T]``
       (signed, m/s), ``accelerations [B, K, T]`` (longitudinal, m/s^2), ``yaw_rates [B, K, T]``.
-    - ``valid [B, K]`` every segment of the branch is feasible.
+    - ``valid [B, K]`` every segment of the branch is feasible (and no segment duplicates a
+      sibling of higher importance).
+    - ``importance [B, K]`` sum over the stages of the importance prior of the branch's terminals.
     - ``kinds [B, K, num_stages]`` terminal kind per stage (``FIXED_CONSTANT`` ...),
       ``hypothesis [B, K, num_stages]`` route hypothesis of lane terminals (-1 otherwise).
     - ``num_children`` children per node, per stage.
@@ -62,6 +72,7 @@ class TrajectoryTree:
     accelerations: Tensor
     yaw_rates: Tensor
     valid: Tensor
+    importance: Tensor
     kinds: Tensor
     hypothesis: Tensor
     num_children: tuple[int, ...]
@@ -94,10 +105,10 @@ class SplineTree:
         self,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-2.0, -1.0, 0.0, 1.0, 2.0),
+        lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
         lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
-        grid_accels: Sequence[float] = (-2.0, 0.0, 2.0),
+        grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
         grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
         brake_decel: float = -6.0,
         v_min: float = -2.0,
@@ -110,6 +121,8 @@ class SplineTree:
         accel_penalty: float = 0.3,
         offset_penalty: float = 0.4,
         heading_penalty: float = 2.0,
+        brake_prior: float = 0.0,
+        dedup_tolerance: float = 0.2,
     ):
         if num_stages < 1:
             raise ValueError("num_stages must be >= 1")
@@ -118,6 +131,7 @@ class SplineTree:
             raise ValueError(f"max_children must be a positive int or {num_stages} positive ints, got {max_children}")
         self.num_stages, self.max_children = num_stages, tuple(mc)
         self.brake_decel = float(brake_decel)
+        self.brake_prior, self.dedup_tolerance = float(brake_prior), float(dedup_tolerance)
         self.limits = dict(v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
                            max_yaw_rate=max_yaw_rate, curvature_factor=curvature_factor)
         lane = list(itertools.product(lane_accels, lane_offsets))
@@ -164,7 +178,7 @@ class SplineTree:
         heads.append(h[..., None].expand(B, N, 2))
         speeds.append(torch.cat((v[..., None], brake_v), -1))
         avail.append(torch.ones(B, N, 2, dtype=torch.bool, device=dev))
-        prior.append(torch.tensor([3.0, 2.9], device=dev).expand(B, N, 2))
+        prior.append(torch.tensor([3.0, self.brake_prior], device=dev).expand(B, N, 2))
         kind.append(torch.tensor([FIXED_CONSTANT, FIXED_BRAKE], device=dev))
         hyp.append(torch.full((2,), -1, device=dev))
         # lane terminals
@@ -251,6 +265,24 @@ class SplineTree:
         """Feasibility filter per sample (same shapes in, bool out); 1e-3 tolerance on bounds."""
         return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, yaw_rate, curvature)
 
+    def _duplicates(self, seg: dict[str, Tensor], ok: Tensor, prior: Tensor) -> Tensor:
+        """``[B, N, C]``: the candidate's segment coincides (every sample within
+        ``dedup_tolerance`` m at its middle and end samples) with a feasible sibling of higher importance (ties: lower index).
+        Without this, near-identical branches (e.g. every non-accelerating child of a node that has
+        braked to a stop, or the constant-speed and zero-acceleration lane terminals on a
+        straight lane) each carry their own Boltzmann weight, so a single trajectory gets the mass
+        of its multiplicity in the tree."""
+        n, B, N, C = seg["x"].shape
+        gap = None
+        for j in sorted({(n - 1) // 2, n - 1}):  # the segment's middle and end samples
+            xy = torch.stack((seg["x"][j], seg["y"][j]), -1).reshape(B * N, C, 2)
+            d = torch.cdist(xy, xy).reshape(B, N, C, C)
+            gap = d if gap is None else torch.maximum(gap, d)
+        idx = torch.arange(C, device=gap.device)
+        before = (prior[..., None, :] > prior[..., :, None]) | (
+            (prior[..., None, :] == prior[..., :, None]) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
+        return ((gap <= self.dedup_tolerance) & before & ok[..., None, :]).any(-1)
+
     def _feasible_segments(self, seg: dict[str, Tensor]) -> Tensor:
         """``[B, N, C]``: every sample of the segment passes the filter (heading via its cosine)."""
         heading_ok = seg["cos"] >= math.cos(self.limits["max_heading"]) - 1e-6
@@ -265,12 +297,15 @@ class SplineTree:
         h = torch.zeros(B, 1, device=dev)
         v = speed[:, None].float()
         node_valid = torch.ones(B, 1, dtype=torch.bool, device=dev)
+        importance = torch.zeros(B, 1, device=dev)
         stages, kinds, hyps, children = [], [], [], []
         for stage, n in enumerate(self.stage_steps(horizon)):
             tau = n * dt
             end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
             seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
             ok = avail & self._feasible_segments(seg)
+            if self.dedup_tolerance > 0:
+                ok = ok & ~self._duplicates(seg, ok, prior)
             score = torch.where(ok, prior, prior - 1e3)
             k = min(self.max_children[stage], score.shape[-1])
             idx = score.topk(k, dim=-1).indices  # [B, N, k]
@@ -287,6 +322,7 @@ class SplineTree:
             pos = torch.stack((pick_t(seg["x"]), pick_t(seg["y"])), -1)
             heading = torch.atan2(pick_t(seg["sin"]), pick_t(seg["cos"]))
             stages.append((pos, heading, pick_t(seg["speed"]), pick_t(seg["accel"]), pick_t(seg["yaw_rate"])))
+            importance = (importance[..., None] + prior.gather(2, idx)).reshape(B, N * k)
             kinds.append(kind[idx].reshape(B, N * k))
             hyps.append(hyp[idx].reshape(B, N * k))
             children.append(k)
@@ -305,7 +341,7 @@ class SplineTree:
         pieces = [(st[0], st[1], st[2], t0) for st, t0 in zip(stages, first)]
         return TrajectoryTree(
             positions=fields[0], headings=fields[1], speeds=fields[2], accelerations=fields[3],
-            yaw_rates=fields[4], valid=node_valid,
+            yaw_rates=fields[4], valid=node_valid, importance=importance,
             kinds=torch.stack([expand(x, s) for s, x in enumerate(kinds)], -1),
             hypothesis=torch.stack([expand(x, s) for s, x in enumerate(hyps)], -1),
             num_children=tuple(children), pieces=pieces,

@@ -33,11 +33,17 @@ from torch import Tensor, nn
 
 from rules.traffic import RULES, Rule, TrajectorySignals
 
+# The paper's four rules (= configs/rules/default.yaml). Beyond the rule classes' bare defaults:
+# robustness saturates once a rule is comfortably satisfied (collision: 2 m clearance, speed limit:
+# 1 m/s under it), so eq. (1)'s mean term stops rewarding ever more margin, which favoured
+# standing still; the collision rule leaves out followers and checks the first 2 s (steps 0-3 at
+# dt = 0.5 s), where the constant-velocity model of the others holds; the speed limit tolerates
+# drivers' personal speed factor (20 %).
 DEFAULT_RULES = (
-    {"name": "collision"},
+    {"name": "collision", "saturation": 2.0, "ignore_followers": True, "interval": [0, 3]},
     {"name": "lane_keeping"},
     {"name": "lane_heading"},
-    {"name": "speed_limit"},
+    {"name": "speed_limit", "saturation": 1.0, "relative_tolerance": 0.2},
 )
 
 

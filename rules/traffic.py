@@ -48,6 +48,8 @@ class RuleContext:
       [B, M]``, ``neigh_extent [B, M, 2]``, ``neigh_valid [B, M]``.
     - ``route_points [B, H, R, 3]`` followed-lane hypotheses (x, y, heading), ``route_speed_limit
       [B, H, R]`` (m/s), ``route_valid [B, H]``; ``None`` when there is no lane at all.
+    - ``neigh_follower [B, M]`` (optional) the others that follow the ego (see :meth:`followers`),
+      left out of the collision rule when it ``ignore_followers``.
     """
 
     ego_extent: Tensor
@@ -58,6 +60,16 @@ class RuleContext:
     route_points: Tensor | None = None
     route_speed_limit: Tensor | None = None
     route_valid: Tensor | None = None
+    neigh_follower: Tensor | None = None
+
+    @staticmethod
+    def followers(neigh_state: Tensor, neigh_extent: Tensor, ego_extent: Tensor, max_heading: float = math.pi / 4) -> Tensor:
+        """``[B, M]`` followers: other agents entirely behind the ego's rear bumper at the current
+        step (agent frame: ego at the origin, heading 0) and driving the same way (heading
+        within ``max_heading``). ``neigh_state [B, M, 8]``, extents ``[B, M, 2]`` / ``[B, 2]``."""
+        front = neigh_state[..., 0] + 0.5 * neigh_extent[..., 0]
+        same_way = neigh_state[..., 7] > math.cos(max_heading) * torch.sqrt(neigh_state[..., 6] ** 2 + neigh_state[..., 7] ** 2)
+        return (front < -0.5 * ego_extent[:, None, 0]) & same_way
 
     @staticmethod
     def constant_velocity(neigh_state: Tensor, neigh_valid: Tensor, horizon: int, dt: float) -> tuple[Tensor, Tensor]:
@@ -84,7 +96,7 @@ class TrajectorySignals:
                  pieces: list[tuple[Tensor, Tensor, Tensor, int]] | None = None):
         self.xy, self.heading, self.speed, self.context = xy, heading, speed, context
         self.pieces = pieces if pieces is not None else [(xy, heading, speed, 0)]
-        self._clearance: dict[int, Tensor] = {}
+        self._clearance: dict[tuple[int, bool], Tensor] = {}
 
     @property
     def num_branches(self) -> int:
@@ -99,15 +111,17 @@ class TrajectorySignals:
             out.append(x.unsqueeze(-2).expand(*x.shape[:-1], K // N, x.shape[-1]).reshape(*x.shape[:-2], K, x.shape[-1]))
         return out[0] if len(out) == 1 else torch.cat(out, -1)
 
-    def clearance(self, candidates: int = 4) -> Tensor:
+    def clearance(self, candidates: int = 4, ignore_followers: bool = False) -> Tensor:
         """``[B, K, T]`` separating-axis distance (m) between the agent's box and the nearest
         other agent's box (``FAR`` if none; negative iff the boxes overlap), evaluated for the
-        ``candidates`` nearest others per sample (see the module doc)."""
-        if candidates not in self._clearance:
-            self._clearance[candidates] = self._compute_clearance(candidates)
-        return self._clearance[candidates]
+        ``candidates`` nearest others per sample (see the module doc); ``ignore_followers``: without
+        the context's ``neigh_follower``."""
+        key = (candidates, bool(ignore_followers) and self.context.neigh_follower is not None)
+        if key not in self._clearance:
+            self._clearance[key] = self._compute_clearance(*key)
+        return self._clearance[key]
 
-    def _compute_clearance(self, candidates: int) -> Tensor:
+    def _compute_clearance(self, candidates: int, ignore_followers: bool = False) -> Tensor:
         ctx = self.context
         B, K, T, _ = self.xy.shape
         M = ctx.neigh_xy.shape[1]
@@ -117,7 +131,7 @@ class TrajectorySignals:
         nb_half = 0.5 * ctx.neigh_extent  # [B, M, 2]
         ego_bound = torch.linalg.vector_norm(ego_half, dim=-1)  # bounding-circle radii
         nb_bound = torch.linalg.vector_norm(nb_half, dim=-1)  # [B, M]
-        nb_valid = ctx.neigh_valid
+        nb_valid = ctx.neigh_valid & ~ctx.neigh_follower if ignore_followers else ctx.neigh_valid
         nb_xy = torch.where(nb_valid[:, :, None, None], ctx.neigh_xy, torch.zeros_like(ctx.neigh_xy))  # [B, M, T, 2]
         # augmented neighbour vectors (-2 n, 1, |n|^2): (e, |e|^2, 1) . (-2 n, 1, |n|^2) = |e - n|^2
         nb_aug = torch.cat((-2.0 * nb_xy, torch.ones_like(nb_xy[..., :1]), (nb_xy * nb_xy).sum(-1, keepdim=True)), -1)
@@ -199,17 +213,22 @@ class Rule(nn.Module):
     """An ``Always`` traffic rule: ``forward(signals) -> [B, K]`` robustness in (-1, 1).
 
     Subclasses set ``needs_lane`` and build ``self.formula`` over :class:`TrajectorySignals`.
-    ``interval`` is the step interval of the ``Always`` (default: the whole horizon)."""
+    ``interval`` is the step interval of the ``Always`` (default: the whole horizon);
+    ``saturation`` (rule unit, ``None`` = unbounded as in the paper) caps the robustness before the
+    squashing, see :meth:`forward`."""
 
     name = "rule"
     needs_lane = False
 
-    def __init__(self, scale: float = 1.0, interval: Sequence[int | None] | None = None):
+    def __init__(self, scale: float = 1.0, interval: Sequence[int | None] | None = None,
+                 saturation: float | None = None):
         super().__init__()
         if scale <= 0:
             raise ValueError(f"{type(self).__name__}: scale must be > 0, got {scale}")
+        if saturation is not None and saturation <= 0:
+            raise ValueError(f"{type(self).__name__}: saturation must be > 0 or None, got {saturation}")
         self.log_scale = nn.Parameter(torch.tensor(math.log(scale)))
-        self.interval = interval
+        self.interval, self.saturation = interval, saturation
         self.formula: Formula = Always(self.predicate(), interval)
 
     @property
@@ -224,7 +243,13 @@ class Rule(nn.Module):
         return self.formula.robustness(signals, approx, temperature)
 
     def forward(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
-        return torch.tanh(self.scale * self.raw_robustness(signals, approx, temperature))
+        """``tanh(scale * min(rho, saturation))``: with a ``saturation`` (in the rule's unit) a rule
+        satisfied by at least that margin counts as comfortably satisfied, and more margin earns
+        no more reward (the sign, hence the rank, is unchanged)."""
+        rho = self.raw_robustness(signals, approx, temperature)
+        if self.saturation is not None:
+            rho = rho.clamp(max=self.saturation)
+        return torch.tanh(self.scale * rho)
 
     def extra_repr(self) -> str:
         return f"formula={self.formula!r}"
@@ -248,14 +273,23 @@ def register_rule(name: str):
 
 @register_rule("collision")
 class CollisionAvoidance(Rule):
-    """Clearance to other agents > ``margin`` (m); ``scale`` in 1/m."""
+    """Clearance to other agents > ``margin`` (m); ``scale`` in 1/m.
 
-    def __init__(self, margin: float = 0.0, scale: float = 1.0, candidates: int = 4, interval=None):
-        self.margin, self.candidates = margin, candidates
-        super().__init__(scale, interval)
+    ``ignore_followers``: leave out the agents that follow the ego (behind it, driving the same
+    way; :meth:`RuleContext.followers`). Moved at constant velocity they run into an ego that
+    slows down at all, although keeping the gap is the follower's duty (they brake); counting them
+    ranks about half of the real trajectories that "collide" under the constant-velocity model
+    as collisions (SUMO Cologne validation: 10 % of ground-truth futures, 5 % without followers).
+    With ``interval`` (steps) the check covers only the part of the horizon where the
+    constant-velocity model of the others is credible."""
+
+    def __init__(self, margin: float = 0.0, scale: float = 1.0, candidates: int = 4, interval=None,
+                 saturation: float | None = None, ignore_followers: bool = False):
+        self.margin, self.candidates, self.ignore_followers = margin, candidates, ignore_followers
+        super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        return GreaterThan(lambda s: s.clearance(self.candidates), self.margin, name="clearance")
+        return GreaterThan(lambda s: s.clearance(self.candidates, self.ignore_followers), self.margin, name="clearance")
 
 
 @register_rule("lane_keeping")
@@ -264,9 +298,9 @@ class LaneKeeping(Rule):
 
     needs_lane = True
 
-    def __init__(self, threshold: float = 1.0, scale: float = 1.0, interval=None):
+    def __init__(self, threshold: float = 1.0, scale: float = 1.0, interval=None, saturation: float | None = None):
         self.threshold = threshold
-        super().__init__(scale, interval)
+        super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
         return LessThan(lambda s: s.lane[0].abs(), self.threshold, name="|lateral|")
@@ -278,9 +312,9 @@ class LaneHeading(Rule):
 
     needs_lane = True
 
-    def __init__(self, threshold: float = 0.3, scale: float = 4.0, interval=None):
+    def __init__(self, threshold: float = 0.3, scale: float = 4.0, interval=None, saturation: float | None = None):
         self.threshold = threshold
-        super().__init__(scale, interval)
+        super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
         return LessThan(lambda s: s.lane[1].abs(), self.threshold, name="|heading error|")
@@ -288,16 +322,23 @@ class LaneHeading(Rule):
 
 @register_rule("speed_limit")
 class SpeedLimit(Rule):
-    """``|speed| - speed limit`` < ``tolerance`` (m/s); ``scale`` in s/m."""
+    """``|speed| - (1 + relative_tolerance) * speed limit`` < ``tolerance`` (m/s); ``scale`` in s/m.
+
+    ``relative_tolerance``: drivers keep a personal speed factor around the posted limit (SUMO
+    draws it per vehicle, mean 1, deviation 0.1; enforcement tolerates ~10-20 %); with 0 a
+    quarter of the real Cologne trajectories violate the rule, which pushes the reward to slower
+    branches."""
 
     needs_lane = True
 
-    def __init__(self, tolerance: float = 0.0, scale: float = 0.5, interval=None):
-        self.tolerance = tolerance
-        super().__init__(scale, interval)
+    def __init__(self, tolerance: float = 0.0, scale: float = 0.5, interval=None,
+                 saturation: float | None = None, relative_tolerance: float = 0.0):
+        self.tolerance, self.relative_tolerance = tolerance, relative_tolerance
+        super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        return LessThan(lambda s: s.speed.abs() - s.lane[2], self.tolerance, name="speed - limit")
+        f = 1.0 + self.relative_tolerance
+        return LessThan(lambda s: s.speed.abs() - f * s.lane[2], self.tolerance, name="speed - limit")
 
 
 __all__ = [

@@ -72,8 +72,15 @@ def test_tree_structure_and_every_valid_sample_feasible():
     # above the 30 m/s limit only branches that slow down quickly enough stay valid
     assert 0 < v[3].sum() < K and v[1].all()
     assert (tree.speeds[3][v[3]][:, 0] < 30).all()
-    # the fixed terminals are in the tree: leaf 0 drives at constant speed from the root state
-    assert (tree.kinds[..., 0] == FIXED_CONSTANT).any(-1).all() and (tree.kinds[..., 0] == FIXED_BRAKE).any(-1).all()
+    # the constant-speed terminal is always in the tree; the hard brake (an emergency option by
+    # default) only where nominal candidates are infeasible (above 30 m/s), and at every node with
+    # the reference planner's high brake importance
+    assert (tree.kinds[..., 0] == FIXED_CONSTANT).any(-1).all()
+    assert (tree.kinds[..., 0] == FIXED_BRAKE).any(-1).tolist() == [False, False, False, True]
+    ref = SplineTree(brake_prior=2.9).grow(b.current_speed, route, b.horizon, b.dt)
+    # (at speed 0 the brake is the constant-speed standstill again and is kept once, as that)
+    assert (ref.kinds[..., 0] == FIXED_BRAKE).any(-1).tolist() == [False, True, True, True]
+    tree_brake = ref
     assert (tree.kinds == LANE).any()
     t = torch.arange(1, T + 1) * b.dt
     const = (tree.kinds == FIXED_CONSTANT).all(-1)
@@ -82,8 +89,32 @@ def test_tree_structure_and_every_valid_sample_feasible():
         expected = torch.stack((b.current_speed[i] * t, torch.zeros(T)), -1)
         assert torch.allclose(tree.positions[i, leaf], expected, atol=1e-4)
     # the hard brake never goes backwards and stops a slow agent
-    brake = (tree.kinds == FIXED_BRAKE).all(-1)
-    assert (tree.speeds[brake] >= -1e-4).all()
+    brake = (tree_brake.kinds == FIXED_BRAKE).all(-1)
+    assert brake.any() and (tree_brake.speeds[brake] >= -1e-4).all()
+
+
+def test_duplicate_siblings_are_kept_once():
+    # a standing agent: every non-accelerating terminal is the same standstill
+    speeds = torch.tensor([0.0, 8.0])
+    b = make_synthetic_batch(2, speed=speeds, curvature=0.0)
+    from models.lane_route import LaneRouter
+
+    route = LaneRouter()(b, speeds * 4 + 40)
+    plain = SplineTree(dedup_tolerance=0.0).grow(b.current_speed, route, b.horizon, b.dt)
+    dedup = SplineTree().grow(b.current_speed, route, b.horizon, b.dt)
+
+    def copies(tree):  # valid leaves within 0.1 m (every step) of another valid leaf, per agent
+        p = tree.positions
+        gap = (p[:, :, None] - p[:, None]).norm(dim=-1).amax(-1)
+        near = (gap < 0.1) & tree.valid[:, None] & tree.valid[:, :, None]
+        return (near.sum(-1) - 1).clamp_min(0)[tree.valid.any(-1)].sum(-1) if False else \
+            torch.stack([(near[i].sum(-1) - 1)[tree.valid[i]].sum() for i in range(p.shape[0])])
+
+    assert (copies(plain) > 0).all()
+    assert (copies(dedup) < copies(plain)).all()
+    # importance: summed terminal priors, highest on the constant-speed-twice leaf
+    const = (dedup.kinds == FIXED_CONSTANT).all(-1)
+    assert torch.allclose(dedup.importance[const], torch.full((2,), 6.0))
 
 
 def test_samples_start_from_the_current_state(model):
@@ -238,13 +269,21 @@ def test_sample_api_and_boltzmann_frequencies(model):
     # branches with identical trajectories can swap indices: compare by reward level instead
     assert 0.5 * (freq - probs).abs().sum(-1).max() < 0.1 or torch.allclose(
         (freq * dist.rewards).sum(-1), (probs * dist.rewards).sum(-1), atol=0.1)
-    expected = torch.softmax(dist.rewards.masked_fill(~dist.valid, -math.inf) / model.zeta, -1)
+    energy = dist.rewards / model.zeta + model.importance_weight * dist.tree.importance
+    expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)
+    # importance_weight = 0: the paper's softmax(R / zeta)
+    paper = RHPredictor(importance_weight=0.0)
+    with torch.no_grad():
+        d0 = paper.branch_distribution(b)
+    expected = torch.softmax(d0.rewards.masked_fill(~d0.valid, -math.inf) / paper.zeta, -1)
+    assert torch.allclose(d0.log_probs.exp(), expected, atol=1e-6)
     assert (probs[~dist.valid] == 0).all()
 
 
 def test_gradients_reach_zeta_and_rule_scales():
-    b = make_synthetic_batch(3, seed=6, speed=10.0)
+    # near the (tolerated) speed limit, so that the saturated speed-limit robustness still varies
+    b = make_synthetic_batch(3, seed=6, speed=16.0)
     nh = b.neigh_hist.clone()
     nh[:, 0, :, 0] = 28.0  # a stopped car 28 m ahead in the agent's lane
     nh[:, 0, :, 1:6] = 0.0

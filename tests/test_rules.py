@@ -189,3 +189,35 @@ def test_constant_velocity_futures():
     xy, heading = RuleContext.constant_velocity(state, torch.ones(1, 1, dtype=torch.bool), 3, 0.5)
     assert torch.allclose(xy[0, 0], torch.tensor([[2.5, 1.5], [4.0, 1.0], [5.5, 0.5]]))
     assert torch.isclose(heading[0, 0], torch.tensor(0.3))
+
+
+def test_saturation_relative_tolerance_and_followers():
+    B, K, T = 1, 2, 6
+    xy, h, v = _straight_branches(B, K, T, speed=10.0)
+    v = v.clone()
+    v[0, 1] = 0.0  # branch 1 stands still: more margin under the limit, no more reward once saturated
+    ctx = _context(torch.zeros(B, 1, T, 2), torch.zeros(B, 1), torch.ones(B, 1, 2), torch.zeros(B, 1, dtype=torch.bool))
+    sig = TrajectorySignals(xy, h, v, ctx)
+    bare, sat = SpeedLimit(scale=0.5)(sig)[0], SpeedLimit(scale=0.5, saturation=1.0)(sig)[0]
+    assert bare[1] > bare[0] and torch.allclose(sat, torch.full((2,), math.tanh(0.5)))
+    v2 = v.clone()
+    v2[0, 0] = 15.0  # 1.08 x the 13.9 m/s limit: tolerated with a 20 % relative tolerance
+    sig2 = TrajectorySignals(xy, h, v2, ctx)
+    assert SpeedLimit()(sig2)[0, 0] < 0 < SpeedLimit(relative_tolerance=0.2)(sig2)[0, 0]
+    # a follower 10 m behind driving the same way at 15 m/s runs into the slow ego at constant velocity
+    state = torch.tensor([[[-10.0, 0.0, 15.0, 0.0, 0, 0, 0.0, 1.0]]])
+    valid = torch.ones(1, 1, dtype=torch.bool)
+    nxy, nh = RuleContext.constant_velocity(state, valid, T, 0.5)
+    ego_ext = torch.tensor([[4.0, 2.0]])
+    follower = RuleContext.followers(state[:, :, :], torch.tensor([[[4.0, 2.0]]]), ego_ext)
+    assert follower.tolist() == [[True]]
+    assert not RuleContext.followers(torch.tensor([[[-10.0, 0.0, -15.0, 0.0, 0, 0, 0.0, -1.0]]]),
+                                     torch.tensor([[[4.0, 2.0]]]), ego_ext).any()  # oncoming
+    ctx3 = RuleContext(ego_extent=ego_ext, neigh_xy=nxy, neigh_heading=nh, neigh_extent=torch.tensor([[[4.0, 2.0]]]),
+                       neigh_valid=valid, neigh_follower=follower)
+    slow_xy, slow_h, slow_v = _straight_branches(1, 1, T, speed=2.0)
+    sig3 = TrajectorySignals(slow_xy, slow_h, slow_v, ctx3)
+    assert CollisionAvoidance()(sig3)[0, 0] < 0
+    assert CollisionAvoidance(ignore_followers=True)(sig3)[0, 0] > 0
+    with pytest.raises(ValueError):
+        SpeedLimit(saturation=0.0)

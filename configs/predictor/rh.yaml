@@ -15,7 +15,7 @@ defaults:
 _target_: models.rh_predictor.RHPredictor
 _convert_: all
 
-temperature: 0.5            # Boltzmann zeta (learnable)
+temperature: 4.4            # Boltzmann zeta (learnable); ML fit on train: python -m models.rh_calibration --importance
 learn_temperature: true
 num_lane_hypotheses: 1      # 1 = the paper; > 1 plans along the branches at forks ahead
 route_depth: 6              # lane segments followed from the chosen one
@@ -26,10 +26,10 @@ lane_max_heading: 0.8       # rad, lanes misoriented by more are out of reach
 lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |heading diff|
 num_stages: 2
 max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
-lane_accels: [-2.0, -1.0, 0.0, 1.0, 2.0]        # m/s^2
+lane_accels: [-1.0, -0.5, 0.0, 0.5, 1.0]        # m/s^2 (the reference tree: -1, 0, 1)
 lane_offsets: [-2.0, 0.0, 2.0]                  # m, positive left
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
-grid_accels: [-2.0, 0.0, 2.0]                   # m/s^2
+grid_accels: [-1.0, 0.0, 1.0]                   # m/s^2
 grid_heading_changes: [-0.3, 0.0, 0.3]          # rad
 brake_decel: -6.0           # m/s^2, the hard-brake terminal
 v_min: -2.0                 # feasibility: speed in [v_min, v_max) m/s
@@ -42,6 +42,9 @@ curvature_factor: 0.5       # |curvature| <= factor * max(|v|, 0.5)
 accel_penalty: 0.3          # importance score of a terminal: prior - penalties
 offset_penalty: 0.4
 heading_penalty: 2.0
+brake_prior: 0.0            # importance of the hard brake: an emergency option, below the nominal terminals
+dedup_tolerance: 0.2        # m, sibling segments this close are kept once (no weight by multiplicity)
+importance_weight: 1.0      # p ~ exp(R / zeta + w * importance); 0 = the paper's softmax(R / zeta); ML fit on train
 smooth_reward: false        # smooth step in the reward (gradients through the step)
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax

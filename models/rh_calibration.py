@@ -1,0 +1,116 @@
+"""Calibrating the RH predictor's Boltzmann distribution by maximum likelihood.
+
+The target of every agent is the valid tree branch closest to its ground truth (ADE over the
+observed future steps; the tree is fixed, so this is a classification over the ``K`` branches).
+:func:`calibrate` minimises the mean negative log-likelihood of that branch under
+``p ~ exp(R / zeta + w I)`` over ``log zeta`` (always), the importance weight ``w`` (optional,
+see :class:`models.rh_predictor.RHPredictor`) and the rules' ``log_scale`` (optional). The
+tree, route and per-step rule signals are computed once; only the robustness, the reward and
+the softmax are re-evaluated per iteration. The same loss (a cross-entropy against the
+closest branch) is what end-to-end fine-tuning of the predictor uses.
+
+Calibrate on the TRAINING split only::
+
+    python -m models.rh_calibration --store data/store/cologne8-XXXX --split train --samples 4096 \
+        [--importance] [--scales]
+
+prints one JSON line with the fitted values (put them into ``configs/predictor/rh.yaml`` and
+``configs/rules/*.yaml``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import torch
+from torch import Tensor
+
+from models.batch import AgentBatch
+from models.rh_predictor import RHPredictor
+from models.spline_tree import FIXED_CONSTANT
+
+
+def closest_branch(positions: Tensor, valid: Tensor, batch: AgentBatch) -> tuple[Tensor, Tensor]:
+    """Index ``[B]`` of the valid branch (``positions [B, K, T, 2]``) with the smallest ADE to
+    the ground truth, and whether the agent has an observed future step ``[B]``."""
+    mask = batch.fut_mask.to(positions.dtype)
+    err = torch.linalg.vector_norm(positions - batch.fut[:, None, :, :2], dim=-1)
+    ade = (err * mask[:, None]).sum(-1) / mask.sum(-1).clamp_min(1)[:, None]
+    ade = torch.where(valid, ade, torch.full_like(ade, math.inf))
+    return ade.argmin(-1), batch.fut_mask.any(-1)
+
+
+def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, scales: bool = False,
+              max_iter: int = 100) -> dict[str, float]:
+    """Fit ``model``'s temperature (and optionally importance weight / rule scales) in place on
+    ``batch`` (``batch_shape [B]``); returns the fitted values and the NLL before / after."""
+    with torch.no_grad():
+        route, tree, signals = model.plan(batch)
+    valid = tree.valid
+    usable = valid | (~valid.any(-1, keepdim=True) & (tree.kinds == FIXED_CONSTANT).all(-1))
+    target, has_future = closest_branch(tree.positions, usable, batch)
+    rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
+
+    log_zeta = model.log_zeta.detach().clone().requires_grad_(True)
+    weight = model.importance_weight.detach().clone().requires_grad_(importance)
+    log_scales = [r.log_scale.detach().clone().requires_grad_(scales) for r in model.hierarchy.rules]
+    params = [log_zeta] + ([weight] if importance else []) + (log_scales if scales else [])
+    with torch.no_grad():
+        raw = torch.stack([r.raw_robustness(signals, model.stl_approx, model.stl_temperature)
+                           for r in model.hierarchy.rules], -1)  # [B, K, n]
+        sat = torch.tensor([math.inf if r.saturation is None else r.saturation for r in model.hierarchy.rules])
+        raw = torch.minimum(raw, sat.to(raw))
+
+    def nll() -> Tensor:
+        rho = torch.tanh(torch.stack(log_scales).exp() * raw)
+        reward = model.hierarchy.reward(rho, rule_mask[:, None], smooth=model.smooth_reward)
+        logits = reward / log_zeta.exp() + weight * tree.importance
+        logp = torch.log_softmax(logits.masked_fill(~usable, -math.inf), -1)
+        return -logp.gather(1, target[:, None])[:, 0][has_future].mean()
+
+    with torch.no_grad():
+        before = float(nll())
+    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = nll()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        model.log_zeta.copy_(log_zeta)
+        model.importance_weight.copy_(weight)
+        for r, ls in zip(model.hierarchy.rules, log_scales):
+            r.log_scale.copy_(ls)
+        after = float(nll())
+    out = {"temperature": float(log_zeta.detach().exp()), "importance_weight": float(weight.detach()),
+           "nll_before": before, "nll_after": after}
+    out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    import numpy as np
+
+    from mpf_train.data.datamodule import SampleDataset
+    from mpf_train.data.store import Store
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--split", default="train", choices=["train"], help="calibrate on training data only")
+    ap.add_argument("--samples", type=int, default=4096)
+    ap.add_argument("--importance", action="store_true", help="fit the importance weight too")
+    ap.add_argument("--scales", action="store_true", help="fit the rule scales too")
+    ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
+    args = ap.parse_args(argv)
+    ds = SampleDataset(Store.open(args.store).split(args.split))
+    batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
+    model = RHPredictor(hierarchy=args.hierarchy)
+    print(json.dumps(calibrate(model, batch, importance=args.importance, scales=args.scales)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,27 @@
+"""Maximum-likelihood calibration of the RH predictor's Boltzmann distribution."""
+from __future__ import annotations
+
+import torch
+
+from models.rh_calibration import calibrate, closest_branch
+from models.rh_predictor import RHPredictor
+from mpf_train.data.synthetic import make_synthetic_batch
+
+
+def test_closest_branch_and_calibration_lowers_the_nll():
+    b = make_synthetic_batch(16, seed=2)
+    model = RHPredictor(temperature=0.05, importance_weight=0.0)
+    with torch.no_grad():
+        dist = model.branch_distribution(b)
+    target, has = closest_branch(dist.trajectories[..., :2], dist.valid, b)
+    err = (dist.trajectories[..., :2] - b.fut[:, None, :, :2]).norm(dim=-1).mean(-1).masked_fill(~dist.valid, 1e9)
+    assert torch.equal(target, err.argmin(-1)) and has.all()
+    out = calibrate(model, b, importance=True, scales=True, max_iter=30)
+    assert out["nll_after"] < out["nll_before"]
+    assert torch.isclose(model.zeta, torch.tensor(out["temperature"]), rtol=1e-5)
+    assert torch.isclose(model.importance_weight, torch.tensor(out["importance_weight"]))
+    # the fitted model's own NLL of the closest branch is the reported one
+    with torch.no_grad():
+        dist = model.branch_distribution(b)
+    nll = -dist.log_probs.gather(1, target[:, None]).mean()
+    assert abs(float(nll) - out["nll_after"]) < 1e-3
