@@ -9,9 +9,10 @@ tree, route and per-step rule signals are computed once; only the robustness, th
 the softmax are re-evaluated per iteration. The same loss (a cross-entropy against the
 closest branch) is what end-to-end fine-tuning of the predictor uses.
 
-Calibrate on the TRAINING split only::
+Calibrate on the TRAINING split only (the command line lives in ``mpf_train.rh_calibrate``,
+since it reads the store)::
 
-    python -m models.rh_calibration --store data/store/cologne8-XXXX --split train --samples 4096 \
+    python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --split train --samples 4096 \
         [--importance] [--scales]
 
 prints one JSON line with the fitted values (put them into ``configs/predictor/rh.yaml`` and
@@ -19,8 +20,6 @@ prints one JSON line with the fitted values (put them into ``configs/predictor/r
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 
 import torch
@@ -90,27 +89,3 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
            "nll_before": before, "nll_after": after}
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
     return out
-
-
-def main(argv: list[str] | None = None) -> None:
-    import numpy as np
-
-    from mpf_train.data.datamodule import SampleDataset
-    from mpf_train.data.store import Store
-
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--store", required=True)
-    ap.add_argument("--split", default="train", choices=["train"], help="calibrate on training data only")
-    ap.add_argument("--samples", type=int, default=4096)
-    ap.add_argument("--importance", action="store_true", help="fit the importance weight too")
-    ap.add_argument("--scales", action="store_true", help="fit the rule scales too")
-    ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
-    args = ap.parse_args(argv)
-    ds = SampleDataset(Store.open(args.store).split(args.split))
-    batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
-    model = RHPredictor(hierarchy=args.hierarchy)
-    print(json.dumps(calibrate(model, batch, importance=args.importance, scales=args.scales)))
-
-
-if __name__ == "__main__":
-    main()

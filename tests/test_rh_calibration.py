@@ -25,3 +25,16 @@ def test_closest_branch_and_calibration_lowers_the_nll():
         dist = model.branch_distribution(b)
     nll = -dist.log_probs.gather(1, target[:, None]).mean()
     assert abs(float(nll) - out["nll_after"]) < 1e-3
+
+
+def test_calibration_command_line(tmp_path, capsys):
+    import json
+
+    from mpf_train.data.store import get_or_build
+    from mpf_train.rh_calibrate import main
+    from tests.conftest import FakeSource
+
+    store = get_or_build(FakeSource(), tmp_path)
+    main(["--store", str(store.path), "--samples", "48"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["temperature"] > 0 and "importance_weight" in out

@@ -15,7 +15,7 @@ defaults:
 _target_: models.rh_predictor.RHPredictor
 _convert_: all
 
-temperature: 4.4            # Boltzmann zeta (learnable); ML fit on train: python -m models.rh_calibration --importance
+temperature: 4.4            # Boltzmann zeta (learnable); ML fit on train: python -m mpf_train.rh_calibrate --importance
 learn_temperature: true
 num_lane_hypotheses: 1      # 1 = the paper; > 1 plans along the branches at forks ahead
 route_depth: 6              # lane segments followed from the chosen one
