@@ -35,6 +35,7 @@ FALLBACK_KEYS = (
     "teleports",
     "lanes_default_speed_limit",
     "successor_links_truncated",
+    "grid_cells_saturated",
 )
 
 
