@@ -103,6 +103,25 @@ def lane_candidates(cur: np.ndarray, map_idx: np.ndarray, maps: np.ndarray, grid
     return cand, pts, _min_last(dqx * dqx + dqy * dqy), ok
 
 
+def _packed(fields: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """Tensors that are views into one buffer per dtype: a DataLoader worker then hands the
+    main process 3 shared-memory storages per batch instead of 20."""
+    out: dict[str, torch.Tensor] = {}
+    by_dtype: dict[np.dtype, list[str]] = {}
+    for name, arr in fields.items():
+        by_dtype.setdefault(np.dtype(arr.dtype), []).append(name)
+    for dtype, names in by_dtype.items():
+        buf = np.empty(sum(fields[n].size for n in names), dtype=dtype)
+        flat = torch.from_numpy(buf)
+        offset = 0
+        for n in names:
+            size = fields[n].size
+            buf[offset : offset + size] = fields[n].ravel()
+            out[n] = flat[offset : offset + size].view(fields[n].shape)
+            offset += size
+    return out
+
+
 def _min_last(a: np.ndarray) -> np.ndarray:
     """``a.min(-1)`` for a short last axis (NumPy reduces short trailing axes slowly)."""
     out = np.minimum(a[..., 0], a[..., 1])
@@ -212,6 +231,8 @@ class SampleAssembler:
             agent=a,
             t=t,
         )
+        if torch.utils.data.get_worker_info() is not None:
+            return AgentBatch(**_packed(fields), dt=dt)
         return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
 
     def _coarse_lanes(self) -> np.ndarray:
