@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 import lightning as L
@@ -159,7 +160,14 @@ def evaluate(cfg: DictConfig) -> dict:
 TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "evaluate": evaluate}
 
 
+def _quiet_known_warnings() -> None:
+    """Lightning notices that say nothing about this project's runs."""
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    warnings.filterwarnings("ignore", message=r".*overridden `transfer_batch_to_device`.*")
+
+
 def run(cfg: DictConfig) -> dict:
+    _quiet_known_warnings()
     task = cfg.get("task")
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (experiment=<name>)")
