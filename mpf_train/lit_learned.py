@@ -69,6 +69,7 @@ class LearnedPredictorModule(L.LightningModule):
         self.test_metrics = _metric_dict()
         self.test_baseline_metrics = nn.ModuleDict({k: _metric_dict() for k in self.baselines})
         self._plot_cache: tuple[AgentBatch, Prediction] | None = None
+        self.last_figures: dict = {}  # tag -> matplotlib Figure of the last evaluation epoch
 
     @property
     def trainable(self) -> bool:
@@ -128,36 +129,54 @@ class LearnedPredictorModule(L.LightningModule):
                 self.log(f"{stage}_{key}/{name}", metric, batch_size=B)
         return prediction
 
-    def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:
-        prediction = self._evaluate(batch, batch_idx, "val", self.val_metrics, self.val_baseline_metrics)
+    def _cache_plot(self, batch: AgentBatch, prediction: Prediction, batch_idx: int) -> None:
         if batch_idx == 0 and self.hparams.num_plot_scenes > 0:
             n = min(self.hparams.num_plot_scenes, len(batch))
             self._plot_cache = (batch.index(slice(0, n)).to("cpu"), prediction_slice(prediction, n).to("cpu"))
 
+    def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:
+        prediction = self._evaluate(batch, batch_idx, "val", self.val_metrics, self.val_baseline_metrics)
+        self._cache_plot(batch, prediction, batch_idx)
+
     def test_step(self, batch: AgentBatch, batch_idx: int) -> None:
-        self._evaluate(batch, batch_idx, "test", self.test_metrics, self.test_baseline_metrics)
+        prediction = self._evaluate(batch, batch_idx, "test", self.test_metrics, self.test_baseline_metrics)
+        self._cache_plot(batch, prediction, batch_idx)
 
     def predict_step(self, batch: AgentBatch, batch_idx: int, dataloader_idx: int = 0) -> Prediction:
         return self(batch)
 
-    def on_validation_epoch_end(self) -> None:
+    def epoch_figures(self, stage: str) -> dict:
+        """Figures of the first evaluation scenes of the last epoch: sampled futures, and the
+        tree of every planner (a predictor with ``branch_distribution``: the paper's Fig. 3)."""
         cache, self._plot_cache = self._plot_cache, None
-        if cache is None or self.trainer.sanity_checking or not self.trainer.is_global_zero:
-            return
-        writers = [lg.experiment for lg in self.loggers if isinstance(lg, TensorBoardLogger)]
-        if not writers:
-            return
-        figures = {"val/samples": plot_predictions(*cache)}
-        for key, predictor in self.baselines.items():
-            if hasattr(predictor, "branch_distribution"):  # a planner: its tree (the paper's Fig. 3)
+        if cache is None:
+            return {}
+        figures = {f"{stage}/samples": plot_predictions(*cache)}
+        planners = {"": self.net, **{f"_{k}": p for k, p in self.baselines.items()}}
+        for suffix, predictor in planners.items():
+            if hasattr(predictor, "branch_distribution"):
                 from mpf_train.rh_plot import plot_rh_tree
 
                 with torch.no_grad():
                     dist = predictor.branch_distribution(cache[0].to(self.device))
-                figures[f"val_{key}/tree"] = plot_rh_tree(cache[0], dist, 0)
-        for writer in writers:
-            for tag, fig in figures.items():
-                writer.add_figure(tag, fig, global_step=self.global_step)
+                figures[f"{stage}{suffix}/tree"] = plot_rh_tree(cache[0], dist, 0)
+        return figures
+
+    def _log_figures(self, stage: str) -> None:
+        if self.trainer.sanity_checking or not self.trainer.is_global_zero:
+            self._plot_cache = None
+            return
+        self.last_figures = self.epoch_figures(stage)
+        for logger in self.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                for tag, fig in self.last_figures.items():
+                    logger.experiment.add_figure(tag, fig, global_step=self.global_step, close=False)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_figures("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_figures("test")
 
 
 def prediction_slice(prediction: Prediction, n: int) -> Prediction:

@@ -81,6 +81,16 @@ def print_stats(stats: dict[str, dict], title: str, console: Console | None = No
     console.print(fallback_table(stats))
 
 
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure as PNG atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    os.replace(tmp, path)
+    return path
+
+
 def plot_scene(batch: AgentBatch, i: int = 0, path: str | Path | None = None, ax=None, title: str | None = None):
     """Lanes coloured by speed limit, the agent and its neighbours as boxes, the agent's
     history (blue) and ground-truth future (green), in the agent frame. Returns the figure."""
@@ -121,9 +131,5 @@ def plot_scene(batch: AgentBatch, i: int = 0, path: str | Path | None = None, ax
     ax.set_xlim(-r, r + 20)
     ax.set_ylim(-r, r)
     if path is not None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, path)
+        save_figure(fig, path)
     return fig

@@ -7,7 +7,6 @@ global backend state; save it with ``save_png`` or log it with ``SummaryWriter.a
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 from matplotlib.collections import LineCollection
@@ -17,6 +16,7 @@ from matplotlib.patches import Polygon
 
 from models.batch import AgentBatch
 from models.rh_predictor import BranchDistribution
+from mpf_train.report import save_figure
 
 
 def _box(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
@@ -83,12 +83,6 @@ def plot_rh_tree(batch: AgentBatch, dist: BranchDistribution, index: int = 0, ax
     return fig
 
 
-def save_png(fig, path: str | Path, dpi: int = 120) -> Path:
-    """Save ``fig`` as PNG (parent folders created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    return path
-
-
 __all__ = ["plot_rh_tree", "save_png"]
+
+save_png = save_figure  # the project's one atomic PNG writer

@@ -13,7 +13,7 @@ from omegaconf import DictConfig, OmegaConf
 from rich.console import Console
 from rich.table import Table
 
-from mpf_train.report import plot_scene, print_stats, write_json_atomic
+from mpf_train.report import plot_scene, print_stats, save_figure, write_json_atomic
 
 log = logging.getLogger(__name__)
 
@@ -151,6 +151,8 @@ def evaluate(cfg: DictConfig) -> dict:
     metrics = {k: float(v) for k, v in (res[0] if res else {}).items()}
     out = _output_dir(cfg)
     write_json_atomic({"metrics": metrics, "split": split, "ckpt_path": cfg.get("ckpt_path")}, out / "metrics.json")
+    for tag, fig in model.last_figures.items():  # sampled futures; the RH tree (the paper's Fig. 3)
+        save_figure(fig, out / f"{tag.replace('/', '_')}.png")
     console = _console()
     console.print(results_table(metrics, f"Evaluation on the {split} split (N = {model.hparams.num_samples})"))
     console.print(f"metrics: {out / 'metrics.json'}")

@@ -121,3 +121,5 @@ def test_evaluate_rh_without_checkpoint(tmp_path):
 
     m = run(_cfg(tmp_path, ["experiment=evaluate", "model=rh", *TINY_DATA, "eval_split=val", "data.limit_eval_samples=64", "logger=none"]))["metrics"]
     assert m["test/minADE"] > 0 and m["test/minADE"] <= m["test/ADE"]
+    tree = tmp_path / "out" / "test_tree.png"  # the paper's Fig. 3 for the first scene
+    assert tree.stat().st_size > 10_000 and (tmp_path / "out" / "test_samples.png").is_file()
