@@ -123,3 +123,10 @@ def test_evaluate_rh_without_checkpoint(tmp_path):
     assert m["test/minADE"] > 0 and m["test/minADE"] <= m["test/ADE"]
     tree = tmp_path / "out" / "test_tree.png"  # the paper's Fig. 3 for the first scene
     assert tree.stat().st_size > 10_000 and (tmp_path / "out" / "test_samples.png").is_file()
+
+
+def test_debug_fast_composes_with_train_learned(tmp_path):
+    from mpf_train.run import run
+
+    out = run(_cfg(tmp_path, ["experiment=train_learned", "debug=fast", *TINY_DATA, "logger=none"]))
+    assert out["metrics"]["val/minADE"] > 0
