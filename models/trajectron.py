@@ -230,7 +230,11 @@ class Trajectron(nn.Module):
         return torch.cat((h_hist, h_neigh, h_lanes), -1)
 
     def _clip_logits(self, logits: Tensor) -> Tensor:
+        """Mean-zero logits, clipped at the annealed ``logit_clip`` in training only (as in
+        Trajectron++: evaluation sees the unclipped p(z|x) and q(z|x,y))."""
         logits = logits - logits.mean(-1, keepdim=True)
+        if not self.training:
+            return logits
         clip = self.logit_clip.to(logits.dtype)
         return torch.maximum(torch.minimum(logits, clip), -clip)
 

@@ -62,6 +62,7 @@ class LearnedPredictorModule(L.LightningModule):
         self.save_hyperparameters(ignore=["net", "baselines", "optimizer", "scheduler"])
         self.net = net
         self.baselines = nn.ModuleDict(dict(baselines or {}))
+        self.baselines.requires_grad_(False)  # evaluated, never trained here (and DDP needs no unused grads)
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.val_metrics = _metric_dict()

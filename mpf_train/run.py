@@ -116,18 +116,20 @@ def train_learned(cfg: DictConfig) -> dict:
 
 
 def load_weights(module: L.LightningModule, ckpt_path: str) -> None:
-    """Initialise ``module`` from a checkpoint's weights (not its trainer state: that is resuming)."""
+    """Initialise ``module.net`` from a checkpoint's weights (not its trainer state: that is
+    resuming). Baselines keep the values of the current config (e.g. a recalibrated RH)."""
     path = Path(ckpt_path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-        weights = state["state_dict"]
+        weights = {k[len("net.") :]: v for k, v in state["state_dict"].items() if k.startswith("net.")}
     except Exception as exc:
         raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
-    missing, unexpected = module.load_state_dict(weights, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"checkpoint {path} does not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    try:
+        module.net.load_state_dict(weights, strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
 
 
 def evaluate(cfg: DictConfig) -> dict:
@@ -145,8 +147,11 @@ def evaluate(cfg: DictConfig) -> dict:
     loggers = _instantiate_list(cfg.get("logger"))
     trainer: L.Trainer = instantiate(cfg.trainer, logger=loggers or False, enable_checkpointing=False)
     split = cfg.get("eval_split", "test")
+    loaders = {"val": dm.val_dataloader, "test": dm.test_dataloader}
+    if split not in loaders:
+        raise ValueError(f"eval_split={split!r}: choose one of {sorted(loaders)}")
     dm.setup("test")
-    loader = dm.val_dataloader() if split == "val" else dm.test_dataloader()
+    loader = loaders[split]()
     res = trainer.test(model, dataloaders=loader, verbose=False)
     metrics = {k: float(v) for k, v in (res[0] if res else {}).items()}
     out = _output_dir(cfg)

@@ -24,6 +24,8 @@ written in YAML (see :mod:`rules.hierarchy`).
 """
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -289,7 +291,7 @@ class CollisionAvoidance(Rule):
         super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        return GreaterThan(lambda s: s.clearance(self.candidates, self.ignore_followers), self.margin, name="clearance")
+        return GreaterThan(functools.partial(_clearance, self), self.margin, name="clearance")
 
 
 @register_rule("lane_keeping")
@@ -303,7 +305,7 @@ class LaneKeeping(Rule):
         super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        return LessThan(lambda s: s.lane[0].abs(), self.threshold, name="|lateral|")
+        return LessThan(functools.partial(_abs_lane_signal, 0), self.threshold, name="|lateral|")
 
 
 @register_rule("lane_heading")
@@ -317,7 +319,7 @@ class LaneHeading(Rule):
         super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        return LessThan(lambda s: s.lane[1].abs(), self.threshold, name="|heading error|")
+        return LessThan(functools.partial(_abs_lane_signal, 1), self.threshold, name="|heading error|")
 
 
 @register_rule("speed_limit")
@@ -337,8 +339,20 @@ class SpeedLimit(Rule):
         super().__init__(scale, interval, saturation)
 
     def predicate(self) -> Formula:
-        f = 1.0 + self.relative_tolerance
-        return LessThan(lambda s: s.speed.abs() - f * s.lane[2], self.tolerance, name="speed - limit")
+        return LessThan(functools.partial(_speed_over_limit, 1.0 + self.relative_tolerance), self.tolerance, name="speed - limit")
+
+
+# Signal functions of the rules' predicates: module-level (picklable, e.g. for ddp_spawn).
+def _clearance(rule: "CollisionAvoidance", s: "TrajectorySignals") -> Tensor:
+    return s.clearance(rule.candidates, rule.ignore_followers)
+
+
+def _abs_lane_signal(index: int, s: "TrajectorySignals") -> Tensor:
+    return s.lane[index].abs()
+
+
+def _speed_over_limit(factor: float, s: "TrajectorySignals") -> Tensor:
+    return s.speed.abs() - factor * s.lane[2]
 
 
 __all__ = [

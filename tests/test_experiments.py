@@ -116,6 +116,21 @@ def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
         run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, f"ckpt_path={bad}"]))
 
 
+def test_evaluate_loads_only_the_learned_weights(tmp_path):
+    """A checkpoint initialises model.net only: the baselines follow the evaluate config (here a
+    3-rule hierarchy instead of the 4 rules it was trained beside), and a bad split is an error."""
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "data.limit_eval_samples=64", "logger=none"]
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
+    last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    m = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}",
+                                  "rules@model.baselines.rh.hierarchy=no_speed_limit"]))["metrics"]
+    assert m["test_rh/minADE"] > 0
+    with pytest.raises(ValueError, match="eval_split='train'"):
+        run(_cfg(tmp_path / "c", ["experiment=evaluate", *common, "eval_split=train", f"ckpt_path={last}"]))
+
+
 def test_evaluate_rh_without_checkpoint(tmp_path):
     from mpf_train.run import run
 

@@ -205,8 +205,11 @@ def test_annealing_schedules():
     assert m.annealed(10_000) == pytest.approx((100.0, 5.0))
     m.loss(make_synthetic_batch(2), 300)
     assert m.logit_clip.item() == pytest.approx(2.525)
+    m.train()
     logits = m._clip_logits(torch.tensor([[10.0, 0.0, -10.0]]))
     assert logits.abs().max() == pytest.approx(2.525)
+    m.eval()  # evaluation sees the unclipped distribution, as in Trajectron++
+    assert m._clip_logits(torch.tensor([[10.0, 0.0, -10.0]])).abs().max() == pytest.approx(10.0)
 
 
 def test_most_likely_gmm_is_deterministic_and_generator_reproducible():
