@@ -106,12 +106,15 @@ def main() -> None:
         max_diff = (mine - ref).abs().max().item()
         t_ours = median_time(run_ours, 51)
         t_trace = median_time(run_ours_trace, 21)
-        t_theirs = median_time(run_theirs, max(3, args.repeats // 2))
+        run_theirs()  # warm-up (the vmap trace) outside the timing
+        theirs_runs = timings(run_theirs, args.repeats)[0]
+        t_theirs = statistics.median(theirs_runs)
     result.update({
         "stl_branches": K,
         "stl_ours_ms": 1e3 * t_ours,
         "stl_ours_trace_ms": 1e3 * t_trace,
         "stl_stlcgpp_vmap_ms": 1e3 * t_theirs,
+        "stl_stlcgpp_runs_ms": [round(1e3 * t, 1) for t in theirs_runs],
         "stl_speedup": t_theirs / t_ours,
         "stl_speedup_trace": t_theirs / t_trace,
         "stl_max_abs_diff": max_diff,
