@@ -164,9 +164,12 @@ class RHPredictor(nn.Module):
         self.router = LaneRouter(lane_max_distance, lane_max_heading, lane_heading_weight, route_depth,
                                  num_lane_hypotheses, route_points, route_back)
         self.tree = SplineTree(
-            num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels, grid_heading_changes,
-            brake_decel, v_min, v_max, max_heading, a_min, a_max, max_yaw_rate, curvature_factor,
-            accel_penalty, offset_penalty, heading_penalty, brake_prior, dedup_tolerance,
+            num_stages=num_stages, max_children=max_children, lane_accels=lane_accels, lane_offsets=lane_offsets,
+            grid_offsets=grid_offsets, grid_accels=grid_accels, grid_heading_changes=grid_heading_changes,
+            brake_decel=brake_decel, v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
+            max_yaw_rate=max_yaw_rate, curvature_factor=curvature_factor, accel_penalty=accel_penalty,
+            offset_penalty=offset_penalty, heading_penalty=heading_penalty, brake_prior=brake_prior,
+            dedup_tolerance=dedup_tolerance,
         )
         self.register_buffer("importance_weight", torch.tensor(float(importance_weight)))
         self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)

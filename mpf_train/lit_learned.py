@@ -71,6 +71,7 @@ class LearnedPredictorModule(L.LightningModule):
         self.test_baseline_metrics = nn.ModuleDict({k: _metric_dict() for k in self.baselines})
         self._plot_cache: tuple[AgentBatch, Prediction] | None = None
         self.last_figures: dict = {}  # tag -> matplotlib Figure of the last evaluation epoch
+        self.validated_at_step: int | None = None
 
     @property
     def trainable(self) -> bool:
@@ -174,6 +175,8 @@ class LearnedPredictorModule(L.LightningModule):
                     logger.experiment.add_figure(tag, fig, global_step=self.global_step, close=False)
 
     def on_validation_epoch_end(self) -> None:
+        if not self.trainer.sanity_checking:
+            self.validated_at_step = self.global_step  # the weights these val/ metrics belong to
         self._log_figures("val")
 
     def on_test_epoch_end(self) -> None:

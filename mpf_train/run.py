@@ -47,13 +47,15 @@ def prepare_data(cfg: DictConfig) -> dict:
     split = "val" if "val" in dm.store.split_names else dm.store.split_names[0]
     ds = dm.sample_dataset(split)
     if len(ds) and cfg.get("num_scene_plots", 0):
+        import matplotlib.pyplot as plt  # after mpf_train.report chose the Agg backend
+
         ids = np.linspace(0, len(ds) - 1, num=min(len(ds), 256)).astype(np.int64)
         batch = ds.__getitems__(ids)
         moving = torch.linalg.vector_norm(batch.fut[:, -1, :2], dim=-1) > 15.0
         busy = (batch.neigh_mask.sum(-1) + batch.lane_mask.sum(-1)).float() * moving
         for k, i in enumerate(torch.argsort(busy, descending=True)[: cfg.num_scene_plots].tolist()):
             path = out / f"scene_{k}.png"
-            plot_scene(batch, i, path)
+            plt.close(plot_scene(batch, i, path))
             plots.append(str(path))
         log.info("scene plots: %s", plots)
     _console().print(f"statistics: {out / 'dataset_stats.json'}  plots: {', '.join(plots)}")
@@ -98,8 +100,9 @@ def train_learned(cfg: DictConfig) -> dict:
     if cfg.get("train", True):
         trainer.fit(model, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
-    val = trainer.validate(model, datamodule=dm, verbose=False)
-    metrics.update({k: float(v) for k, v in (val[0] if val else {}).items()})
+    if getattr(model, "validated_at_step", None) != trainer.global_step:  # final weights not yet validated
+        val = trainer.validate(model, datamodule=dm, verbose=False)
+        metrics.update({k: float(v) for k, v in (val[0] if val else {}).items()})
     if cfg.get("test"):
         res = trainer.test(model, datamodule=dm, verbose=False)
         metrics.update({k: float(v) for k, v in (res[0] if res else {}).items()})
