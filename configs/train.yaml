@@ -1,17 +1,18 @@
-# Main config. Pick a mode with `experiment=...` (prepare_data, train_learned).
+# Main config. Pick a mode with `experiment=...` (prepare_data, train_learned, evaluate, pipeline).
 defaults:
   - _self_
   - data: sumo_cologne8
-  - model: trajectron
+  - model: mpf
   - trainer: default
   - callbacks: default
   - logger: tensorboard
   - paths: default
   - hydra: default
   - experiment: null
+  - hparams_search: null
   - debug: null
 
-# what run() does: prepare_data | train_learned
+# what run() does: prepare_data | train_learned | evaluate | pipeline
 task: train_learned
 task_name: ${task}
 tags: []
@@ -22,3 +23,8 @@ test: false
 ckpt_path: null
 # number of scene plots written by prepare_data
 num_scene_plots: 2
+# evaluate / pipeline: the split evaluated, and the statistics of Table 1
+eval_split: test
+evaluation:
+  cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
+  num_bootstrap: 1000   # resamples of the scenes for the CVaR intervals

@@ -24,6 +24,8 @@ from typing import Iterator
 import torch
 from torch import Tensor
 
+from models.density import TrajectoryMixture
+
 STATE_DIM = 8
 STATE_CHANNELS = ("x", "y", "vx", "vy", "ax", "ay", "sin_heading", "cos_heading")
 LANE_POINT_DIM = 3  # x, y, heading of a lane centre point (driving direction)
@@ -219,16 +221,44 @@ class Prediction:
     - ``headings [*b, N, T]`` sampled future headings in the agent frame (rad).
     - ``log_weights [*b, N]`` optional: log importance of each sample (``None`` means the N
       samples are i.i.d. draws with equal weight, the default for every predictor).
+    - ``density`` optional: the predictor's own density over the first steps
+      (:class:`models.density.TrajectoryMixture`, batch dims ``*b``), returned by ``sample``
+      when asked for with ``density_steps > 0`` (the fuser's exact-likelihood metric uses it).
     """
 
     positions: Tensor
     headings: Tensor
     log_weights: Tensor | None = None
+    density: TrajectoryMixture | None = None
 
     @property
     def num_samples(self) -> int:
         return self.positions.shape[-3]
 
+    @property
+    def iid(self) -> bool:
+        """The N samples are i.i.d. draws of equal weight (``log_weights is None``)."""
+        return self.log_weights is None
+
     def to(self, device) -> "Prediction":
         lw = None if self.log_weights is None else self.log_weights.to(device)
-        return Prediction(self.positions.to(device), self.headings.to(device), lw)
+        density = None if self.density is None else self.density.to(device)
+        return Prediction(self.positions.to(device), self.headings.to(device), lw, density)
+
+    def index(self, idx: Tensor) -> "Prediction":
+        """Index a flat prediction (batch dims ``[B]``) with a long tensor ``idx`` of any shape."""
+        lw = None if self.log_weights is None else self.log_weights[idx]
+        density = None if self.density is None else self.density.index(idx)
+        return Prediction(self.positions[idx], self.headings[idx], lw, density)
+
+    def reshape(self, *shape: int) -> "Prediction":
+        """Reshape the leading batch dims (e.g. ``[B * W]`` -> ``[B, W]``)."""
+        nb = self.headings.dim() - 2
+        lw = None if self.log_weights is None else self.log_weights.reshape(*shape, self.log_weights.shape[-1])
+        density = None if self.density is None else self.density.reshape(*shape)
+        return Prediction(
+            self.positions.reshape(*shape, *self.positions.shape[nb:]),
+            self.headings.reshape(*shape, *self.headings.shape[nb:]),
+            lw,
+            density,
+        )

@@ -60,3 +60,15 @@ def rotate(vec: Tensor, angle: Tensor) -> Tensor:
     xp = _xp(vec)
     c, s = xp.cos(angle), xp.sin(angle)
     return xp.stack((c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]), -1)
+
+
+def change_frame(xy: Tensor, from_origin: Tensor, to_origin: Tensor) -> Tensor:
+    """Points ``xy [..., 2]`` given in the agent frame ``from_origin [..., 3]`` expressed in
+    the agent frame ``to_origin [..., 3]`` (both world poses): exact, through the world frame.
+    The fuser uses it to bring the state observed at ``t + 1`` (frame of ``t + 1``) into the
+    frame of the predictions made at ``t``. Torch inputs are transformed in float64 (world
+    coordinates of real maps are large) and returned in the dtype of ``xy``."""
+    if isinstance(xy, Tensor):
+        out = world_to_agent(agent_to_world(xy.double(), from_origin.double()), to_origin.double())
+        return out.to(xy.dtype)
+    return world_to_agent(agent_to_world(xy, from_origin), to_origin)

@@ -12,7 +12,11 @@ Pipeline per batch of agents (everything batched, in the agent frame, on the bat
    branch, with the other agents at constant velocity;
 4. the Boltzmann distribution ``p = softmax(R / zeta)`` over the valid branches and ``N`` i.i.d.
    samples (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
-   ``importance_weight > 0`` adds the tree's importance prior as a base measure (off by default).
+   ``importance_weight > 0`` adds the tree's importance prior as a base measure.
+5. a density over future positions for ``log_prob``: the Boltzmann distribution is an explicit
+   mixture over the branches, smoothed by an isotropic Gaussian of spread ``density_sigma``
+   (m, learnable) around each branch, ``log p(y) = logsumexp_k(log p_k + sum_t log N(y_t;
+   branch_kt, sigma^2 I))``. The samples stay exact branches (the planner's output).
 
 Why the paper's design predicted hard brakes on real traffic (SUMO Cologne, and fixed here by
 defaults of the tree and of ``configs/rules/default.yaml``): (a) the mean-robustness term of eq. (1)
@@ -37,6 +41,7 @@ import torch
 from torch import Tensor, nn
 
 from models.batch import AgentBatch, Prediction
+from models.density import TrajectoryMixture, isotropic_cov
 from models.lane_route import LaneRouter, Route
 from models.spline_tree import FIXED_CONSTANT, SplineTree, TrajectoryTree
 from rules.hierarchy import RuleHierarchy
@@ -112,6 +117,8 @@ class RHPredictor(nn.Module):
         smooth_reward: use the smooth step in the reward (for gradients through the step).
         gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
         stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
+        density_sigma: spread (m) of the Gaussian around each branch in :meth:`density` /
+            :meth:`log_prob` (learnable unless ``learn_density_sigma`` is false).
     """
 
     def __init__(
@@ -151,10 +158,19 @@ class RHPredictor(nn.Module):
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
         stl_temperature: float = 0.1,
+        density_sigma: float = 0.5,
+        learn_density_sigma: bool = True,
     ):
         super().__init__()
         if temperature <= 0:
             raise ValueError(f"RHPredictor: temperature (zeta) must be > 0, got {temperature}")
+        if density_sigma <= 0:
+            raise ValueError(f"RHPredictor: density_sigma must be > 0 m, got {density_sigma}")
+        log_sigma = torch.tensor(math.log(density_sigma))
+        if learn_density_sigma:
+            self.log_density_sigma = nn.Parameter(log_sigma)
+        else:
+            self.register_buffer("log_density_sigma", log_sigma)
         self.hierarchy = _as_hierarchy(hierarchy)
         log_zeta = torch.tensor(math.log(temperature))
         if learn_temperature:
@@ -183,6 +199,10 @@ class RHPredictor(nn.Module):
     @property
     def zeta(self) -> Tensor:
         return self.log_zeta.exp()
+
+    @property
+    def density_sigma(self) -> Tensor:
+        return self.log_density_sigma.exp()
 
     @property
     def num_lane_hypotheses(self) -> int:
@@ -240,14 +260,45 @@ class RHPredictor(nn.Module):
             rule_names=self.hierarchy.names, route=route, tree=tree,
         )
 
+    # ------------------------------------------------------------------ density
+    def branch_density(self, dist: BranchDistribution, horizon: int | None = None) -> TrajectoryMixture:
+        """The mixture over the branches of ``dist`` (see the module doc, item 5) over the
+        first ``horizon`` steps (default all)."""
+        means = dist.trajectories[..., :2]
+        if horizon is not None:
+            means = means[..., :horizon, :]
+        T = means.shape[-2]
+        sigma = self.density_sigma.to(means.dtype).expand(T)
+        covs = isotropic_cov(sigma)  # [T, 2, 2], shared by every agent and branch
+        return TrajectoryMixture(dist.log_probs, means, covs.expand(1, 1, T, 2, 2))
+
+    def density(self, batch: AgentBatch, horizon: int | None = None) -> TrajectoryMixture:
+        """:meth:`branch_density` of the batch (``batch_shape [B]`` or ``[B, W]``)."""
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        return self.branch_density(self.branch_distribution(flat), horizon).reshape(*shape)
+
+    def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None) -> Tensor:
+        """``log p(y) [*b]`` of future positions ``future [*b, T, 2 or 3]`` (``T`` up to the
+        horizon) over the steps in ``mask [*b, T]`` (default all), see :meth:`branch_density`."""
+        T = future.shape[-2]
+        return self.density(batch, horizon=T).log_prob(torch.nan_to_num(future[..., :2]), mask)
+
     # ------------------------------------------------------------------ sampling
     def sample(self, batch: AgentBatch, num_samples: int, generator: torch.Generator | None = None,
-               differentiable: bool = False) -> Prediction:
-        """``num_samples`` i.i.d. branches per agent: positions ``[B, N, T, 2]``, headings
-        ``[B, N, T]``. ``differentiable=True``: straight-through Gumbel-softmax (forward values
-        are exact branches, gradients reach ``zeta`` and the rule scales)."""
-        dist = self.branch_distribution(batch)
-        return self.sample_branches(dist, num_samples, generator, differentiable)
+               differentiable: bool = False, density_steps: int = 0) -> Prediction:
+        """``num_samples`` i.i.d. branches per agent: positions ``[*b, N, T, 2]``, headings
+        ``[*b, N, T]`` (``batch_shape [B]`` or ``[B, W]``). ``differentiable=True``:
+        straight-through Gumbel-softmax (forward values are exact branches, gradients reach
+        ``zeta`` and the rule scales). ``density_steps > 0`` attaches :meth:`branch_density`
+        over that many first steps (from the same tree)."""
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        dist = self.branch_distribution(flat)
+        out = self.sample_branches(dist, num_samples, generator, differentiable)
+        if density_steps > 0:
+            out.density = self.branch_density(dist, density_steps)
+        return out.reshape(*shape) if len(shape) != 1 else out
 
     def sample_branches(self, dist: BranchDistribution, num_samples: int, generator: torch.Generator | None = None,
                         differentiable: bool = False) -> Prediction:
@@ -273,6 +324,7 @@ class RHPredictor(nn.Module):
 
     def forward(self, batch: AgentBatch, num_samples: int, generator: torch.Generator | None = None,
                 differentiable: bool = False) -> Prediction:
+        """Same as :meth:`sample`."""
         return self.sample(batch, num_samples, generator, differentiable)
 
 

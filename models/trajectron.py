@@ -12,7 +12,11 @@ and ``log_prob`` takes a future of positions); controls would have to be recover
 differentiating noisy positions, and the metrics and the fuser live in position space. As in
 Trajectron++, the per-step control Gaussians are propagated through the dynamics linearised at
 the mean controls, ``P_k = sum_{s<=k} J_ks Sigma_s J_ks^T`` (exact Jacobians of the closed-form
-step), plus an isotropic floor ``pos_std_floor**2`` that keeps ``P_k`` invertible at zero speed.
+step), plus an isotropic floor ``pos_std_floor**2`` that keeps ``P_k`` invertible at zero speed
+(the sampler adds the same independent per-step noise, so samples and density agree where the
+linearisation is exact). Where it is not (large heading-rate noise bends the distribution into a
+banana), the density is the Gaussian with the linearised mean and covariance: its pointwise
+log density is off by tenths of a nat (tests/test_log_prob.py measures it).
 
 Decoder feedback: the decoder is fed its own *mean* control of the previous step (the current
 heading rate and acceleration estimated from the history at the first step), in training, in
@@ -37,6 +41,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.batch import AgentBatch, Prediction, STATE_DIM
+from models.density import TrajectoryMixture, gaussian2d_log_prob
 from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_rollout
 from models.geometry import wrap_angle
 
@@ -46,15 +51,6 @@ SAMPLE_MODES = ("full", "z_sample", "most_likely", "per_z")
 def sigmoid_anneal(step: float, start: float, final: float, center: float, width: float) -> float:
     """``start + (final - start) * sigmoid((step - center) / width)``."""
     return start + (final - start) / (1.0 + math.exp(-(float(step) - center) / width))
-
-
-def gaussian2d_log_prob(value: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
-    """Log density of ``N(mean, cov)`` at ``value``: ``[..., 2]``, ``[..., 2]``, ``[..., 2, 2]`` -> ``[...]``."""
-    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
-    det = a * c - b * b
-    d = value - mean
-    maha = (c * d[..., 0] ** 2 - 2.0 * b * d[..., 0] * d[..., 1] + a * d[..., 1] ** 2) / det
-    return -0.5 * maha - 0.5 * torch.log(det) - math.log(2.0 * math.pi)
 
 
 def _compact(seq: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -360,20 +356,22 @@ class Trajectron(nn.Module):
         }
 
     # ------------------------------------------------------------------ inference
+    def density(self, batch: AgentBatch, horizon: int | None = None, x: Tensor | None = None) -> TrajectoryMixture:
+        """The model's density over the first ``horizon`` future steps (default the batch's),
+        one Gaussian component per latent value: weights ``p(z|x)``, means and covariances of
+        the linearised dynamics (see the module doc). Batch dims follow ``batch.batch_shape``."""
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        dist = self.future_distribution(flat, x=x, horizon=horizon)
+        return TrajectoryMixture(dist["log_pz"], dist["mean"], dist["cov"]).reshape(*shape)
+
     def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None) -> Tensor:
         """Log-likelihood ``[*b]`` of future positions ``future [*b, T, 2 or 3]`` (headings are
         ignored; ``T`` may be shorter than the batch's horizon), marginalising z with p(z|x):
         ``log sum_z p(z|x) prod_k N(y_k; mu_kz, P_kz)`` over the steps in ``mask [*b, T]``
         (default all). No per-step cap (that is a training device)."""
-        shape = batch.batch_shape
-        flat = batch.flatten() if len(shape) != 1 else batch
         T = future.shape[-2]
-        future = torch.nan_to_num(future.reshape(-1, T, future.shape[-1])[..., :2])
-        dist = self.future_distribution(flat, horizon=T)
-        log_n = gaussian2d_log_prob(future[:, None], dist["mean"], dist["cov"])  # [B, K, T]
-        if mask is not None:
-            log_n = torch.where(mask.reshape(-1, 1, T), log_n, torch.zeros((), dtype=log_n.dtype, device=log_n.device))
-        return torch.logsumexp(dist["log_pz"] + log_n.sum(-1), dim=-1).reshape(shape)
+        return self.density(batch, horizon=T).log_prob(torch.nan_to_num(future[..., :2]), mask)
 
     def sample(
         self,
@@ -382,6 +380,7 @@ class Trajectron(nn.Module):
         mode: str = "full",
         gmm_mode: bool = False,
         generator: torch.Generator | None = None,
+        density_steps: int = 0,
     ) -> Prediction:
         """``num_samples`` futures per agent over ``batch.horizon`` steps of ``batch.dt``.
 
@@ -398,7 +397,12 @@ class Trajectron(nn.Module):
 
         ``gmm_mode=True`` takes the mean controls instead of a draw (so ``most_likely`` gives N
         identical copies). ``generator`` (on the batch's device) makes the draws reproducible.
-        Returns positions ``[*b, N, T, 2]`` and wrapped headings ``[*b, N, T]`` in the agent frame.
+        Returns positions ``[*b, N, T, 2]`` and wrapped headings ``[*b, N, T]`` in the agent frame;
+        with ``density_steps > 0`` also the model's density over that many first steps (the
+        encoding is shared with the samples).
+
+        Only ``"full"`` / ``"z_sample"`` give i.i.d. draws of the model's own distribution;
+        ``"per_z"`` marks its samples with ``log_weights`` (not i.i.d.).
         """
         if mode not in SAMPLE_MODES:
             raise ValueError(f"unknown sample mode {mode!r}; expected one of {SAMPLE_MODES}")
@@ -438,15 +442,19 @@ class Trajectron(nn.Module):
             noise1 = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho * rho) * eps[..., 1])
             controls = mu + torch.stack((noise0, noise1), -1)  # mu + L eps, L = scale_tril_2d(...)
         states = unicycle_rollout(state0[:, None], controls, flat.dt)
-        positions = states[..., :2].reshape(*shape, N, T, 2)
+        positions = states[..., :2]
+        if not gmm_mode and self.pos_std_floor > 0:  # the density's isotropic floor, so samples and log_prob agree
+            positions = positions + self.pos_std_floor * torch.randn(positions.shape, generator=generator, device=x.device, dtype=positions.dtype)
+        positions = positions.reshape(*shape, N, T, 2)
         headings = wrap_angle(states[..., 2]).reshape(*shape, N, T)
         if log_weights is not None:
             log_weights = log_weights.reshape(*shape, N)
-        return Prediction(positions, headings, log_weights)
+        density = self.density(flat, horizon=density_steps, x=x).reshape(*shape) if density_steps > 0 else None
+        return Prediction(positions, headings, log_weights, density)
 
     def forward(self, batch: AgentBatch, num_samples: int = 20, mode: str = "full", gmm_mode: bool = False) -> Prediction:
         """Same as :meth:`sample`."""
         return self.sample(batch, num_samples, mode=mode, gmm_mode=gmm_mode)
 
 
-__all__ = ["Trajectron", "SAMPLE_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]
+__all__ = ["Trajectron", "SAMPLE_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]  # gaussian2d_log_prob: from models.density

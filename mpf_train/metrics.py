@@ -1,4 +1,5 @@
-"""Displacement metrics over N sampled futures, as defined in the paper's Metrics paragraph.
+"""Displacement metrics over N sampled futures, as defined in the paper's Metrics paragraph,
+and the paper's summaries over prediction scenes (mean, CVaR_0.1, 95 % intervals, MDB).
 
 For one agent with samples ``x_i`` (i = 1..N) and ground truth ``x`` over its observed future
 steps ``O`` (``fut_mask``), with ``e_ik = ||x_ik - x_k||`` (m) and ``k* = max O``:
@@ -9,9 +10,24 @@ steps ``O`` (``fut_mask``), with ``e_ik = ||x_ik - x_k||`` (m) and ``k* = max O`
 Agents with no observed future step are skipped. ``Prediction.log_weights`` is ignored (the
 paper averages the N samples with equal weight). The metric classes average the per-agent
 values over all agents seen; their ``sum`` / ``count`` states are summed across processes.
+
+Summaries over the per-scene values ``x_1..x_n`` of one metric (:func:`summarise`, NumPy):
+
+- mean, with the 95 % interval ``+- 1.96 s / sqrt(n)`` (``s`` the sample standard deviation);
+- ``CVaR_alpha`` (alpha = 0.1): the mean of the worst ``alpha`` fraction of the scenes, exactly
+  the Rockafellar-Uryasev value ``min_c c + E[(x - c)+] / alpha`` of the empirical distribution
+  (when ``alpha n`` is not an integer the boundary scene enters with its fractional weight);
+  its 95 % interval is ``+- 1.96`` bootstrap standard errors (``num_bootstrap`` resamples of the
+  scenes with replacement, seeded);
+- MDB (:func:`mean_difference_from_best`) over the J = 8 values (mean and CVaR of ADE, FDE,
+  minADE, minFDE): ``(1/J) sum_j (mu_j^p - mu_j^*) / mu_j^* x 100``, ``mu_j^*`` the best of the
+  predictors compared (so MDB depends on which rows are in the table).
 """
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 from torch import Tensor
 from torchmetrics import Metric
@@ -92,4 +108,64 @@ class MinFDE(_DisplacementMetric):
     key = "min_fde"
 
 
-__all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors"]
+SCENE_METRICS = ("ade", "fde", "min_ade", "min_fde")
+METRIC_LABELS = {"ade": "ADE", "fde": "FDE", "min_ade": "minADE", "min_fde": "minFDE"}
+
+
+def cvar(values: np.ndarray, alpha: float = 0.1, axis: int = -1) -> np.ndarray:
+    """``CVaR_alpha`` of the upper tail along ``axis`` (see the module doc): with ``k = alpha n``
+    and ``m = floor(k)``, ``(sum of the m largest + (k - m) x_(m+1)) / k``."""
+    x = np.moveaxis(np.asarray(values, dtype=np.float64), axis, -1)
+    n = x.shape[-1]
+    if n == 0:
+        return np.full(x.shape[:-1], np.nan)
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"cvar: alpha must be in (0, 1], got {alpha}")
+    k = alpha * n
+    m = int(math.floor(k + 1e-9))
+    if m >= n:
+        return x.mean(-1)
+    part = np.partition(x, n - m - 1, axis=-1)  # the m largest after position n - m - 1
+    top = part[..., n - m :].sum(-1)
+    return (top + max(k - m, 0.0) * part[..., n - m - 1]) / k
+
+
+def summarise(values: np.ndarray, alpha: float = 0.1, num_bootstrap: int = 1000, seed: int = 0,
+              chunk: int = 25) -> dict[str, float]:
+    """``mean``, ``mean_ci`` (half-width of the 95 % interval), ``cvar``, ``cvar_ci`` and
+    ``n`` of one metric's per-scene values (NaN values are dropped)."""
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return {"mean": math.nan, "mean_ci": math.nan, "cvar": math.nan, "cvar_ci": math.nan, "n": 0}
+    mean_ci = 1.96 * float(x.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
+    cvar_ci = math.nan
+    if n > 1 and num_bootstrap > 1:
+        rng = np.random.default_rng(seed)
+        boot = []
+        for start in range(0, num_bootstrap, chunk):
+            idx = rng.integers(0, n, size=(min(chunk, num_bootstrap - start), n))
+            boot.append(cvar(x[idx], alpha))
+        cvar_ci = 1.96 * float(np.concatenate(boot).std(ddof=1))
+    return {"mean": float(x.mean()), "mean_ci": mean_ci, "cvar": float(cvar(x, alpha)), "cvar_ci": cvar_ci, "n": n}
+
+
+def mdb_columns() -> list[tuple[str, str]]:
+    """The J = 8 (statistic, metric) pairs of MDB, in the paper's column order."""
+    return [(stat, m) for stat in ("mean", "cvar") for m in SCENE_METRICS]
+
+
+def mean_difference_from_best(table: dict[str, dict[str, dict[str, float]]], rows: list[str] | None = None) -> dict[str, float]:
+    """MDB (%) of each predictor in ``rows`` (default all) of ``table[predictor][metric][stat]``
+    over the 8 columns of :func:`mdb_columns`, the best taken among ``rows``."""
+    rows = list(table) if rows is None else [r for r in rows if r in table]
+    cols = mdb_columns()
+    values = np.array([[table[r][m][stat] for stat, m in cols] for r in rows], dtype=np.float64)  # [P, J]
+    best = values.min(0)
+    rel = (values - best) / best * 100.0
+    return {r: float(v) for r, v in zip(rows, rel.mean(1))}
+
+
+__all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",
+           "mdb_columns", "SCENE_METRICS", "METRIC_LABELS"]

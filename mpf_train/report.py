@@ -133,3 +133,152 @@ def plot_scene(batch: AgentBatch, i: int = 0, path: str | Path | None = None, ax
     if path is not None:
         save_figure(fig, path)
     return fig
+
+
+# ---------------------------------------------------------------------- evaluation (Table 1)
+ROW_LABELS = {
+    "learned": "Learned (Traj++-style)",
+    "rh": "RH predictor",
+    "cv": "Constant velocity",
+    "static": "Static mixture (b0)",
+    "mpf": "MPF",
+}
+PAPER_ROWS = ("learned", "rh", "mpf")
+
+
+def write_text_atomic(text: str, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def write_parquet_atomic(columns: dict[str, np.ndarray], path: str | Path) -> Path:
+    """The per-scene table as Parquet (one column per array), written atomically."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_scenes(path: str | Path) -> dict[str, np.ndarray]:
+    """A per-scene table written by :func:`write_parquet_atomic` (recompute any table from it)."""
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: list[str], alpha: float = 0.1,
+                       num_bootstrap: int = 1000, seed: int = 0) -> dict:
+    """Table 1 from the per-scene values: per row and metric the mean and ``CVaR_alpha`` with
+    their 95 % half-widths (:func:`mpf_train.metrics.summarise`), MDB over the paper's three
+    rows and over all rows, and the distribution of MPF's belief."""
+    from mpf_train.metrics import SCENE_METRICS, mean_difference_from_best, summarise
+
+    table = {row: {m: summarise(scenes[f"{row}/{m}"], alpha, num_bootstrap, seed) for m in SCENE_METRICS} for row in rows}
+    paper = [r for r in PAPER_ROWS if r in rows]
+    mdb = {"all": mean_difference_from_best(table, rows)}
+    if len(paper) == len(PAPER_ROWS):  # the paper's comparison: learned, RH and MPF
+        mdb["paper"] = mean_difference_from_best(table, paper)
+    belief = {}
+    for name in fused:
+        b = np.asarray(scenes.get(f"belief/{name}", []), dtype=np.float64)
+        if len(b):
+            q = np.quantile(b, [0.05, 0.5, 0.95])
+            per_episode = _per_episode_range(np.asarray(scenes["episode"]), b)
+            belief[name] = {"mean": float(b.mean()), "q05": float(q[0]), "median": float(q[1]), "q95": float(q[2]),
+                            "min": float(b.min()), "max": float(b.max()),
+                            "mean_episode_range": per_episode}
+    episodes = int(len(np.unique(scenes["episode"]))) if len(scenes.get("episode", [])) else 0
+    return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused,
+            "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
+            "cvar_alpha": alpha, "interval": f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)"}
+
+
+def _per_episode_range(episode: np.ndarray, value: np.ndarray) -> float:
+    """Mean over episodes of (max - min) of ``value`` within the episode."""
+    if len(episode) == 0:
+        return float("nan")
+    order = np.argsort(episode, kind="stable")
+    e, v = episode[order], value[order]
+    starts = np.flatnonzero(np.r_[True, e[1:] != e[:-1]])
+    return float((np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)).mean())
+
+
+def _cell(s: dict, stat: str) -> str:
+    return f"{s[stat]:.3f} ± {s[stat + '_ci']:.3f}"
+
+
+def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+    from mpf_train.metrics import mdb_columns, METRIC_LABELS
+
+    cvar_label = f"CVaR{results['cvar_alpha']:g}"
+    header = ["Predictor"] + [f"{'Mean' if stat == 'mean' else cvar_label} {METRIC_LABELS[m]} (m)" for stat, m in mdb_columns()]
+    has_paper = "paper" in results["mdb"]
+    header += (["MDB paper 3 (%)"] if has_paper else []) + ["MDB all (%)"]
+    lines = []
+    for row in results["rows"]:
+        t = results["table"][row]
+        cells = [ROW_LABELS.get(row, row)] + [_cell(t[m], stat) for stat, m in mdb_columns()]
+        if has_paper:
+            v = results["mdb"]["paper"].get(row)
+            cells.append("-" if v is None else f"{v:.2f}")
+        cells.append(f"{results['mdb']['all'][row]:.2f}")
+        lines.append(cells)
+    return header, lines
+
+
+def results_table_rich(results: dict, title: str) -> Table:
+    header, lines = _table_rows(results)
+    table = Table(title=title)
+    for i, h in enumerate(header):
+        table.add_column(h, justify="left" if i == 0 else "right")
+    for cells in lines:
+        table.add_row(*cells)
+    return table
+
+
+def results_markdown(results: dict, title: str) -> str:
+    header, lines = _table_rows(results)
+    out = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(c) + " |" for c in lines]
+    out += ["", f"{results['num_scenes']:,} prediction scenes, {results['num_episodes']:,} episodes; intervals: {results['interval']}."]
+    for name, b in results["belief"].items():
+        out.append(f"MPF belief in {ROW_LABELS.get(name, name)}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
+                   f"mean range within an episode {b['mean_episode_range']:.3f}.")
+    return "\n".join(out) + "\n"
+
+
+def results_csv(results: dict) -> str:
+    from mpf_train.metrics import SCENE_METRICS
+
+    lines = ["predictor,metric,mean,mean_ci95,cvar,cvar_ci95,n"]
+    for row in results["rows"]:
+        for m in SCENE_METRICS:
+            s = results["table"][row][m]
+            lines.append(f"{row},{m},{s['mean']:.6f},{s['mean_ci']:.6f},{s['cvar']:.6f},{s['cvar_ci']:.6f},{s['n']}")
+    for which, values in results["mdb"].items():
+        for row, v in values.items():
+            lines.append(f"{row},mdb_{which},{v:.6f},,,,")
+    return "\n".join(lines) + "\n"
+
+
+def runtime_table(runtime: dict[str, float], fused: list[str]) -> Table:
+    """ms per agent-step per component, like the paper's Runtime paragraph."""
+    table = Table(title=f"Runtime (ms per agent-step, {int(runtime.get('agent_steps', 0)):,} agent-steps)")
+    table.add_column("component")
+    table.add_column("ms", justify="right")
+    for key, value in runtime.items():
+        if key.endswith("_ms_per_agent_step"):
+            name = key[: -len("_ms_per_agent_step")]
+            label = {"mpf": f"MPF total ({' + '.join([*fused, 'fuser'])})"}.get(name, ROW_LABELS.get(name, name))
+            table.add_row(label, f"{value:.4f}")
+    return table

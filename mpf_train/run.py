@@ -9,7 +9,7 @@ import lightning as L
 import numpy as np
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from rich.console import Console
 from rich.table import Table
 
@@ -86,8 +86,9 @@ def results_table(metrics: dict[str, float], title: str) -> Table:
     return table
 
 
-def train_learned(cfg: DictConfig) -> dict:
-    """Train the learned predictor alone; validate it next to the constant-velocity baseline."""
+def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
+    """Train the learned predictor alone; validate it next to the RH and constant-velocity
+    predictors on the same sample batches."""
     dm, _ = _prepare(cfg)
     model = instantiate(cfg.model)
     callbacks = _instantiate_list(cfg.get("callbacks"))
@@ -115,59 +116,133 @@ def train_learned(cfg: DictConfig) -> dict:
     if cfg.get("test"):
         console.print(results_table({k: v for k, v in metrics.items() if k.startswith("test")}, "Test"))
     console.print(f"metrics: {out / 'metrics.json'}  best checkpoint: {best or '-'}")
-    return {"metrics": metrics, "best_checkpoint": best}
+    result = {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": ckpt_cb.last_model_path if ckpt_cb else ""}
+    if return_model:
+        result.update(model=model, datamodule=dm)
+    return result
+
+
+LEARNED_PREFIXES = ("mpf.predictors.learned.", "others.learned.", "net.")  # MPFModule; earlier checkpoints: net.
 
 
 def load_weights(module: L.LightningModule, ckpt_path: str) -> None:
-    """Initialise ``module.net`` from a checkpoint's weights (not its trainer state: that is
-    resuming). Baselines keep the values of the current config (e.g. a recalibrated RH)."""
+    """Initialise ``module``'s learned predictor from a checkpoint's weights (not its trainer
+    state: that is resuming). The other predictors and the fuser keep the values of the current
+    config (e.g. a recalibrated RH). Reads with ``weights_only=True``."""
     path = Path(ckpt_path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        weights = {k[len("net.") :]: v for k, v in state["state_dict"].items() if k.startswith("net.")}
+        state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
     except Exception as exc:
         raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+    prefix = next((p for p in LEARNED_PREFIXES if any(k.startswith(p) for k in state)), None)
+    if prefix is None:
+        raise ValueError(f"checkpoint {path} holds no learned predictor (no key starts with one of {LEARNED_PREFIXES})")
+    weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
     try:
-        module.net.load_state_dict(weights, strict=True)
+        module.predictor("learned").load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
 
 
-def evaluate(cfg: DictConfig) -> dict:
-    """Evaluate the model (and its baselines) on ``eval_split``; the learned predictor's weights
-    come from ``ckpt_path``. Prints ADE / FDE / minADE / minFDE per predictor."""
-    dm = instantiate(cfg.data)
-    model = instantiate(cfg.model)
-    if cfg.get("ckpt_path"):
-        load_weights(model, cfg.ckpt_path)
-    elif getattr(model, "trainable", False):
-        raise ValueError(
-            "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
-            "predictor; model=rh and model=constant_velocity need none"
-        )
-    loggers = _instantiate_list(cfg.get("logger"))
-    trainer: L.Trainer = instantiate(cfg.trainer, logger=loggers or False, enable_checkpointing=False)
-    split = cfg.get("eval_split", "test")
-    loaders = {"val": dm.val_dataloader, "test": dm.test_dataloader}
-    if split not in loaders:
-        raise ValueError(f"eval_split={split!r}: choose one of {sorted(loaders)}")
+def _eval_loader(cfg: DictConfig, dm, split: str):
+    if split not in ("val", "test"):
+        raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
     dm.setup("test")
-    loader = loaders[split]()
-    res = trainer.test(model, dataloaders=loader, verbose=False)
-    metrics = {k: float(v) for k, v in (res[0] if res else {}).items()}
+    return dm.episode_dataloader(split)
+
+
+def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
+    """Roll MPF over every episode of ``eval_split`` and evaluate the learned, RH and
+    constant-velocity predictors, the static mixture and MPF on the same samples; write Table 1
+    (terminal, Markdown, CSV, ``results.json``), the per-scene values (Parquet), the figures
+    and the runtime breakdown to the run folder. The learned predictor's weights come from
+    ``ckpt_path`` (or ``model``, already trained, in the pipeline)."""
+    from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
+    from mpf_train.report import (ROW_LABELS, evaluation_results, results_csv, results_markdown, results_table_rich,
+                                  runtime_table, write_parquet_atomic, write_text_atomic)
+
+    dm = dm if dm is not None else instantiate(cfg.data)
+    if model is None:
+        model = instantiate(cfg.model)
+        if cfg.get("ckpt_path"):
+            load_weights(model, cfg.ckpt_path)
+        elif "learned" in model.predictor_names:
+            raise ValueError(
+                "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
+                "predictor (or model.learned=null model.fused=[rh,cv] to evaluate without one)"
+            )
+    split = cfg.get("eval_split", "test")
+    loader = _eval_loader(cfg, dm, split)
+    loggers = _instantiate_list(cfg.get("logger"))
+    callbacks = [c for c in _instantiate_list(cfg.get("callbacks")) if isinstance(c, L.pytorch.callbacks.ProgressBar)]
+    trainer: L.Trainer = instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, enable_checkpointing=False)
+    if trainer.world_size > 1:
+        raise ValueError("experiment=evaluate runs in one process for now (per-scene values are not gathered across "
+                         "processes); use trainer=default or trainer=gpu")
+    trainer.test(model, dataloaders=loader, verbose=False)
+    scenes = model.scene_table
+    if not scenes:
+        raise ValueError(f"evaluation on the {split!r} split saw no scene with an observed future")
+    ev = cfg.get("evaluation") or {}
+    results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
+                                 num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
+    results["split"] = split
+    results["ckpt_path"] = cfg.get("ckpt_path")
+    results["num_samples"] = int(model.hparams.num_samples)
+    if model.fuser is not None:
+        f = model.fuser
+        results["fuser"] = {"eta": float(f.eta), "gamma": float(f.gamma), "update": f.update_form, "sampler": f.sampler,
+                            "performance_metric": type(f.performance_metric).__name__,
+                            "metric_scale": float(f.performance_metric.scale),
+                            "prior": [float(v) for v in f.log_prior.exp()]}
+
     out = _output_dir(cfg)
-    write_json_atomic({"metrics": metrics, "split": split, "ckpt_path": cfg.get("ckpt_path")}, out / "metrics.json")
-    for tag, fig in model.last_figures.items():  # sampled futures; the RH tree (the paper's Fig. 3)
+    write_parquet_atomic(scenes, out / "scenes.parquet")
+    title = f"Table 1: {split} split, N = {results['num_samples']}, {results['num_scenes']:,} scenes"
+    write_text_atomic(results_markdown(results, title), out / "table1.md")
+    write_text_atomic(results_csv(results), out / "table1.csv")
+    figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
+    figures["test/violins"] = plot_violins(scenes, model.rows, ROW_LABELS)
+    if {"learned", "rh"} <= set(model.predictor_names):
+        figures["test/ade_learned_vs_rh"] = plot_ade_scatter(
+            scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
+    if model.fused_names:
+        figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
+    for tag, fig in figures.items():
         save_figure(fig, out / f"{tag.replace('/', '_')}.png")
+    for lg in loggers:
+        if isinstance(lg, L.pytorch.loggers.TensorBoardLogger):
+            for tag, fig in figures.items():
+                lg.experiment.add_figure(tag, fig, global_step=0, close=False)
+            lg.experiment.flush()
+    write_json_atomic({"runtime": model.runtime, "device": str(model.device), "torch_threads": torch.get_num_threads()},
+                      out / "runtime.json")  # timings vary run to run: kept out of results.json
+    write_json_atomic(results, out / "results.json")  # last: its presence means the run completed
+
     console = _console()
-    console.print(results_table(metrics, f"Evaluation on the {split} split (N = {model.hparams.num_samples})"))
-    console.print(f"metrics: {out / 'metrics.json'}")
-    return {"metrics": metrics}
+    console.print(results_table_rich(results, title))
+    for name, b in results["belief"].items():
+        console.print(f"MPF belief in {name}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
+                      f"mean range within an episode {b['mean_episode_range']:.3f}")
+    if model.runtime:
+        console.print(runtime_table(model.runtime, model.fused_names))
+    console.print(f"results: {out / 'results.json'}  table: {out / 'table1.md'}  scenes: {out / 'scenes.parquet'}")
+    return {"results": results, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 
 
-TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "evaluate": evaluate}
+def pipeline(cfg: DictConfig) -> dict:
+    """The README's main job: build the data, train the learned predictor (short budget),
+    then evaluate MPF with the trained weights and print Table 1."""
+    trained = train_learned(cfg, return_model=True)
+    with open_dict(cfg):
+        cfg.ckpt_path = trained["last_checkpoint"] or None  # for the record: the weights evaluated are in memory
+    ev = evaluate(cfg, model=trained.pop("model"), dm=trained.pop("datamodule"))
+    return {**trained, "results": ev["results"], "metrics": {**trained["metrics"], **ev["metrics"]}}
+
+
+TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "evaluate": evaluate, "pipeline": pipeline}
 
 
 def _quiet_known_warnings() -> None:

@@ -92,17 +92,62 @@ def test_train_learned_ddp_spawn_two_cpu_processes(tmp_path):
     assert out["metrics"]["val/minADE"] > 0
 
 
-def test_train_then_evaluate_metrics_agree(tmp_path):
-    """Validation metrics at the end of training equal those of evaluating the saved weights."""
+EVAL_FILES = ("results.json", "runtime.json", "table1.md", "table1.csv", "scenes.parquet", "test_violins.png",
+              "test_ade_learned_vs_rh.png", "test_beliefs.png", "test_samples.png", "test_rh_tree.png")
+
+
+def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
+    """Train a few steps; evaluate MPF with the checkpoint twice: every output is written, the
+    per-scene table holds every sample of the split once, and the two results.json are
+    byte-identical."""
+    from mpf_train.report import read_scenes
     from mpf_train.run import run
 
-    common = [*TINY_DATA, "data.limit_eval_samples=96", "logger=none"]
-    trained = run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=3", "trainer.val_check_interval=3"]))
+    common = [*TINY_DATA, "logger=none"]
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
+                              "trainer.val_check_interval=2"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    ev = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}"]))["metrics"]
-    for name in ("minADE", "ADE", "minFDE"):
-        assert ev[f"test/{name}"] == pytest.approx(trained["metrics"][f"val/{name}"], rel=1e-5), name
-        assert ev[f"test_rh/{name}"] == pytest.approx(trained["metrics"][f"val_rh/{name}"], rel=1e-5), name
+    ev = ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}", "evaluation.num_bootstrap=50"]
+    first = run(_cfg(tmp_path / "b", ev))["results"]
+    out = tmp_path / "b" / "out"
+    for name in EVAL_FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert first["rows"] == ["learned", "rh", "cv", "static", "mpf"]
+    assert set(first["mdb"]["paper"]) == {"learned", "rh", "mpf"} and min(first["mdb"]["all"].values()) >= 0.0
+    scenes = read_scenes(out / "scenes.parquet")
+    ids = set(zip(scenes["recording"].tolist(), scenes["agent"].tolist(), scenes["t"].tolist()))
+    from mpf_train.data.store import Store
+
+    val = Store.open(next((tmp_path / "b" / "data" / "store").iterdir())).split("val")
+    assert len(ids) == len(scenes["t"]) == val.num_samples == first["num_scenes"]
+    t = first["table"]
+    for row in first["rows"]:
+        assert t[row]["min_ade"]["mean"] <= t[row]["ade"]["mean"] + 1e-9
+        assert t[row]["ade"]["cvar"] >= t[row]["ade"]["mean"]
+        assert t[row]["ade"]["mean_ci"] > 0 and t[row]["ade"]["cvar_ci"] > 0
+    assert 0.0 <= first["belief"]["learned"]["q05"] <= first["belief"]["learned"]["q95"] <= 1.0
+    run(_cfg(tmp_path / "c", ev))
+    assert (out / "results.json").read_bytes() == (tmp_path / "c" / "out" / "results.json").read_bytes()
+    assert "| MPF |" in (out / "table1.md").read_text()
+
+
+def test_evaluate_fast_dev_run(tmp_path):
+    from mpf_train.run import run
+
+    out = run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
+                              "+trainer.fast_dev_run=1", "logger=none", "evaluation.num_bootstrap=20"]))
+    assert out["results"]["rows"] == ["rh", "cv", "static", "mpf"] and out["results"]["num_scenes"] > 0
+
+
+def test_pipeline_trains_then_evaluates(tmp_path):
+    from mpf_train.run import run
+
+    out = run(_cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2",
+                              "data.limit_eval_samples=64", "data.limit_eval_episodes=12", "eval_split=val", "logger=none",
+                              "evaluation.num_bootstrap=20"]))
+    assert out["metrics"]["val/minADE"] > 0
+    assert out["results"]["ckpt_path"].endswith("last.ckpt") and out["results"]["num_episodes"] == 12
+    assert (tmp_path / "out" / "table1.md").is_file()
 
 
 def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
@@ -117,31 +162,48 @@ def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
 
 
 def test_evaluate_loads_only_the_learned_weights(tmp_path):
-    """A checkpoint initialises model.net only: the baselines follow the evaluate config (here a
-    3-rule hierarchy instead of the 4 rules it was trained beside), and a bad split is an error."""
+    """A checkpoint initialises the learned predictor only: the RH predictor follows the
+    evaluate config (here a 3-rule hierarchy instead of the 4 rules it was trained beside), and
+    a bad split is an error."""
     from mpf_train.run import run
 
-    common = [*TINY_DATA, "data.limit_eval_samples=64", "logger=none"]
+    common = [*TINY_DATA, "data.limit_eval_samples=64", "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     m = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}",
-                                  "rules@model.baselines.rh.hierarchy=no_speed_limit"]))["metrics"]
+                                  "rules@model.rh.hierarchy=no_speed_limit"]))["metrics"]
     assert m["test_rh/minADE"] > 0
     with pytest.raises(ValueError, match="eval_split='train'"):
         run(_cfg(tmp_path / "c", ["experiment=evaluate", *common, "eval_split=train", f"ckpt_path={last}"]))
 
 
-def test_evaluate_rh_without_checkpoint(tmp_path):
+def test_evaluate_without_a_learned_predictor_needs_no_checkpoint(tmp_path):
     from mpf_train.run import run
 
-    m = run(_cfg(tmp_path, ["experiment=evaluate", "model=rh", *TINY_DATA, "eval_split=val", "data.limit_eval_samples=64", "logger=none"]))["metrics"]
-    assert m["test/minADE"] > 0 and m["test/minADE"] <= m["test/ADE"]
-    tree = tmp_path / "out" / "test_tree.png"  # the paper's Fig. 3 for the first scene
+    res = run(_cfg(tmp_path, ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", *TINY_DATA, "eval_split=val",
+                              "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]))["results"]
+    assert res["table"]["rh"]["min_ade"]["mean"] <= res["table"]["rh"]["ade"]["mean"]
+    assert "paper" not in res["mdb"]  # no learned row: the paper's three are not all there
+    tree = tmp_path / "out" / "test_rh_tree.png"  # the paper's Fig. 3 for the first scene
     assert tree.stat().st_size > 10_000 and (tmp_path / "out" / "test_samples.png").is_file()
 
 
-def test_debug_fast_composes_with_train_learned(tmp_path):
-    from mpf_train.run import run
+def test_eta_sweep_runs_and_collects(tmp_path):
+    """hparams_search=eta_sweep composes; a two-job multirun (eta 0.1 and 1.0) through hydra's
+    local launcher, then the collector builds the MDB table."""
+    import subprocess
+    import sys
 
-    out = run(_cfg(tmp_path, ["experiment=train_learned", "debug=fast", *TINY_DATA, "logger=none"]))
-    assert out["metrics"]["val/minADE"] > 0
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "train.py"), "experiment=evaluate", "hparams_search=eta_sweep", "model.learned=null",
+           "model.fused=[rh,cv]", *TINY_DATA, "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=10",
+           "model.fuser.eta=0.1,1.0", "model.fuser.update=likelihood", "model.fuser.performance_metric.scale=1.0", f"paths.root_dir={tmp_path}",
+           "hydra.sweep.dir=" + str(tmp_path / "sweep")]
+    proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from mpf_train.sweep import main as collect
+
+    rows = collect([str(tmp_path / "sweep")])
+    assert sorted(r["model.fuser.eta"] for r in rows) == ["0.1", "1.0"]
+    assert all(r["split"] == "val" and r["mdb_all"] >= 0 for r in rows)
+    assert (tmp_path / "sweep" / "sweep.md").read_text().count("\n") >= 4

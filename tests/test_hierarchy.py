@@ -123,9 +123,9 @@ def test_hydra_config_picks_hierarchy():
     with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
         cfg = compose("predictor/rh")
         assert [r["name"] for r in cfg.predictor.hierarchy.rules] == ["collision", "lane_keeping", "lane_heading", "speed_limit"]
-        # in the main config: `python train.py rules@model.baselines.rh.hierarchy=no_speed_limit`
-        main = compose("train", overrides=["rules@model.baselines.rh.hierarchy=no_speed_limit", "model.baselines.rh.temperature=0.25"])
-        model = instantiate(main.model.baselines.rh)
+        # in the main config: `python train.py rules@model.rh.hierarchy=no_speed_limit`
+        main = compose("train", overrides=["rules@model.rh.hierarchy=no_speed_limit", "model.rh.temperature=0.25"])
+        model = instantiate(main.model.rh)
     assert type(model).__name__ == "RHPredictor"
     assert model.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
     assert torch.isclose(model.zeta, torch.tensor(0.25))

@@ -59,3 +59,61 @@ def test_unobserved_agent_gives_nan_per_sample_errors():
     e = displacement_errors(pred, batch)
     assert not e["valid"][0] and e["valid"][1]
     assert math.isnan(e["ade"][0]) and math.isnan(e["min_fde"][0])
+
+
+# ---------------------------------------------------------------------- Table 1 statistics
+import numpy as np  # noqa: E402
+
+from mpf_train.metrics import cvar, mean_difference_from_best, summarise  # noqa: E402
+
+
+def _cvar_rockafellar_uryasev(x: np.ndarray, alpha: float) -> float:
+    """min_c c + E[(x - c)+] / alpha by brute force over the data points (the minimum of this
+    piecewise-linear convex function lies at one of them)."""
+    return min(c + np.maximum(x - c, 0.0).mean() / alpha for c in x)
+
+
+@pytest.mark.parametrize("n", [1, 3, 9, 10, 11, 57, 200])
+@pytest.mark.parametrize("alpha", [0.1, 0.25, 1.0])
+def test_cvar_equals_the_rockafellar_uryasev_minimum(n, alpha):
+    x = np.random.default_rng(n).gamma(2.0, size=n)
+    assert cvar(x, alpha) == pytest.approx(_cvar_rockafellar_uryasev(x, alpha), rel=1e-12)
+
+
+def test_cvar_is_the_mean_of_the_worst_tenth_and_ignores_order():
+    x = np.arange(1.0, 101.0)
+    assert cvar(x, 0.1) == pytest.approx(np.mean(np.arange(91.0, 101.0)))
+    rng = np.random.default_rng(0)
+    assert cvar(rng.permutation(x), 0.1) == cvar(x, 0.1)
+
+
+def test_mean_interval_covers_the_true_mean_about_95_percent():
+    rng = np.random.default_rng(1)
+    hits = 0
+    for _ in range(400):
+        s = summarise(rng.normal(3.0, 2.0, size=100), num_bootstrap=0)
+        hits += abs(s["mean"] - 3.0) <= s["mean_ci"]
+    assert 0.92 <= hits / 400 <= 0.98
+
+
+def test_cvar_bootstrap_interval_matches_the_asymptotic_formula():
+    """For Exp(1), sqrt(n) (CVaR_hat - CVaR) -> N(0, Var[(X - VaR)+] / alpha^2) = N(0, 19)."""
+    x = np.random.default_rng(2).exponential(size=20000)
+    s = summarise(x, alpha=0.1, num_bootstrap=400, seed=0)
+    assert s["cvar"] == pytest.approx(1.0 + math.log(10.0), abs=0.1)
+    assert s["cvar_ci"] == pytest.approx(1.96 * math.sqrt(19.0 / 20000), rel=0.15)
+    assert summarise(x, num_bootstrap=50, seed=3) == summarise(x, num_bootstrap=50, seed=3)  # seeded
+
+
+def test_mdb_hand_computed():
+    def row(*vals):  # mean ADE, FDE, minADE, minFDE, then CVaR of each
+        keys = ("ade", "fde", "min_ade", "min_fde")
+        return {k: {"mean": vals[i], "cvar": vals[4 + i]} for i, k in enumerate(keys)}
+
+    table = {"a": row(1, 2, 1, 2, 4, 8, 4, 8), "b": row(2, 2, 0.5, 1, 4, 8, 4, 8), "c": row(1, 2, 0.5, 1, 4, 8, 2, 4)}
+    mdb = mean_difference_from_best(table)
+    # a: minADE +100 %, minFDE +100 %, CVaR minADE +100 %, CVaR minFDE +100 % -> 400 / 8
+    assert mdb == pytest.approx({"a": 50.0, "b": (100 + 100 + 100) / 8, "c": 0.0})
+    # the best is taken among the rows compared
+    assert mean_difference_from_best(table, ["a", "b"]) == pytest.approx({"a": 25.0, "b": 12.5})
+    assert summarise(np.array([np.nan, np.nan]))["n"] == 0

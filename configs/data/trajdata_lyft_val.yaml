@@ -51,3 +51,4 @@ seed: ${seed}
 verify_cache: true
 limit_train_samples: null
 limit_eval_samples: null
+limit_eval_episodes: null     # evaluate (MPF over episodes): n episodes evenly spread over the split

@@ -1,9 +1,11 @@
 # @package _global_
-# Evaluate the learned predictor (weights from ckpt_path, a checkpoint of
-# experiment=train_learned) next to its baselines (constant velocity, RH) on eval_split:
+# Evaluate MPF: roll it over every episode of eval_split (the belief carried from step to step,
+# Algorithm 1) and evaluate the learned, RH and constant-velocity predictors, the static mixture
+# (belief held at b0) and MPF on the same samples. Writes Table 1 (terminal, table1.md,
+# table1.csv, results.json), the per-scene values (scenes.parquet), the figures and the runtime:
 #   python train.py experiment=evaluate ckpt_path=logs/train_learned/runs/<run>/checkpoints/last.ckpt
-# The RH and constant-velocity predictors need no checkpoint: model=rh / model=constant_velocity.
-# (The fuser, CVaR / MDB and the paper's Table 1 come with the fusion evaluation.)
+# Without a learned predictor (no checkpoint): model.learned=null model.fused=[rh,cv].
+# Choose fuser settings on eval_split=val; the test split is for the final table.
 task: evaluate
 tags: [eval]
 eval_split: test

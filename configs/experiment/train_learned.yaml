@@ -1,10 +1,8 @@
 # @package _global_
-# Train the learned (Trajectron++-style) predictor alone on the DataModule's samples and
-# validate it next to the constant-velocity baseline. The default budget is short (the main
-# job of the README); the documented recipe for the accuracy figures is in the README.
-defaults:
-  - override /model: trajectron
-
+# Train the learned (Trajectron++-style) predictor of model=mpf alone on the DataModule's
+# samples and validate it next to the RH and constant-velocity predictors. The default budget
+# is short (the main job of the README); the documented recipe for the accuracy figures is in
+# the README.
 task: train_learned
 tags: [learned]
 

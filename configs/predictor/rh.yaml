@@ -3,8 +3,7 @@
 #
 # The hierarchy comes from the config group `rules` (configs/rules/*.yaml), composed into
 # `hierarchy`. Pick another one on the command line with
-#     python train.py rules@model.baselines.rh.hierarchy=no_speed_limit   (next to the learned one)
-#     python train.py model=rh rules@model.net.hierarchy=no_speed_limit    (evaluated alone)
+#     python train.py rules@model.rh.hierarchy=no_speed_limit
 # or add a file to configs/rules/ (reorder / drop / add rules there, no code change). From
 # Python, RHPredictor(hierarchy="configs/rules/no_speed_limit.yaml") takes a path as well.
 # This node builds the bare nn.Module (tensors in, Prediction out).
@@ -49,3 +48,5 @@ smooth_reward: false        # smooth step in the reward (gradients through the s
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
+density_sigma: 0.5          # m, spread of the Gaussian around each branch in log_prob (learnable)
+learn_density_sigma: true

@@ -51,17 +51,20 @@ class SampleDataset(Dataset):
 
 
 class EpisodeDataset(Dataset):
-    """Episodes of one split, each a run of consecutive samples of one agent."""
+    """Episodes of one split (optionally a subset ``ids`` of the split's episode ids), each a
+    run of consecutive samples of one agent; every sample of the split is in exactly one."""
 
-    def __init__(self, split: StoreSplit, params: SampleParams | None = None) -> None:
+    def __init__(self, split: StoreSplit, params: SampleParams | None = None, ids: np.ndarray | None = None) -> None:
         self.assembler = SampleAssembler(split, params)
         self.split = split
+        self.ids = None if ids is None else np.asarray(ids, dtype=np.int64)
 
     def __len__(self) -> int:
-        return self.split.num_episodes
+        return self.split.num_episodes if self.ids is None else len(self.ids)
 
     def __getitems__(self, indices) -> EpisodeBatch:
         ep = np.asarray(indices, dtype=np.int64)
+        ep = ep if self.ids is None else self.ids[ep]
         rows = self.split["episodes"][ep]
         start, length = rows[:, 0], rows[:, 1]
         W = int(length.max())
@@ -88,7 +91,8 @@ class MPFDataModule(L.LightningDataModule):
         num_workers: DataLoader worker processes (0: assemble in the main process).
         seed: shuffling seed (training order is deterministic for a seed).
         verify_cache: check every file's CRC32 when opening a cached store.
-        limit_train_samples / limit_eval_samples: use only the first n samples (fast runs).
+        limit_train_samples / limit_eval_samples: use only n samples, evenly spread (fast runs).
+        limit_eval_episodes: evaluate MPF on only n episodes, evenly spread.
         data_dir, path: where a real dataset / a user's files live; only read by the source
             config (``${data.data_dir}``), accepted here so the data configs stay flat.
     """
@@ -111,6 +115,7 @@ class MPFDataModule(L.LightningDataModule):
         test_split: str = "test",
         limit_train_samples: int | None = None,
         limit_eval_samples: int | None = None,
+        limit_eval_episodes: int | None = None,
         data_dir: str | None = None,
         path: str | None = None,
     ) -> None:
@@ -129,6 +134,7 @@ class MPFDataModule(L.LightningDataModule):
         self.split_names = {"train": train_split, "val": val_split, "test": test_split}
         self.limit_train_samples = limit_train_samples
         self.limit_eval_samples = limit_eval_samples
+        self.limit_eval_episodes = limit_eval_episodes
         self.store: Store | None = None
 
     # ------------------------------------------------------------------ store
@@ -154,8 +160,11 @@ class MPFDataModule(L.LightningDataModule):
         ids = None if limit is None or limit >= split.num_samples else np.linspace(0, split.num_samples - 1, num=limit).astype(np.int64)
         return SampleDataset(split, self.sample_params, ids)
 
-    def episode_dataset(self, which: str) -> EpisodeDataset:
-        return EpisodeDataset(self.split(which), self.sample_params)
+    def episode_dataset(self, which: str, limit: int | None = None) -> EpisodeDataset:
+        split = self.split(which)
+        n = split.num_episodes
+        ids = None if limit is None or limit >= n else np.linspace(0, n - 1, num=limit).astype(np.int64)
+        return EpisodeDataset(split, self.sample_params, ids)
 
     def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
         sampler = (
@@ -188,4 +197,8 @@ class MPFDataModule(L.LightningDataModule):
         return self._loader(self.sample_dataset("test", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
 
     def episode_dataloader(self, which: str = "val") -> DataLoader:
-        return self._loader(self.episode_dataset(which), self.episodes_per_batch, shuffle=False)
+        """Episodes of ``which`` in order, ``episodes_per_batch`` per :class:`EpisodeBatch`."""
+        ds = self.episode_dataset(which, self.limit_eval_episodes)
+        if len(ds) == 0:
+            raise DataError(f"the {self.split_names.get(which, which)!r} split of {self.store.path} has no episodes to evaluate")
+        return self._loader(ds, self.episodes_per_batch, shuffle=False)

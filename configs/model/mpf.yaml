@@ -1,0 +1,39 @@
+# The one LightningModule (mpf_train/module.py): the learned predictor (configs/predictor/trajectron),
+# the rule-hierarchy predictor (predictor/rh), constant velocity (predictor/constant_velocity) and
+# the fuser (configs/fuser/*). `experiment=train_learned` trains `learned` alone;
+# `experiment=evaluate` rolls MPF over episodes and evaluates every predictor, the static mixture
+# and MPF. Examples:
+#   model.fuser.eta=0.4   fuser@model.fuser=likelihood   performance_metric@model.fuser.performance_metric=likelihood
+#   model.fused=[learned,rh,cv]                                   (fuse three predictors)
+#   model.learned=null model.fused=[rh,cv]                        (no learned predictor, no checkpoint)
+#   rules@model.rh.hierarchy=no_speed_limit                       (another rule hierarchy)
+defaults:
+  - /predictor@learned: trajectron
+  - /predictor@rh: rh
+  - /predictor@cv: constant_velocity
+  - /fuser@fuser: paper
+  - _self_
+
+_target_: mpf_train.module.MPFModule
+_convert_: all              # plain lists / dicts (checkpoints load with weights_only=True)
+fused: [learned, rh]        # MPF fuses these, in the order of the belief (b0 entries follow it)
+num_samples: 20             # N
+sample_kwargs:
+  learned:
+    mode: full              # i.i.d. draws of the full latent mixture (MPF takes the first N^m)
+non_iid: resample           # samples marked not i.i.d. (mode=per_z) are resampled; or: error
+train_predictor: learned    # trained by experiment=train_learned (its own loss)
+grad_clip_value: 1.0
+eval_seed: 0
+static_mixture: true        # evaluate the fused samples with the belief held at b0 too
+num_plot_scenes: 4
+
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
+  lr: 0.001
+
+scheduler:
+  _target_: torch.optim.lr_scheduler.ExponentialLR
+  _partial_: true
+  gamma: 0.9999

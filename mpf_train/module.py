@@ -1,0 +1,378 @@
+"""``MPFModule``: the one LightningModule of the project.
+
+It holds the learned predictor, the rule-hierarchy (RH) predictor, optionally the
+constant-velocity predictor, and the fuser, all plain ``nn.Module`` s from ``models/``, and MPF
+(:class:`models.fusion.MPF`) built from them. What a run does with it is the mode:
+
+- ``experiment=train_learned``: ``training_step`` is the learned predictor's own loss on sample
+  batches (:class:`models.batch.AgentBatch`); validation samples every predictor on the same
+  batches (N = ``num_samples``);
+- ``experiment=evaluate``: ``test_step`` on :class:`models.batch.EpisodeBatch` rolls MPF over
+  whole episodes (the belief carried from step to step, Algorithm 1) and evaluates every
+  predictor, the static mixture (belief held at ``b0``) and MPF on the same samples, keeping
+  the per-scene values for the paper's tables (:mod:`mpf_train.report`).
+
+Logged names: ``<stage>/<metric>`` for the trained predictor (``train_predictor``, the learned
+one), ``<stage>_<row>/<metric>`` for the others (``val_rh/minADE``, ``test_mpf/ADE``,
+``test_static/FDE``).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Mapping, Sequence
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+
+from models.batch import AgentBatch, EpisodeBatch, Prediction
+from models.fusion import MPF, Fuser, compact_episodes, sync_clock
+from mpf_train.metrics import ADE, FDE, MinADE, MinFDE, SCENE_METRICS, displacement_errors
+from mpf_train.plots import plot_predictions
+
+METRICS = {"ADE": ADE, "FDE": FDE, "minADE": MinADE, "minFDE": MinFDE}
+PREDICTOR_NAMES = ("learned", "rh", "cv")
+STATIC, FUSED = "static", "mpf"
+
+
+def _metric_dict() -> nn.ModuleDict:
+    return nn.ModuleDict({name: cls() for name, cls in METRICS.items()})
+
+
+class MPFModule(L.LightningModule):
+    """The learned, RH and constant-velocity predictors and the fuser (see the module doc).
+
+    Args:
+        learned, rh, cv: the predictors (``None`` leaves one out; evaluation without a learned
+            predictor needs no checkpoint).
+        fuser: the :class:`models.fusion.Fuser`, or a factory ``num_predictors -> Fuser`` (the
+            hydra config is a ``_partial_``); MPF fuses the predictors named in ``fused`` (at
+            least two, in the order of the fuser's belief; default: learned and RH).
+        num_samples: N, per predictor and for the fused prediction.
+        sample_kwargs: extra ``sample`` arguments per predictor (``{"learned": {"mode": "full"}}``).
+        non_iid: MPF's handling of not-i.i.d. samples (``"resample"`` or ``"error"``).
+        train_predictor: the predictor ``train_learned`` trains with its own ``loss``; every
+            other parameter is frozen in this mode.
+        optimizer / scheduler: hydra ``_partial_`` factories (params -> Optimizer, optimizer ->
+            LRScheduler stepped after every optimiser step).
+        grad_clip_value: gradients clipped by value unless the Trainer sets its own clipping.
+        eval_seed: evaluation samples come from generators seeded by ``(eval_seed, batch
+            index)``, so a checkpoint's metrics do not depend on what ran before (``None``:
+            the global RNG).
+        static_mixture: also evaluate the fused samples with the belief held at ``b0``.
+        num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
+    """
+
+    def __init__(
+        self,
+        learned: nn.Module | None = None,
+        rh: nn.Module | None = None,
+        cv: nn.Module | None = None,
+        fuser: Fuser | Callable[..., Fuser] | None = None,
+        fused: Sequence[str] | None = None,
+        num_samples: int = 20,
+        sample_kwargs: Mapping[str, Mapping] | None = None,
+        non_iid: str = "resample",
+        train_predictor: str | None = "learned",
+        optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+        scheduler: Callable[..., Any] | None = None,
+        grad_clip_value: float | None = 1.0,
+        eval_seed: int | None = 0,
+        static_mixture: bool = True,
+        num_plot_scenes: int = 4,
+    ):
+        super().__init__()
+        # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
+        # live in the hydra config, and pickled callables would make `last.ckpt` unloadable with
+        # torch.load(weights_only=True)
+        self.save_hyperparameters(ignore=["learned", "rh", "cv", "fuser", "optimizer", "scheduler"])
+        for key in ("fused", "sample_kwargs"):  # plain containers: checkpoints load with weights_only=True
+            if self.hparams.get(key) is not None:
+                self.hparams[key] = _plain(self.hparams[key])
+        available = {n: p for n, p in zip(PREDICTOR_NAMES, (learned, rh, cv)) if p is not None}
+        if not available:
+            raise ValueError("MPFModule needs at least one predictor (learned, rh or cv)")
+        if fused is None:
+            fused = [n for n in ("learned", "rh") if n in available]
+        fused = list(fused)
+        if unknown := [n for n in fused if n not in available]:
+            raise ValueError(f"model.fused names predictors that are not configured: {unknown} (have {sorted(available)})")
+        kwargs = {k: dict(v) for k, v in (sample_kwargs or {}).items() if k in available}
+        self.mpf: MPF | None = None
+        if len(fused) >= 2:
+            if fuser is None:
+                fuser = Fuser(num_predictors=len(fused))
+            elif not isinstance(fuser, Fuser):  # a factory (hydra _partial_): the fuser is sized here
+                fuser = fuser(num_predictors=len(fused))
+            self.mpf = MPF({n: available[n] for n in fused}, fuser, num_samples,
+                           {k: v for k, v in kwargs.items() if k in fused}, non_iid)
+        elif len(fused) == 1:
+            raise ValueError(f"model.fused needs at least two predictors, got {fused}")
+        self.others = nn.ModuleDict({n: p for n, p in available.items() if n not in fused})
+        self.predictor_names = [n for n in PREDICTOR_NAMES if n in available]
+        self.sample_kwargs = kwargs
+        if train_predictor is not None and train_predictor not in available:
+            train_predictor = None
+        self.train_predictor = train_predictor
+        self.requires_grad_(False)
+        if self.trainable:
+            self.predictor(train_predictor).requires_grad_(True)
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.metrics = nn.ModuleDict({
+            stage: nn.ModuleDict({row: _metric_dict() for row in self.rows}) for stage in ("val", "test")
+        })
+        self._plot_cache: tuple[AgentBatch, Prediction] | None = None
+        self.last_figures: dict = {}
+        self.validated_at_step: int | None = None
+        self._reset_evaluation()
+
+    # ------------------------------------------------------------------ structure
+    def predictor(self, name: str) -> nn.Module:
+        if self.mpf is not None and name in self.mpf.predictors:
+            return self.mpf.predictors[name]
+        return self.others[name]
+
+    @property
+    def fuser(self) -> Fuser | None:
+        return None if self.mpf is None else self.mpf.fuser
+
+    @property
+    def fused_names(self) -> list[str]:
+        return [] if self.mpf is None else self.mpf.names
+
+    @property
+    def rows(self) -> list[str]:
+        """Evaluated rows: every predictor, then the static mixture and MPF (when fusing)."""
+        extra = ([STATIC] if self.hparams.static_mixture else []) + [FUSED]
+        return self.predictor_names + (extra if self.mpf is not None else [])
+
+    @property
+    def trainable(self) -> bool:
+        if self.train_predictor is None:
+            return False
+        p = self.predictor(self.train_predictor)
+        return hasattr(p, "loss") and any(True for _ in p.parameters())
+
+    def _prefix(self, stage: str, row: str) -> str:
+        return stage if row == self.train_predictor else f"{stage}_{row}"
+
+    def _generator(self, batch_idx: int) -> torch.Generator | None:
+        if self.hparams.eval_seed is None:
+            return None
+        seed = int(self.hparams.eval_seed) * 1_000_003 + batch_idx
+        return torch.Generator(device=self.device).manual_seed(seed)
+
+    def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
+        if isinstance(batch, (AgentBatch, EpisodeBatch)):
+            return batch.to(device)
+        return super().transfer_batch_to_device(batch, device, dataloader_idx)
+
+    def sample(self, name: str, batch: AgentBatch, generator: torch.Generator | None = None) -> Prediction:
+        """``num_samples`` samples of predictor ``name`` (its ``sample_kwargs`` applied)."""
+        return self.predictor(name).sample(batch, self.hparams.num_samples, generator=generator,
+                                           **self.sample_kwargs.get(name, {}))
+
+    def forward(self, batch: AgentBatch | EpisodeBatch, generator: torch.Generator | None = None):
+        """MPF over an :class:`EpisodeBatch`; the trained (else first) predictor's samples for
+        an :class:`AgentBatch`."""
+        if isinstance(batch, EpisodeBatch):
+            if self.mpf is None:
+                raise ValueError("this MPFModule fuses nothing (model.fused has fewer than two predictors)")
+            return self.mpf(batch, generator)
+        return self.sample(self.train_predictor or self.predictor_names[0], batch, generator)
+
+    # ------------------------------------------------------------------ training
+    def training_step(self, batch: AgentBatch, batch_idx: int):
+        if not self.trainable:
+            return None
+        out = self.predictor(self.train_predictor).loss(batch, self.global_step)
+        B = len(batch)
+        for key in ("loss", "nll", "kl", "mi"):
+            if key in out:
+                self.log(f"train/{key}", out[key], batch_size=B, prog_bar=key == "loss")
+        return out["loss"]
+
+    def configure_optimizers(self):
+        if not self.trainable or self.optimizer_factory is None:
+            return None
+        optimizer = self.optimizer_factory(params=[p for p in self.parameters() if p.requires_grad])
+        if self.scheduler_factory is None:
+            return optimizer
+        scheduler = self.scheduler_factory(optimizer=optimizer)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):
+        if gradient_clip_val is None and self.hparams.grad_clip_value:
+            gradient_clip_val, gradient_clip_algorithm = self.hparams.grad_clip_value, "value"
+        self.clip_gradients(optimizer, gradient_clip_val=gradient_clip_val, gradient_clip_algorithm=gradient_clip_algorithm)
+
+    # ------------------------------------------------------------------ sample-level evaluation
+    def _log_metrics(self, stage: str, row: str, prediction: Prediction, batch: AgentBatch, size: int) -> None:
+        for name, metric in self.metrics[stage][row].items():
+            metric.update(prediction, batch)
+            self.log(f"{self._prefix(stage, row)}/{name}", metric, batch_size=size,
+                     prog_bar=name == "minADE" and row in (self.train_predictor, FUSED))
+
+    def _evaluate_samples(self, batch: AgentBatch, batch_idx: int, stage: str) -> Prediction:
+        """Every predictor on one sample batch (no belief: a sample batch has no episodes)."""
+        generator = self._generator(batch_idx)
+        shown = self.train_predictor or self.predictor_names[0]
+        predictions = {}
+        for name in self.predictor_names:
+            predictions[name] = self.sample(name, batch, generator)
+            self._log_metrics(stage, name, predictions[name], batch, len(batch))
+        return predictions[shown]
+
+    # ------------------------------------------------------------------ episode evaluation (MPF)
+    def _reset_evaluation(self) -> None:
+        self._scene_chunks: list[dict[str, np.ndarray]] = []
+        self._timings: dict[str, float] = {}
+        self._computed_steps = 0
+        self.scene_table: dict[str, np.ndarray] = {}
+        self.runtime: dict[str, float] = {}
+
+    def evaluate_episodes(self, batch: EpisodeBatch, batch_idx: int, stage: str = "test") -> dict[str, Prediction]:
+        """Roll MPF over ``batch``, evaluate every row on its valid steps, keep the per-scene
+        values; returns each row's samples ``[B, W, N, T, 2]``."""
+        if self.mpf is None:
+            raise ValueError("episode evaluation needs MPF: configure at least two predictors in model.fused")
+        generator = self._generator(batch_idx)
+        timings = self._timings
+        predictions = self.mpf.predict_episodes(batch, generator, timings)
+        if len(self.others):
+            compact, index = compact_episodes(batch)
+            for name in self.others:
+                start = sync_clock(compact.device)
+                predictions[name] = self.sample(name, compact, generator).index(index)
+                timings[name] = timings.get(name, 0.0) + sync_clock(compact.device) - start
+        out = self.mpf.fuse_episode(batch, {n: predictions[n] for n in self.fused_names}, generator, timings)
+        rows = {n: predictions[n] for n in self.predictor_names}
+        if self.hparams.static_mixture:
+            prior = self.mpf.fuser.initial_log_belief(batch.mask.shape, batch.mask.device)
+            counts = self.mpf.fuser.sample_counts(prior, self.hparams.num_samples, generator)
+            rows[STATIC] = self.mpf.fuser.combine([predictions[n] for n in self.fused_names], counts)[0]
+        rows[FUSED] = out.prediction
+        self._computed_steps += int(batch.mask.sum())
+
+        samples, mask = batch.samples, batch.mask
+        flat_samples = samples.flatten()
+        flat_mask = mask.reshape(-1)
+        valid = flat_mask & flat_samples.fut_mask.any(-1)
+        n_valid = int(valid.sum())
+        B, W = mask.shape
+        chunk = {
+            "recording": flat_samples.recording[valid],
+            "agent": flat_samples.agent[valid],
+            "t": flat_samples.t[valid],
+            "episode": batch.episode[:, None].expand(B, W).reshape(-1)[valid],
+            "step": torch.arange(W, device=mask.device).expand(B, W).reshape(-1)[valid],
+        }
+        for row, prediction in rows.items():
+            flat = prediction.reshape(B * W)
+            self._log_metrics(stage, row, Prediction(flat.positions[flat_mask], flat.headings[flat_mask]),
+                              flat_samples.index(flat_mask), n_valid)
+            errors = displacement_errors(flat, flat_samples)
+            for key in SCENE_METRICS:
+                chunk[f"{row}/{key}"] = errors[key][valid]
+        belief = out.belief.reshape(B * W, -1)[valid]
+        counts = out.counts.reshape(B * W, -1)[valid]
+        for m, name in enumerate(self.fused_names):
+            chunk[f"belief/{name}"] = belief[:, m]
+            chunk[f"count/{name}"] = counts[:, m]
+        chunk["updated"] = out.updated.reshape(-1)[valid]
+        self._scene_chunks.append({k: v.detach().cpu().numpy() for k, v in chunk.items()})
+        return rows
+
+    def _cache_plot(self, batch: AgentBatch, prediction: Prediction, batch_idx: int) -> None:
+        if batch_idx == 0 and self.hparams.num_plot_scenes > 0:
+            n = min(self.hparams.num_plot_scenes, len(batch))
+            self._plot_cache = (batch.index(slice(0, n)).to("cpu"), _slice(prediction, n).to("cpu"))
+
+    def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:
+        prediction = self._evaluate_samples(batch, batch_idx, "val")
+        self._cache_plot(batch, prediction, batch_idx)
+
+    def test_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int) -> None:
+        if isinstance(batch, EpisodeBatch):
+            rows = self.evaluate_episodes(batch, batch_idx, "test")
+            if batch_idx == 0:  # MPF's samples of the first scenes of the longest episode
+                e = int(batch.lengths.argmax())
+                n = min(self.hparams.num_plot_scenes, int(batch.lengths[e]))
+                steps = batch.samples.index((e, slice(0, n)))
+                fused = rows[FUSED]
+                self._cache_plot(steps, Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
+            return
+        prediction = self._evaluate_samples(batch, batch_idx, "test")
+        self._cache_plot(batch, prediction, batch_idx)
+
+    def on_test_epoch_start(self) -> None:
+        self._reset_evaluation()
+
+    def predict_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int, dataloader_idx: int = 0):
+        return self(batch, self._generator(batch_idx))
+
+    # ------------------------------------------------------------------ figures and epoch end
+    def epoch_figures(self, stage: str) -> dict:
+        """Sampled futures of the first evaluation scenes of the last epoch and the tree of
+        every planner (a predictor with ``branch_distribution``: the paper's Fig. 3)."""
+        cache, self._plot_cache = self._plot_cache, None
+        if cache is None:
+            return {}
+        figures = {f"{stage}/samples": plot_predictions(*cache)}
+        for name in self.predictor_names:
+            predictor = self.predictor(name)
+            if hasattr(predictor, "branch_distribution"):
+                from mpf_train.rh_plot import plot_rh_tree
+
+                with torch.no_grad():
+                    dist = predictor.branch_distribution(cache[0].to(self.device))
+                for i in range(len(cache[0])):
+                    tag = f"{self._prefix(stage, name)}/tree" + (f"_{i}" if i else "")
+                    figures[tag] = plot_rh_tree(cache[0], dist, i)
+        return figures
+
+    def _log_figures(self, stage: str) -> None:
+        if self.trainer.sanity_checking or not self.trainer.is_global_zero:
+            self._plot_cache = None
+            return
+        self.last_figures = self.epoch_figures(stage)
+        for logger in self.loggers:
+            if isinstance(logger, TensorBoardLogger):
+                for tag, fig in self.last_figures.items():
+                    logger.experiment.add_figure(tag, fig, global_step=self.global_step, close=False)
+
+    def on_validation_epoch_end(self) -> None:
+        if not self.trainer.sanity_checking:
+            self.validated_at_step = self.global_step  # the weights these val/ metrics belong to
+        self._log_figures("val")
+
+    def on_test_epoch_end(self) -> None:
+        if self._scene_chunks:
+            keys = self._scene_chunks[0].keys()
+            self.scene_table = {k: np.concatenate([c[k] for c in self._scene_chunks]) for k in keys}
+            self._scene_chunks = []
+            steps = max(self._computed_steps, 1)
+            self.runtime = {f"{k}_ms_per_agent_step": 1000.0 * v / steps for k, v in self._timings.items()}
+            self.runtime["mpf_ms_per_agent_step"] = sum(
+                self.runtime.get(f"{k}_ms_per_agent_step", 0.0) for k in [*self.fused_names, "fuser"])
+            self.runtime["agent_steps"] = float(self._computed_steps)
+        self._log_figures("test")
+
+
+def _plain(value):
+    """OmegaConf containers (hydra passes them) as plain lists / dicts."""
+    if isinstance(value, Mapping) or hasattr(value, "items"):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)) or type(value).__name__ == "ListConfig":
+        return [_plain(v) for v in value]
+    return value
+
+
+def _slice(prediction: Prediction, n: int) -> Prediction:
+    lw = None if prediction.log_weights is None else prediction.log_weights[:n]
+    return Prediction(prediction.positions[:n], prediction.headings[:n], lw)
+
+
+__all__ = ["MPFModule", "PREDICTOR_NAMES", "STATIC", "FUSED"]

@@ -1,0 +1,86 @@
+"""Collect a hydra multirun of ``experiment=evaluate`` into one table (the paper's Table 3).
+
+    python -m mpf_train.sweep logs/evaluate/multiruns/<time> [--sort mdb_paper]
+
+Reads every job's ``results.json`` and ``.hydra/overrides.yaml``, prints one row per job (the
+swept values, MPF's MDB over the paper's three rows and over all rows, the static mixture's MDB
+over all rows, MPF's mean minADE and ADE, the belief's 5-95 % range) and writes ``sweep.md`` and
+``sweep.csv`` into the multirun folder. Jobs without ``results.json`` (failed or unfinished)
+are listed as missing, never silently dropped.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import yaml
+from rich.console import Console
+from rich.table import Table
+
+from mpf_train.report import write_text_atomic
+
+
+def collect(folder: str | Path) -> tuple[list[dict], list[str]]:
+    """``(rows, missing)``: one dict per finished job (``overrides`` and the figures), and the
+    job folders without ``results.json``."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no multirun folder {folder}")
+    rows, missing = [], []
+    for job in sorted((p for p in folder.iterdir() if (p / ".hydra").is_dir()), key=lambda p: int(p.name) if p.name.isdigit() else p.name):
+        overrides = yaml.safe_load((job / ".hydra" / "overrides.yaml").read_text()) or []
+        swept = dict(o.split("=", 1) for o in overrides if "=" in o and not o.startswith(("ckpt_path", "experiment", "hparams_search")))
+        res_path = job / "results.json"
+        if not res_path.is_file():
+            missing.append(job.name)
+            continue
+        res = json.loads(res_path.read_text())
+        mdb = res["mdb"]
+        mpf = res["table"].get("mpf", {})
+        belief = next(iter(res.get("belief", {}).values()), {})
+        rows.append({
+            "job": job.name, **swept,
+            "mdb_paper": mdb.get("paper", {}).get("mpf", float("nan")),
+            "mdb_all": mdb["all"].get("mpf", float("nan")),
+            "mdb_all_static": mdb["all"].get("static", float("nan")),
+            "mpf_min_ade": mpf.get("min_ade", {}).get("mean", float("nan")),
+            "mpf_ade": mpf.get("ade", {}).get("mean", float("nan")),
+            "belief_q05": belief.get("q05", float("nan")),
+            "belief_q95": belief.get("q95", float("nan")),
+            "split": res.get("split", ""),
+        })
+    return rows, missing
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("folder", help="a hydra multirun folder of experiment=evaluate")
+    ap.add_argument("--sort", default="mdb_paper", help="column to sort by (ascending)")
+    args = ap.parse_args(argv)
+    rows, missing = collect(args.folder)
+    if not rows:
+        raise SystemExit(f"no finished job (results.json) in {args.folder}; missing: {missing}")
+    rows.sort(key=lambda r: r.get(args.sort, 0.0))
+    keys = list(rows[0].keys())
+    table = Table(title=f"Sweep {args.folder} ({rows[0]['split']} split)")
+    for k in keys:
+        table.add_column(k, justify="left" if k == "job" else "right")
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    for r in rows:
+        table.add_row(*[fmt(r.get(k, "")) for k in keys])
+    console = Console(width=160)
+    console.print(table)
+    if missing:
+        console.print(f"[red]jobs without results.json: {', '.join(missing)}[/red]")
+    md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)] + ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    if missing:
+        md.append(f"\nMissing (no results.json): {', '.join(missing)}")
+    write_text_atomic("\n".join(md) + "\n", Path(args.folder) / "sweep.md")
+    write_text_atomic("\n".join([",".join(keys)] + [",".join(fmt(r.get(k, "")) for k in keys) for r in rows]) + "\n",
+                      Path(args.folder) / "sweep.csv")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
