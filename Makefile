@@ -1,5 +1,5 @@
 # make run   : set up, then the main job on the embedded SUMO data (build the store, print its
-#              statistics, train the learned predictor briefly, print validation metrics)
+#              statistics, train the learned predictor briefly, evaluate MPF, print Table 1)
 # make test  : set up, then the default test suite (under 10 minutes on 2 cores)
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	touch $@
 
 run: setup
-	$(PY) train.py experiment=train_learned
+	$(PY) train.py experiment=pipeline
 
 test: setup
 	$(PY) -m pytest -q
@@ -31,6 +31,7 @@ bench: setup
 	$(PY) benchmarks/bench_data.py
 	$(PY) benchmarks/bench_learned.py
 	$(PY) benchmarks/bench_rules.py
+	$(PY) benchmarks/bench_mpf.py
 
 clean:
 	rm -rf data/store logs

@@ -124,6 +124,7 @@ class MPFModule(L.LightningModule):
             stage: nn.ModuleDict({row: _metric_dict() for row in self.rows}) for stage in ("val", "test")
         })
         self._plot_cache: tuple[AgentBatch, Prediction] | None = None
+        self._plot_source: torch.Tensor | None = None  # MPF: the predictor of each plotted sample
         self.last_figures: dict = {}
         self.validated_at_step: int | None = None
         self._reset_evaluation()
@@ -254,6 +255,7 @@ class MPFModule(L.LightningModule):
             counts = self.mpf.fuser.sample_counts(prior, self.hparams.num_samples, generator)
             rows[STATIC] = self.mpf.fuser.combine([predictions[n] for n in self.fused_names], counts)[0]
         rows[FUSED] = out.prediction
+        self._last_source = out.source
         self._computed_steps += int(batch.mask.sum())
 
         samples, mask = batch.samples, batch.mask
@@ -303,6 +305,7 @@ class MPFModule(L.LightningModule):
                 steps = batch.samples.index((e, slice(0, n)))
                 fused = rows[FUSED]
                 self._cache_plot(steps, Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
+                self._plot_source = self._last_source[e, :n].cpu()
             return
         prediction = self._evaluate_samples(batch, batch_idx, "test")
         self._cache_plot(batch, prediction, batch_idx)
@@ -320,7 +323,8 @@ class MPFModule(L.LightningModule):
         cache, self._plot_cache = self._plot_cache, None
         if cache is None:
             return {}
-        figures = {f"{stage}/samples": plot_predictions(*cache)}
+        source, self._plot_source = getattr(self, "_plot_source", None), None
+        figures = {f"{stage}/samples": plot_predictions(*cache, source=source, source_names=self.fused_names)}
         for name in self.predictor_names:
             predictor = self.predictor(name)
             if hasattr(predictor, "branch_distribution"):

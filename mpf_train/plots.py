@@ -16,9 +16,13 @@ from models.batch import AgentBatch, Prediction
 from mpf_train.metrics import METRIC_LABELS, SCENE_METRICS
 
 
-def plot_predictions(batch: AgentBatch, prediction: Prediction) -> Figure:
+SOURCE_COLOURS = ("tab:red", "tab:purple", "tab:orange", "tab:brown")
+
+
+def plot_predictions(batch: AgentBatch, prediction: Prediction, source=None, source_names: list[str] | None = None) -> Figure:
     """One panel per scene (agent frame, m): lanes (grey), history (blue), neighbours at t
-    (black), ground truth (green), the N samples (red)."""
+    (black), ground truth (green), the N samples (red; with ``source [n, N]``, MPF's samples
+    coloured by the predictor they came from, named by ``source_names``)."""
     n = len(batch)
     fig = Figure(figsize=(4 * n, 4))
     pos = prediction.positions.detach().float().cpu()
@@ -32,8 +36,14 @@ def plot_predictions(batch: AgentBatch, prediction: Prediction) -> Figure:
         ax.plot(h[:, 0], h[:, 1], color="tab:blue", lw=2, label="history")
         nb = batch.neigh_hist[i, batch.neigh_mask[i], -1, :2]
         ax.scatter(nb[:, 0], nb[:, 1], color="black", s=12, label="neighbours")
+        seen = set()
         for j in range(pos.shape[1]):
-            ax.plot(pos[i, j, :, 0], pos[i, j, :, 1], color="tab:red", alpha=0.3, lw=1, label="samples" if j == 0 else None)
+            k = 0 if source is None else int(source[i, j])
+            label = None
+            if k not in seen:
+                seen.add(k)
+                label = "samples" if source is None else f"from {source_names[k] if source_names else k}"
+            ax.plot(pos[i, j, :, 0], pos[i, j, :, 1], color=SOURCE_COLOURS[k % len(SOURCE_COLOURS)], alpha=0.35, lw=1, label=label)
         f = batch.fut[i, batch.fut_mask[i], :2]
         ax.plot(f[:, 0], f[:, 1], color="tab:green", lw=2, label="ground truth")
         ax.set_aspect("equal", adjustable="datalim")
@@ -51,6 +61,7 @@ def plot_violins(scenes: dict[str, np.ndarray], rows: list[str], labels: dict[st
     labels = labels or {}
     fig = Figure(figsize=(4.2 * len(SCENE_METRICS), 4.2))
     n = len(next(iter(scenes.values())))
+    fig.suptitle(f"per-scene metrics ({n:,} scenes; y axis cut at the 99.5th percentile, means marked)", fontsize=9)
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(n, size=max_points, replace=False)) if n > max_points else slice(None)
     for k, metric in enumerate(SCENE_METRICS):
@@ -58,6 +69,7 @@ def plot_violins(scenes: dict[str, np.ndarray], rows: list[str], labels: dict[st
         data = [np.asarray(scenes[f"{r}/{metric}"])[pick] for r in rows]
         data = [d[np.isfinite(d)] for d in data]
         parts = ax.violinplot(data, showmeans=True, showextrema=False)
+        ax.set_ylim(0, max(float(np.quantile(d, 0.995)) for d in data if len(d)) if any(len(d) for d in data) else 1.0)
         for body in parts["bodies"]:
             body.set_alpha(0.6)
         ax.set_xticks(range(1, len(rows) + 1), [labels.get(r, r) for r in rows], rotation=30, ha="right")

@@ -143,6 +143,7 @@ ROW_LABELS = {
     "static": "Static mixture (b0)",
     "mpf": "MPF",
 }
+SHORT_LABELS = {"learned": "Learned", "rh": "RH", "cv": "CV", "static": "Static (b0)", "mpf": "MPF"}
 PAPER_ROWS = ("learned", "rh", "mpf")
 
 
@@ -213,21 +214,24 @@ def _per_episode_range(episode: np.ndarray, value: np.ndarray) -> float:
     return float((np.maximum.reduceat(v, starts) - np.minimum.reduceat(v, starts)).mean())
 
 
-def _cell(s: dict, stat: str) -> str:
-    return f"{s[stat]:.3f} ± {s[stat + '_ci']:.3f}"
+def _cell(s: dict, stat: str, digits: int = 3) -> str:
+    pm = "±" if digits < 3 else " ± "
+    return f"{s[stat]:.{digits}f}{pm}{s[stat + '_ci']:.{digits}f}"
 
 
-def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
+def _table_rows(results: dict, compact: bool = False) -> tuple[list[str], list[list[str]]]:
     from mpf_train.metrics import mdb_columns, METRIC_LABELS
 
     cvar_label = f"CVaR{results['cvar_alpha']:g}"
-    header = ["Predictor"] + [f"{'Mean' if stat == 'mean' else cvar_label} {METRIC_LABELS[m]} (m)" for stat, m in mdb_columns()]
+    sep, unit = ("\n", "") if compact else (" ", " (m)")
+    header = ["Predictor"] + [f"{'Mean' if stat == 'mean' else cvar_label}{sep}{METRIC_LABELS[m]}{unit}" for stat, m in mdb_columns()]
     has_paper = "paper" in results["mdb"]
-    header += (["MDB paper 3 (%)"] if has_paper else []) + ["MDB all (%)"]
+    header += ([f"MDB (%){sep}paper 3"] if has_paper else []) + [f"MDB (%){sep}all rows"]
+    labels = SHORT_LABELS if compact else ROW_LABELS
     lines = []
     for row in results["rows"]:
         t = results["table"][row]
-        cells = [ROW_LABELS.get(row, row)] + [_cell(t[m], stat) for stat, m in mdb_columns()]
+        cells = [labels.get(row, row)] + [_cell(t[m], stat, 2 if compact else 3) for stat, m in mdb_columns()]
         if has_paper:
             v = results["mdb"]["paper"].get(row)
             cells.append("-" if v is None else f"{v:.2f}")
@@ -237,10 +241,11 @@ def _table_rows(results: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def results_table_rich(results: dict, title: str) -> Table:
-    header, lines = _table_rows(results)
-    table = Table(title=title)
+    """Table 1 for the terminal: metres with 2 decimals (as the paper), short row names."""
+    header, lines = _table_rows(results, compact=True)
+    table = Table(title=title + " (m; ± 95 % interval)")
     for i, h in enumerate(header):
-        table.add_column(h, justify="left" if i == 0 else "right")
+        table.add_column(h, justify="left" if i == 0 else "right", no_wrap=True)
     for cells in lines:
         table.add_row(*cells)
     return table

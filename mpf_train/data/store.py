@@ -267,7 +267,11 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
     tmp.mkdir()
     try:
         manifest = {"version": STORE_VERSION, "source": description, "params": asdict(params), "splits": {}}
-        for split, data in splits.items():
+        from tqdm.auto import tqdm
+
+        bar = tqdm(splits.items(), desc=f"store {final.name}", unit="split", total=len(splits), mininterval=1.0)
+        for split, data in bar:
+            bar.set_postfix_str(f"packing {split}: {sum(len(r.agent_ids) for r in data.recordings):,} tracks")
             arrays, names, stats = _pack_split(data, params)
             d = tmp / split
             d.mkdir()
@@ -433,6 +437,7 @@ def get_or_build(source: Source, root: str | Path, params: StoreParams | None = 
         for stale in path.parent.glob(f".{path.name}.tmp-*"):  # left by a killed builder
             shutil.rmtree(stale, ignore_errors=True)
         t0 = time.perf_counter()
+        log.info("building store %s (cached for later runs)", path)
         splits = source.build()
         _write_store(path, description, params, splits)
         log.info("built store %s in %.1f s", path, time.perf_counter() - t0)

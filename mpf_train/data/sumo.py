@@ -327,7 +327,14 @@ class SumoSource:
                     if self.speed_dev is not None:
                         libsumo.vehicletype.setSpeedDeviation(vt, float(self.speed_dev))
             n_frames = int(round((end - self.begin) / self.dt)) + 1
-            for frame in range(n_frames):
+            from tqdm.auto import tqdm
+
+            frames = tqdm(range(n_frames), desc=f"SUMO {self.name}", unit="frame", mininterval=2.0,
+                          bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} frames of "
+                          f"{self.dt:g} s [{{elapsed}}<{{remaining}}]{{postfix}}")
+            for frame in frames:
+                if frame % 200 == 0:
+                    frames.set_postfix_str(f"{len(col):,} vehicles", refresh=False)
                 teleports.append(0)
                 if frame > 0:
                     for _ in range(self.substeps):

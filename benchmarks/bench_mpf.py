@@ -1,0 +1,184 @@
+"""Benchmark of Multi-Predictor Fusion (learned + RH + fuser) at the default config's sizes.
+
+Real episodes of the default data config's store (SUMO cologne8, validation split; built on
+first use): 16 neighbours, 48 lanes, N = 20 samples, the RH tree with K = 100 leaves, the
+Trajectron++-sized learned model (random weights: speed does not depend on them).
+
+1. Whole-episode MPF (``MPF.forward``) on an :class:`EpisodeBatch` of ``B`` episodes x ``W``
+   steps: agent-steps per second, and the split into learned / RH / fuser;
+2. the fuser alone (belief scan + sampler, ``MPF.fuse_episode`` on given predictions): its share;
+3. the per-step API at ``B`` agents (online use, one call per observation);
+4. the same work one agent at a time (the paper's way, ``B = 1`` per call) for the ratio;
+5. the end-to-end evaluation loop a user runs (``experiment=evaluate``'s ``test_step``: episode
+   assembly from the store, MPF, every predictor's metrics, the per-scene table).
+
+Usage: ``python benchmarks/bench_mpf.py [--threads 2] [--repeats 5] [--batch 256] [--steps 8]``.
+The last line is one JSON object with every figure (medians of ``--repeats`` runs).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from models.batch import EpisodeBatch  # noqa: E402
+from models.fusion import MPF, Fuser  # noqa: E402
+from models.rh_predictor import RHPredictor  # noqa: E402
+from models.trajectron import Trajectron  # noqa: E402
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def datamodule():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose("train", overrides=[f"paths.root_dir={ROOT}", "hydra.runtime.output_dir=/tmp"])
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup("test")
+    return dm
+
+
+def episode_batch(dm, B: int, W: int) -> EpisodeBatch:
+    """``B`` episodes of at least ``W`` steps of the validation split, cut to ``W`` steps."""
+    ds = dm.episode_dataset("val")
+    lengths = ds.split["episodes"][:, 1]
+    ids = np.flatnonzero(lengths >= W)
+    ids = ids[np.linspace(0, len(ids) - 1, num=min(B, len(ids))).astype(int)]
+    eb = ds.__getitems__(ids)
+    return EpisodeBatch(eb.samples.index((slice(None), slice(0, W))), eb.mask[:, :W].clone(), eb.episode)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--single-agent-steps", type=int, default=48)
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+
+    dm = datamodule()
+    eb = episode_batch(dm, args.batch, args.steps).to(device)
+    B, W = eb.mask.shape
+    steps = int(eb.mask.sum())
+    learned, rh = Trajectron().eval().to(device), RHPredictor().eval().to(device)
+    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "full"}}).to(device)
+    gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
+    out: dict = {"device": str(device), "threads": args.threads, "B": B, "W": W, "agent_steps_per_call": steps,
+                 "N": 20, "K": int(rh.tree.num_leaves if hasattr(rh.tree, "num_leaves") else 100),
+                 "neighbours": int(eb.samples.neigh_mask.shape[-1]), "lanes": int(eb.samples.lane_mask.shape[-1])}
+    with torch.no_grad():
+        mpf(eb, gen())  # warm-up
+        t_full = median_time(lambda: mpf(eb, gen()), args.repeats)
+        parts = []
+        for _ in range(args.repeats):
+            timings: dict = {}
+            mpf(eb, gen(), timings)
+            parts.append(timings)
+        breakdown = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
+        predictions = mpf.predict_episodes(eb, gen())
+        t_fuser = median_time(lambda: mpf.fuse_episode(eb, predictions, gen()), max(args.repeats, 20))
+        t_learned = median_time(lambda: learned.sample(eb.samples.flatten(), 20, generator=gen()), args.repeats)
+        t_rh = median_time(lambda: rh.sample(eb.samples.flatten(), 20, generator=gen()), args.repeats)
+
+        def per_step():
+            state = None
+            for w in range(W):
+                batch_w, valid = eb.step(w)
+                _, state = mpf.step(batch_w, state, valid, gen())
+
+        t_step = median_time(per_step, args.repeats)
+
+        def single_agent(n_steps: int):
+            done = 0
+            for b in range(B):
+                state = None
+                for w in range(W):
+                    batch_w, valid = eb.step(w)
+                    one = batch_w.index(slice(b, b + 1))
+                    _, state = mpf.step(one, state, valid[b : b + 1], gen())
+                    done += 1
+                    if done >= n_steps:
+                        return done
+            return done
+
+        single_agent(4)  # warm-up
+        t0 = time.perf_counter()
+        n_single = single_agent(args.single_agent_steps)
+        t_single = (time.perf_counter() - t0) / n_single
+
+    out.update({
+        "mpf_agent_steps_per_s": steps / t_full,
+        "mpf_ms_per_agent_step": 1000 * t_full / steps,
+        "breakdown_ms_per_agent_step": {k: 1000 * v / steps for k, v in breakdown.items()},
+        "fuser_alone_ms_per_call": 1000 * t_fuser,
+        "fuser_share_of_mpf": t_fuser / t_full,
+        "learned_alone_agent_steps_per_s": steps / t_learned,
+        "rh_alone_agent_steps_per_s": steps / t_rh,
+        "per_step_api_agent_steps_per_s": steps / t_step,
+        "one_agent_at_a_time_agent_steps_per_s": 1.0 / t_single,
+        "one_agent_at_a_time_ms_per_agent_step": 1000 * t_single,
+        "speedup_batched_vs_one_agent": (steps / t_full) * t_single,
+    })
+
+    # 5. the end-to-end evaluation loop (data assembly + MPF + metrics + per-scene table)
+    from mpf_train.module import MPFModule
+    from models.constant_velocity import ConstantVelocity
+
+    module = MPFModule(learned=learned, rh=rh, cv=ConstantVelocity(), fuser=Fuser(num_predictors=2), num_samples=20,
+                       sample_kwargs={"learned": {"mode": "full"}}).to(device).eval()
+    loader = dm.episode_dataloader("val")
+    n_batches = 6
+    with torch.no_grad():
+        it = iter(loader)
+        next(it)
+        t0, seen = time.perf_counter(), 0
+        for i in range(n_batches):
+            batch = next(it).to(device)
+            module.evaluate_episodes(batch, i)
+            seen += int(batch.mask.sum())
+        t_loop = time.perf_counter() - t0
+    out["evaluate_loop_agent_steps_per_s"] = seen / t_loop
+    out["evaluate_loop_episodes_per_batch"] = dm.episodes_per_batch
+
+    print(f"MPF over EpisodeBatch [{B}, {W}] ({steps} agent-steps, N = 20, K = {out['K']}, "
+          f"{out['neighbours']} neighbours, {out['lanes']} lanes, {args.threads} threads, {device}):")
+    print(f"  whole-episode MPF      {out['mpf_agent_steps_per_s']:9.0f} agent-steps/s  ({out['mpf_ms_per_agent_step']:.3f} ms each)")
+    for k, v in out["breakdown_ms_per_agent_step"].items():
+        print(f"    {k:<20} {v:8.4f} ms per agent-step")
+    print(f"  fuser alone            {out['fuser_alone_ms_per_call']:9.2f} ms per call = {100 * out['fuser_share_of_mpf']:.2f} % of MPF")
+    print(f"  learned alone          {out['learned_alone_agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"  RH alone               {out['rh_alone_agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"  per-step API (B = {B})  {out['per_step_api_agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"  one agent at a time    {out['one_agent_at_a_time_agent_steps_per_s']:9.1f} agent-steps/s "
+          f"({out['one_agent_at_a_time_ms_per_agent_step']:.1f} ms each; batched is {out['speedup_batched_vs_one_agent']:.0f}x faster)")
+    print(f"  evaluation loop        {out['evaluate_loop_agent_steps_per_s']:9.0f} agent-steps/s (data + MPF + metrics, "
+          f"{dm.episodes_per_batch} episodes per batch)")
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
