@@ -21,7 +21,9 @@ Summaries over the per-scene values ``x_1..x_n`` of one metric (:func:`summarise
   scenes with replacement, seeded);
 - MDB (:func:`mean_difference_from_best`) over the J = 8 values (mean and CVaR of ADE, FDE,
   minADE, minFDE): ``(1/J) sum_j (mu_j^p - mu_j^*) / mu_j^* x 100``, ``mu_j^*`` the best of the
-  predictors compared (so MDB depends on which rows are in the table).
+  predictors compared (so MDB depends on which rows are in the table);
+- the difference in MDB of two rows evaluated on the same scenes (MPF against the static
+  mixture) with a paired bootstrap interval (:func:`paired_mdb_difference`).
 """
 from __future__ import annotations
 
@@ -167,5 +169,28 @@ def mean_difference_from_best(table: dict[str, dict[str, dict[str, float]]], row
     return {r: float(v) for r, v in zip(rows, rel.mean(1))}
 
 
+def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: str, alpha: float = 0.1,
+                          num_bootstrap: int = 200, seed: int = 0) -> dict[str, float]:
+    """MDB of row ``a`` minus MDB of row ``b`` (the best taken over all rows of ``values``,
+    ``values[row][metric]`` per-scene arrays over the same scenes), with a 95 % percentile
+    interval from a *paired* bootstrap: every resample draws the same scenes for every row, so
+    the interval reflects the difference between ``a`` and ``b``, not each row's own spread."""
+    rows = list(values)
+    n = len(next(iter(values[rows[0]].values())))
+
+    def mdb_diff(idx) -> float:
+        table = {r: {m: {"mean": float(values[r][m][idx].mean()), "cvar": float(cvar(values[r][m][idx], alpha))}
+                     for m in SCENE_METRICS} for r in rows}
+        mdb = mean_difference_from_best(table, rows)
+        return mdb[a] - mdb[b]
+
+    full = mdb_diff(np.arange(n))
+    rng = np.random.default_rng(seed)
+    boot = np.array([mdb_diff(rng.integers(0, n, size=n)) for _ in range(num_bootstrap)]) if num_bootstrap > 1 else np.array([np.nan])
+    lo, hi = np.nanquantile(boot, [0.025, 0.975]) if num_bootstrap > 1 else (np.nan, np.nan)
+    return {"difference": float(full), "ci_low": float(lo), "ci_high": float(hi), "num_bootstrap": int(num_bootstrap),
+            "fraction_below_zero": float(np.mean(boot < 0)) if num_bootstrap > 1 else float("nan")}
+
+
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",
-           "mdb_columns", "SCENE_METRICS", "METRIC_LABELS"]
+           "mdb_columns", "paired_mdb_difference", "SCENE_METRICS", "METRIC_LABELS"]

@@ -213,6 +213,8 @@ class MPFModule(L.LightningModule):
     def _log_metrics(self, stage: str, row: str, prediction: Prediction, batch: AgentBatch, size: int) -> None:
         for name, metric in self.metrics[stage][row].items():
             metric.update(prediction, batch)
+            if self._trainer is None:  # used outside a Trainer (benchmarks, notebooks): nothing to log to
+                continue
             self.log(f"{self._prefix(stage, row)}/{name}", metric, batch_size=size,
                      prog_bar=name == "minADE" and row in (self.train_predictor, FUSED))
 

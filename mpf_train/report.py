@@ -199,7 +199,14 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
                             "min": float(b.min()), "max": float(b.max()),
                             "mean_episode_range": per_episode}
     episodes = int(len(np.unique(scenes["episode"]))) if len(scenes.get("episode", [])) else 0
-    return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused,
+    paired = {}
+    if "mpf" in rows and "static" in rows:
+        from mpf_train.metrics import paired_mdb_difference
+
+        values = {r: {m: np.asarray(scenes[f"{r}/{m}"], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
+        paired["mpf_minus_static_mdb_all"] = paired_mdb_difference(values, "mpf", "static", alpha,
+                                                                  min(num_bootstrap, 200), seed)
+    return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused, "paired": paired,
             "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
             "cvar_alpha": alpha, "interval": f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)"}
 
@@ -256,10 +263,17 @@ def results_markdown(results: dict, title: str) -> str:
     out = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(c) + " |" for c in lines]
     out += ["", f"{results['num_scenes']:,} prediction scenes, {results['num_episodes']:,} episodes; intervals: {results['interval']}."]
+    for key, p in results.get("paired", {}).items():
+        out.append(paired_sentence(p) + ".")
     for name, b in results["belief"].items():
         out.append(f"MPF belief in {ROW_LABELS.get(name, name)}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
                    f"mean range within an episode {b['mean_episode_range']:.3f}.")
     return "\n".join(out) + "\n"
+
+
+def paired_sentence(p: dict) -> str:
+    return (f"MDB (all rows) of MPF minus the static mixture: {p['difference']:+.3f} points, 95 % paired-bootstrap interval "
+            f"[{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] ({p['num_bootstrap']} resamples of the scenes)")
 
 
 def results_csv(results: dict) -> str:

@@ -13,6 +13,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from rich.console import Console
 from rich.table import Table
 
+from mpf_train.callbacks import LastCheckpoint
 from mpf_train.report import plot_scene, print_stats, save_figure, write_json_atomic
 
 log = logging.getLogger(__name__)
@@ -98,8 +99,11 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
     for lg in loggers:
         lg.log_hyperparams(OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"]), resolve=True))
+    ckpt_cb = next((c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint)), None)
+    last_cb = next((c for c in callbacks if isinstance(c, LastCheckpoint)), None)
     if cfg.get("train", True):
         trainer.fit(model, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    last = str(last_cb.path) if last_cb is not None and last_cb.path.is_file() else ""
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     if getattr(model, "validated_at_step", None) != trainer.global_step:  # final weights not yet validated
         val = trainer.validate(model, datamodule=dm, verbose=False)
@@ -108,15 +112,15 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
         res = trainer.test(model, datamodule=dm, verbose=False)
         metrics.update({k: float(v) for k, v in (res[0] if res else {}).items()})
     out = _output_dir(cfg)
-    ckpt_cb = next((c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint)), None)
     best = ckpt_cb.best_model_path if ckpt_cb else ""
-    write_json_atomic({"metrics": metrics, "best_checkpoint": best}, out / "metrics.json")
+    write_json_atomic({"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last,
+                       "global_step": trainer.global_step}, out / "metrics.json")
     console = _console()
     console.print(results_table({k: v for k, v in metrics.items() if k.startswith("val")}, "Validation (agent frame, N samples)"))
     if cfg.get("test"):
         console.print(results_table({k: v for k, v in metrics.items() if k.startswith("test")}, "Test"))
-    console.print(f"metrics: {out / 'metrics.json'}  best checkpoint: {best or '-'}")
-    result = {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": ckpt_cb.last_model_path if ckpt_cb else ""}
+    console.print(f"metrics: {out / 'metrics.json'}  best checkpoint: {best or '-'}  last checkpoint: {last or '-'}")
+    result = {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last}
     if return_model:
         result.update(model=model, datamodule=dm)
     return result
@@ -160,7 +164,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     and the runtime breakdown to the run folder. The learned predictor's weights come from
     ``ckpt_path`` (or ``model``, already trained, in the pipeline)."""
     from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
-    from mpf_train.report import (ROW_LABELS, evaluation_results, results_csv, results_markdown, results_table_rich,
+    from mpf_train.report import (ROW_LABELS, evaluation_results, paired_sentence, results_csv, results_markdown, results_table_rich,
                                   runtime_table, write_parquet_atomic, write_text_atomic)
 
     dm = dm if dm is not None else instantiate(cfg.data)
@@ -223,6 +227,8 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
 
     console = _console()
     console.print(results_table_rich(results, title))
+    for p in results.get("paired", {}).values():
+        console.print(paired_sentence(p))
     for name, b in results["belief"].items():
         console.print(f"MPF belief in {name}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
                       f"mean range within an episode {b['mean_episode_range']:.3f}")

@@ -4,7 +4,8 @@
 
 Reads every job's ``results.json`` and ``.hydra/overrides.yaml``, prints one row per job (the
 swept values, MPF's MDB over the paper's three rows and over all rows, the static mixture's MDB
-over all rows, MPF's mean minADE and ADE, the belief's 5-95 % range) and writes ``sweep.md`` and
+over all rows, MPF's minus the static mixture's with the upper end of its paired 95 % interval,
+MPF's mean minADE and ADE, the belief's 5-95 % range) and writes ``sweep.md`` and
 ``sweep.csv`` into the multirun folder. Jobs without ``results.json`` (failed or unfinished)
 are listed as missing, never silently dropped.
 """
@@ -44,6 +45,8 @@ def collect(folder: str | Path) -> tuple[list[dict], list[str]]:
             "mdb_paper": mdb.get("paper", {}).get("mpf", float("nan")),
             "mdb_all": mdb["all"].get("mpf", float("nan")),
             "mdb_all_static": mdb["all"].get("static", float("nan")),
+            "mpf_minus_static": res.get("paired", {}).get("mpf_minus_static_mdb_all", {}).get("difference", float("nan")),
+            "diff_ci_high": res.get("paired", {}).get("mpf_minus_static_mdb_all", {}).get("ci_high", float("nan")),
             "mpf_min_ade": mpf.get("min_ade", {}).get("mean", float("nan")),
             "mpf_ade": mpf.get("ade", {}).get("mean", float("nan")),
             "belief_q05": belief.get("q05", float("nan")),
@@ -51,6 +54,25 @@ def collect(folder: str | Path) -> tuple[list[dict], list[str]]:
             "split": res.get("split", ""),
         })
     return rows, missing
+
+
+FIGURES = ("mdb_paper", "mdb_all", "mdb_all_static", "mpf_minus_static", "diff_ci_high", "mpf_min_ade", "mpf_ade", "belief_q05", "belief_q95", "split")
+
+
+def _swept(rows: list[dict]) -> list[str]:
+    """The override keys whose value differs between jobs (constant ones are left out)."""
+    keys = [k for k in rows[0] if k not in FIGURES and k != "job"]
+    return [k for k in keys if len({str(r.get(k)) for r in rows}) > 1]
+
+
+def _short(row: dict, swept: list[str]) -> dict:
+    """``model.fuser.performance_metric.scale`` -> ``scale``, a group choice
+    ``performance_metric@model.fuser.performance_metric`` -> ``performance_metric``."""
+    out = {"job": row["job"]}
+    for k in swept:
+        out[k.split("@")[0].rsplit(".", 1)[-1]] = row.get(k, "")
+    out.update({k: row[k] for k in FIGURES})
+    return out
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -62,6 +84,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not rows:
         raise SystemExit(f"no finished job (results.json) in {args.folder}; missing: {missing}")
     rows.sort(key=lambda r: r.get(args.sort, 0.0))
+    rows = [_short(r, _swept(rows)) for r in rows]
     keys = list(rows[0].keys())
     table = Table(title=f"Sweep {args.folder} ({rows[0]['split']} split)")
     for k in keys:

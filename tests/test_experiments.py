@@ -51,6 +51,19 @@ def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
     assert saved["metrics"]["val/minADE"] == pytest.approx(m["val/minADE"])
 
 
+def test_last_checkpoint_holds_the_final_weights(tmp_path):
+    """max_steps = 3 with validation every 2 steps: fit stops between two validations, and
+    last.ckpt still holds step 3 (the weights evaluate and the pipeline use)."""
+    import torch
+
+    from mpf_train.run import run
+
+    out = run(_cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=3", "trainer.val_check_interval=2",
+                              "data.limit_eval_samples=64", "logger=none"]))
+    ck = torch.load(out["last_checkpoint"], map_location="cpu", weights_only=True)
+    assert ck["global_step"] == 3 and out["last_checkpoint"].endswith("last.ckpt")
+
+
 def test_train_learned_fast_dev_run(tmp_path):
     from mpf_train.run import run
 
@@ -204,6 +217,6 @@ def test_eta_sweep_runs_and_collects(tmp_path):
     from mpf_train.sweep import main as collect
 
     rows = collect([str(tmp_path / "sweep")])
-    assert sorted(r["model.fuser.eta"] for r in rows) == ["0.1", "1.0"]
+    assert sorted(r["eta"] for r in rows) == ["0.1", "1.0"] and "update" not in rows[0]  # only swept keys
     assert all(r["split"] == "val" and r["mdb_all"] >= 0 for r in rows)
     assert (tmp_path / "sweep" / "sweep.md").read_text().count("\n") >= 4

@@ -117,3 +117,19 @@ def test_mdb_hand_computed():
     # the best is taken among the rows compared
     assert mean_difference_from_best(table, ["a", "b"]) == pytest.approx({"a": 25.0, "b": 12.5})
     assert summarise(np.array([np.nan, np.nan]))["n"] == 0
+
+
+def test_paired_mdb_difference():
+    from mpf_train.metrics import SCENE_METRICS, paired_mdb_difference
+
+    rng = np.random.default_rng(4)
+    base = {m: rng.gamma(2.0, size=500) for m in SCENE_METRICS}
+    worse = {m: v * 1.3 for m, v in base.items()}
+    slightly = {m: v * 1.01 for m, v in base.items()}
+    values = {"a": base, "b": dict(base), "c": worse, "d": slightly}
+    same = paired_mdb_difference(values, "a", "b", num_bootstrap=50)
+    assert same["difference"] == 0.0 and same["ci_low"] == 0.0 and same["ci_high"] == 0.0
+    better = paired_mdb_difference(values, "a", "d", num_bootstrap=50)
+    # a is 1 % better than d on every scene: MDB(a) = 0, MDB(d) = 1 % on every resample
+    assert better["difference"] == pytest.approx(-1.0) and better["ci_high"] == pytest.approx(-1.0)
+    assert paired_mdb_difference(values, "c", "a", num_bootstrap=50)["ci_low"] == pytest.approx(30.0)

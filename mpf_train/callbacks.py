@@ -1,0 +1,47 @@
+"""Callbacks of the project's runs."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+
+
+class LastCheckpoint(L.Callback):
+    """Keeps ``<dirpath>/last.ckpt`` at the latest weights: after every validation and at the
+    final training step (``max_steps`` or the last batch of the last epoch).
+
+    Lightning's ``ModelCheckpoint(save_last=True)`` only refreshes ``last.ckpt`` when it saves a
+    top-k checkpoint, so a run whose last validation did not improve the monitored metric (or
+    that stops between two validations) left ``last.ckpt`` at older weights. Saved inside the
+    training loop, so resuming from it continues the epoch (``ckpt_path=.../last.ckpt``).
+    Writes are atomic (Lightning's checkpoint IO)."""
+
+    def __init__(self, dirpath: str, filename: str = "last"):
+        self.dirpath = Path(dirpath)
+        self.filename = filename
+        self._saved_step = -1
+
+    @property
+    def path(self) -> Path:
+        return self.dirpath / f"{self.filename}.ckpt"
+
+    def _save(self, trainer: L.Trainer) -> None:
+        if trainer.sanity_checking or trainer.fast_dev_run or self._saved_step == trainer.global_step:
+            return
+        trainer.save_checkpoint(self.path)
+        self._saved_step = trainer.global_step
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.state.fn == "fit":
+            self._save(trainer)
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module, outputs, batch, batch_idx: int) -> None:
+        max_steps = trainer.max_steps
+        last_step = max_steps is not None and max_steps > 0 and trainer.global_step >= max_steps
+        last_batch = (trainer.max_epochs is not None and trainer.current_epoch >= trainer.max_epochs - 1
+                      and batch_idx + 1 >= trainer.num_training_batches)
+        if last_step or last_batch:
+            self._save(trainer)
+
+
+__all__ = ["LastCheckpoint"]
