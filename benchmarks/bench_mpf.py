@@ -6,7 +6,8 @@ Trajectron++-sized learned model (random weights: speed does not depend on them)
 
 1. Whole-episode MPF (``MPF.forward``) on an :class:`EpisodeBatch` of ``B`` episodes x ``W``
    steps: agent-steps per second, and the split into learned / RH / fuser;
-2. the fuser alone (belief scan + sampler, ``MPF.fuse_episode`` on given predictions): its share;
+2. the fuser alone (belief scan + sampler, ``MPF.fuse_episode`` on given predictions): its share
+   (the predictors are called on ``--max-batch`` samples at a time, MPF's default 256);
 3. the per-step API at ``B`` agents (online use, one call per observation);
 4. the same work one agent at a time (the paper's way, ``B = 1`` per call) for the ratio;
 5. the end-to-end evaluation loop a user runs (``experiment=evaluate``'s ``test_step``: episode
@@ -75,6 +76,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--single-agent-steps", type=int, default=48)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--max-batch", type=int, default=256, help="MPF.max_batch (0: one call for the whole batch)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -85,9 +87,12 @@ def main() -> None:
     B, W = eb.mask.shape
     steps = int(eb.mask.sum())
     learned, rh = Trajectron().eval().to(device), RHPredictor().eval().to(device)
-    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "full"}}).to(device)
+    max_batch = args.max_batch or None
+    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "full"}},
+              max_batch=max_batch).to(device)
     gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
     out: dict = {"device": str(device), "threads": args.threads, "B": B, "W": W, "agent_steps_per_call": steps,
+                 "max_batch": max_batch,
                  "N": 20, "K": int(rh.tree.num_leaves if hasattr(rh.tree, "num_leaves") else 100),
                  "neighbours": int(eb.samples.neigh_mask.shape[-1]), "lanes": int(eb.samples.lane_mask.shape[-1])}
     with torch.no_grad():
@@ -99,10 +104,21 @@ def main() -> None:
             mpf(eb, gen(), timings)
             parts.append(timings)
         breakdown = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
+        # the predictors' call size, in the same process, interleaved (machine drift cancels)
+        sizes = [128, 256, 512, 1024, None]
+        per_size: dict = {str(k): [] for k in sizes}
+        for _ in range(args.repeats):
+            for k in sizes:
+                mpf.max_batch = k
+                t0 = time.perf_counter()
+                mpf(eb, gen())
+                per_size[str(k)].append(time.perf_counter() - t0)
+        mpf.max_batch = max_batch
+        out["agent_steps_per_s_by_max_batch"] = {k: steps / statistics.median(v) for k, v in per_size.items()}
         predictions = mpf.predict_episodes(eb, gen())
         t_fuser = median_time(lambda: mpf.fuse_episode(eb, predictions, gen()), max(args.repeats, 20))
-        t_learned = median_time(lambda: learned.sample(eb.samples.flatten(), 20, generator=gen()), args.repeats)
-        t_rh = median_time(lambda: rh.sample(eb.samples.flatten(), 20, generator=gen()), args.repeats)
+        t_learned = breakdown["learned"]
+        t_rh = breakdown["rh"]
 
         def per_step():
             state = None
@@ -136,8 +152,8 @@ def main() -> None:
         "breakdown_ms_per_agent_step": {k: 1000 * v / steps for k, v in breakdown.items()},
         "fuser_alone_ms_per_call": 1000 * t_fuser,
         "fuser_share_of_mpf": t_fuser / t_full,
-        "learned_alone_agent_steps_per_s": steps / t_learned,
-        "rh_alone_agent_steps_per_s": steps / t_rh,
+        "learned_in_mpf_agent_steps_per_s": steps / t_learned,
+        "rh_in_mpf_agent_steps_per_s": steps / t_rh,
         "per_step_api_agent_steps_per_s": steps / t_step,
         "one_agent_at_a_time_agent_steps_per_s": 1.0 / t_single,
         "one_agent_at_a_time_ms_per_agent_step": 1000 * t_single,
@@ -149,7 +165,7 @@ def main() -> None:
     from models.constant_velocity import ConstantVelocity
 
     module = MPFModule(learned=learned, rh=rh, cv=ConstantVelocity(), fuser=Fuser(num_predictors=2), num_samples=20,
-                       sample_kwargs={"learned": {"mode": "full"}}).to(device).eval()
+                       sample_kwargs={"learned": {"mode": "full"}}, max_batch=max_batch).to(device).eval()
     loader = dm.episode_dataloader("val")
     n_batches = 6
     with torch.no_grad():
@@ -169,9 +185,10 @@ def main() -> None:
     print(f"  whole-episode MPF      {out['mpf_agent_steps_per_s']:9.0f} agent-steps/s  ({out['mpf_ms_per_agent_step']:.3f} ms each)")
     for k, v in out["breakdown_ms_per_agent_step"].items():
         print(f"    {k:<20} {v:8.4f} ms per agent-step")
+    print("  by max_batch           " + ", ".join(f"{k}: {v:.0f}" for k, v in out["agent_steps_per_s_by_max_batch"].items()))
     print(f"  fuser alone            {out['fuser_alone_ms_per_call']:9.2f} ms per call = {100 * out['fuser_share_of_mpf']:.2f} % of MPF")
-    print(f"  learned alone          {out['learned_alone_agent_steps_per_s']:9.0f} agent-steps/s")
-    print(f"  RH alone               {out['rh_alone_agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"  learned inside MPF     {out['learned_in_mpf_agent_steps_per_s']:9.0f} agent-steps/s")
+    print(f"  RH inside MPF          {out['rh_in_mpf_agent_steps_per_s']:9.0f} agent-steps/s")
     print(f"  per-step API (B = {B})  {out['per_step_api_agent_steps_per_s']:9.0f} agent-steps/s")
     print(f"  one agent at a time    {out['one_agent_at_a_time_agent_steps_per_s']:9.1f} agent-steps/s "
           f"({out['one_agent_at_a_time_ms_per_agent_step']:.1f} ms each; batched is {out['speedup_batched_vs_one_agent']:.0f}x faster)")

@@ -245,6 +245,13 @@ class Prediction:
         density = None if self.density is None else self.density.to(device)
         return Prediction(self.positions.to(device), self.headings.to(device), lw, density)
 
+    @staticmethod
+    def cat(parts: list["Prediction"]) -> "Prediction":
+        """Concatenate flat predictions (batch dims ``[B_i]``) along the batch dim."""
+        lw = None if parts[0].log_weights is None else torch.cat([p.log_weights for p in parts], 0)
+        density = None if parts[0].density is None else TrajectoryMixture.cat([p.density for p in parts])
+        return Prediction(torch.cat([p.positions for p in parts], 0), torch.cat([p.headings for p in parts], 0), lw, density)
+
     def index(self, idx: Tensor) -> "Prediction":
         """Index a flat prediction (batch dims ``[B]``) with a long tensor ``idx`` of any shape."""
         lw = None if self.log_weights is None else self.log_weights[idx]

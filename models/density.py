@@ -124,6 +124,19 @@ class TrajectoryMixture:
 
         return TrajectoryMixture(self.log_weights[idx], self.means[idx], i(self.covs))
 
+    @staticmethod
+    def cat(parts: list["TrajectoryMixture"]) -> "TrajectoryMixture":
+        """Concatenate along the (single) leading batch dim; a broadcast-only covariance
+        (leading size 1) is kept once when every part has the same one."""
+        lw = torch.cat([p.log_weights for p in parts], 0)
+        means = torch.cat([p.means for p in parts], 0)
+        covs = [p.covs for p in parts]
+        if all(c.shape[0] == 1 for c in covs) and all(c.shape == covs[0].shape and torch.equal(c, covs[0]) for c in covs):
+            cov = covs[0]
+        else:
+            cov = torch.cat([c.expand(p.log_weights.shape[0], *c.shape[1:]) for c, p in zip(covs, parts)], 0)
+        return TrajectoryMixture(lw, means, cov)
+
     def narrow(self, dim: int, length: int) -> "TrajectoryMixture":
         """The first ``length`` entries of batch dim ``dim`` (tensors that broadcast over it
         are kept as they are)."""

@@ -340,7 +340,9 @@ class MPF(nn.Module):
     (``sample_kwargs[name]`` holds its extra arguments, e.g. ``{"mode": "full"}``) and
     ``log_prob(batch, future, mask)``. ``non_iid``: what to do with predictions that are not
     i.i.d. (``Prediction.log_weights`` set): ``"resample"`` (N draws with replacement by their
-    weights) or ``"error"``.
+    weights) or ``"error"``. ``max_batch``: the predictors are called on at most this many
+    samples at a time (a whole episode batch is split; on CPU, batches of a few hundred run
+    faster per sample than thousands; ``None``: one call).
 
     APIs: :meth:`step` (online: one call per new observation of ``B`` agents, the
     :class:`FusionState` passed in and out) and :meth:`forward` (whole
@@ -356,8 +358,11 @@ class MPF(nn.Module):
         num_samples: int = 20,
         sample_kwargs: Mapping[str, Mapping] | None = None,
         non_iid: str = "resample",
+        max_batch: int | None = 256,
     ):
         super().__init__()
+        if max_batch is not None and max_batch < 1:
+            raise ValueError(f"MPF: max_batch must be >= 1 or None, got {max_batch}")
         if len(predictors) < 2:
             raise ValueError(f"MPF fuses at least two predictors, got {list(predictors)}")
         if fuser.num_predictors != len(predictors):
@@ -382,6 +387,7 @@ class MPF(nn.Module):
         self.num_samples = num_samples
         self.sample_kwargs = kwargs
         self.non_iid = non_iid
+        self.max_batch = max_batch
 
     @property
     def names(self) -> list[str]:
@@ -408,12 +414,18 @@ class MPF(nn.Module):
         one-step density attached where the performance metric needs it. ``timings``, if
         given, accumulates the seconds spent in each predictor (synchronised on CUDA)."""
         density_steps = 1 if self.fuser.performance_metric.needs_density else 0
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        n = len(flat)
+        step = n if self.max_batch is None or n <= self.max_batch else self.max_batch
+        chunks = [flat.index(slice(i, i + step)) for i in range(0, n, step)] if n > step else [flat]
         out = {}
         for name, predictor in self.predictors.items():
             start = sync_clock(batch.device) if timings is not None else 0.0
             kw = {**self.sample_kwargs.get(name, {}), "density_steps": density_steps}
-            pred = predictor.sample(batch, self.num_samples, generator=generator, **kw)
-            out[name] = self._iid(name, pred, generator)
+            parts = [self._iid(name, predictor.sample(c, self.num_samples, generator=generator, **kw), generator) for c in chunks]
+            pred = parts[0] if len(parts) == 1 else Prediction.cat(parts)
+            out[name] = pred.reshape(*shape) if len(shape) != 1 else pred
             if timings is not None:
                 timings[name] = timings.get(name, 0.0) + sync_clock(batch.device) - start
         return out

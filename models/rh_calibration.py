@@ -17,6 +17,11 @@ since it reads the store)::
 
 prints one JSON line with the fitted values (put them into ``configs/predictor/rh.yaml`` and
 ``configs/rules/*.yaml``).
+
+:func:`fit_density_sigma` fits the spread of the Gaussian around each branch in the predictor's
+density (``density_sigma``) by maximum likelihood of the observed positions over the first
+``steps`` future steps, the tree and its Boltzmann weights held fixed (``--density-sigma``;
+``steps = 1`` is what the fuser's exact-likelihood metric evaluates).
 """
 from __future__ import annotations
 
@@ -89,3 +94,39 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
            "nll_before": before, "nll_after": after}
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
     return out
+
+
+def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max_iter: int = 50) -> dict[str, float]:
+    """Fit ``model.log_density_sigma`` in place by maximum likelihood of ``batch.fut`` over the
+    first ``steps`` steps (observed ones only); returns the fitted sigma (m) and the mean
+    log-likelihood per agent before and after."""
+    with torch.no_grad():
+        dist = model.branch_distribution(batch)
+        y = torch.nan_to_num(batch.fut[:, :steps, :2])
+        mask = batch.fut_mask[:, :steps].to(y.dtype)
+        d2 = (((dist.trajectories[:, :, :steps, :2] - y[:, None]) ** 2).sum(-1) * mask[:, None]).sum(-1)  # [B, K]
+        n_steps = mask.sum(-1)  # [B]
+        keep = n_steps > 0
+    log_sigma = model.log_density_sigma.detach().clone().requires_grad_(True)
+
+    def mean_log_lik() -> Tensor:
+        var = torch.exp(2 * log_sigma)
+        ll = torch.logsumexp(dist.log_probs - d2 / (2 * var), -1) - n_steps * torch.log(2 * math.pi * var)
+        return ll[keep].mean()
+
+    with torch.no_grad():
+        before = float(mean_log_lik())
+    opt = torch.optim.LBFGS([log_sigma], max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = -mean_log_lik()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    with torch.no_grad():
+        model.log_density_sigma.copy_(log_sigma)
+        after = float(mean_log_lik())
+    return {"density_sigma": float(log_sigma.detach().exp()), "steps": steps, "log_lik_before": before,
+            "log_lik_after": after, "agents": int(keep.sum())}

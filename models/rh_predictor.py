@@ -118,7 +118,11 @@ class RHPredictor(nn.Module):
         gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
         stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
         density_sigma: spread (m) of the Gaussian around each branch in :meth:`density` /
-            :meth:`log_prob` (learnable unless ``learn_density_sigma`` is false).
+            :meth:`log_prob` (learnable unless ``learn_density_sigma`` is false). The default 0.2 m
+            is the maximum-likelihood fit of the one-step likelihood (what the fuser's
+            ``likelihood`` metric evaluates) on 4,096 SUMO Cologne training samples
+            (``python -m mpf_train.rh_calibrate --density-sigma``, record in
+            ``docs/calibration/rh_density_sigma.json``); over 4 s a larger spread fits better.
     """
 
     def __init__(
@@ -158,7 +162,7 @@ class RHPredictor(nn.Module):
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
         stl_temperature: float = 0.1,
-        density_sigma: float = 0.5,
+        density_sigma: float = 0.2,
         learn_density_sigma: bool = True,
     ):
         super().__init__()

@@ -62,6 +62,7 @@ class MPFModule(L.LightningModule):
             the global RNG).
         static_mixture: also evaluate the fused samples with the belief held at ``b0``.
         num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
+        max_batch: MPF calls its predictors on at most this many samples at a time.
     """
 
     def __init__(
@@ -81,6 +82,7 @@ class MPFModule(L.LightningModule):
         eval_seed: int | None = 0,
         static_mixture: bool = True,
         num_plot_scenes: int = 4,
+        max_batch: int | None = 256,
     ):
         super().__init__()
         # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
@@ -106,7 +108,7 @@ class MPFModule(L.LightningModule):
             elif not isinstance(fuser, Fuser):  # a factory (hydra _partial_): the fuser is sized here
                 fuser = fuser(num_predictors=len(fused))
             self.mpf = MPF({n: available[n] for n in fused}, fuser, num_samples,
-                           {k: v for k, v in kwargs.items() if k in fused}, non_iid)
+                           {k: v for k, v in kwargs.items() if k in fused}, non_iid, max_batch)
         elif len(fused) == 1:
             raise ValueError(f"model.fused needs at least two predictors, got {fused}")
         self.others = nn.ModuleDict({n: p for n, p in available.items() if n not in fused})

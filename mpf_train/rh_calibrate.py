@@ -2,11 +2,14 @@
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 
-from models.rh_calibration import calibrate
+from models.rh_calibration import calibrate, fit_density_sigma
 from models.rh_predictor import RHPredictor
 from mpf_train.data.datamodule import SampleDataset
 from mpf_train.data.store import Store
@@ -20,11 +23,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--importance", action="store_true", help="fit the importance weight too")
     ap.add_argument("--scales", action="store_true", help="fit the rule scales too")
     ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
+    ap.add_argument("--density-sigma", action="store_true",
+                    help="fit only the spread of the RH density (density_sigma) by maximum likelihood")
+    ap.add_argument("--steps", type=int, default=1, help="with --density-sigma: future steps in the likelihood")
+    ap.add_argument("--out", default=None, help="also write the fit, with its command and data, to this JSON file")
     args = ap.parse_args(argv)
     ds = SampleDataset(Store.open(args.store).split(args.split))
     batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
     model = RHPredictor(hierarchy=args.hierarchy)
-    print(json.dumps(calibrate(model, batch, importance=args.importance, scales=args.scales)))
+    if args.density_sigma:
+        fit = fit_density_sigma(model, batch, steps=args.steps)
+    else:
+        fit = calibrate(model, batch, importance=args.importance, scales=args.scales)
+    print(json.dumps(fit))
+    if args.out:
+        record = {"fit": fit, "store": str(Path(args.store).name), "split": args.split, "samples": len(batch),
+                  "argv": argv if argv is not None else __import__("sys").argv[1:],
+                  "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
+        os.replace(tmp, out)
 
 
 if __name__ == "__main__":

@@ -219,13 +219,13 @@ def test_exact_likelihood_uses_the_predictors_density():
 
 # ---------------------------------------------------------------------- MPF rollout
 class _Noisy(torch.nn.Module):
-    """A toy predictor: constant velocity plus i.i.d. Gaussian noise of ``std`` (m), with its
-    exact density; ``weighted=True`` marks its samples as not i.i.d."""
+    """A toy predictor: constant velocity plus i.i.d. Gaussian noise of ``std`` (m), with a
+    Gaussian density of std ``max(std, 0.1)``; ``weighted=True`` marks its samples as not i.i.d."""
 
     def __init__(self, std: float, bias: float = 0.0, weighted: bool = False):
         super().__init__()
         self.std, self.bias, self.weighted = std, bias, weighted
-        self.cv = ConstantVelocity(density_std=std, density_std_rate=0.0)
+        self.cv = ConstantVelocity(density_std=max(std, 0.1), density_std_rate=0.0)
 
     def sample(self, batch, num_samples, generator=None, density_steps=0, **_):
         base = self.cv.sample(batch, num_samples, density_steps=density_steps)
@@ -372,3 +372,18 @@ def test_mixture_density_reshape_and_index_keep_broadcast_covariances():
     i = d.index(torch.tensor([[0, 1], [5, 5]]))
     assert i.means.shape == (2, 2, 1, 3, 2) and i.covs.shape == (1, 1, 1, 3, 2, 2)
     assert torch.isfinite(i.log_prob(torch.zeros(2, 2, 3, 2))).all()
+
+
+def test_predict_in_chunks_equals_one_call():
+    """max_batch splits the predictor calls; deterministic predictors give the same samples and
+    densities as one call (the random ones draw from the same stream in another order)."""
+    batch = make_synthetic_batch(7, seed=3)
+    fuser = Fuser(ExactLikelihood())
+    whole = MPF({"a": _Noisy(0.0), "b": _Noisy(0.0, bias=1.0)}, fuser, num_samples=3, max_batch=None).predict(batch)
+    parts = MPF({"a": _Noisy(0.0), "b": _Noisy(0.0, bias=1.0)}, fuser, num_samples=3, max_batch=2).predict(batch)
+    for k in ("a", "b"):
+        torch.testing.assert_close(parts[k].positions, whole[k].positions)
+        y = batch.fut[:, :1, :2]
+        torch.testing.assert_close(parts[k].density.log_prob(y), whole[k].density.log_prob(y))
+    with pytest.raises(ValueError, match="max_batch"):
+        MPF({"a": _Noisy(0.0), "b": _Noisy(0.0)}, fuser, max_batch=0)

@@ -1,6 +1,7 @@
 """Maximum-likelihood calibration of the RH predictor's Boltzmann distribution."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from models.rh_calibration import calibrate, closest_branch
@@ -38,3 +39,29 @@ def test_calibration_command_line(tmp_path, capsys):
     main(["--store", str(store.path), "--samples", "48"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["temperature"] > 0 and "importance_weight" in out
+
+
+def test_density_sigma_fit_is_the_likelihood_maximum():
+    import math
+
+    from models.rh_calibration import fit_density_sigma
+    from models.rh_predictor import RHPredictor
+    from mpf_train.data.synthetic import make_synthetic_batch
+
+    batch = make_synthetic_batch(32, num_neighbors=2, seed=4)
+    g = torch.Generator().manual_seed(0)
+    batch.fut[..., :2] += 0.3 * torch.randn(batch.fut[..., :2].shape, generator=g)
+    model = RHPredictor(density_sigma=1.5)
+    fit = fit_density_sigma(model, batch, steps=2)
+    assert fit["log_lik_after"] > fit["log_lik_before"]
+    assert float(model.density_sigma) == pytest.approx(fit["density_sigma"])
+
+    def mean_ll(sigma):
+        m = RHPredictor(density_sigma=sigma)
+        with torch.no_grad():
+            return float(m.log_prob(batch, batch.fut[:, :2]).mean())
+
+    best = mean_ll(fit["density_sigma"])
+    assert best == pytest.approx(fit["log_lik_after"], abs=1e-4)
+    assert best > mean_ll(fit["density_sigma"] * 1.1) and best > mean_ll(fit["density_sigma"] / 1.1)
+    assert not math.isnan(best)

@@ -27,6 +27,7 @@ grad_clip_value: 1.0
 eval_seed: 0
 static_mixture: true        # evaluate the fused samples with the belief held at b0 too
 num_plot_scenes: 4
+max_batch: 256              # MPF calls each predictor on at most this many samples at a time (faster on CPU)
 
 optimizer:
   _target_: torch.optim.Adam

@@ -48,5 +48,6 @@ smooth_reward: false        # smooth step in the reward (gradients through the s
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
-density_sigma: 0.5          # m, spread of the Gaussian around each branch in log_prob (learnable)
+density_sigma: 0.2          # m, spread of the Gaussian around each branch in log_prob (learnable); ML fit of the
+                            # one-step likelihood on 4,096 train samples: docs/calibration/rh_density_sigma.json
 learn_density_sigma: true
