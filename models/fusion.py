@@ -435,10 +435,6 @@ class MPF(nn.Module):
         return torch.stack([metric(p, observed) for p in previous], -1)
 
     # ------------------------------------------------------------------ per step
-    def initial_state(self, batch: AgentBatch) -> None:
-        """The state before the first observation: ``None`` (every slot starts at ``b0``)."""
-        return None
-
     def fuse_step(self, batch: AgentBatch, predictions: Mapping[str, Prediction], state: FusionState | None = None,
                   valid: Tensor | None = None, generator: torch.Generator | None = None) -> tuple[MPFOutput, FusionState]:
         """Update the belief of ``B`` agents from ``state`` (the predictions of their last

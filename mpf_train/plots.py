@@ -43,7 +43,7 @@ def plot_predictions(batch: AgentBatch, prediction: Prediction, source=None, sou
             if k not in seen:
                 seen.add(k)
                 label = "samples" if source is None else f"from {source_names[k] if source_names else k}"
-            ax.plot(pos[i, j, :, 0], pos[i, j, :, 1], color=SOURCE_COLOURS[k % len(SOURCE_COLOURS)], alpha=0.35, lw=1, label=label)
+            ax.plot(pos[i, j, :, 0], pos[i, j, :, 1], color=SOURCE_COLOURS[k % len(SOURCE_COLOURS)], alpha=0.5, lw=1, label=label)
         f = batch.fut[i, batch.fut_mask[i], :2]
         ax.plot(f[:, 0], f[:, 1], color="tab:green", lw=2, label="ground truth")
         ax.set_aspect("equal", adjustable="datalim")
