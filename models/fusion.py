@@ -62,7 +62,8 @@ class PerformanceMetric(nn.Module):
     ``forward(prediction, observed)``: ``prediction.positions [*b, N, >=1, 2]`` (the first step
     is used), ``prediction.density`` (for metrics with ``needs_density``), ``observed [*b, 2]``
     (m). ``scale`` is the scale of Gamma (1/m for the displacement metrics, a power of the
-    likelihood for the likelihood metrics).
+    likelihood for the likelihood metrics), a parameter ``log_scale`` (so it stays > 0 when
+    fine-tuned).
     """
 
     needs_density = False
@@ -71,7 +72,11 @@ class PerformanceMetric(nn.Module):
         super().__init__()
         if not scale > 0:
             raise ValueError(f"{type(self).__name__}: scale must be > 0, got {scale}")
-        self.register_buffer("scale", torch.tensor(float(scale)))
+        self.log_scale = nn.Parameter(torch.tensor(math.log(scale)))  # scale = exp(log_scale) > 0
+
+    @property
+    def scale(self) -> Tensor:
+        return self.log_scale.exp()
 
     def base_log_gamma(self, prediction: Prediction, observed: Tensor) -> Tensor:
         raise NotImplementedError
@@ -195,6 +200,8 @@ class Fuser(nn.Module):
         if sampler not in SAMPLERS:
             raise ValueError(f"Fuser: sampler must be one of {SAMPLERS}, got {sampler!r}")
         prior_t = torch.full((num_predictors,), 1.0 / num_predictors, dtype=torch.float64)
+        if prior is not None and not isinstance(prior, (list, tuple)):
+            prior = list(prior)
         if prior is not None:
             prior_t = torch.as_tensor(list(prior), dtype=torch.float64)
             if prior_t.shape != (num_predictors,) or not (prior_t > 0).all() or abs(float(prior_t.sum()) - 1.0) > 1e-6:
@@ -204,9 +211,22 @@ class Fuser(nn.Module):
         self.update_form = update
         self.sampler = sampler
         self.register_buffer("log_prior", prior_t.log().float())
-        # float64: a tiny gamma must not underflow (its log enters the mixing step)
-        self.register_buffer("eta", torch.tensor(float(eta), dtype=torch.float64))
-        self.register_buffer("gamma", torch.tensor(float(gamma), dtype=torch.float64))
+        # parametrised so that fine-tuning keeps them in range: eta = sigmoid(raw) in (0, 1)
+        # (eta = 1 is held at 1 - 1e-6), gamma = sigmoid(raw) in (0, 1), log gamma and
+        # log(1 - gamma) computed as logsigmoid (no underflow for a tiny gamma); gamma = 0 turns
+        # the mixing step off (and is not learnable)
+        self.raw_eta = nn.Parameter(torch.tensor(_logit(min(float(eta), 1.0 - 1e-6)), dtype=torch.float64))
+        self.mixing = float(gamma) > 0.0
+        self.raw_gamma = nn.Parameter(torch.tensor(_logit(float(gamma)) if self.mixing else 0.0, dtype=torch.float64),
+                                      requires_grad=self.mixing)
+
+    @property
+    def eta(self) -> Tensor:
+        return torch.sigmoid(self.raw_eta)
+
+    @property
+    def gamma(self) -> Tensor:
+        return torch.sigmoid(self.raw_gamma) if self.mixing else torch.zeros_like(self.raw_gamma)
 
     # ------------------------------------------------------------------ belief update
     def initial_log_belief(self, batch_shape: Sequence[int], device=None) -> Tensor:
@@ -232,9 +252,10 @@ class Fuser(nn.Module):
         lse = torch.logsumexp(s, -1, keepdim=True)
         no_info = no_info | (lse == -math.inf)
         posterior = torch.where(no_info, log_b, s - torch.where(no_info, torch.zeros_like(lse), lse))
-        if float(self.gamma) == 0.0:
+        if not self.mixing:
             return posterior
-        keep, switch = torch.log1p(-self.gamma).to(g.dtype), torch.log(self.gamma).to(g.dtype)
+        keep = nn.functional.logsigmoid(-self.raw_gamma).to(g.dtype)  # log(1 - gamma)
+        switch = nn.functional.logsigmoid(self.raw_gamma).to(g.dtype)  # log gamma
         mixed = torch.logaddexp(keep + posterior, switch + self.log_prior.to(g))
         return mixed - torch.logsumexp(mixed, -1, keepdim=True)  # exact normalisation (rounding only)
 
@@ -550,6 +571,10 @@ def compact_episodes(episodes: EpisodeBatch) -> tuple[AgentBatch, Tensor]:
     step = torch.minimum(torch.arange(W, device=mask.device)[None], last[:, None])
     index = rank.gather(1, step).clamp(min=0)
     return episodes.samples.flatten().index(flat), index
+
+
+def _logit(p: float) -> float:
+    return math.log(p) - math.log1p(-p)
 
 
 def _index_steps(prediction: Prediction, steps: int) -> Prediction:

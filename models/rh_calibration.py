@@ -6,8 +6,8 @@ observed future steps; the tree is fixed, so this is a classification over the `
 ``p ~ exp(R / zeta + w I)`` over ``log zeta`` (always), the importance weight ``w`` (optional,
 see :class:`models.rh_predictor.RHPredictor`) and the rules' ``log_scale`` (optional). The
 tree, route and per-step rule signals are computed once; only the robustness, the reward and
-the softmax are re-evaluated per iteration. The same loss (a cross-entropy against the
-closest branch) is what end-to-end fine-tuning of the predictor uses.
+the softmax are re-evaluated per iteration, with the reward the predictor evaluates with (the
+exact step unless ``smooth_reward``; fine-tuning trains with the smooth one).
 
 Calibrate on the TRAINING split only (the command line lives in ``mpf_train.rh_calibrate``,
 since it reads the store)::
@@ -97,26 +97,31 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
 
 
 def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max_iter: int = 50) -> dict[str, float]:
-    """Fit ``model.log_density_sigma`` in place by maximum likelihood of ``batch.fut`` over the
-    first ``steps`` steps (observed ones only); returns the fitted sigma (m) and the mean
+    """Fit the spread of ``model``'s branch density in place by maximum likelihood of
+    ``batch.fut`` over the first ``steps`` steps (observed ones only): ``density_sigma`` and,
+    for ``steps > 1``, ``density_sigma_rate``; returns the fitted values and the mean
     log-likelihood per agent before and after."""
+    dt = float(batch.dt)
     with torch.no_grad():
         dist = model.branch_distribution(batch)
         y = torch.nan_to_num(batch.fut[:, :steps, :2])
         mask = batch.fut_mask[:, :steps].to(y.dtype)
-        d2 = (((dist.trajectories[:, :, :steps, :2] - y[:, None]) ** 2).sum(-1) * mask[:, None]).sum(-1)  # [B, K]
-        n_steps = mask.sum(-1)  # [B]
-        keep = n_steps > 0
+        d2 = ((dist.trajectories[:, :, :steps, :2] - y[:, None]) ** 2).sum(-1) * mask[:, None]  # [B, K, steps]
+        keep = mask.sum(-1) > 0
     log_sigma = model.log_density_sigma.detach().clone().requires_grad_(True)
+    log_rate = model.log_density_sigma_rate.detach().clone().requires_grad_(steps > 1)
+    k = torch.arange(steps, dtype=y.dtype)
 
     def mean_log_lik() -> Tensor:
-        var = torch.exp(2 * log_sigma)
-        ll = torch.logsumexp(dist.log_probs - d2 / (2 * var), -1) - n_steps * torch.log(2 * math.pi * var)
+        sigma = log_sigma.exp() + log_rate.exp() * k * dt  # [steps]
+        var = sigma * sigma
+        ll = torch.logsumexp(dist.log_probs - (d2 / (2 * var)).sum(-1), -1) - (mask * torch.log(2 * math.pi * var)).sum(-1)
         return ll[keep].mean()
 
     with torch.no_grad():
         before = float(mean_log_lik())
-    opt = torch.optim.LBFGS([log_sigma], max_iter=max_iter, line_search_fn="strong_wolfe")
+    params = [log_sigma] + ([log_rate] if steps > 1 else [])
+    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
@@ -127,6 +132,7 @@ def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max
     opt.step(closure)
     with torch.no_grad():
         model.log_density_sigma.copy_(log_sigma)
+        model.log_density_sigma_rate.copy_(log_rate)
         after = float(mean_log_lik())
-    return {"density_sigma": float(log_sigma.detach().exp()), "steps": steps, "log_lik_before": before,
-            "log_lik_after": after, "agents": int(keep.sum())}
+    return {"density_sigma": float(log_sigma.detach().exp()), "density_sigma_rate": float(log_rate.detach().exp()),
+            "steps": steps, "log_lik_before": before, "log_lik_after": after, "agents": int(keep.sum())}

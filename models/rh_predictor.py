@@ -14,9 +14,10 @@ Pipeline per batch of agents (everything batched, in the agent frame, on the bat
    samples (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
    ``importance_weight > 0`` adds the tree's importance prior as a base measure.
 5. a density over future positions for ``log_prob``: the Boltzmann distribution is an explicit
-   mixture over the branches, smoothed by an isotropic Gaussian of spread ``density_sigma``
-   (m, learnable) around each branch, ``log p(y) = logsumexp_k(log p_k + sum_t log N(y_t;
-   branch_kt, sigma^2 I))``. The samples stay exact branches (the planner's output).
+   mixture over the branches, smoothed by an isotropic Gaussian around each branch whose
+   spread grows with the lead time (``density_sigma`` + ``density_sigma_rate`` x time, m,
+   learnable), ``log p(y) = logsumexp_k(log p_k + sum_t log N(y_t; branch_kt, sigma_t^2 I))``.
+   The samples stay exact branches (the planner's output).
 
 Why the paper's design predicted hard brakes on real traffic (SUMO Cologne, and fixed here by
 defaults of the tree and of ``configs/rules/default.yaml``): (a) the mean-robustness term of eq. (1)
@@ -58,7 +59,7 @@ class BranchDistribution:
       ``rule_mask [B, n]`` rules in force (lane rules are dropped for lane-free agents).
     - ``lane_free [B]`` no lane in reach; ``no_feasible [B]`` no feasible branch (the
       constant-speed branch is then used alone).
-    - ``route`` the followed lane hypotheses; ``tree`` the raw tree.
+    - ``route`` the followed lane hypotheses; ``tree`` the raw tree; ``dt`` the step (s).
     """
 
     trajectories: Tensor
@@ -73,6 +74,7 @@ class BranchDistribution:
     rule_names: list[str]
     route: Route
     tree: TrajectoryTree
+    dt: float = 0.5
 
     @property
     def probs(self) -> Tensor:
@@ -115,14 +117,18 @@ class RHPredictor(nn.Module):
             The defaults ``temperature = 4.4``, ``importance_weight = 1.0`` are the maximum-
             likelihood fit (:mod:`models.rh_calibration`) on 4,096 SUMO Cologne training samples.
         smooth_reward: use the smooth step in the reward (for gradients through the step).
+        train_smooth_reward: use the smooth step whenever the module is in training mode (the
+            hard step gives the rule scales a gradient only through the tie-break term), the
+            exact one in evaluation.
         gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
         stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
         density_sigma: spread (m) of the Gaussian around each branch in :meth:`density` /
-            :meth:`log_prob` (learnable unless ``learn_density_sigma`` is false). The default 0.2 m
-            is the maximum-likelihood fit of the one-step likelihood (what the fuser's
-            ``likelihood`` metric evaluates) on 4,096 SUMO Cologne training samples
-            (``python -m mpf_train.rh_calibrate --density-sigma``, record in
-            ``docs/calibration/rh_density_sigma.json``); over 4 s a larger spread fits better.
+            :meth:`log_prob` at the first step (learnable unless ``learn_density_sigma`` is false).
+        density_sigma_rate: growth of that spread with the lead time (m/s): step ``k`` (0-based)
+            has ``sigma_k = density_sigma + density_sigma_rate * k * dt``; learnable with it. The
+            defaults 0.18 m and 0.9 m/s are the maximum-likelihood fit over the 4 s horizon on
+            4,096 SUMO Cologne training samples (``python -m mpf_train.rh_calibrate
+            --density-sigma --steps 8``, record in ``docs/calibration/rh_density_sigma.json``).
     """
 
     def __init__(
@@ -159,22 +165,28 @@ class RHPredictor(nn.Module):
         dedup_tolerance: float = 0.2,
         importance_weight: float = 1.0,
         smooth_reward: bool = False,
+        train_smooth_reward: bool = True,
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
         stl_temperature: float = 0.1,
-        density_sigma: float = 0.2,
+        density_sigma: float = 0.18,
+        density_sigma_rate: float = 0.9,
         learn_density_sigma: bool = True,
     ):
         super().__init__()
         if temperature <= 0:
             raise ValueError(f"RHPredictor: temperature (zeta) must be > 0, got {temperature}")
-        if density_sigma <= 0:
-            raise ValueError(f"RHPredictor: density_sigma must be > 0 m, got {density_sigma}")
+        if density_sigma <= 0 or density_sigma_rate <= 0:
+            raise ValueError(f"RHPredictor: density_sigma (m) and density_sigma_rate (m/s) must be > 0, got "
+                             f"{density_sigma}, {density_sigma_rate}")
         log_sigma = torch.tensor(math.log(density_sigma))
+        log_rate = torch.tensor(math.log(density_sigma_rate))
         if learn_density_sigma:
             self.log_density_sigma = nn.Parameter(log_sigma)
+            self.log_density_sigma_rate = nn.Parameter(log_rate)
         else:
             self.register_buffer("log_density_sigma", log_sigma)
+            self.register_buffer("log_density_sigma_rate", log_rate)
         self.hierarchy = _as_hierarchy(hierarchy)
         log_zeta = torch.tensor(math.log(temperature))
         if learn_temperature:
@@ -191,9 +203,10 @@ class RHPredictor(nn.Module):
             offset_penalty=offset_penalty, heading_penalty=heading_penalty, brake_prior=brake_prior,
             dedup_tolerance=dedup_tolerance,
         )
-        self.register_buffer("importance_weight", torch.tensor(float(importance_weight)))
+        self.importance_weight = nn.Parameter(torch.tensor(float(importance_weight)))
         self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
         self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
+        self.train_smooth_reward = train_smooth_reward
         self.stl_approx, self.stl_temperature = stl_approx, stl_temperature
         # running counters (on the module's device, no host sync)
         self.register_buffer("agents_seen", torch.zeros((), dtype=torch.long), persistent=False)
@@ -207,6 +220,15 @@ class RHPredictor(nn.Module):
     @property
     def density_sigma(self) -> Tensor:
         return self.log_density_sigma.exp()
+
+    @property
+    def density_sigma_rate(self) -> Tensor:
+        return self.log_density_sigma_rate.exp()
+
+    def density_spread(self, steps: int, dt: float) -> Tensor:
+        """``sigma_k [steps]`` (m) of the branch density (see ``density_sigma_rate``)."""
+        k = torch.arange(steps, dtype=self.log_density_sigma.dtype, device=self.log_density_sigma.device)
+        return self.density_sigma + self.density_sigma_rate * k * dt
 
     @property
     def num_lane_hypotheses(self) -> int:
@@ -245,7 +267,8 @@ class RHPredictor(nn.Module):
         robustness = self.hierarchy.robustness(signals, self.stl_approx, self.stl_temperature)  # [B, K, n]
         lane_free = route.lane_free
         rule_mask = ~(lane_free[:, None] & self.hierarchy.needs_lane[None])  # [B, n]
-        rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=self.smooth_reward)
+        smooth = self.smooth_reward or (self.training and self.train_smooth_reward)
+        rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=smooth)
 
         valid = tree.valid
         no_feasible = ~valid.any(-1)
@@ -261,7 +284,7 @@ class RHPredictor(nn.Module):
         return BranchDistribution(
             trajectories=tree.states, speeds=tree.speeds, log_probs=log_probs, valid=valid, rewards=rewards,
             robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible,
-            rule_names=self.hierarchy.names, route=route, tree=tree,
+            rule_names=self.hierarchy.names, route=route, tree=tree, dt=float(batch.dt),
         )
 
     # ------------------------------------------------------------------ density
@@ -272,7 +295,7 @@ class RHPredictor(nn.Module):
         if horizon is not None:
             means = means[..., :horizon, :]
         T = means.shape[-2]
-        sigma = self.density_sigma.to(means.dtype).expand(T)
+        sigma = self.density_spread(T, dist.dt).to(means.dtype)
         covs = isotropic_cov(sigma)  # [T, 2, 2], shared by every agent and branch
         return TrajectoryMixture(dist.log_probs, means, covs.expand(1, 1, T, 2, 2))
 

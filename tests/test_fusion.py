@@ -283,9 +283,13 @@ def test_episode_rollout_equals_the_per_agent_loop_and_the_step_api():
     fuser = Fuser(ExpNegADE(scale=2.0), eta=0.7, gamma=0.05, sampler="rounded")
     mpf = MPF({"a": _Noisy(0.5), "b": _Noisy(1.5, bias=0.3)}, fuser, num_samples=8)
     episodes = _episodes()
-    predictions = mpf.predict_episodes(episodes, torch.Generator().manual_seed(0))
-    out = mpf.fuse_episode(episodes, predictions)
-    reference = _algorithm_1_beliefs(mpf, episodes, predictions)
+    torch.set_grad_enabled(False)
+    try:
+        predictions = mpf.predict_episodes(episodes, torch.Generator().manual_seed(0))
+        out = mpf.fuse_episode(episodes, predictions)
+        reference = _algorithm_1_beliefs(mpf, episodes, predictions)
+    finally:
+        torch.set_grad_enabled(True)
     m = episodes.mask
     np.testing.assert_allclose(out.belief[..., 0][m].numpy(), reference[m.numpy()], atol=1e-5)
     assert not np.allclose(reference[m.numpy()], 0.5, atol=1e-3)  # the belief moved
@@ -294,7 +298,8 @@ def test_episode_rollout_equals_the_per_agent_loop_and_the_step_api():
     for w in range(episodes.max_len):
         batch_w, valid = episodes.step(w)
         step_preds = {k: Prediction(p.positions[:, w], p.headings[:, w]) for k, p in predictions.items()}
-        step_out, state = mpf.fuse_step(batch_w, step_preds, state, valid)
+        with torch.no_grad():
+            step_out, state = mpf.fuse_step(batch_w, step_preds, state, valid)
         v = valid
         torch.testing.assert_close(step_out.log_belief[v], out.log_belief[:, w][v], atol=1e-6, rtol=0)
         torch.testing.assert_close(step_out.prediction.positions[v], out.prediction.positions[:, w][v])

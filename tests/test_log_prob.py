@@ -121,7 +121,7 @@ def test_learned_log_prob_is_normalised_and_masked():
 
 
 def test_rh_log_prob_matches_a_monte_carlo_estimate_from_its_samples():
-    model = RHPredictor(density_sigma=0.8)
+    model = RHPredictor(density_sigma=0.8, density_sigma_rate=0.6)
     batch = make_synthetic_batch(4, num_neighbors=2, seed=7)
     N = 30000
     with torch.no_grad():
@@ -134,9 +134,9 @@ def test_rh_log_prob_matches_a_monte_carlo_estimate_from_its_samples():
             for j in range(2):
                 y = dist.trajectories[torch.arange(4), k[:, j], :horizon, :2] + 0.5 * torch.randn(4, horizon, 2, generator=g)
                 exact = model.log_prob(batch, y)
-                sigma = 0.8
-                sq = ((samples[:, :, :horizon] - y[:, None]) ** 2).sum((-1, -2))  # [B, N]
-                log_kernel = -sq / (2 * sigma**2) - horizon * math.log(2 * math.pi * sigma**2)
+                sigma = 0.8 + 0.6 * 0.5 * torch.arange(horizon)  # the spread grows with the lead time
+                sq = ((samples[:, :, :horizon] - y[:, None]) ** 2).sum(-1)  # [B, N, horizon]
+                log_kernel = (-sq / (2 * sigma**2)).sum(-1) - torch.log(2 * math.pi * sigma**2).sum()
                 mc = torch.logsumexp(log_kernel.double(), -1) - math.log(N)
                 torch.testing.assert_close(exact.double(), mc, atol=0.08, rtol=0)
 

@@ -21,7 +21,9 @@ def test_closest_branch_and_calibration_lowers_the_nll():
     assert out["nll_after"] < out["nll_before"]
     assert torch.isclose(model.zeta, torch.tensor(out["temperature"]), rtol=1e-5)
     assert torch.isclose(model.importance_weight, torch.tensor(out["importance_weight"]))
-    # the fitted model's own NLL of the closest branch is the reported one
+    # the fitted model's own NLL of the closest branch (in evaluation mode: the exact reward the
+    # calibration uses) is the reported one
+    model.eval()
     with torch.no_grad():
         dist = model.branch_distribution(b)
     nll = -dist.log_probs.gather(1, target[:, None]).mean()
@@ -56,8 +58,10 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
     assert fit["log_lik_after"] > fit["log_lik_before"]
     assert float(model.density_sigma) == pytest.approx(fit["density_sigma"])
 
+    rate = fit["density_sigma_rate"]
+
     def mean_ll(sigma):
-        m = RHPredictor(density_sigma=sigma)
+        m = RHPredictor(density_sigma=sigma, density_sigma_rate=rate)
         with torch.no_grad():
             return float(m.log_prob(batch, batch.fut[:, :2]).mean())
 

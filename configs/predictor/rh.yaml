@@ -45,9 +45,11 @@ brake_prior: 0.0            # importance of the hard brake: an emergency option,
 dedup_tolerance: 0.2        # m, sibling segments this close are kept once (no weight by multiplicity)
 importance_weight: 1.0      # p ~ exp(R / zeta + w * importance); 0 = the paper's softmax(R / zeta); ML fit on train
 smooth_reward: false        # smooth step in the reward (gradients through the step)
+train_smooth_reward: true   # the smooth step whenever the module trains (fine-tuning), the exact one in evaluation
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
-density_sigma: 0.2          # m, spread of the Gaussian around each branch in log_prob (learnable); ML fit of the
-                            # one-step likelihood on 4,096 train samples: docs/calibration/rh_density_sigma.json
+density_sigma: 0.18         # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
+density_sigma_rate: 0.9     # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
+                            # fit over 4 s on 4,096 train samples: docs/calibration/rh_density_sigma.json
 learn_density_sigma: true
