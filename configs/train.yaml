@@ -12,7 +12,7 @@ defaults:
   - hparams_search: null
   - debug: null
 
-# what run() does: prepare_data | train_learned | evaluate | pipeline
+# what run() does: prepare_data | train_learned | finetune_fuser | evaluate | pipeline
 task: train_learned
 task_name: ${task}
 tags: []
@@ -25,6 +25,9 @@ ckpt_path: null
 num_scene_plots: 2
 # evaluate / pipeline: the split evaluated, and the statistics of Table 1
 eval_split: test
+# evaluate: which weights ckpt_path initialises: auto (a fine-tuned checkpoint: every predictor and
+# the fuser; a train_learned one: the learned predictor) | learned | all
+load_scope: auto
 evaluation:
   cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
   num_bootstrap: 1000   # resamples of the scenes for the CVaR intervals

@@ -363,7 +363,13 @@ class MPF(nn.Module):
     i.i.d. (``Prediction.log_weights`` set): ``"resample"`` (N draws with replacement by their
     weights) or ``"error"``. ``max_batch``: the predictors are called on at most this many
     samples at a time (a whole episode batch is split; on CPU, batches of a few hundred run
-    faster per sample than thousands; ``None``: one call).
+    faster per sample than thousands; ``None``: one call). ``evidence_gradient``: whether the
+    gradient of a loss on the belief flows into the predictions that the performance metric
+    scores (default false: the belief is differentiable in the fuser's eta, gamma and scale of
+    Gamma, and each predictor learns only through its own density; with it, a predictor that
+    explains the data worse than another one lowers a fused likelihood by making its own
+    one-step predictions worse, so that the fuser trusts the other one: measured in
+    tests/test_finetune.py).
 
     APIs: :meth:`step` (online: one call per new observation of ``B`` agents, the
     :class:`FusionState` passed in and out) and :meth:`forward` (whole
@@ -380,6 +386,7 @@ class MPF(nn.Module):
         sample_kwargs: Mapping[str, Mapping] | None = None,
         non_iid: str = "resample",
         max_batch: int | None = 256,
+        evidence_gradient: bool = False,
     ):
         super().__init__()
         if max_batch is not None and max_batch < 1:
@@ -409,6 +416,7 @@ class MPF(nn.Module):
         self.sample_kwargs = kwargs
         self.non_iid = non_iid
         self.max_batch = max_batch
+        self.evidence_gradient = evidence_gradient
 
     @property
     def names(self) -> list[str]:
@@ -430,11 +438,14 @@ class MPF(nn.Module):
         return Prediction(pos, head, None, prediction.density)
 
     def predict(self, batch: AgentBatch, generator: torch.Generator | None = None,
-                timings: dict[str, float] | None = None) -> dict[str, Prediction]:
+                timings: dict[str, float] | None = None, density_steps: int | None = None) -> dict[str, Prediction]:
         """Every predictor's ``N`` i.i.d. samples for ``batch`` (any batch shape), with the
-        one-step density attached where the performance metric needs it. ``timings``, if
-        given, accumulates the seconds spent in each predictor (synchronised on CUDA)."""
-        density_steps = 1 if self.fuser.performance_metric.needs_density else 0
+        density over the first ``density_steps`` steps attached (default: one step where the
+        performance metric needs it, none otherwise; the whole horizon for the fused
+        likelihood). ``timings``, if given, accumulates the seconds spent in each predictor
+        (synchronised on CUDA)."""
+        if density_steps is None:
+            density_steps = 1 if self.fuser.performance_metric.needs_density else 0
         shape = batch.batch_shape
         flat = batch.flatten() if len(shape) != 1 else batch
         n = len(flat)
@@ -453,6 +464,8 @@ class MPF(nn.Module):
 
     def _log_gamma(self, previous: Sequence[Prediction], observed: Tensor) -> Tensor:
         metric = self.fuser.performance_metric
+        if not self.evidence_gradient:
+            previous = [_detached(p) for p in previous]
         return torch.stack([metric(p, observed) for p in previous], -1)
 
     # ------------------------------------------------------------------ per step
@@ -542,13 +555,28 @@ class MPF(nn.Module):
         return self.fuse_episode(episodes, predictions, generator, timings)
 
     def predict_episodes(self, episodes: EpisodeBatch, generator: torch.Generator | None = None,
-                         timings: dict[str, float] | None = None) -> dict[str, Prediction]:
+                         timings: dict[str, float] | None = None, density_steps: int | None = None) -> dict[str, Prediction]:
         """:meth:`predict` over the valid samples of ``episodes`` only, returned with batch
         shape ``[B, W]`` (a padded step repeats its episode's last valid one)."""
         compact, index = compact_episodes(episodes)
-        return {name: p.index(index) for name, p in self.predict(compact, generator, timings).items()}
+        preds = self.predict(compact, generator, timings, density_steps)
+        return {name: p.index(index) for name, p in preds.items()}
 
     # ------------------------------------------------------------------ likelihood
+    def fused_log_likelihood(self, predictions: Mapping[str, Prediction], log_belief: Tensor, future: Tensor,
+                             mask: Tensor | None = None) -> Tensor:
+        """``log sum_m b_m p_m(y) [*b]`` from the densities attached to ``predictions``
+        (:meth:`predict` with ``density_steps`` covering ``future [*b, T, 2]``): the fused
+        mixture's likelihood without running the predictors again. Differentiable in every
+        predictor's density and, through ``log_belief``, in the fuser."""
+        per = []
+        for name in self.names:
+            density = predictions[name].density
+            if density is None or density.horizon < future.shape[-2]:
+                raise ValueError(f"fused_log_likelihood: predictions of {name!r} carry no density over {future.shape[-2]} steps")
+            per.append(density.log_prob(future, mask))
+        return torch.logsumexp(log_belief + torch.stack(per, -1), -1)
+
     def log_prob(self, batch: AgentBatch, log_belief: Tensor, future: Tensor | None = None,
                  mask: Tensor | None = None) -> Tensor:
         """``log sum_m b_m p_m(y) [*b]``: the fused mixture's log-likelihood of ``future
@@ -558,6 +586,12 @@ class MPF(nn.Module):
             future, mask = batch.fut[..., :2], batch.fut_mask if mask is None else mask
         per = torch.stack([p.log_prob(batch, future, mask) for p in self.predictors.values()], -1)
         return torch.logsumexp(log_belief + per, -1)
+
+
+def _detached(prediction: Prediction) -> Prediction:
+    d = prediction.density
+    density = None if d is None else type(d)(d.log_weights.detach(), d.means.detach(), d.covs.detach())
+    return Prediction(prediction.positions.detach(), prediction.headings.detach(), None, density)
 
 
 def compact_episodes(episodes: EpisodeBatch) -> tuple[AgentBatch, Tensor]:

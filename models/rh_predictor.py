@@ -264,19 +264,14 @@ class RHPredictor(nn.Module):
             raise ValueError(f"RHPredictor expects batch_shape [B], got {tuple(batch.batch_shape)}; use batch.flatten()")
         B = batch.batch_shape[0]
         route, tree, signals = self.plan(batch)
-        robustness = self.hierarchy.robustness(signals, self.stl_approx, self.stl_temperature)  # [B, K, n]
+        raw = self.hierarchy.raw_robustness(signals, self.stl_approx, self.stl_temperature)  # [B, K, n]
         lane_free = route.lane_free
         rule_mask = ~(lane_free[:, None] & self.hierarchy.needs_lane[None])  # [B, n]
-        smooth = self.smooth_reward or (self.training and self.train_smooth_reward)
-        rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=smooth)
-
         valid = tree.valid
         no_feasible = ~valid.any(-1)
         fallback = (tree.kinds == FIXED_CONSTANT).all(-1)  # the constant-speed branch
         usable = valid | (no_feasible[:, None] & fallback)
-        energy = rewards / self.zeta + self.importance_weight * tree.importance
-        logits = torch.where(usable, energy, torch.full_like(rewards, -math.inf))
-        log_probs = torch.log_softmax(logits, -1)
+        robustness, rewards, log_probs = self.distribution_from_raw(raw, tree.importance, usable, rule_mask)
 
         self.agents_seen += B
         self.lane_free_count += lane_free.sum()
@@ -286,6 +281,21 @@ class RHPredictor(nn.Module):
             robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible,
             rule_names=self.hierarchy.names, route=route, tree=tree, dt=float(batch.dt),
         )
+
+    def distribution_from_raw(self, raw: Tensor, importance: Tensor, usable: Tensor, rule_mask: Tensor,
+                              smooth: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """The differentiable tail of :meth:`branch_distribution`: raw robustness ``[B, K, n]``
+        -> squashed robustness, rewards ``[B, K]`` and ``log_probs = log_softmax(R / zeta + w I)``
+        over the ``usable [B, K]`` branches (``importance [B, K]``, ``rule_mask [B, n]``).
+        ``smooth``: the smooth step in the reward (default: ``smooth_reward``, or training mode
+        with ``train_smooth_reward``)."""
+        if smooth is None:
+            smooth = self.smooth_reward or (self.training and self.train_smooth_reward)
+        robustness = self.hierarchy.squash(raw)
+        rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=smooth)
+        energy = rewards / self.zeta.to(rewards.dtype) + self.importance_weight.to(rewards.dtype) * importance.to(rewards.dtype)
+        logits = torch.where(usable, energy, torch.full_like(rewards, -math.inf))
+        return robustness, rewards, torch.log_softmax(logits, -1)
 
     # ------------------------------------------------------------------ density
     def branch_density(self, dist: BranchDistribution, horizon: int | None = None) -> TrajectoryMixture:

@@ -101,7 +101,9 @@ class Trajectron(nn.Module):
     positions / ``pos_scale`` m, velocities / ``vel_scale`` m/s, accelerations / ``acc_scale``,
     future positions / ``fut_scale`` m, speed limits / ``speed_scale`` m/s.
     ``hist_noise_std``: std of Gaussian noise added to the normalised agent and neighbour
-    history inputs in training mode (0 disables).
+    history inputs in training mode (0 disables). ``augment``: whether training mode applies
+    that noise and the history dropout at all (in ``loss``, ``sample`` and ``log_prob`` alike);
+    fine-tuning through the fuser can switch them off without leaving training mode.
     """
 
     def __init__(
@@ -116,6 +118,7 @@ class Trajectron(nn.Module):
         dec_hidden: int = 128,
         hist_dropout: float = 0.25,
         hist_noise_std: float = 0.05,
+        augment: bool = True,
         kl_min: float = 0.07,
         kl_weight_start: float = 0.0,
         kl_weight_final: float = 100.0,
@@ -139,6 +142,7 @@ class Trajectron(nn.Module):
         super().__init__()
         self.num_latents = K = num_latents
         self.hist_noise_std = hist_noise_std
+        self.augment = augment
         self.kl_min = kl_min
         self.kl_anneal = (kl_weight_start, kl_weight_final, kl_center_step, kl_width_steps)
         self.clip_anneal = (logit_clip_start, logit_clip_final, logit_clip_center_step, logit_clip_width_steps)
@@ -180,7 +184,7 @@ class Trajectron(nn.Module):
     def _normalise(self, states: Tensor, mask: Tensor) -> Tensor:
         s = torch.where(mask[..., None], states, torch.zeros((), dtype=states.dtype, device=states.device))
         s = s / self.state_scale
-        if self.training and self.hist_noise_std > 0:
+        if self.training and self.augment and self.hist_noise_std > 0:
             s = s + self.hist_noise_std * torch.randn_like(s)
         return s
 
@@ -190,7 +194,7 @@ class Trajectron(nn.Module):
         hist = self._normalise(batch.hist, batch.hist_mask)
         seq, count = _compact(hist, batch.hist_mask)
         h_hist = _read_last(self.hist_lstm(seq)[0], count)
-        h_hist = self.hist_dropout(h_hist)
+        h_hist = F.dropout(h_hist, self.hist_dropout.p, training=self.training and self.augment)
 
         M = batch.neigh_mask.shape[1]
         if M > 0:
@@ -231,7 +235,7 @@ class Trajectron(nn.Module):
         logits = logits - logits.mean(-1, keepdim=True)
         if not self.training:
             return logits
-        clip = self.logit_clip.to(logits.dtype)
+        clip = self.logit_clip.to(logits.dtype).clone()  # a copy: loss() updates the buffer in place
         return torch.maximum(torch.minimum(logits, clip), -clip)
 
     def p_z_log_probs(self, x: Tensor) -> Tensor:

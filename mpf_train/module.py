@@ -10,7 +10,14 @@ constant-velocity predictor, and the fuser, all plain ``nn.Module`` s from ``mod
 - ``experiment=evaluate``: ``test_step`` on :class:`models.batch.EpisodeBatch` rolls MPF over
   whole episodes (the belief carried from step to step, Algorithm 1) and evaluates every
   predictor, the static mixture (belief held at ``b0``) and MPF on the same samples, keeping
-  the per-scene values for the paper's tables (:mod:`mpf_train.report`).
+  the per-scene values for the paper's tables (:mod:`mpf_train.report`);
+- ``experiment=finetune_fuser`` (``train_mode="fused"``): ``training_step`` on episode windows
+  ``[B, W]`` backpropagates the negative log-likelihood of the ground-truth futures under the
+  fused mixture, ``-log sum_m b_m p_m(y)`` (each predictor's own density, the belief carried
+  over the window from ``b0`` and differentiable in the one-step performance metric), plus
+  ``elbo_weight`` times the learned predictor's own loss, into the groups of ``train_groups``
+  (the learned predictor; the RH temperature, importance weight, rule scales and density
+  spread; the fuser's eta, gamma and scale of Gamma); validation rolls MPF over episodes.
 
 Logged names: ``<stage>/<metric>`` for the trained predictor (``train_predictor``, the learned
 one), ``<stage>_<row>/<metric>`` for the others (``val_rh/minADE``, ``test_mpf/ADE``,
@@ -18,6 +25,7 @@ one), ``<stage>_<row>/<metric>`` for the others (``val_rh/minADE``, ``test_mpf/A
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import lightning as L
@@ -63,6 +71,20 @@ class MPFModule(L.LightningModule):
         static_mixture: also evaluate the fused samples with the belief held at ``b0``.
         num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
         max_batch: MPF calls its predictors on at most this many samples at a time.
+        train_mode: ``"learned"`` (the learned predictor's own loss on sample batches) or
+            ``"fused"`` (the fused likelihood on episode windows, see the module doc).
+        learned_init: a checkpoint whose learned-predictor weights initialise this module (weights
+            only, not a trainer state; a mismatched architecture is an error); the learned
+            model's annealing schedules continue from the checkpoint's step.
+        elbo_weight: weight of the learned predictor's own loss in the fused mode (0: none; its
+            posterior network ``q(z|x, y)`` is then frozen, as nothing else reaches it).
+        train_groups: what the fused mode trains: any of ``learned``, ``rh``, ``fuser``; the
+            others keep their values bit for bit.
+        scalar_lr: learning rate of the RH and fuser parameters (a few scalars each; ``None``:
+            the optimiser's own).
+        evidence_gradient: let the fused loss's gradient reach the predictions that the
+            performance metric scores (see :class:`models.fusion.MPF`; off by default: a
+            predictor could then lower the loss by degrading its own one-step predictions).
     """
 
     def __init__(
@@ -83,6 +105,12 @@ class MPFModule(L.LightningModule):
         static_mixture: bool = True,
         num_plot_scenes: int = 4,
         max_batch: int | None = 256,
+        train_mode: str = "learned",
+        learned_init: str | None = None,
+        elbo_weight: float = 0.1,
+        train_groups: Sequence[str] = ("learned", "rh", "fuser"),
+        scalar_lr: float | None = 0.01,
+        evidence_gradient: bool = False,
     ):
         super().__init__()
         # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
@@ -108,7 +136,7 @@ class MPFModule(L.LightningModule):
             elif not isinstance(fuser, Fuser):  # a factory (hydra _partial_): the fuser is sized here
                 fuser = fuser(num_predictors=len(fused))
             self.mpf = MPF({n: available[n] for n in fused}, fuser, num_samples,
-                           {k: v for k, v in kwargs.items() if k in fused}, non_iid, max_batch)
+                           {k: v for k, v in kwargs.items() if k in fused}, non_iid, max_batch, evidence_gradient)
         elif len(fused) == 1:
             raise ValueError(f"model.fused needs at least two predictors, got {fused}")
         self.others = nn.ModuleDict({n: p for n, p in available.items() if n not in fused})
@@ -117,9 +145,32 @@ class MPFModule(L.LightningModule):
         if train_predictor is not None and train_predictor not in available:
             train_predictor = None
         self.train_predictor = train_predictor
+        if train_mode not in ("learned", "fused"):
+            raise ValueError(f"model.train_mode must be 'learned' or 'fused', got {train_mode!r}")
+        if unknown_groups := set(train_groups) - {"learned", "rh", "fuser"}:
+            raise ValueError(f"model.train_groups: unknown groups {sorted(unknown_groups)} (choose from learned, rh, fuser)")
+        if train_mode == "fused" and self.mpf is None:
+            raise ValueError("model.train_mode=fused needs MPF: configure at least two predictors in model.fused")
+        self.train_mode = train_mode
+        self.register_buffer("learned_step_offset", torch.zeros((), dtype=torch.long))
+        if learned_init:
+            if "learned" not in available:
+                raise ValueError("model.learned_init given, but the module has no learned predictor")
+            info = load_weights(self, learned_init, scope="learned")
+            self.learned_step_offset.fill_(int(info.get("global_step") or 0))
         self.requires_grad_(False)
-        if self.trainable:
-            self.predictor(train_predictor).requires_grad_(True)
+        if train_mode == "learned":
+            if self.trainable:
+                self.predictor(train_predictor).requires_grad_(True)
+        else:
+            for group in train_groups:
+                for p in self.parameter_group(group):
+                    p.requires_grad_(True)
+            if "learned" in train_groups and "learned" in available and elbo_weight == 0:
+                learned_net = self.predictor("learned")
+                for name in ("q_z", "fut_lstm"):  # reached only by the ELBO: frozen, so every trained parameter has a gradient
+                    if hasattr(learned_net, name):
+                        getattr(learned_net, name).requires_grad_(False)
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.metrics = nn.ModuleDict({
@@ -151,8 +202,18 @@ class MPFModule(L.LightningModule):
         extra = ([STATIC] if self.hparams.static_mixture else []) + [FUSED]
         return self.predictor_names + (extra if self.mpf is not None else [])
 
+    def parameter_group(self, group: str) -> list[nn.Parameter]:
+        """The parameters of ``learned``, ``rh`` or ``fuser`` (those that exist here)."""
+        if group == "fuser":
+            return [] if self.mpf is None else list(self.mpf.fuser.parameters())
+        if group in self.predictor_names:
+            return list(self.predictor(group).parameters())
+        return []
+
     @property
     def trainable(self) -> bool:
+        if getattr(self, "train_mode", "learned") == "fused":
+            return any(p.requires_grad for p in self.parameters())
         if self.train_predictor is None:
             return False
         p = self.predictor(self.train_predictor)
@@ -187,20 +248,79 @@ class MPFModule(L.LightningModule):
         return self.sample(self.train_predictor or self.predictor_names[0], batch, generator)
 
     # ------------------------------------------------------------------ training
-    def training_step(self, batch: AgentBatch, batch_idx: int):
+    def training_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int):
         if not self.trainable:
             return None
-        out = self.predictor(self.train_predictor).loss(batch, self.global_step)
+        if self.train_mode == "fused":
+            if not isinstance(batch, EpisodeBatch):
+                raise TypeError("train_mode=fused trains on episode windows: set data.train_windows (experiment=finetune_fuser)")
+            return self.fused_loss(batch)["loss"]
+        # with learned_init the annealing schedules continue from the checkpoint's step
+        out = self.predictor(self.train_predictor).loss(batch, int(self.learned_step_offset) + self.global_step)
         B = len(batch)
         for key in ("loss", "nll", "kl", "mi"):
             if key in out:
                 self.log(f"train/{key}", out[key], batch_size=B, prog_bar=key == "loss")
         return out["loss"]
 
+    def fused_loss(self, batch: EpisodeBatch, log: bool = True) -> dict[str, torch.Tensor]:
+        """The fused mode's loss on episode windows ``batch``: ``fused_nll`` (minus the fused
+        mixture's log-likelihood of the ground truth per observed future step, averaged over
+        the valid steps) plus ``elbo_weight`` x the learned predictor's own loss ``elbo``."""
+        T = batch.samples.horizon
+        predictions = self.mpf.predict_episodes(batch, density_steps=T)
+        out = self.mpf.fuse_episode(batch, predictions)
+        samples = batch.samples
+        fut_mask = samples.fut_mask
+        valid = batch.mask & fut_mask.any(-1)
+        ll = self.mpf.fused_log_likelihood(predictions, out.log_belief, torch.nan_to_num(samples.fut[..., :2]), fut_mask)
+        per_step = ll / fut_mask.sum(-1).clamp(min=1).to(ll.dtype)
+        n = int(valid.sum())
+        fused_nll = -per_step[valid].mean() if n else ll.sum() * 0.0
+        terms = {"fused_nll": fused_nll}
+        loss = fused_nll
+        learned_trains = "learned" in self.predictor_names and any(p.requires_grad for p in self.predictor("learned").parameters())
+        if self.hparams.elbo_weight > 0 and learned_trains:
+            compact, _ = compact_episodes(batch)
+            step = int(self.learned_step_offset) + self.global_step  # the schedules continue
+            elbo = self.predictor("learned").loss(compact, step)["loss"]
+            terms["elbo"] = elbo
+            loss = loss + self.hparams.elbo_weight * elbo
+        terms["loss"] = loss
+        if log and self._trainer is not None:
+            size = max(n, 1)
+            for key, value in terms.items():
+                self.log(f"train/{key}", value, batch_size=size, prog_bar=key == "loss")
+            for key, value in self.learned_scalars().items():
+                self.log(key, value, batch_size=size)
+            self.log("train/belief_first", out.belief[..., 0][batch.mask].mean(), batch_size=size)
+        return terms
+
+    def learned_scalars(self) -> dict[str, float]:
+        """The fuser's and the RH predictor's scalars (as trained in the fused mode)."""
+        out = {}
+        if self.mpf is not None:
+            f = self.mpf.fuser
+            out.update({"fuser/eta": float(f.eta.detach()), "fuser/gamma": float(f.gamma.detach()),
+                        "fuser/scale": float(f.performance_metric.scale.detach())})
+        if "rh" in self.predictor_names:
+            rh = self.predictor("rh")
+            for name in ("zeta", "density_sigma", "density_sigma_rate", "importance_weight"):
+                if hasattr(rh, name):
+                    out[f"rh/{name}"] = float(getattr(rh, name).detach())
+        return out
+
     def configure_optimizers(self):
         if not self.trainable or self.optimizer_factory is None:
             return None
-        optimizer = self.optimizer_factory(params=[p for p in self.parameters() if p.requires_grad])
+        learned_ids = {id(p) for p in self.parameter_group("learned")}
+        trained = [p for p in self.parameters() if p.requires_grad]
+        scalars = [p for p in trained if id(p) not in learned_ids]
+        if self.train_mode == "fused" and scalars and self.hparams.scalar_lr is not None:
+            groups = [{"params": [p for p in trained if id(p) in learned_ids]}, {"params": scalars, "lr": self.hparams.scalar_lr}]
+            optimizer = self.optimizer_factory(params=[g for g in groups if g["params"]])
+        else:
+            optimizer = self.optimizer_factory(params=trained)
         if self.scheduler_factory is None:
             return optimizer
         scheduler = self.scheduler_factory(optimizer=optimizer)
@@ -296,25 +416,34 @@ class MPFModule(L.LightningModule):
             n = min(self.hparams.num_plot_scenes, len(batch))
             self._plot_cache = (batch.index(slice(0, n)).to("cpu"), _slice(prediction, n).to("cpu"))
 
-    def validation_step(self, batch: AgentBatch, batch_idx: int) -> None:
+    def validation_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int) -> None:
+        if isinstance(batch, EpisodeBatch):
+            self._episode_step(batch, batch_idx, "val")
+            return
         prediction = self._evaluate_samples(batch, batch_idx, "val")
         self._cache_plot(batch, prediction, batch_idx)
 
     def test_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int) -> None:
         if isinstance(batch, EpisodeBatch):
-            rows = self.evaluate_episodes(batch, batch_idx, "test")
-            if batch_idx == 0:  # MPF's samples of the first scenes of the longest episode
-                e = int(batch.lengths.argmax())
-                n = min(self.hparams.num_plot_scenes, int(batch.lengths[e]))
-                steps = batch.samples.index((e, slice(0, n)))
-                fused = rows[FUSED]
-                self._cache_plot(steps, Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
-                self._plot_source = self._last_source[e, :n].cpu()
+            self._episode_step(batch, batch_idx, "test")
             return
         prediction = self._evaluate_samples(batch, batch_idx, "test")
         self._cache_plot(batch, prediction, batch_idx)
 
+    def _episode_step(self, batch: EpisodeBatch, batch_idx: int, stage: str) -> None:
+        rows = self.evaluate_episodes(batch, batch_idx, stage)
+        if batch_idx == 0:  # MPF's samples of the first scenes of the longest episode
+            e = int(batch.lengths.argmax())
+            n = min(self.hparams.num_plot_scenes, int(batch.lengths[e]))
+            steps = batch.samples.index((e, slice(0, n)))
+            fused = rows[FUSED]
+            self._cache_plot(steps, Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
+            self._plot_source = self._last_source[e, :n].cpu()
+
     def on_test_epoch_start(self) -> None:
+        self._reset_evaluation()
+
+    def on_validation_epoch_start(self) -> None:
         self._reset_evaluation()
 
     def predict_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int, dataloader_idx: int = 0):
@@ -329,6 +458,10 @@ class MPFModule(L.LightningModule):
             return {}
         source, self._plot_source = getattr(self, "_plot_source", None), None
         figures = {f"{stage}/samples": plot_predictions(*cache, source=source, source_names=self.fused_names)}
+        if stage == "val" and self.scene_table and self.fused_names:  # belief trajectories while fine-tuning
+            from mpf_train.plots import plot_beliefs
+
+            figures["val/beliefs"] = plot_beliefs(self.scene_table, self.fused_names[0])
         for name in self.predictor_names:
             predictor = self.predictor(name)
             if hasattr(predictor, "branch_distribution"):
@@ -354,9 +487,15 @@ class MPFModule(L.LightningModule):
     def on_validation_epoch_end(self) -> None:
         if not self.trainer.sanity_checking:
             self.validated_at_step = self.global_step  # the weights these val/ metrics belong to
+        self._finish_evaluation()
         self._log_figures("val")
 
     def on_test_epoch_end(self) -> None:
+        self._finish_evaluation()
+        self._log_figures("test")
+
+    def _finish_evaluation(self) -> None:
+        """The per-scene table and the runtime of the epoch's episode evaluation."""
         if self._scene_chunks:
             keys = self._scene_chunks[0].keys()
             self.scene_table = {k: np.concatenate([c[k] for c in self._scene_chunks]) for k in keys}
@@ -366,7 +505,49 @@ class MPFModule(L.LightningModule):
             self.runtime["mpf_ms_per_agent_step"] = sum(
                 self.runtime.get(f"{k}_ms_per_agent_step", 0.0) for k in [*self.fused_names, "fuser"])
             self.runtime["agent_steps"] = float(self._computed_steps)
-        self._log_figures("test")
+
+
+LEARNED_PREFIXES = ("mpf.predictors.learned.", "others.learned.", "net.")  # MPFModule; earlier checkpoints: net.
+LOAD_SCOPES = ("auto", "learned", "all")
+
+
+def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto") -> dict:
+    """Initialise ``module`` from a checkpoint's weights (not its trainer state: that is
+    resuming), read with ``weights_only=True``. ``scope="learned"``: the learned predictor
+    only (the RH predictor and the fuser keep the config's values); ``"all"``: every
+    predictor and the fuser (a fine-tuned checkpoint); ``"auto"``: ``"all"`` for a checkpoint of
+    the fused mode, else ``"learned"``. Returns ``{"global_step", "scope", "train_mode"}``.
+    Errors name the file: missing, unreadable, or not fitting the model."""
+    path = Path(ckpt_path)
+    if scope not in LOAD_SCOPES:
+        raise ValueError(f"load scope must be one of {LOAD_SCOPES}, got {scope!r}")
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        state = ckpt["state_dict"]
+    except Exception as exc:
+        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+    train_mode = (ckpt.get("hyper_parameters") or {}).get("train_mode", "learned")
+    if scope == "auto":
+        scope = "all" if train_mode == "fused" else "learned"
+    info = {"global_step": int(ckpt.get("global_step") or 0), "scope": scope, "train_mode": train_mode}
+    if scope == "all":
+        try:
+            module.load_state_dict({k: v for k, v in state.items() if k.startswith(("mpf.", "others."))} | {
+                k: v for k, v in module.state_dict().items() if not k.startswith(("mpf.", "others."))}, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
+        return info
+    prefix = next((p for p in LEARNED_PREFIXES if any(k.startswith(p) for k in state)), None)
+    if prefix is None:
+        raise ValueError(f"checkpoint {path} holds no learned predictor (no key starts with one of {LEARNED_PREFIXES})")
+    weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    try:
+        module.predictor("learned").load_state_dict(weights, strict=True)
+    except RuntimeError as exc:
+        raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
+    return info
 
 
 def _plain(value):
@@ -383,4 +564,4 @@ def _slice(prediction: Prediction, n: int) -> Prediction:
     return Prediction(prediction.positions[:n], prediction.headings[:n], lw)
 
 
-__all__ = ["MPFModule", "PREDICTOR_NAMES", "STATIC", "FUSED"]
+__all__ = ["MPFModule", "PREDICTOR_NAMES", "STATIC", "FUSED", "load_weights"]

@@ -235,10 +235,15 @@ def _table_rows(results: dict, compact: bool = False) -> tuple[list[str], list[l
     has_paper = "paper" in results["mdb"]
     header += ([f"MDB (%){sep}paper 3"] if has_paper else []) + [f"MDB (%){sep}all rows"]
     labels = SHORT_LABELS if compact else ROW_LABELS
+
+    def label(row: str) -> str:  # "mpf@after" -> "MPF (after)"
+        base, _, tag = row.partition("@")
+        return labels.get(base, base) + (f" ({tag})" if tag else "")
+
     lines = []
     for row in results["rows"]:
         t = results["table"][row]
-        cells = [labels.get(row, row)] + [_cell(t[m], stat, 2 if compact else 3) for stat, m in mdb_columns()]
+        cells = [label(row)] + [_cell(t[m], stat, 2 if compact else 3) for stat, m in mdb_columns()]
         if has_paper:
             v = results["mdb"]["paper"].get(row)
             cells.append("-" if v is None else f"{v:.2f}")
@@ -301,3 +306,62 @@ def runtime_table(runtime: dict[str, float], fused: list[str]) -> Table:
             label = {"mpf": f"MPF total ({' + '.join([*fused, 'fuser'])})"}.get(name, ROW_LABELS.get(name, name))
             table.add_row(label, f"{value:.4f}")
     return table
+
+
+# ---------------------------------------------------------------------- before / after fine-tuning
+def align_scenes(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Indices into ``a`` and ``b`` of the scenes both hold, matched by (recording, agent, t)."""
+    def keys(s):
+        return np.stack([np.asarray(s[k], dtype=np.int64) for k in ("recording", "agent", "t")], -1)
+
+    ka, kb = keys(a), keys(b)
+    _, ia, ib = np.intersect1d(ka.view([("", np.int64)] * 3).ravel(), kb.view([("", np.int64)] * 3).ravel(),
+                               assume_unique=False, return_indices=True)
+    return ia, ib
+
+
+def compare_results(before: dict[str, np.ndarray], after: dict[str, np.ndarray], rows: list[str], alpha: float = 0.1,
+                    num_bootstrap: int = 1000, seed: int = 0) -> dict:
+    """The Table-1 set of two evaluations of the same scenes side by side (rows
+    ``<row>@before`` / ``<row>@after``; MDB over all of them), MPF's MDB after minus before with
+    a paired-bootstrap interval, and paired differences of MPF's mean minADE / minFDE."""
+    from mpf_train.metrics import SCENE_METRICS, paired_mdb_difference
+
+    ia, ib = align_scenes(before, after)
+    merged: dict[str, np.ndarray] = {k: np.asarray(before[k])[ia] for k in ("recording", "agent", "t", "episode", "step")}
+    names = []
+    for tag, scenes, idx in (("before", before, ia), ("after", after, ib)):
+        for row in rows:
+            if f"{row}/ade" in scenes:
+                for m in SCENE_METRICS:
+                    merged[f"{row}@{tag}/{m}"] = np.asarray(scenes[f"{row}/{m}"])[idx]
+                names.append(f"{row}@{tag}")
+    res = evaluation_results(merged, names, [], alpha, num_bootstrap, seed)
+    values = {r: {m: merged[f"{r}/{m}"].astype(np.float64) for m in SCENE_METRICS} for r in names}
+    if "mpf@before" in names and "mpf@after" in names:
+        res["paired"] = {"mpf_after_minus_before_mdb": paired_mdb_difference(values, "mpf@after", "mpf@before", alpha,
+                                                                             min(num_bootstrap, 200), seed)}
+        diffs = {}
+        for m in ("min_ade", "min_fde", "ade", "fde"):
+            d = values["mpf@after"][m] - values["mpf@before"][m]
+            diffs[m] = {"mean": float(d.mean()), "ci": 1.96 * float(d.std(ddof=1)) / max(len(d), 2) ** 0.5}
+        res["paired_metric_differences"] = diffs
+    res["num_aligned"] = int(len(ia))
+    res["num_before"], res["num_after"] = int(len(before["t"])), int(len(after["t"]))
+    return res
+
+
+def comparison_markdown(res: dict, title: str) -> str:
+    header, lines = _table_rows(res)
+    out = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(c) + " |" for c in lines]
+    out.append("")
+    out.append(f"{res['num_aligned']:,} scenes in both evaluations ({res['num_before']:,} before, {res['num_after']:,} after); "
+               f"intervals: {res['interval']}.")
+    p = res.get("paired", {}).get("mpf_after_minus_before_mdb")
+    if p:
+        out.append(f"MDB of MPF after minus before (over the rows above): {p['difference']:+.3f} points, 95 % paired-bootstrap "
+                   f"interval [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}].")
+    for m, d in res.get("paired_metric_differences", {}).items():
+        out.append(f"MPF mean {m} after minus before: {d['mean']:+.4f} m +- {d['ci']:.4f} (paired, 95 %).")
+    return "\n".join(out) + "\n"

@@ -14,7 +14,8 @@ from rich.console import Console
 from rich.table import Table
 
 from mpf_train.callbacks import LastCheckpoint
-from mpf_train.report import plot_scene, print_stats, save_figure, write_json_atomic
+from mpf_train.module import load_weights
+from mpf_train.report import plot_scene, print_stats, save_figure, write_json_atomic, write_text_atomic
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +89,9 @@ def results_table(metrics: dict[str, float], title: str) -> Table:
 
 
 def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
-    """Train the learned predictor alone; validate it next to the RH and constant-velocity
-    predictors on the same sample batches."""
+    """Fit the module: the learned predictor alone (``experiment=train_learned``, validated
+    next to the RH and constant-velocity predictors on the same sample batches) or end to end
+    through the fuser (``experiment=finetune_fuser``, validated by rolling MPF over episodes)."""
     dm, _ = _prepare(cfg)
     model = instantiate(cfg.model)
     callbacks = _instantiate_list(cfg.get("callbacks"))
@@ -126,30 +128,6 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     return result
 
 
-LEARNED_PREFIXES = ("mpf.predictors.learned.", "others.learned.", "net.")  # MPFModule; earlier checkpoints: net.
-
-
-def load_weights(module: L.LightningModule, ckpt_path: str) -> None:
-    """Initialise ``module``'s learned predictor from a checkpoint's weights (not its trainer
-    state: that is resuming). The other predictors and the fuser keep the values of the current
-    config (e.g. a recalibrated RH). Reads with ``weights_only=True``."""
-    path = Path(ckpt_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-    except Exception as exc:
-        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
-    prefix = next((p for p in LEARNED_PREFIXES if any(k.startswith(p) for k in state)), None)
-    if prefix is None:
-        raise ValueError(f"checkpoint {path} holds no learned predictor (no key starts with one of {LEARNED_PREFIXES})")
-    weights = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-    try:
-        module.predictor("learned").load_state_dict(weights, strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
-
-
 def _eval_loader(cfg: DictConfig, dm, split: str):
     if split not in ("val", "test"):
         raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
@@ -171,7 +149,8 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     if model is None:
         model = instantiate(cfg.model)
         if cfg.get("ckpt_path"):
-            load_weights(model, cfg.ckpt_path)
+            info = load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"))
+            log.info("evaluating %s (weights: %s, step %d)", cfg.ckpt_path, info["scope"], info["global_step"])
         elif "learned" in model.predictor_names:
             raise ValueError(
                 "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
@@ -248,7 +227,47 @@ def pipeline(cfg: DictConfig) -> dict:
     return {**trained, "results": ev["results"], "metrics": {**trained["metrics"], **ev["metrics"]}}
 
 
-TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "evaluate": evaluate, "pipeline": pipeline}
+def compare_finetune(cfg: DictConfig) -> dict:
+    """Evaluate MPF built from ``before_ckpt`` (a train_learned checkpoint: the learned weights,
+    the RH predictor and the fuser of the config) and from ``after_ckpt`` (a finetune_fuser
+    checkpoint: every predictor and the fuser) on the same scenes of ``eval_split``, each as
+    ``experiment=evaluate`` into ``before/`` and ``after/``, then print the Table-1 set of both
+    side by side (``comparison.md``, ``comparison.json``)."""
+    import copy
+
+    from mpf_train.report import compare_results, comparison_markdown, read_scenes, results_table_rich
+
+    out = _output_dir(cfg)
+    runs = {}
+    for tag in ("before", "after"):
+        ckpt = cfg.get(f"{tag}_ckpt")
+        if not ckpt:
+            raise ValueError(f"experiment=compare_finetune needs {tag}_ckpt=<checkpoint>")
+        sub = copy.deepcopy(cfg)
+        with open_dict(sub):
+            sub.ckpt_path = ckpt
+            sub.paths.output_dir = str(out / tag)
+        runs[tag] = evaluate(sub)["results"]
+    ev = cfg.get("evaluation") or {}
+    res = compare_results(read_scenes(out / "before" / "scenes.parquet"), read_scenes(out / "after" / "scenes.parquet"),
+                          runs["before"]["rows"], float(ev.get("cvar_alpha", 0.1)), int(ev.get("num_bootstrap", 1000)),
+                          int(cfg.seed))
+    res.update({"before_ckpt": cfg.before_ckpt, "after_ckpt": cfg.after_ckpt, "split": cfg.get("eval_split", "test"),
+                "fuser_before": runs["before"].get("fuser"), "fuser_after": runs["after"].get("fuser")})
+    title = f"Before / after fine-tuning through the fuser: {res['split']} split"
+    write_text_atomic(comparison_markdown(res, title), out / "comparison.md")
+    write_json_atomic(res, out / "comparison.json")
+    console = _console()
+    console.print(results_table_rich(res, title))
+    for line in comparison_markdown(res, title).splitlines():
+        if line and not line.startswith(("|", "#")):
+            console.print(line)
+    console.print(f"comparison: {out / 'comparison.md'}")
+    return {"comparison": res, "runs": runs}
+
+
+TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "finetune_fuser": train_learned,
+         "evaluate": evaluate, "pipeline": pipeline, "compare_finetune": compare_finetune}
 
 
 def _quiet_known_warnings() -> None:

@@ -112,9 +112,17 @@ class RuleHierarchy(nn.Module):
     def __len__(self) -> int:
         return len(self.rules)
 
+    def raw_robustness(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
+        """``[B, K, n]`` STL robustness of every rule in its own unit (no parameter enters)."""
+        return torch.stack([rule.raw_robustness(signals, approx, temperature) for rule in self.rules], -1)
+
+    def squash(self, raw: Tensor) -> Tensor:
+        """``[..., n]`` raw robustness -> squashed into (-1, 1) by each rule's scale."""
+        return torch.stack([rule.squash(raw[..., i]) for i, rule in enumerate(self.rules)], -1)
+
     def robustness(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
         """``[B, K, n]`` squashed robustness of every rule."""
-        return torch.stack([rule(signals, approx, temperature) for rule in self.rules], -1)
+        return self.squash(self.raw_robustness(signals, approx, temperature))
 
     def step(self, rho: Tensor, smooth: bool = False) -> Tensor:
         if smooth:

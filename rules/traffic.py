@@ -244,14 +244,17 @@ class Rule(nn.Module):
         """``[B, K]`` STL robustness in the rule's own unit."""
         return self.formula.robustness(signals, approx, temperature)
 
-    def forward(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
-        """``tanh(scale * min(rho, saturation))``: with a ``saturation`` (in the rule's unit) a rule
-        satisfied by at least that margin counts as comfortably satisfied, and more margin earns
-        no more reward (the sign, hence the rank, is unchanged)."""
-        rho = self.raw_robustness(signals, approx, temperature)
+    def squash(self, rho: Tensor) -> Tensor:
+        """``tanh(scale * min(rho, saturation))`` of a raw robustness: with a ``saturation`` (in
+        the rule's unit) a rule satisfied by at least that margin counts as comfortably
+        satisfied, and more margin earns no more reward (the sign, hence the rank, is unchanged)."""
         if self.saturation is not None:
             rho = rho.clamp(max=self.saturation)
-        return torch.tanh(self.scale * rho)
+        return torch.tanh(self.scale.to(rho.dtype) * rho)
+
+    def forward(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
+        """The squashed robustness ``[B, K]`` (:meth:`squash` of :meth:`raw_robustness`)."""
+        return self.squash(self.raw_robustness(signals, approx, temperature))
 
     def extra_repr(self) -> str:
         return f"formula={self.formula!r}"

@@ -53,5 +53,8 @@ verify_cache: true
 limit_train_samples: null
 limit_eval_samples: null
 limit_eval_episodes: null     # evaluate (MPF over episodes): n episodes evenly spread over the split
+train_windows: null           # finetune_fuser: train on windows of this many steps of the training episodes
+windows_per_batch: 32
+episode_validation: false     # validate on episodes (MPF) instead of sample batches
 # INTERACTION's test set has no futures: evaluate on val
 test_split: val

@@ -28,6 +28,13 @@ eval_seed: 0
 static_mixture: true        # evaluate the fused samples with the belief held at b0 too
 num_plot_scenes: 4
 max_batch: 256              # MPF calls each predictor on at most this many samples at a time (faster on CPU)
+# fine-tuning (experiment=finetune_fuser sets train_mode: fused and learned_init)
+train_mode: learned         # learned: the learned predictor's own loss | fused: the fused likelihood on episode windows
+learned_init: null          # checkpoint whose learned weights initialise the module (weights only)
+elbo_weight: 0.1            # fused mode: weight of the learned predictor's own loss
+train_groups: [learned, rh, fuser]
+scalar_lr: 0.01             # fused mode: learning rate of the RH and fuser scalars
+evidence_gradient: false    # fused mode: gradients into the predictions the performance metric scores (see README)
 
 optimizer:
   _target_: torch.optim.Adam

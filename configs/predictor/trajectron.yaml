@@ -10,6 +10,7 @@ fut_hidden: 32
 dec_hidden: 128
 hist_dropout: 0.25
 hist_noise_std: 0.05
+augment: true               # training mode applies the history noise and dropout (in loss, sample, log_prob)
 kl_min: 0.07
 kl_weight_start: 0.0
 kl_weight_final: 100.0

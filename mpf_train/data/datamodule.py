@@ -50,22 +50,40 @@ class SampleDataset(Dataset):
         return self.assembler.assemble(self._ids([index]))
 
 
+def episode_windows(episodes: np.ndarray, window: int) -> np.ndarray:
+    """Consecutive windows of at most ``window`` steps covering every episode ``[E, 2]``
+    ``(first sample, length)`` once: ``[n, 2]`` rows of the same form, in order."""
+    if window < 1:
+        raise ValueError(f"window must be >= 1 step, got {window}")
+    start, length = episodes[:, 0], episodes[:, 1]
+    pieces = -(-length // window)  # ceil
+    ep = np.repeat(np.arange(len(episodes)), pieces)
+    j = np.arange(int(pieces.sum())) - np.repeat(np.cumsum(pieces) - pieces, pieces)
+    first = start[ep] + j * window
+    return np.stack((first, np.minimum(window, length[ep] - j * window)), -1).astype(np.int64)
+
+
 class EpisodeDataset(Dataset):
     """Episodes of one split (optionally a subset ``ids`` of the split's episode ids), each a
-    run of consecutive samples of one agent; every sample of the split is in exactly one."""
+    run of consecutive samples of one agent; every sample of the split is in exactly one.
+    ``rows [n, 2]`` (``(first sample, length)``, e.g. :func:`episode_windows`) replaces the
+    split's episodes (fine-tuning trains on windows of them)."""
 
-    def __init__(self, split: StoreSplit, params: SampleParams | None = None, ids: np.ndarray | None = None) -> None:
+    def __init__(self, split: StoreSplit, params: SampleParams | None = None, ids: np.ndarray | None = None,
+                 rows: np.ndarray | None = None) -> None:
         self.assembler = SampleAssembler(split, params)
         self.split = split
         self.ids = None if ids is None else np.asarray(ids, dtype=np.int64)
+        self.rows = None if rows is None else np.asarray(rows, dtype=np.int64)
 
     def __len__(self) -> int:
-        return self.split.num_episodes if self.ids is None else len(self.ids)
+        n = self.split.num_episodes if self.rows is None else len(self.rows)
+        return n if self.ids is None else len(self.ids)
 
     def __getitems__(self, indices) -> EpisodeBatch:
         ep = np.asarray(indices, dtype=np.int64)
         ep = ep if self.ids is None else self.ids[ep]
-        rows = self.split["episodes"][ep]
+        rows = (self.split["episodes"] if self.rows is None else self.rows)[ep]
         start, length = rows[:, 0], rows[:, 1]
         W = int(length.max())
         step = np.arange(W)
@@ -93,6 +111,10 @@ class MPFDataModule(L.LightningDataModule):
         verify_cache: check every file's CRC32 when opening a cached store.
         limit_train_samples / limit_eval_samples: use only n samples, evenly spread (fast runs).
         limit_eval_episodes: evaluate MPF on only n episodes, evenly spread.
+        train_windows: train on :class:`EpisodeBatch` es of windows of this many steps of the
+            training episodes (``windows_per_batch`` each, shuffled) instead of sample batches
+            (fine-tuning through the fuser); ``None``: sample batches.
+        episode_validation: validate on episode batches (MPF) instead of sample batches.
         data_dir, path: where a real dataset / a user's files live; only read by the source
             config (``${data.data_dir}``), accepted here so the data configs stay flat.
     """
@@ -116,6 +138,9 @@ class MPFDataModule(L.LightningDataModule):
         limit_train_samples: int | None = None,
         limit_eval_samples: int | None = None,
         limit_eval_episodes: int | None = None,
+        train_windows: int | None = None,
+        windows_per_batch: int = 32,
+        episode_validation: bool = False,
         data_dir: str | None = None,
         path: str | None = None,
     ) -> None:
@@ -135,6 +160,9 @@ class MPFDataModule(L.LightningDataModule):
         self.limit_train_samples = limit_train_samples
         self.limit_eval_samples = limit_eval_samples
         self.limit_eval_episodes = limit_eval_episodes
+        self.train_windows = train_windows
+        self.windows_per_batch = windows_per_batch
+        self.episode_validation = episode_validation
         self.store: Store | None = None
 
     # ------------------------------------------------------------------ store
@@ -181,7 +209,16 @@ class MPFDataModule(L.LightningDataModule):
             persistent_workers=self.num_workers > 0,
         )
 
+    def window_dataset(self, which: str = "train") -> EpisodeDataset:
+        split = self.split(which)
+        return EpisodeDataset(split, self.sample_params, rows=episode_windows(split["episodes"], int(self.train_windows)))
+
     def train_dataloader(self) -> DataLoader:
+        if self.train_windows:
+            ds = self.window_dataset("train")
+            if len(ds) == 0:
+                raise DataError(f"the {self.split_names['train']!r} split of {self.store.path} has no episodes")
+            return self._loader(ds, min(self.windows_per_batch, len(ds)), shuffle=True)
         ds = self.sample_dataset("train", self.limit_train_samples)
         if len(ds) == 0:
             raise DataError(
@@ -191,6 +228,8 @@ class MPFDataModule(L.LightningDataModule):
         return self._loader(ds, min(self.batch_size, len(ds)), shuffle=True)
 
     def val_dataloader(self) -> DataLoader:
+        if self.episode_validation:
+            return self.episode_dataloader("val")
         return self._loader(self.sample_dataset("val", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
 
     def test_dataloader(self) -> DataLoader:

@@ -1,0 +1,215 @@
+"""End-to-end fine-tuning through the fuser (MPFModule(train_mode="fused"), experiment=finetune_fuser)."""
+from __future__ import annotations
+
+import functools
+import json
+
+import pytest
+import torch
+from torch import nn
+from torch.func import functional_call
+
+from models.constant_velocity import ConstantVelocity
+from models.density import TrajectoryMixture, isotropic_cov
+from models.fusion import ExpNegADE, Fuser
+from models.rh_predictor import RHPredictor
+from models.trajectron import Trajectron
+from mpf_train.data.datamodule import MPFDataModule
+from mpf_train.data.synthetic import make_synthetic_batch
+from mpf_train.module import MPFModule
+from tests.conftest import FakeSource
+from tests.test_experiments import TINY_DATA, _cfg
+
+SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hidden=16, fut_hidden=16, dec_hidden=32)
+
+
+def _module(**kw) -> MPFModule:
+    torch.manual_seed(0)
+    args = dict(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(),
+                fuser=Fuser(ExpNegADE(scale=2.0), eta=0.5, gamma=0.05), num_samples=8, train_mode="fused",
+                optimizer=functools.partial(torch.optim.Adam, lr=1e-3), scalar_lr=0.05)
+    args.update(kw)
+    return MPFModule(**args)
+
+
+@pytest.fixture
+def episodes(tmp_path):
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=4, train_windows=6, windows_per_batch=4)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch.mask[:, 1:].any()  # windows of consecutive steps: the belief is updated inside them
+    return batch
+
+
+def test_gradients_reach_every_parameter_group(episodes):
+    module = _module()
+    module.train()
+    terms = module.fused_loss(episodes, log=False)
+    assert torch.isfinite(terms["loss"]) and "elbo" in terms
+    terms["loss"].backward()
+    groups = {g: module.parameter_group(g) for g in ("learned", "rh", "fuser")}
+    for name, params in groups.items():
+        grads = [p.grad for p in params if p.requires_grad]
+        assert grads and all(g is not None and torch.isfinite(g).all() for g in grads), name
+    rh, fuser = module.predictor("rh"), module.fuser
+    named = {"zeta": rh.log_zeta, "importance": rh.importance_weight, "sigma": rh.log_density_sigma,
+             "sigma_rate": rh.log_density_sigma_rate, "eta": fuser.raw_eta, "gamma": fuser.raw_gamma,
+             "scale": fuser.performance_metric.log_scale}
+    for name, p in named.items():
+        assert p.grad.abs() > 0, name
+    assert any(r.log_scale.grad.abs() > 0 for r in rh.hierarchy.rules)  # the smooth reward in training
+    assert sum(float(p.grad.abs().sum()) for p in groups["learned"]) > 0
+    # with elbo_weight = 0, q(z|x, y) gets nothing and is frozen (every trained parameter has a gradient)
+    bare = _module(elbo_weight=0.0)
+    assert not any(p.requires_grad for p in bare.predictor("learned").q_z.parameters())
+    bare.fused_loss(episodes, log=False)["loss"].backward()
+    assert all(p.grad is not None for p in bare.parameters() if p.requires_grad)
+
+
+class _Update(nn.Module):
+    def __init__(self, fuser: Fuser):
+        super().__init__()
+        self.fuser = fuser
+
+    def forward(self, log_belief, log_gamma):
+        return self.fuser.update(log_belief, log_gamma)
+
+
+@pytest.mark.parametrize("form", ["paper", "likelihood"])
+def test_gradcheck_belief_update(form):
+    fuser = Fuser(num_predictors=3, eta=0.6, gamma=0.1, update=form).double()
+    wrap = _Update(fuser)
+    lb = torch.tensor([[0.5, 0.3, 0.2], [0.1, 0.1, 0.8]], dtype=torch.float64).log()
+    lg = torch.randn(2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    re = fuser.raw_eta.detach().clone().requires_grad_(True)
+    rg = fuser.raw_gamma.detach().clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda g, e, m: functional_call(wrap, {"fuser.raw_eta": e, "fuser.raw_gamma": m}, (lb, g)),
+                                    (lg, re, rg))
+
+
+def test_gradcheck_smooth_reward():
+    rh = RHPredictor().double()
+    rho = (torch.rand(3, 5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 1.6 - 0.8).requires_grad_(True)
+    mask = torch.ones(3, 1, 4, dtype=torch.bool)
+    mask[1, 0, 1:3] = False
+    assert torch.autograd.gradcheck(lambda r: rh.hierarchy.reward(r, mask, smooth=True), (rho,))
+
+
+class _RHTail(nn.Module):
+    """log p(y) of the RH predictor from a fixed plan (tree, raw robustness): the part of
+    ``log_prob`` every parameter enters (the tree and the STL signals depend on the data only)."""
+
+    def __init__(self, rh: RHPredictor, raw, importance, usable, rule_mask, trajectories, future, mask, dt):
+        super().__init__()
+        self.rh = rh
+        self.inputs = (raw, importance, usable, rule_mask)
+        self.trajectories, self.future, self.mask, self.dt = trajectories, future, mask, dt
+
+    def forward(self):
+        _, _, log_probs = self.rh.distribution_from_raw(*self.inputs, smooth=True)
+        T = self.future.shape[-2]
+        covs = isotropic_cov(self.rh.density_spread(T, self.dt))
+        density = TrajectoryMixture(log_probs, self.trajectories[..., :T, :2], covs.expand(1, 1, T, 2, 2))
+        return density.log_prob(self.future, self.mask)
+
+
+def test_gradcheck_rh_log_prob():
+    rh = RHPredictor()
+    batch = make_synthetic_batch(2, num_neighbors=2, seed=3)
+    with torch.no_grad():
+        route, tree, signals = rh.plan(batch)
+        raw = rh.hierarchy.raw_robustness(signals)
+        dist = rh.branch_distribution(batch)
+    usable = dist.log_probs > -float("inf")
+    rule_mask = dist.rule_mask
+    d = lambda t: t.double()  # noqa: E731
+    rh = rh.double()
+    wrap = _RHTail(rh, d(raw), d(tree.importance), usable, rule_mask, d(dist.trajectories), d(batch.fut[..., :2]),
+                   batch.fut_mask, float(batch.dt))
+    # the tail reproduces log_prob (same plan, the smooth reward of training mode)
+    with torch.no_grad():
+        torch.testing.assert_close(wrap().float(), RHPredictor().train().log_prob(batch, batch.fut[..., :2], batch.fut_mask),
+                                   atol=1e-3, rtol=1e-4)
+    names = ["rh.log_zeta", "rh.importance_weight", "rh.log_density_sigma", "rh.log_density_sigma_rate",
+             "rh.hierarchy.rules.0.log_scale", "rh.hierarchy.rules.1.log_scale", "rh.hierarchy.rules.3.log_scale"]
+    params = dict(wrap.named_parameters())
+    inputs = tuple(params[n].detach().clone().requires_grad_(True) for n in names)
+    assert torch.autograd.gradcheck(lambda *xs: functional_call(wrap, dict(zip(names, xs)), ()), inputs)
+
+
+def test_frozen_groups_stay_bit_identical_and_the_loss_falls_when_overfitting(episodes):
+    module = _module(train_groups=["fuser", "rh"])
+    before = {n: p.detach().clone() for n, p in module.named_parameters()}
+    opt = module.configure_optimizers()
+    opt = opt["optimizer"] if isinstance(opt, dict) else opt
+    module.train()
+    losses = []
+    for _ in range(25):
+        opt.zero_grad()
+        loss = module.fused_loss(episodes, log=False)["loss"]
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    changed = {n for n, p in module.named_parameters() if not torch.equal(p, before[n])}
+    assert not any(n.startswith("mpf.predictors.learned.") for n in changed)  # frozen: bit-identical
+    assert "mpf.fuser.raw_eta" in changed and "mpf.predictors.rh.log_zeta" in changed
+    assert losses[-1] < losses[0] - 0.05, (losses[0], losses[-1])
+
+
+@pytest.mark.parametrize("evidence_gradient", [False, True])
+def test_evidence_gradient_switch(episodes, evidence_gradient):
+    """The belief's gradient reaches the scored predictions only with ``evidence_gradient``; the
+    fuser's own parameters get one either way."""
+    module = _module(fused=["learned", "cv"], evidence_gradient=evidence_gradient)
+    module.train()
+    predictions = module.mpf.predict_episodes(episodes)
+    out = module.mpf.fuse_episode(episodes, predictions)
+    belief = out.log_belief[..., 0][episodes.mask].sum()
+    learned = [p for p in module.predictor("learned").parameters() if p.requires_grad]
+    grads = torch.autograd.grad(belief, learned + [module.fuser.raw_eta], allow_unused=True)
+    reach = any(g is not None and g.abs().sum() > 0 for g in grads[:-1])
+    assert reach == evidence_gradient
+    assert grads[-1] is not None and grads[-1].abs() > 0
+
+
+def test_finetune_experiment_then_compare(tmp_path):
+    """train_learned (2 steps) -> finetune_fuser (fast_dev_run and 2 steps with a checkpoint) ->
+    evaluate loads the fine-tuned RH / fuser values -> compare_finetune writes the table."""
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "logger=none", "evaluation.num_bootstrap=20"]
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
+                              "trainer.val_check_interval=2"]))
+    learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    ft = ["experiment=finetune_fuser", *common, f"model.learned_init={learned}", "data.limit_eval_episodes=6", "data.windows_per_batch=4"]
+    out = run(_cfg(tmp_path / "b", [*ft, "+trainer.fast_dev_run=1"]))
+    assert "val_mpf/minADE" in out["metrics"]
+    out = run(_cfg(tmp_path / "c", [*ft, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
+    tuned = tmp_path / "c" / "out" / "checkpoints" / "last.ckpt"
+    ck = torch.load(tuned, map_location="cpu", weights_only=True)
+    assert ck["global_step"] == 2 and ck["hyper_parameters"]["train_mode"] == "fused"
+    assert int(ck["state_dict"]["learned_step_offset"]) == 2  # the learned schedules continue from step 2
+    zeta = float(ck["state_dict"]["mpf.predictors.rh.log_zeta"].exp())
+    res = run(_cfg(tmp_path / "d", ["experiment=compare_finetune", *common, f"before_ckpt={learned}", f"after_ckpt={tuned}",
+                                    "data.limit_eval_episodes=6"]))
+    comp = json.loads((tmp_path / "d" / "out" / "comparison.json").read_text())
+    assert {"mpf@before", "mpf@after", "learned@after"} <= set(comp["rows"]) and comp["num_aligned"] > 0
+    assert comp["num_aligned"] == comp["num_before"] == comp["num_after"]
+    assert res["runs"]["after"]["fuser"]["eta"] != pytest.approx(0.4, abs=1e-9)  # the fine-tuned eta was loaded
+    assert zeta != pytest.approx(4.4, abs=1e-6)
+
+
+def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "logger=none"]
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
+                              "trainer.val_check_interval=1", "model.learned.dec_hidden=64"]))
+    other = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    from hydra.errors import InstantiationException  # hydra wraps what the module's constructor raises
+
+    with pytest.raises(InstantiationException, match="does not fit the model: .*size mismatch for decoder"):
+        run(_cfg(tmp_path / "b", ["experiment=finetune_fuser", *common, f"model.learned_init={other}"]))
+    with pytest.raises(InstantiationException, match="checkpoint not found"):
+        run(_cfg(tmp_path / "c", ["experiment=finetune_fuser", *common, f"model.learned_init={tmp_path / 'missing.ckpt'}"]))
