@@ -11,7 +11,9 @@ Trajectron++-sized learned model (random weights: speed does not depend on them)
 3. the per-step API at ``B`` agents (online use, one call per observation);
 4. the same work one agent at a time (the paper's way, ``B = 1`` per call) for the ratio;
 5. the end-to-end evaluation loop a user runs (``experiment=evaluate``'s ``test_step``: episode
-   assembly from the store, MPF, every predictor's metrics, the per-scene table).
+   assembly from the store, MPF, every predictor's metrics, the per-scene table);
+6. fine-tuning through the fuser (``experiment=finetune_fuser``'s step: the fused likelihood and
+   the learned predictor's loss, backward, Adam) on 32 training windows of 8 steps.
 
 Usage: ``python benchmarks/bench_mpf.py [--threads 2] [--repeats 5] [--batch 256] [--steps 8]``.
 The last line is one JSON object with every figure (medians of ``--repeats`` runs).
@@ -180,6 +182,32 @@ def main() -> None:
     out["evaluate_loop_agent_steps_per_s"] = seen / t_loop
     out["evaluate_loop_episodes_per_batch"] = dm.episodes_per_batch
 
+    # 6. a fine-tuning step (forward, backward, optimiser) on windows of the training episodes
+    import functools
+
+    from mpf_train.data.datamodule import EpisodeDataset, episode_windows
+
+    split = dm.split("train")
+    windows = EpisodeDataset(split, dm.sample_params, rows=episode_windows(split["episodes"], 8))
+    pick = np.linspace(0, len(windows) - 1, 32).astype(int)
+    wb = windows.__getitems__(pick).to(device)
+    tuned = MPFModule(learned=Trajectron(), rh=RHPredictor(), fuser=Fuser(num_predictors=2), num_samples=20,
+                      sample_kwargs={"learned": {"mode": "full"}}, max_batch=max_batch, train_mode="fused",
+                      optimizer=functools.partial(torch.optim.Adam, lr=3e-4)).to(device).train()
+    opt = tuned.configure_optimizers()
+    opt = opt["optimizer"] if isinstance(opt, dict) else opt
+
+    def train_step():
+        opt.zero_grad()
+        tuned.fused_loss(wb, log=False)["loss"].backward()
+        opt.step()
+
+    train_step()  # warm-up
+    t_train = median_time(train_step, args.repeats)
+    out["finetune_agent_steps_per_s"] = int(wb.mask.sum()) / t_train
+    out["finetune_step_s"] = t_train
+    out["finetune_window_batch"] = [int(wb.mask.shape[0]), int(wb.mask.shape[1])]
+
     print(f"MPF over EpisodeBatch [{B}, {W}] ({steps} agent-steps, N = 20, K = {out['K']}, "
           f"{out['neighbours']} neighbours, {out['lanes']} lanes, {args.threads} threads, {device}):")
     print(f"  whole-episode MPF      {out['mpf_agent_steps_per_s']:9.0f} agent-steps/s  ({out['mpf_ms_per_agent_step']:.3f} ms each)")
@@ -194,6 +222,8 @@ def main() -> None:
           f"({out['one_agent_at_a_time_ms_per_agent_step']:.1f} ms each; batched is {out['speedup_batched_vs_one_agent']:.0f}x faster)")
     print(f"  evaluation loop        {out['evaluate_loop_agent_steps_per_s']:9.0f} agent-steps/s (data + MPF + metrics, "
           f"{dm.episodes_per_batch} episodes per batch)")
+    print(f"  fine-tuning step       {out['finetune_agent_steps_per_s']:9.0f} agent-steps/s (windows {out['finetune_window_batch']}, "
+          f"{out['finetune_step_s']:.2f} s per step: forward, backward, Adam)")
     print(json.dumps(out))
 
 

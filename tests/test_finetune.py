@@ -60,6 +60,8 @@ def test_gradients_reach_every_parameter_group(episodes):
         assert p.grad.abs() > 0, name
     assert any(r.log_scale.grad.abs() > 0 for r in rh.hierarchy.rules)  # the smooth reward in training
     assert sum(float(p.grad.abs().sum()) for p in groups["learned"]) > 0
+    # every trained parameter receives a gradient (DDP without find_unused_parameters)
+    assert [n for n, p in module.named_parameters() if p.requires_grad and p.grad is None] == []
     # with elbo_weight = 0, q(z|x, y) gets nothing and is frozen (every trained parameter has a gradient)
     bare = _module(elbo_weight=0.0)
     assert not any(p.requires_grad for p in bare.predictor("learned").q_z.parameters())
