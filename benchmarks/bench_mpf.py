@@ -38,14 +38,8 @@ from models.fusion import MPF, Fuser  # noqa: E402
 from models.rh_predictor import RHPredictor  # noqa: E402
 from models.trajectron import Trajectron  # noqa: E402
 
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from timing import median_time  # noqa: E402
 
 
 def datamodule():

@@ -35,6 +35,19 @@ from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_CONSTANT
 
 
+def _minimise(params: list[Tensor], loss_fn, max_iter: int) -> None:
+    """L-BFGS (strong Wolfe line search) on ``loss_fn()`` over the leaf tensors ``params``."""
+    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = loss_fn()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+
+
 def closest_branch(positions: Tensor, valid: Tensor, batch: AgentBatch) -> tuple[Tensor, Tensor]:
     """Index ``[B]`` of the valid branch (``positions [B, K, T, 2]``) with the smallest ADE to
     the ground truth, and whether the agent has an observed future step ``[B]``."""
@@ -75,15 +88,7 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
 
     with torch.no_grad():
         before = float(nll())
-    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = nll()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
+    _minimise(params, nll, max_iter)
     with torch.no_grad():
         model.log_zeta.copy_(log_zeta)
         model.importance_weight.copy_(weight)
@@ -120,16 +125,7 @@ def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max
 
     with torch.no_grad():
         before = float(mean_log_lik())
-    params = [log_sigma] + ([log_rate] if steps > 1 else [])
-    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = -mean_log_lik()
-        loss.backward()
-        return loss
-
-    opt.step(closure)
+    _minimise([log_sigma] + ([log_rate] if steps > 1 else []), lambda: -mean_log_lik(), max_iter)
     with torch.no_grad():
         model.log_density_sigma.copy_(log_sigma)
         model.log_density_sigma_rate.copy_(log_rate)
