@@ -358,9 +358,10 @@ class MPFModule(L.LightningModule):
         self.scene_table: dict[str, np.ndarray] = {}
         self.runtime: dict[str, float] = {}
 
-    def evaluate_episodes(self, batch: EpisodeBatch, batch_idx: int, stage: str = "test") -> dict[str, Prediction]:
+    def evaluate_episodes(self, batch: EpisodeBatch, batch_idx: int, stage: str = "test") -> tuple[dict[str, Prediction], torch.Tensor]:
         """Roll MPF over ``batch``, evaluate every row on its valid steps, keep the per-scene
-        values; returns each row's samples ``[B, W, N, T, 2]``."""
+        values; returns each row's samples ``[B, W, N, T, 2]`` and the predictor of each of
+        MPF's samples ``[B, W, N]``."""
         if self.mpf is None:
             raise ValueError("episode evaluation needs MPF: configure at least two predictors in model.fused")
         generator = self._generator(batch_idx)
@@ -379,7 +380,6 @@ class MPFModule(L.LightningModule):
             counts = self.mpf.fuser.sample_counts(prior, self.hparams.num_samples, generator)
             rows[STATIC] = self.mpf.fuser.combine([predictions[n] for n in self.fused_names], counts)[0]
         rows[FUSED] = out.prediction
-        self._last_source = out.source
         self._computed_steps += int(batch.mask.sum())
 
         samples, mask = batch.samples, batch.mask
@@ -409,7 +409,7 @@ class MPFModule(L.LightningModule):
             chunk[f"count/{name}"] = counts[:, m]
         chunk["updated"] = out.updated.reshape(-1)[valid]
         self._scene_chunks.append({k: v.detach().cpu().numpy() for k, v in chunk.items()})
-        return rows
+        return rows, out.source
 
     def _cache_plot(self, batch: AgentBatch, prediction: Prediction, batch_idx: int) -> None:
         if batch_idx == 0 and self.hparams.num_plot_scenes > 0:
@@ -417,28 +417,24 @@ class MPFModule(L.LightningModule):
             self._plot_cache = (batch.index(slice(0, n)).to("cpu"), _slice(prediction, n).to("cpu"))
 
     def validation_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int) -> None:
-        if isinstance(batch, EpisodeBatch):
-            self._episode_step(batch, batch_idx, "val")
-            return
-        prediction = self._evaluate_samples(batch, batch_idx, "val")
-        self._cache_plot(batch, prediction, batch_idx)
+        self._evaluation_step(batch, batch_idx, "val")
 
     def test_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int) -> None:
-        if isinstance(batch, EpisodeBatch):
-            self._episode_step(batch, batch_idx, "test")
-            return
-        prediction = self._evaluate_samples(batch, batch_idx, "test")
-        self._cache_plot(batch, prediction, batch_idx)
+        self._evaluation_step(batch, batch_idx, "test")
 
-    def _episode_step(self, batch: EpisodeBatch, batch_idx: int, stage: str) -> None:
-        rows = self.evaluate_episodes(batch, batch_idx, stage)
-        if batch_idx == 0:  # MPF's samples of the first scenes of the longest episode
+    def _evaluation_step(self, batch: AgentBatch | EpisodeBatch, batch_idx: int, stage: str) -> None:
+        """Episode batches: MPF and every row (plotting MPF's samples of the first scenes of the
+        longest episode); sample batches: every predictor."""
+        if not isinstance(batch, EpisodeBatch):
+            self._cache_plot(batch, self._evaluate_samples(batch, batch_idx, stage), batch_idx)
+            return
+        rows, source = self.evaluate_episodes(batch, batch_idx, stage)
+        if batch_idx == 0:
             e = int(batch.lengths.argmax())
             n = min(self.hparams.num_plot_scenes, int(batch.lengths[e]))
-            steps = batch.samples.index((e, slice(0, n)))
             fused = rows[FUSED]
-            self._cache_plot(steps, Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
-            self._plot_source = self._last_source[e, :n].cpu()
+            self._cache_plot(batch.samples.index((e, slice(0, n))), Prediction(fused.positions[e, :n], fused.headings[e, :n]), 0)
+            self._plot_source = source[e, :n].cpu()
 
     def on_test_epoch_start(self) -> None:
         self._reset_evaluation()
@@ -456,7 +452,7 @@ class MPFModule(L.LightningModule):
         cache, self._plot_cache = self._plot_cache, None
         if cache is None:
             return {}
-        source, self._plot_source = getattr(self, "_plot_source", None), None
+        source, self._plot_source = self._plot_source, None
         figures = {f"{stage}/samples": plot_predictions(*cache, source=source, source_names=self.fused_names)}
         if stage == "val" and self.scene_table and self.fused_names:  # belief trajectories while fine-tuning
             from mpf_train.plots import plot_beliefs
