@@ -131,7 +131,9 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
     ids = set(zip(scenes["recording"].tolist(), scenes["agent"].tolist(), scenes["t"].tolist()))
     from mpf_train.data.store import Store
 
-    val = Store.open(next((tmp_path / "b" / "data" / "store").iterdir())).split("val")
+    stores = [p for p in (tmp_path / "b" / "data" / "store").iterdir() if p.is_dir() and not p.name.startswith(".")]
+    assert len(stores) == 1, stores  # one store; its lock file sits beside it
+    val = Store.open(stores[0]).split("val")
     assert len(ids) == len(scenes["t"]) == val.num_samples == first["num_scenes"]
     t = first["table"]
     for row in first["rows"]:
