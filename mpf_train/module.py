@@ -36,6 +36,7 @@ from torch import nn
 
 from models.batch import AgentBatch, EpisodeBatch, Prediction
 from models.fusion import MPF, Fuser, compact_episodes, sync_clock
+from mpf_train.data.datamodule import global_batch_index
 from mpf_train.metrics import ADE, FDE, MinADE, MinFDE, SCENE_METRICS, displacement_errors
 from mpf_train.plots import plot_predictions
 
@@ -65,9 +66,10 @@ class MPFModule(L.LightningModule):
         optimizer / scheduler: hydra ``_partial_`` factories (params -> Optimizer, optimizer ->
             LRScheduler stepped after every optimiser step).
         grad_clip_value: gradients clipped by value unless the Trainer sets its own clipping.
-        eval_seed: evaluation samples come from generators seeded by ``(eval_seed, batch
-            index)``, so a checkpoint's metrics do not depend on what ran before (``None``:
-            the global RNG).
+        eval_seed: evaluation samples come from generators seeded by ``(eval_seed, global batch
+            index)`` (:func:`mpf_train.data.datamodule.global_batch_index`: the batch's place in
+            the split, whatever the number of processes), so a checkpoint's metrics depend
+            neither on what ran before nor on the world size (``None``: the global RNG).
         static_mixture: also evaluate the fused samples with the belief held at ``b0``.
         num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
         max_batch: MPF calls its predictors on at most this many samples at a time.
@@ -222,10 +224,17 @@ class MPFModule(L.LightningModule):
     def _prefix(self, stage: str, row: str) -> str:
         return stage if row == self.train_predictor else f"{stage}_{row}"
 
+    def _global_batch(self, batch_idx: int) -> int:
+        """The place of this process's ``batch_idx``-th evaluation batch in the whole split."""
+        trainer = self._trainer
+        if trainer is None:
+            return int(batch_idx)
+        return global_batch_index(batch_idx, trainer.global_rank, trainer.world_size)
+
     def _generator(self, batch_idx: int) -> torch.Generator | None:
         if self.hparams.eval_seed is None:
             return None
-        seed = int(self.hparams.eval_seed) * 1_000_003 + batch_idx
+        seed = int(self.hparams.eval_seed) * 1_000_003 + self._global_batch(batch_idx)
         return torch.Generator(device=self.device).manual_seed(seed)
 
     def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
@@ -352,7 +361,7 @@ class MPFModule(L.LightningModule):
 
     # ------------------------------------------------------------------ episode evaluation (MPF)
     def _reset_evaluation(self) -> None:
-        self._scene_chunks: list[dict[str, np.ndarray]] = []
+        self._scene_chunks: list[tuple[int, dict[str, np.ndarray]]] = []  # (global batch index, values)
         self._timings: dict[str, float] = {}
         self._computed_steps = 0
         self.scene_table: dict[str, np.ndarray] = {}
@@ -408,7 +417,7 @@ class MPFModule(L.LightningModule):
             chunk[f"belief/{name}"] = belief[:, m]
             chunk[f"count/{name}"] = counts[:, m]
         chunk["updated"] = out.updated.reshape(-1)[valid]
-        self._scene_chunks.append({k: v.detach().cpu().numpy() for k, v in chunk.items()})
+        self._scene_chunks.append((self._global_batch(batch_idx), {k: v.detach().cpu().numpy() for k, v in chunk.items()}))
         return rows, out.source
 
     def _cache_plot(self, batch: AgentBatch, prediction: Prediction, batch_idx: int) -> None:
@@ -490,11 +499,30 @@ class MPFModule(L.LightningModule):
         self._finish_evaluation()
         self._log_figures("test")
 
+    def _gather_evaluation(self) -> None:
+        """Across processes: every process gets every process's per-scene chunks (in global
+        batch order, as one process would have made them), the summed timings and step count."""
+        trainer = self._trainer
+        if trainer is None or trainer.world_size <= 1 or not torch.distributed.is_available() \
+                or not torch.distributed.is_initialized():
+            return
+        local = (self._scene_chunks, self._timings, self._computed_steps)
+        gathered: list = [None] * torch.distributed.get_world_size()
+        torch.distributed.all_gather_object(gathered, local)  # plain NumPy arrays, dicts and ints
+        self._scene_chunks = sorted((c for chunks, _, _ in gathered for c in chunks), key=lambda c: c[0])
+        self._timings = {}
+        for _, timings, _ in gathered:
+            for k, v in timings.items():
+                self._timings[k] = self._timings.get(k, 0.0) + v
+        self._computed_steps = sum(n for _, _, n in gathered)
+
     def _finish_evaluation(self) -> None:
-        """The per-scene table and the runtime of the epoch's episode evaluation."""
+        """The per-scene table and the runtime of the epoch's episode evaluation (across
+        processes: all of them, each scene once; runtime: process time per agent-step)."""
+        self._gather_evaluation()
         if self._scene_chunks:
-            keys = self._scene_chunks[0].keys()
-            self.scene_table = {k: np.concatenate([c[k] for c in self._scene_chunks]) for k in keys}
+            chunks = [c for _, c in self._scene_chunks]
+            self.scene_table = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
             self._scene_chunks = []
             steps = max(self._computed_steps, 1)
             self.runtime = {f"{k}_ms_per_agent_step": 1000.0 * v / steps for k, v in self._timings.items()}

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from pathlib import Path
 
@@ -24,6 +25,22 @@ def _console() -> Console:
     return Console(width=150) if not Console().is_terminal else Console()
 
 
+def _is_global_zero() -> bool:
+    """Whether this process is rank 0 of its job (``True`` outside multi-process runs): only it
+    prints tables and writes the run's files."""
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
+
+
+def _trainer(cfg: DictConfig, **kwargs) -> L.Trainer:
+    """The config's Trainer, keeping the DataModule's samplers (``use_distributed_sampler=False``):
+    across processes they shard the evaluation splits without padding
+    (:class:`mpf_train.data.datamodule.ShardedBatchSampler`) and the training split with a
+    seeded ``DistributedSampler``."""
+    return instantiate(cfg.trainer, use_distributed_sampler=False, **kwargs)
+
+
 def _output_dir(cfg: DictConfig) -> Path:
     out = Path(cfg.paths.output_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -33,11 +50,16 @@ def _output_dir(cfg: DictConfig) -> Path:
 def _prepare(cfg: DictConfig):
     """Instantiate the DataModule, build (or reuse) its store, print and save its statistics."""
     dm = instantiate(cfg.data)
+    if int(os.environ.get("LOCAL_RANK", "0")) > 0:
+        # a second process of a multi-process job on this node: its local rank 0 builds the store
+        # or checks its checksums under the store's lock, so this one only opens it (shapes checked)
+        dm.verify_cache = False
     dm.prepare_data()
     stats = dm.stats()
-    name = getattr(dm.source, "name", "dataset")
-    print_stats(stats, title=f"Dataset statistics: {name} (dt = {dm.split(dm.store.split_names[0]).dt:g} s)", console=_console())
-    write_json_atomic(stats, _output_dir(cfg) / "dataset_stats.json")
+    if _is_global_zero():
+        name = getattr(dm.source, "name", "dataset")
+        print_stats(stats, title=f"Dataset statistics: {name} (dt = {dm.split(dm.store.split_names[0]).dt:g} s)", console=_console())
+        write_json_atomic(stats, _output_dir(cfg) / "dataset_stats.json")
     return dm, stats
 
 
@@ -98,7 +120,7 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     loggers = _instantiate_list(cfg.get("logger"))
     if not loggers:  # `logger=none`: a learning-rate monitor has nothing to write to
         callbacks = [c for c in callbacks if not isinstance(c, L.pytorch.callbacks.LearningRateMonitor)]
-    trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    trainer = _trainer(cfg, callbacks=callbacks, logger=loggers or False)
     for lg in loggers:
         lg.log_hyperparams(OmegaConf.to_container(OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"]), resolve=True))
     ckpt_cb = next((c for c in callbacks if isinstance(c, L.pytorch.callbacks.ModelCheckpoint)), None)
@@ -115,6 +137,11 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
         metrics.update({k: float(v) for k, v in (res[0] if res else {}).items()})
     out = _output_dir(cfg)
     best = ckpt_cb.best_model_path if ckpt_cb else ""
+    result = {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last}
+    if return_model:
+        result.update(model=model, datamodule=dm)
+    if not trainer.is_global_zero:
+        return result
     write_json_atomic({"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last,
                        "global_step": trainer.global_step}, out / "metrics.json")
     console = _console()
@@ -122,17 +149,7 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     if cfg.get("test"):
         console.print(results_table({k: v for k, v in metrics.items() if k.startswith("test")}, "Test"))
     console.print(f"metrics: {out / 'metrics.json'}  best checkpoint: {best or '-'}  last checkpoint: {last or '-'}")
-    result = {"metrics": metrics, "best_checkpoint": best, "last_checkpoint": last}
-    if return_model:
-        result.update(model=model, datamodule=dm)
     return result
-
-
-def _eval_loader(cfg: DictConfig, dm, split: str):
-    if split not in ("val", "test"):
-        raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
-    dm.setup("test")
-    return dm.episode_dataloader(split)
 
 
 def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
@@ -157,14 +174,24 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                 "predictor (or model.learned=null model.fused=[rh,cv] to evaluate without one)"
             )
     split = cfg.get("eval_split", "test")
-    loader = _eval_loader(cfg, dm, split)
+    if split not in ("val", "test"):
+        raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
     loggers = _instantiate_list(cfg.get("logger"))
     callbacks = [c for c in _instantiate_list(cfg.get("callbacks")) if isinstance(c, L.pytorch.callbacks.ProgressBar)]
-    trainer: L.Trainer = instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, enable_checkpointing=False)
-    if trainer.world_size > 1:
-        raise ValueError("experiment=evaluate runs in one process for now (per-scene values are not gathered across "
-                         "processes); use trainer=default or trainer=gpu")
-    trainer.test(model, dataloaders=loader, verbose=False)
+    trainer = _trainer(cfg, logger=loggers or False, callbacks=callbacks, enable_checkpointing=False)
+    from lightning.pytorch.strategies.launchers.multiprocessing import _MultiProcessingLauncher
+
+    if isinstance(getattr(trainer.strategy, "launcher", None), _MultiProcessingLauncher):
+        raise ValueError(f"experiment=evaluate cannot run under the spawning strategy {type(trainer.strategy).__name__} "
+                         f"(start method {getattr(trainer.strategy, '_start_method', '?')}): the per-scene values would stay "
+                         "in the spawned processes. Use strategy=ddp (trainer=ddp or trainer=ddp_cpu)")
+    dm.episode_test = split  # the DataModule serves this split's episodes, sharded across processes
+    try:
+        trainer.test(model, datamodule=dm, verbose=False)
+    finally:
+        dm.episode_test = None
+    if not trainer.is_global_zero:  # rank 0 holds every scene (gathered) and writes the run's files
+        return {"results": None, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
     scenes = model.scene_table
     if not scenes:
         raise ValueError(f"evaluation on the {split!r} split saw no scene with an observed future")
@@ -248,6 +275,8 @@ def compare_finetune(cfg: DictConfig) -> dict:
             sub.ckpt_path = ckpt
             sub.paths.output_dir = str(out / tag)
         runs[tag] = evaluate(sub)["results"]
+    if not _is_global_zero():
+        return {"comparison": None, "runs": runs}
     ev = cfg.get("evaluation") or {}
     res = compare_results(read_scenes(out / "before" / "scenes.parquet"), read_scenes(out / "after" / "scenes.parquet"),
                           runs["before"]["rows"], float(ev.get("cvar_alpha", 0.1)), int(ev.get("num_bootstrap", 1000)),

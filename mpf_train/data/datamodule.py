@@ -14,7 +14,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, RandomSampler, SequentialSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, Sampler
 
 from models.batch import AgentBatch, EpisodeBatch
 from mpf_train.data.raw import DataError, Source
@@ -61,6 +61,40 @@ def episode_windows(episodes: np.ndarray, window: int) -> np.ndarray:
     j = np.arange(int(pieces.sum())) - np.repeat(np.cumsum(pieces) - pieces, pieces)
     first = start[ep] + j * window
     return np.stack((first, np.minimum(window, length[ep] - j * window)), -1).astype(np.int64)
+
+
+class ShardedBatchSampler(Sampler[list[int]]):
+    """Evaluation batches of one process: the dataset cut into consecutive global batches of
+    ``batch_size`` indices (the last one shorter), process ``rank`` of ``world_size`` taking
+    global batches ``rank, rank + world_size, ...`` in order. Every index is served exactly
+    once across the processes (no padding, unlike ``DistributedSampler``), and a batch's
+    contents do not depend on the number of processes; its global index is
+    :func:`global_batch_index` of the local one."""
+
+    def __init__(self, num_items: int, batch_size: int, rank: int = 0, world_size: int = 1) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in [0, world_size = {world_size})")
+        self.num_items, self.batch_size, self.rank, self.world_size = int(num_items), int(batch_size), int(rank), int(world_size)
+
+    @property
+    def num_global_batches(self) -> int:
+        return -(-self.num_items // self.batch_size)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.num_global_batches, self.world_size))
+
+    def __iter__(self):
+        for k in range(self.rank, self.num_global_batches, self.world_size):
+            yield list(range(k * self.batch_size, min((k + 1) * self.batch_size, self.num_items)))
+
+
+def global_batch_index(local_index: int, rank: int = 0, world_size: int = 1) -> int:
+    """The global index of the ``local_index``-th batch that :class:`ShardedBatchSampler`
+    gives process ``rank`` (the evaluation seeds come from it, so they do not depend on the
+    number of processes)."""
+    return int(local_index) * int(world_size) + int(rank)
 
 
 class EpisodeDataset(Dataset):
@@ -163,15 +197,31 @@ class MPFDataModule(L.LightningDataModule):
         self.train_windows = train_windows
         self.windows_per_batch = windows_per_batch
         self.episode_validation = episode_validation
+        self.episode_test: str | None = None
         self.store: Store | None = None
+        self._verified = False
 
     # ------------------------------------------------------------------ store
     def prepare_data(self) -> None:
-        get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
+        """Build the store, or open the cached one and check its checksums (``verify_cache``).
+        Under a Trainer this runs once per node (local rank 0) before any rank's ``setup``."""
+        self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
+        self._verified = True
 
     def setup(self, stage: str | None = None) -> None:
+        """Open the store. Its checksums are checked here only when ``prepare_data`` has not
+        checked them: not in this process and not (under a Trainer, which runs ``prepare_data``
+        on each node's rank 0 first) by this node's rank 0. Shapes and the manifest are always
+        checked."""
         if self.store is None:
-            self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
+            trainer = getattr(self, "trainer", None)
+            verify = self.verify_cache and not (self._verified or trainer is not None)
+            self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=verify)
+
+    def _process(self) -> tuple[int, int]:
+        """``(rank, world size)`` of this process under the attached Trainer (``(0, 1)`` without)."""
+        trainer = getattr(self, "trainer", None)
+        return (int(trainer.global_rank), int(trainer.world_size)) if trainer is not None else (0, 1)
 
     def split(self, which: str) -> StoreSplit:
         self.setup()
@@ -195,19 +245,26 @@ class MPFDataModule(L.LightningDataModule):
         return EpisodeDataset(split, self.sample_params, ids)
 
     def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
-        sampler = (
-            RandomSampler(dataset, generator=torch.Generator().manual_seed(self.seed)) if shuffle else SequentialSampler(dataset)
-        )
-        return DataLoader(
-            dataset,
-            batch_size=batch_size,
-            sampler=sampler,
-            drop_last=shuffle,
-            collate_fn=_passthrough,
-            num_workers=self.num_workers,
-            pin_memory=self.pin_memory,
-            persistent_workers=self.num_workers > 0,
-        )
+        """Training (``shuffle``): a seeded random order, incomplete last batch dropped; across
+        processes a seeded ``DistributedSampler`` (its epoch set by the Trainer). Evaluation:
+        :class:`ShardedBatchSampler` (in order; across processes every item exactly once).
+        The Trainers of ``mpf_train.run`` keep these samplers (``use_distributed_sampler=False``)."""
+        rank, world = self._process()
+        common = dict(collate_fn=_passthrough, num_workers=self.num_workers, pin_memory=self.pin_memory,
+                      persistent_workers=self.num_workers > 0)
+        if not shuffle:
+            sampler = ShardedBatchSampler(len(dataset), batch_size, rank, world)
+            if world > 1 and sampler.num_global_batches < world:
+                # a process without a batch would never join the metrics' end-of-epoch reduction
+                raise DataError(f"{len(dataset)} evaluation items make {sampler.num_global_batches} batches of {batch_size}, "
+                                f"fewer than the {world} processes: lower data.eval_batch_size / data.episodes_per_batch "
+                                "or use fewer devices")
+            return DataLoader(dataset, batch_sampler=sampler, **common)
+        if world > 1:
+            sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=self.seed, drop_last=True)
+        else:
+            sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(self.seed))
+        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, drop_last=True, **common)
 
     def window_dataset(self, which: str = "train") -> EpisodeDataset:
         split = self.split(which)
@@ -233,6 +290,10 @@ class MPFDataModule(L.LightningDataModule):
         return self._loader(self.sample_dataset("val", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
 
     def test_dataloader(self) -> DataLoader:
+        """Sample batches of the test split, or, when ``episode_test`` names a split (set by
+        ``experiment=evaluate``), that split's episodes for MPF."""
+        if self.episode_test is not None:
+            return self.episode_dataloader(self.episode_test)
         return self._loader(self.sample_dataset("test", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
 
     def episode_dataloader(self, which: str = "val") -> DataLoader:

@@ -1,0 +1,116 @@
+"""Evaluation and training across processes: sharding without padding, world-size-free seeds,
+and (slow) a real two-process gloo run of train.py whose results equal the one-process run."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpf_train.data.datamodule import ShardedBatchSampler, global_batch_index
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("n,batch", [(0, 4), (1, 4), (10, 3), (16, 4), (17, 16), (100, 7)])
+@pytest.mark.parametrize("world", [1, 2, 3, 4])
+def test_shards_hold_the_one_process_batches_exactly_once(n, batch, world):
+    one = list(ShardedBatchSampler(n, batch))
+    assert one == [list(range(i, min(i + batch, n))) for i in range(0, n, batch)]  # consecutive, last one short
+    seen: dict[int, list[int]] = {}
+    for rank in range(world):
+        sampler = ShardedBatchSampler(n, batch, rank, world)
+        got = list(sampler)
+        assert len(got) == len(sampler)
+        for local, indices in enumerate(got):
+            k = global_batch_index(local, rank, world)
+            assert k not in seen
+            seen[k] = indices
+    assert [seen[k] for k in sorted(seen)] == one  # same batches, each once, no padding
+    assert sorted(i for b in seen.values() for i in b) == list(range(n))
+
+
+def test_bad_shard_arguments_are_errors():
+    with pytest.raises(ValueError, match="rank 2"):
+        ShardedBatchSampler(10, 2, rank=2, world_size=2)
+    with pytest.raises(ValueError, match="batch_size"):
+        ShardedBatchSampler(10, 0)
+
+
+def test_fewer_batches_than_processes_is_a_clear_error(tmp_path):
+    from mpf_train.data.datamodule import MPFDataModule
+    from mpf_train.data.raw import DataError
+    from tests.conftest import FakeSource
+
+    class _Trainer:  # what the DataModule reads from its Trainer
+        global_rank, world_size = 0, 4
+
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=10_000)
+    dm.setup()
+    dm.trainer = _Trainer()
+    assert len(dm.episode_dataset("val")) > 0
+    with pytest.raises(DataError, match="fewer than the 4 processes"):
+        dm.episode_dataloader("val")
+
+
+TINY = [
+    "data.source.network=cologne1", "data.source.duration=240", "data.source.splits.train=[0,150]",
+    "data.source.splits.val=[160,240]", "~data.source.splits.test", "data.batch_size=32", "data.eval_batch_size=64",
+    "logger=none",
+]
+
+
+def _train_py(tmp_path: Path, run_dir: str, overrides: list[str]) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONHASHSEED": "0"}
+    for key in ("LOCAL_RANK", "RANK", "WORLD_SIZE", "NODE_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(key, None)  # a clean launcher environment
+    cmd = [sys.executable, str(ROOT / "train.py"), *TINY, *overrides, f"paths.root_dir={tmp_path}",
+           f"hydra.run.dir={tmp_path / run_dir}"]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    return proc
+
+
+@pytest.mark.slow
+def test_two_process_training_and_evaluation_match_one_process(tmp_path):
+    """Train one short epoch on 2 gloo processes; evaluate its checkpoint with 1 and with 2
+    processes: the two results.json are byte-identical, and each scene of the split is in the
+    per-scene table exactly once."""
+    from mpf_train.data.store import Store
+    from mpf_train.report import read_scenes
+
+    _train_py(tmp_path, "train", ["experiment=train_learned", "trainer=ddp_cpu", "+trainer.limit_train_batches=3", "trainer.val_check_interval=1.0",
+                                  "data.limit_eval_samples=128"])
+    ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+    metrics = json.loads((tmp_path / "train" / "metrics.json").read_text())
+    assert metrics["global_step"] == 3 and metrics["metrics"]["val/minADE"] > 0
+    ev = ["experiment=evaluate", "eval_split=val", f"ckpt_path={ckpt}", "evaluation.num_bootstrap=50",
+          "data.episodes_per_batch=8"]
+    _train_py(tmp_path, "one", ev)
+    _train_py(tmp_path, "two", [*ev, "trainer=ddp_cpu"])
+    one, two = (tmp_path / "one" / "results.json").read_bytes(), (tmp_path / "two" / "results.json").read_bytes()
+    assert one == two
+    scenes = read_scenes(tmp_path / "two" / "scenes.parquet")
+    ids = list(zip(scenes["recording"].tolist(), scenes["agent"].tolist(), scenes["t"].tolist()))
+    store = next(p for p in (tmp_path / "data" / "store").iterdir() if p.is_dir() and not p.name.startswith("."))
+    assert len(ids) == len(set(ids)) == Store.open(store).split("val").num_samples == json.loads(two)["num_scenes"]
+    ref = read_scenes(tmp_path / "one" / "scenes.parquet")
+    for key in ref:
+        np.testing.assert_array_equal(np.asarray(ref[key]), np.asarray(scenes[key]), err_msg=key)
+    assert not (tmp_path / "two" / "train_ddp_process_1.log").read_text().count("Table 1")  # rank 1 writes nothing
+
+
+@pytest.mark.slow
+def test_evaluate_refuses_a_spawning_strategy(tmp_path):
+    from tests.test_experiments import _cfg
+
+    from mpf_train.run import run
+
+    cfg = _cfg(tmp_path, ["experiment=evaluate", *TINY, "model.learned=null", "model.fused=[rh,cv]", "trainer=ddp_sim"])
+    with pytest.raises(ValueError, match="spawning strategy"):
+        run(cfg)
