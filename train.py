@@ -5,9 +5,10 @@ from omegaconf import DictConfig
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig):
-    from mpf_train.run import run
+    from mpf_train.run import optimized_value, run
 
-    return run(cfg)
+    # a sweeper (hparams_search=optuna_fuser) minimises the number at cfg.optimized_metric
+    return optimized_value(run(cfg), cfg.get("optimized_metric"))
 
 
 if __name__ == "__main__":

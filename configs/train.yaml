@@ -28,6 +28,9 @@ eval_split: test
 # evaluate: which weights ckpt_path initialises: auto (a fine-tuned checkpoint: every predictor and
 # the fuser; a train_learned one: the learned predictor) | learned | all
 load_scope: auto
+# a hyper-parameter sweeper's objective (hparams_search=optuna_fuser): a dotted path into what the
+# task returns, e.g. results.mdb.paper.mpf or metrics.val/minADE; null: the task returns its dict
+optimized_metric: null
 evaluation:
   cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
   num_bootstrap: 1000   # resamples of the scenes for the CVaR intervals

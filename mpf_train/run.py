@@ -305,6 +305,27 @@ def _quiet_known_warnings() -> None:
     warnings.filterwarnings("ignore", message=r".*overridden `transfer_batch_to_device`.*")
 
 
+def optimized_value(result: dict, path: str | None):
+    """What ``train.py`` returns to a sweeper: ``result`` itself without ``path``, else the
+    number at the dotted ``path`` (``results.mdb.paper.mpf``; a key may hold ``/``, e.g.
+    ``metrics.val/minADE``). A missing key is an error naming the keys there; a process other
+    than rank 0 of a multi-process job returns ``None`` (its ranks' results are not gathered)."""
+    if not path:
+        return result
+    value = result
+    for i, key in enumerate(path.split(".")):
+        if value is None and not _is_global_zero():
+            return None
+        if not isinstance(value, dict) or key not in value:
+            have = sorted(value) if isinstance(value, dict) else type(value).__name__
+            raise KeyError(f"optimized_metric={path!r}: no {key!r} in {'.'.join(path.split('.')[:i]) or 'the result'} "
+                           f"(it has {have})")
+        value = value[key]
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise TypeError(f"optimized_metric={path!r} is a {type(value).__name__}, not a number")
+    return float(value)
+
+
 def run(cfg: DictConfig) -> dict:
     _quiet_known_warnings()
     task = cfg.get("task")

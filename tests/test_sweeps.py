@@ -1,0 +1,84 @@
+"""Cluster launcher and Optuna sweeper configs: they compose with real keys, and a tiny Optuna
+sweep runs through submitit's local executor standing in for SLURM."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import OmegaConf
+
+from mpf_train.run import optimized_value
+from tests.test_experiments import TINY_DATA
+
+pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _compose(overrides):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        return compose(config_name="train", overrides=overrides, return_hydra_config=True)
+
+
+def test_slurm_launcher_config_composes():
+    cfg = _compose(["experiment=evaluate", "hparams_search=eta_sweep", "hydra/launcher=slurm", "hydra.launcher.partition=gpu"])
+    launcher = cfg.hydra.launcher
+    assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+    assert (launcher.partition, launcher.tasks_per_node, launcher.gpus_per_node) == ("gpu", 1, 1)
+    assert launcher.array_parallelism == 16
+    assert "submitit_folder: ${hydra.sweep.dir}/.submitit/%j" in OmegaConf.to_yaml(launcher)  # jobs' files beside the sweep
+    assert cfg.hydra.sweeper.params["model.fuser.eta"] == "0.1,0.4,0.7,1.0"
+
+
+def test_optuna_sweeper_config_searches_keys_that_exist():
+    cfg = _compose(["experiment=evaluate", "hparams_search=optuna_fuser"])
+    sweeper = cfg.hydra.sweeper
+    assert sweeper._target_ == "hydra_plugins.hydra_optuna_sweeper.optuna_sweeper.OptunaSweeper"
+    assert sweeper.direction == "minimize" and cfg.optimized_metric == "results.mdb.paper.mpf" and cfg.eval_split == "val"
+    for key in sweeper.params:  # a typo in a swept key would otherwise only add a new, unused key
+        assert OmegaConf.select(cfg, key, throw_on_missing=True) is not None, key
+
+
+def test_optimized_value_walks_the_result_and_names_missing_keys():
+    result = {"results": {"mdb": {"all": {"mpf": 3.5}}}, "metrics": {"val/minADE": 1.25}}
+    assert optimized_value(result, "results.mdb.all.mpf") == 3.5
+    assert optimized_value(result, "metrics.val/minADE") == 1.25
+    assert optimized_value(result, None) is result
+    with pytest.raises(KeyError, match="no 'paper' in results.mdb"):
+        optimized_value(result, "results.mdb.paper.mpf")
+    with pytest.raises(TypeError, match="not a number"):
+        optimized_value(result, "results.mdb")
+
+
+def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
+    """Two TPE trials over eta, gamma and the RH temperature, each a job of submitit's local
+    executor (the SLURM launcher's stand-in): the sweeper's best value is the smallest MDB
+    among the trials' results.json, with the parameters of that trial."""
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, str(ROOT / "train.py"), "experiment=evaluate", "hparams_search=optuna_fuser",
+           "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10", "hydra.sweeper.n_trials=2",
+           "hydra.sweeper.sampler.n_startup_trials=2", "model.learned=null", "model.fused=[rh,cv]",
+           "optimized_metric=results.mdb.all.mpf", *TINY_DATA, "data.limit_eval_episodes=6", "logger=none",
+           "evaluation.num_bootstrap=10", f"paths.root_dir={tmp_path}", f"hydra.sweep.dir={sweep}"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    trials = {}
+    for job in sorted(p for p in sweep.iterdir() if p.name.isdigit()):
+        res = json.loads((job / "results.json").read_text())
+        overrides = dict(o.split("=", 1) for o in yaml.safe_load((job / ".hydra" / "overrides.yaml").read_text()) if "=" in o)
+        trials[job.name] = (res["mdb"]["all"]["mpf"], res["fuser"], overrides)
+    assert len(trials) == 2
+    value, fuser, overrides = min(trials.values(), key=lambda t: t[0])
+    assert best["best_value"] == pytest.approx(value)
+    assert float(best["best_params"]["model.fuser.eta"]) == pytest.approx(fuser["eta"], rel=1e-5)
+    assert float(best["best_params"]["model.fuser.gamma"]) == pytest.approx(fuser["gamma"], rel=1e-5, abs=1e-7)
+    assert 1.0 <= float(overrides["model.rh.temperature"]) <= 12.0
