@@ -39,7 +39,7 @@ from models.rh_predictor import RHPredictor  # noqa: E402
 from models.trajectron import Trajectron  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import median_time  # noqa: E402
+from timing import median_time, synced  # noqa: E402
 
 
 def datamodule():
@@ -93,7 +93,11 @@ def main() -> None:
                  "neighbours": int(eb.samples.neigh_mask.shape[-1]), "lanes": int(eb.samples.lane_mask.shape[-1])}
     with torch.no_grad():
         mpf(eb, gen())  # warm-up
-        t_full = median_time(lambda: mpf(eb, gen()), args.repeats)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(device)
+        t_full = median_time(synced(lambda: mpf(eb, gen()), device), args.repeats)
+        if device.type == "cuda":
+            out["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated(device) / 2**20
         parts = []
         for _ in range(args.repeats):
             timings: dict = {}
@@ -107,12 +111,12 @@ def main() -> None:
             for k in sizes:
                 mpf.max_batch = k
                 t0 = time.perf_counter()
-                mpf(eb, gen())
+                synced(lambda: mpf(eb, gen()), device)()
                 per_size[str(k)].append(time.perf_counter() - t0)
         mpf.max_batch = max_batch
         out["agent_steps_per_s_by_max_batch"] = {k: steps / statistics.median(v) for k, v in per_size.items()}
         predictions = mpf.predict_episodes(eb, gen())
-        t_fuser = median_time(lambda: mpf.fuse_episode(eb, predictions, gen()), max(args.repeats, 20))
+        t_fuser = median_time(synced(lambda: mpf.fuse_episode(eb, predictions, gen()), device), max(args.repeats, 20))
         t_learned = breakdown["learned"]
         t_rh = breakdown["rh"]
 
@@ -122,7 +126,7 @@ def main() -> None:
                 batch_w, valid = eb.step(w)
                 _, state = mpf.step(batch_w, state, valid, gen())
 
-        t_step = median_time(per_step, args.repeats)
+        t_step = median_time(synced(per_step, device), args.repeats)
 
         def single_agent(n_steps: int):
             done = 0
@@ -139,7 +143,7 @@ def main() -> None:
 
         single_agent(4)  # warm-up
         t0 = time.perf_counter()
-        n_single = single_agent(args.single_agent_steps)
+        n_single = synced(lambda: single_agent(args.single_agent_steps), device)()
         t_single = (time.perf_counter() - t0) / n_single
 
     out.update({
@@ -172,6 +176,7 @@ def main() -> None:
             batch = next(it).to(device)
             module.evaluate_episodes(batch, i)
             seen += int(batch.mask.sum())
+        synced(lambda: None, device)()
         t_loop = time.perf_counter() - t0
     out["evaluate_loop_agent_steps_per_s"] = seen / t_loop
     out["evaluate_loop_episodes_per_batch"] = dm.episodes_per_batch
@@ -197,7 +202,7 @@ def main() -> None:
         opt.step()
 
     train_step()  # warm-up
-    t_train = median_time(train_step, args.repeats)
+    t_train = median_time(synced(train_step, device), args.repeats)
     out["finetune_agent_steps_per_s"] = int(wb.mask.sum()) / t_train
     out["finetune_step_s"] = t_train
     out["finetune_window_batch"] = [int(wb.mask.shape[0]), int(wb.mask.shape[1])]
@@ -218,6 +223,8 @@ def main() -> None:
           f"{dm.episodes_per_batch} episodes per batch)")
     print(f"  fine-tuning step       {out['finetune_agent_steps_per_s']:9.0f} agent-steps/s (windows {out['finetune_window_batch']}, "
           f"{out['finetune_step_s']:.2f} s per step: forward, backward, Adam)")
+    if "peak_gpu_memory_MiB" in out:
+        print(f"  peak GPU memory        {out['peak_gpu_memory_MiB']:9.0f} MiB (whole-episode MPF)")
     print(json.dumps(out))
 
 

@@ -58,10 +58,6 @@ def one(args) -> dict:
               sample_kwargs={"learned": {"mode": "full"}}, max_batch=256).to(device)
     gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
     with torch.no_grad():
-        branches = rh.branch_distribution(eb.samples.index((slice(None), 0)))
-        leaves = int(branches.log_probs.shape[-1])  # branches per agent (padded)
-        feasible = float(branches.valid.sum(-1).float().mean())  # of them valid, mean over agents
-        del branches
         if device.type == "cuda":
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
@@ -72,6 +68,9 @@ def one(args) -> dict:
         mpf(eb, gen())  # warm-up (counted in the peak: the first call allocates the working memory)
         t = median_time(lambda: (mpf(eb, gen()), device.type == "cuda" and torch.cuda.synchronize()), args.repeats)
         peak = torch.cuda.max_memory_allocated() if device.type == "cuda" else _rss_kib("VmHWM") * 1024
+        branches = rh.branch_distribution(eb.samples.index((slice(None), 0)))  # after the peak: not counted
+        leaves = int(branches.log_probs.shape[-1])  # branches per agent (padded)
+        feasible = float(branches.valid.sum(-1).float().mean())  # of them valid, mean over agents
     return {"B": int(eb.mask.shape[0]), "W": int(eb.mask.shape[1]), "K": args.K, "leaves": leaves, "mean_valid": feasible, "N": args.N,
             "agent_steps": steps, "agent_steps_per_s": steps / t, "s_per_call": t,
             "peak_extra_MiB": max(peak - base, 0) / 2**20, "device": str(device), "threads": args.threads}

@@ -16,3 +16,19 @@ def median_time(fn, repeats: int, warmup: bool = False) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def synced(fn, device):
+    """``fn`` followed by a CUDA synchronisation on a CUDA ``device`` (kernels run
+    asynchronously: without it a timer measures the launch, not the work)."""
+    import torch
+
+    if torch.device(device).type != "cuda":
+        return fn
+
+    def call():
+        out = fn()
+        torch.cuda.synchronize(device)
+        return out
+
+    return call

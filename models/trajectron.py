@@ -34,6 +34,7 @@ Latent logits are made mean-zero and clipped at an annealed ``+-logit_clip``.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -46,6 +47,7 @@ from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_
 from models.geometry import wrap_angle
 
 SAMPLE_MODES = ("full", "z_sample", "most_likely", "per_z")
+AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def sigmoid_anneal(step: float, start: float, final: float, center: float, width: float) -> float:
@@ -138,8 +140,12 @@ class Trajectron(nn.Module):
         acc_scale: float = 3.0,
         fut_scale: float = 20.0,
         speed_scale: float = 20.0,
+        autocast: str | None = None,
     ):
         super().__init__()
+        if autocast is not None and autocast not in AUTOCAST_DTYPES:
+            raise ValueError(f"autocast must be one of {sorted(AUTOCAST_DTYPES)} or None, got {autocast!r}")
+        self.autocast = autocast
         self.num_latents = K = num_latents
         self.hist_noise_std = hist_noise_std
         self.augment = augment
@@ -188,8 +194,19 @@ class Trajectron(nn.Module):
             s = s + self.hist_noise_std * torch.randn_like(s)
         return s
 
+    def _autocast(self, device: torch.device):
+        """``torch.autocast`` at ``self.autocast`` (bf16 / fp16) on ``device``, or nothing."""
+        if self.autocast is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=device.type, dtype=AUTOCAST_DTYPES[self.autocast])
+
     def encode(self, batch: AgentBatch) -> Tensor:
-        """Conditioning ``x [B, x_dim]`` of a flat batch."""
+        """Conditioning ``x [B, x_dim]`` (float32) of a flat batch; with ``autocast`` the
+        encoder runs in that precision and its output is cast back to float32."""
+        with self._autocast(batch.hist.device):
+            return self._encode(batch).float()
+
+    def _encode(self, batch: AgentBatch) -> Tensor:
         B, S = batch.hist_mask.shape
         hist = self._normalise(batch.hist, batch.hist_mask)
         seq, count = _compact(hist, batch.hist_mask)
@@ -275,7 +292,13 @@ class Trajectron(nn.Module):
     def decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
         """Control Gaussians for latent values ``z [B, Z]`` (long): ``mu [B, Z, T, 2]``,
         ``log_sigma [B, Z, T, 2]``, ``rho [B, Z, T]``. One GRU stream per (agent, latent);
-        the z and x parts of the GRU input projection are computed once."""
+        the z and x parts of the GRU input projection are computed once. With ``autocast`` the
+        GRU and its projections run in that precision; the outputs are float32, so the draws,
+        the dynamics and the densities stay in float32."""
+        with self._autocast(x.device):
+            return self._decode(x, z, control0, horizon)
+
+    def _decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
         B, Z = z.shape
         K, D, H = self.num_latents, self.x_dim, self.dec_hidden
         w_ih = self.decoder_cell.weight_ih  # [3H, K + D + 2]

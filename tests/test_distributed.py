@@ -114,3 +114,58 @@ def test_evaluate_refuses_a_spawning_strategy(tmp_path):
     cfg = _cfg(tmp_path, ["experiment=evaluate", *TINY, "model.learned=null", "model.fused=[rh,cv]", "trainer=ddp_sim"])
     with pytest.raises(ValueError, match="spawning strategy"):
         run(cfg)
+
+
+def test_worker_copies_share_the_memory_mapped_store(tmp_path):
+    """What a DataLoader worker (or a DDP process) receives is a few kB of paths and metadata,
+    not the store's arrays; it re-opens them memory-mapped (read-only, shared page cache)."""
+    import pickle
+
+    from mpf_train.data.datamodule import MPFDataModule
+    from tests.conftest import FakeSource
+
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    dm.prepare_data()
+    ds = dm.episode_dataset("train")
+    ds[0]  # the parent has the arrays open
+    arrays = ds.split.arrays
+    assert sum(a.nbytes for a in arrays.values()) > 100_000
+    blob = pickle.dumps(ds)
+    assert len(blob) < 20_000
+    copy = pickle.loads(blob)
+    reopened = copy.split.arrays
+    assert all(isinstance(a, np.memmap) and not a.flags.writeable for a in reopened.values())
+    np.testing.assert_array_equal(reopened["samples"], arrays["samples"])
+
+
+def test_the_store_is_checksummed_once_per_node(tmp_path, monkeypatch):
+    """prepare_data (under a Trainer: once per node, on its local rank 0) checks the checksums;
+    setup on every rank under a Trainer then opens the store without reading every byte again.
+    Without a Trainer and without prepare_data, setup checks them itself."""
+    import mpf_train.data.store as store_mod
+    from mpf_train.data.datamodule import MPFDataModule
+    from tests.conftest import FakeSource
+
+    MPFDataModule(FakeSource(), store_dir=str(tmp_path)).prepare_data()  # build
+    calls = []
+    real = store_mod._crc32
+    monkeypatch.setattr(store_mod, "_crc32", lambda path: calls.append(path) or real(path))
+
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    dm.prepare_data()
+    n_files = len(calls)
+    assert n_files > 10
+    dm.setup("fit")
+    assert len(calls) == n_files  # this process checked them in prepare_data
+
+    class _Trainer:
+        global_rank, world_size = 1, 2
+
+    other_rank = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    other_rank.trainer = _Trainer()
+    other_rank.setup("fit")
+    assert len(calls) == n_files and other_rank.store is not None
+
+    alone = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    alone.setup("fit")
+    assert len(calls) == 2 * n_files

@@ -305,3 +305,27 @@ def test_loss_falls_when_overfitting_a_few_samples():
     assert after["loss"] < before["loss"] - 25.0
     assert after["nll"] < 0.0 < before["nll"]
     assert ade_after < 0.5 * ade_before
+
+
+def test_bf16_autocast_keeps_float32_outputs_close_to_float32():
+    """autocast=bf16 runs encoder and decoder in bfloat16; samples, densities and the loss stay
+    float32 and close to the float32 model with the same weights and draws (bf16 keeps ~3
+    significant digits: differences of a few cm over 4 s, far from identical)."""
+    torch.manual_seed(0)
+    ref = Trajectron().eval()
+    half = Trajectron(autocast="bf16").eval()
+    half.load_state_dict(ref.state_dict())
+    batch = make_synthetic_batch(32, seed=3)
+    a = ref.sample(batch, 20, generator=torch.Generator().manual_seed(1), mode="most_likely", gmm_mode=True)
+    b = half.sample(batch, 20, generator=torch.Generator().manual_seed(1), mode="most_likely", gmm_mode=True)
+    assert b.positions.dtype == torch.float32
+    diff = (a.positions - b.positions).norm(dim=-1)
+    assert 0 < diff.max() < 0.5 and diff.mean() < 0.1
+    lp_a, lp_b = ref.log_prob(batch, batch.fut[..., :2]), half.log_prob(batch, batch.fut[..., :2])
+    assert lp_b.dtype == torch.float32 and torch.isfinite(lp_b).all()
+    assert (lp_a - lp_b).abs().max() < 0.05 * lp_a.abs().max() + 0.5
+    half.train()
+    half.loss(batch, step=0)["loss"].backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in half.decoder_cell.parameters())
+    with pytest.raises(ValueError, match="autocast must be one of"):
+        Trajectron(autocast="int8")

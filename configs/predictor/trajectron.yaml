@@ -30,3 +30,4 @@ vel_scale: 10.0
 acc_scale: 3.0
 fut_scale: 20.0
 speed_scale: 20.0
+autocast: null              # bf16 | fp16: encoder and decoder under torch.autocast (outputs float32); README: accuracy effect
