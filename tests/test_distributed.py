@@ -104,6 +104,14 @@ def test_two_process_training_and_evaluation_match_one_process(tmp_path):
         np.testing.assert_array_equal(np.asarray(ref[key]), np.asarray(scenes[key]), err_msg=key)
     assert not (tmp_path / "two" / "train_ddp_process_1.log").read_text().count("Table 1")  # rank 1 writes nothing
 
+    # fine-tuning through the fuser on 2 processes (episode windows, MPF validation gathered)
+    _train_py(tmp_path, "ft", ["experiment=finetune_fuser", "trainer=ddp_cpu", f"model.learned_init={ckpt}",
+                               "+trainer.limit_train_batches=2", "trainer.val_check_interval=1.0", "data.windows_per_batch=8",
+                               "data.limit_eval_episodes=32", "data.episodes_per_batch=8"])
+    ft = json.loads((tmp_path / "ft" / "metrics.json").read_text())
+    assert ft["global_step"] == 2 and ft["metrics"]["val_mpf/minADE"] > 0
+    assert ft["metrics"]["fuser/eta"] != pytest.approx(0.4, abs=1e-6)  # the fuser's eta was trained
+
 
 @pytest.mark.slow
 def test_evaluate_refuses_a_spawning_strategy(tmp_path):
