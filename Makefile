@@ -32,6 +32,7 @@ bench: setup
 	$(PY) benchmarks/bench_learned.py
 	$(PY) benchmarks/bench_rules.py
 	$(PY) benchmarks/bench_mpf.py
+	$(PY) benchmarks/bench_mpf_scaling.py
 
 clean:
 	rm -rf data/store logs
