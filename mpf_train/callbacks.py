@@ -2,8 +2,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import lightning as L
+import torch
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from mpf_train.atomic import atomic_path
 
 
 class LastCheckpoint(L.Callback):
@@ -44,4 +49,26 @@ class LastCheckpoint(L.Callback):
             self._save(trainer)
 
 
-__all__ = ["LastCheckpoint"]
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint IO, durable and with clear errors: a checkpoint is written to a
+    temporary file, fsynced and renamed over the target (:func:`mpf_train.atomic.atomic_path`),
+    so a full disk or a killed process leaves the previous ``last.ckpt`` intact; resuming from
+    a truncated or corrupt file is an error naming it. Loads with ``weights_only=True`` (this
+    project's checkpoints hold tensors and plain containers only)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        if storage_options is not None:
+            raise TypeError(f"AtomicCheckpointIO takes no storage_options, got {storage_options!r}")
+        with atomic_path(path) as tmp:
+            torch.save(checkpoint, tmp)
+
+    def load_checkpoint(self, path, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+        try:
+            return torch.load(path, map_location=map_location or "cpu", weights_only=True if weights_only is None else weights_only)
+        except Exception as exc:
+            raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+
+
+__all__ = ["AtomicCheckpointIO", "LastCheckpoint"]

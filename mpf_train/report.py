@@ -1,8 +1,6 @@
 """Tables and figures: the dataset statistics (like the paper's Table 2) and a scene plot."""
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import matplotlib
@@ -15,6 +13,7 @@ from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
 from models.batch import AgentBatch  # noqa: E402
+from mpf_train.atomic import atomic_path  # noqa: E402
 
 STAT_COLUMNS = (
     ("scenes", "Scenes"),
@@ -39,14 +38,6 @@ FALLBACK_KEYS = (
 )
 
 
-def write_json_atomic(obj, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, default=float)
-    os.replace(tmp, path)
-    return path
 
 
 def stats_table(stats: dict[str, dict], title: str = "Dataset") -> Table:
@@ -82,13 +73,10 @@ def print_stats(stats: dict[str, dict], title: str, console: Console | None = No
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Save a matplotlib figure as PNG atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    os.replace(tmp, path)
-    return path
+    """Save a matplotlib figure as PNG atomically (:func:`mpf_train.atomic.atomic_path`)."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    return Path(path)
 
 
 def plot_scene(batch: AgentBatch, i: int = 0, path: str | Path | None = None, ax=None, title: str | None = None):
@@ -147,26 +135,14 @@ SHORT_LABELS = {"learned": "Learned", "rh": "RH", "cv": "CV", "static": "Static 
 PAPER_ROWS = ("learned", "rh", "mpf")
 
 
-def write_text_atomic(text: str, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
 def write_parquet_atomic(columns: dict[str, np.ndarray], path: str | Path) -> Path:
     """The per-scene table as Parquet (one column per array), written atomically."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), tmp)
-    os.replace(tmp, path)
-    return path
+    with atomic_path(path) as tmp:
+        pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), tmp)
+    return Path(path)
 
 
 def read_scenes(path: str | Path) -> dict[str, np.ndarray]:

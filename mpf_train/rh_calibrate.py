@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -40,11 +39,9 @@ def main(argv: list[str] | None = None) -> None:
         record = {"fit": fit, "store": str(Path(args.store).name), "split": args.split, "samples": len(batch),
                   "argv": argv if argv is not None else __import__("sys").argv[1:],
                   "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(record, indent=2) + "\n")
-        os.replace(tmp, out)
+        from mpf_train.atomic import write_text_atomic
+
+        write_text_atomic(json.dumps(record, indent=2) + "\n", args.out)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ from rich.table import Table
 
 from mpf_train.callbacks import LastCheckpoint
 from mpf_train.module import load_weights
-from mpf_train.report import plot_scene, print_stats, save_figure, write_json_atomic, write_text_atomic
+from mpf_train.atomic import write_json_atomic, write_text_atomic
+from mpf_train.report import plot_scene, print_stats, save_figure
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +38,11 @@ def _trainer(cfg: DictConfig, **kwargs) -> L.Trainer:
     """The config's Trainer, keeping the DataModule's samplers (``use_distributed_sampler=False``):
     across processes they shard the evaluation splits without padding
     (:class:`mpf_train.data.datamodule.ShardedBatchSampler`) and the training split with a
-    seeded ``DistributedSampler``."""
-    return instantiate(cfg.trainer, use_distributed_sampler=False, **kwargs)
+    seeded ``DistributedSampler``; checkpoints written atomically and durably
+    (:class:`mpf_train.callbacks.AtomicCheckpointIO`)."""
+    from mpf_train.callbacks import AtomicCheckpointIO
+
+    return instantiate(cfg.trainer, use_distributed_sampler=False, plugins=[AtomicCheckpointIO()], **kwargs)
 
 
 def _output_dir(cfg: DictConfig) -> Path:
@@ -160,7 +164,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     ``ckpt_path`` (or ``model``, already trained, in the pipeline)."""
     from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
     from mpf_train.report import (ROW_LABELS, evaluation_results, paired_sentence, results_csv, results_markdown, results_table_rich,
-                                  runtime_table, write_parquet_atomic, write_text_atomic)
+                                  runtime_table, write_parquet_atomic)
 
     dm = dm if dm is not None else instantiate(cfg.data)
     if model is None:

@@ -19,7 +19,7 @@ import yaml
 from rich.console import Console
 from rich.table import Table
 
-from mpf_train.report import write_text_atomic
+from mpf_train.atomic import write_text_atomic
 
 
 def collect(folder: str | Path) -> tuple[list[dict], list[str]]:

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mpf_train.atomic import fsync_path, fsync_tree
 from mpf_train.data.lanes import build_grid, segment_lanes
 from mpf_train.data.raw import DataError, SplitData, Source
 
@@ -289,9 +290,14 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp / "manifest.json.part", tmp / "manifest.json")
+        fsync_tree(tmp)  # every file and folder on disk before the rename publishes the store
         if final.exists():  # a corrupt leftover (get_or_build holds the lock): replace it
             shutil.rmtree(final)
         os.rename(tmp, final)
+        fsync_path(final.parent)
+    except OSError as exc:
+        raise OSError(exc.errno, f"could not write the store {final} ({exc.strerror or exc}); nothing was published "
+                                 "(its temporary folder is removed; other stores are untouched)") from exc
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
