@@ -1,0 +1,170 @@
+"""Faults: a full disk, a corrupt checkpoint, a killed process (real SIGKILL, slow stage).
+Each leaves the previous good files intact and gives an error naming the file, or nothing a
+later run reads as valid."""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from models.constant_velocity import ConstantVelocity
+from mpf_train import atomic
+from mpf_train.atomic import atomic_path, write_json_atomic
+from tests.conftest import FakeSource
+from tests.test_distributed import TINY, _train_py
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _enospc(*_, **__):
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
+def test_full_disk_keeps_the_previous_file_and_names_the_target(tmp_path):
+    target = tmp_path / "results.json"
+    write_json_atomic({"v": 1}, target)
+    with pytest.raises(OSError, match=f"could not write {target}") as info:
+        with atomic_path(target) as tmp:
+            tmp.write_text('{"v": 2, "half')  # half a file reached the disk, then the disk filled
+            _enospc()
+    assert info.value.errno == errno.ENOSPC
+    assert json.loads(target.read_text()) == {"v": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]  # no temporary file left
+
+
+def test_files_are_fsynced_before_the_rename_that_publishes_them(tmp_path, monkeypatch):
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))) or real_fsync(fd))
+    monkeypatch.setattr(atomic.os, "replace", lambda a, b: events.append(("replace", str(b))) or real_replace(a, b))
+    target = tmp_path / "table1.md"
+    atomic.write_text_atomic("x", target)
+    kinds = [e[0] for e in events]
+    assert kinds == ["fsync", "replace", "fsync"]
+    assert ".table1.tmp-" in events[0][1] and events[1][1] == str(target) and events[2][1] == str(tmp_path)
+
+
+def test_store_build_on_a_full_disk_is_a_clear_error_and_publishes_nothing(tmp_path, monkeypatch):
+    import mpf_train.data.store as store_mod
+
+    calls = {"n": 0}
+    real_save = np.save
+
+    def save(path, arr):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            _enospc()
+        return real_save(path, arr)
+
+    monkeypatch.setattr(store_mod.np, "save", save)
+    with pytest.raises(OSError, match="could not write the store .*fake") as info:
+        store_mod.get_or_build(FakeSource(), tmp_path)
+    assert info.value.errno == errno.ENOSPC
+    assert [p.name for p in tmp_path.iterdir() if not p.name.endswith(".lock")] == []  # no store, no temporary folder
+    monkeypatch.setattr(store_mod.np, "save", real_save)
+    assert store_mod.get_or_build(FakeSource(), tmp_path).split("train").num_samples > 0  # a later run builds it
+
+
+def test_checkpoint_save_on_a_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    from mpf_train.callbacks import AtomicCheckpointIO
+
+    io = AtomicCheckpointIO()
+    path = tmp_path / "last.ckpt"
+    io.save_checkpoint({"state_dict": {"w": torch.ones(3)}, "global_step": 1}, path)
+    real_save = torch.save
+
+    def partial_save(obj, f):
+        Path(f).write_bytes(b"PK\x03\x04 half a checkpoint")
+        _enospc()
+
+    monkeypatch.setattr(torch, "save", partial_save)
+    with pytest.raises(OSError, match=f"could not write {path}"):
+        io.save_checkpoint({"state_dict": {"w": torch.zeros(3)}, "global_step": 2}, path)
+    monkeypatch.setattr(torch, "save", real_save)
+    ckpt = io.load_checkpoint(path)
+    assert ckpt["global_step"] == 1 and torch.equal(ckpt["state_dict"]["w"], torch.ones(3))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
+def test_a_corrupt_checkpoint_is_an_error_naming_it(tmp_path, damage):
+    from mpf_train.callbacks import AtomicCheckpointIO
+    from mpf_train.module import MPFModule, load_weights
+
+    path = tmp_path / "last.ckpt"
+    AtomicCheckpointIO().save_checkpoint({"state_dict": MPFModule(cv=ConstantVelocity()).state_dict(), "global_step": 3}, path)
+    data = path.read_bytes()
+    path.write_bytes({"truncate": data[: len(data) // 2], "garbage": os.urandom(len(data)), "empty": b""}[damage])
+    with pytest.raises(ValueError, match=f"checkpoint {path} is unreadable or corrupt"):
+        AtomicCheckpointIO().load_checkpoint(path)
+    with pytest.raises(ValueError, match=f"checkpoint {path} is unreadable or corrupt"):
+        load_weights(MPFModule(cv=ConstantVelocity()), str(path), scope="all")
+
+
+def _wait_for(predicate, proc: subprocess.Popen, timeout: float, what: str) -> None:
+    t0 = time.time()
+    while not predicate():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (rc {proc.returncode}) before {what}")
+        if time.time() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def _popen(tmp_path: Path, run_dir: str, overrides: list[str]) -> tuple[subprocess.Popen, Path]:
+    """train.py in the background; its terminal output goes to ``<tmp_path>/<run_dir>.out``."""
+    env = {k: v for k, v in os.environ.items() if k not in ("LOCAL_RANK", "RANK", "WORLD_SIZE")}
+    cmd = [sys.executable, str(ROOT / "train.py"), *TINY, *overrides, f"paths.root_dir={tmp_path}",
+           f"hydra.run.dir={tmp_path / run_dir}"]
+    out = tmp_path / f"{run_dir}.out"
+    with open(out, "w") as f:
+        return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=f, stderr=subprocess.STDOUT), out
+
+
+@pytest.mark.slow
+def test_a_store_build_killed_midway_leaves_nothing_read_as_valid(tmp_path):
+    """SIGKILL while the store's files are being written (its temporary folder exists): no
+    store is published, and the next run removes the leftover and builds a complete one."""
+    store_root = tmp_path / "data" / "store"
+    proc, _ = _popen(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])
+    _wait_for(lambda: store_root.is_dir() and any(p.name.startswith(".cologne1") and ".tmp-" in p.name and any(p.rglob("*.npy"))
+                                                  for p in store_root.iterdir()), proc, 300, "the store's files being written")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    left = [p for p in store_root.iterdir() if not p.name.endswith(".lock")]
+    assert left and all(p.name.startswith(".") and ".tmp-" in p.name for p in left)  # only the hidden leftover
+    from mpf_train.data.store import Store
+
+    _train_py(tmp_path, "prep2", ["experiment=prepare_data", "num_scene_plots=0"])
+    stores = [p for p in store_root.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    assert len(stores) == 1 and not any(".tmp-" in p.name for p in store_root.iterdir())
+    assert Store.open(stores[0], verify=True).split("val").num_samples > 0
+    assert stores[0].name.startswith("cologne1-")
+
+
+@pytest.mark.slow
+def test_an_evaluation_killed_midway_leaves_no_results(tmp_path):
+    """SIGKILL during the test loop: no results.json (written last), nor any table."""
+    run = tmp_path / "eval"
+    _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])  # the store first
+    proc, out = _popen(tmp_path, "eval", ["experiment=evaluate", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
+                                          "data.episodes_per_batch=2"])
+    # the test loop has run some batches: its progress bar has moved past 0
+    _wait_for(lambda: re.search(r"Testing DataLoader 0:\s+\d*[1-9]\d*%", out.read_text(errors="replace")) is not None,
+              proc, 180, "the evaluation loop running")
+    assert proc.poll() is None, "the evaluation finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    names = {p.name for p in run.iterdir()}
+    assert not names & {"results.json", "table1.md", "table1.csv", "scenes.parquet", "runtime.json"}, names
