@@ -118,8 +118,8 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     """Fit the module: the learned predictor alone (``experiment=train_learned``, validated
     next to the RH and constant-velocity predictors on the same sample batches) or end to end
     through the fuser (``experiment=finetune_fuser``, validated by rolling MPF over episodes)."""
+    model = instantiate(cfg.model)  # first: the predictors' and the fuser's own checks run before the data is built
     dm, _ = _prepare(cfg)
-    model = instantiate(cfg.model)
     callbacks = _instantiate_list(cfg.get("callbacks"))
     loggers = _instantiate_list(cfg.get("logger"))
     if not loggers:  # `logger=none`: a learning-rate monitor has nothing to write to
@@ -335,5 +335,8 @@ def run(cfg: DictConfig) -> dict:
     task = cfg.get("task")
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (experiment=<name>)")
+    from mpf_train.config_check import check_config
+
+    check_config(cfg)  # out-of-range values named before any data is touched
     L.seed_everything(cfg.seed, workers=True)
     return TASKS[task](cfg)

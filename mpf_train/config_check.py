@@ -1,0 +1,65 @@
+"""Start-up checks of a run's config: an out-of-range value is an error naming its key before
+any data is simulated, read or cached (unknown keys are already errors: the configs are
+structured, so ``model.fuser.etaa=0.3`` fails to compose)."""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+_MISSING = object()
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# key, the test, what it must be; a key that is absent (e.g. no RH predictor) is not checked
+CHECKS: list[tuple[str, Callable[[Any], bool], str]] = [
+    ("model.fuser.eta", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
+    ("model.fuser.gamma", lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    ("model.fuser.performance_metric.scale", lambda v: _number(v) and v > 0, "a number > 0"),
+    ("model.num_samples", lambda v: _int(v) and v >= 1, "an integer >= 1 (N)"),
+    ("model.max_batch", lambda v: v is None or (_int(v) and v >= 1), "an integer >= 1 or null"),
+    ("model.rh.temperature", lambda v: _number(v) and v > 0, "a number > 0 (zeta)"),
+    ("model.rh.hierarchy.base", lambda v: _number(v) and v > 2, "a number > 2 (a, so the reward keeps the rank order)"),
+    ("model.rh.density_sigma", lambda v: _number(v) and v > 0, "a number > 0 (m)"),
+    ("model.elbo_weight", lambda v: _number(v) and v >= 0, "a number >= 0"),
+    ("data.batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.eval_batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.episodes_per_batch", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.num_workers", lambda v: _int(v) and v >= 0, "an integer >= 0"),
+    ("data.source.dt", lambda v: _number(v) and v > 0, "a number > 0 (s)"),
+    ("evaluation.cvar_alpha", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
+    ("evaluation.num_bootstrap", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("seed", _int, "an integer"),
+]
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Raise ``ValueError`` naming the first key whose value is out of range (see ``CHECKS``),
+    and when the data's time step ``data.source.dt`` is not a whole multiple of the simulation
+    step ``data.source.step_length``."""
+    for key, ok, what in CHECKS:
+        value = OmegaConf.select(cfg, key, default=_MISSING)
+        if value is _MISSING:
+            continue
+        if not ok(value):
+            raise ValueError(f"config: {key} = {value!r} must be {what}")
+    dt, step = OmegaConf.select(cfg, "data.source.dt"), OmegaConf.select(cfg, "data.source.step_length")
+    if _number(dt) and _number(step) and step > 0:
+        ratio = dt / step
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ValueError(f"config: data.source.dt = {dt!r} must be a whole multiple of data.source.step_length = {step!r} "
+                             "(samples are taken every dt from a simulation advancing step_length at a time)")
+    split = OmegaConf.select(cfg, "eval_split")
+    if cfg.get("task") in ("evaluate", "pipeline", "compare_finetune") and split not in ("val", "test"):
+        raise ValueError(f"config: eval_split = {split!r} must be 'val' or 'test'")
+
+
+__all__ = ["CHECKS", "check_config"]
