@@ -340,6 +340,20 @@ class MPFModule(L.LightningModule):
             gradient_clip_val, gradient_clip_algorithm = self.hparams.grad_clip_value, "value"
         self.clip_gradients(optimizer, gradient_clip_val=gradient_clip_val, gradient_clip_algorithm=gradient_clip_algorithm)
 
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """The global torch RNG state (history noise, dropout), so that a run resumed from this
+        checkpoint draws what the uninterrupted run would have drawn."""
+        checkpoint["rng_state"] = {"torch": torch.get_rng_state()}
+        if torch.cuda.is_available() and self.device.type == "cuda":
+            checkpoint["rng_state"]["cuda"] = torch.cuda.get_rng_state(self.device)
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        state = checkpoint.get("rng_state")
+        if state is not None and self._trainer is not None and self.trainer.state.fn == "fit":
+            torch.set_rng_state(state["torch"])
+            if "cuda" in state and torch.cuda.is_available() and self.device.type == "cuda":
+                torch.cuda.set_rng_state(state["cuda"], self.device)
+
     # ------------------------------------------------------------------ sample-level evaluation
     def _log_metrics(self, stage: str, row: str, prediction: Prediction, batch: AgentBatch, size: int) -> None:
         for name, metric in self.metrics[stage][row].items():

@@ -188,7 +188,7 @@ def test_evaluate_loads_only_the_learned_weights(tmp_path):
     m = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}",
                                   "rules@model.rh.hierarchy=no_speed_limit"]))["metrics"]
     assert m["test_rh/minADE"] > 0
-    with pytest.raises(ValueError, match="eval_split='train'"):
+    with pytest.raises(ValueError, match="eval_split = 'train' must be 'val' or 'test'"):
         run(_cfg(tmp_path / "c", ["experiment=evaluate", *common, "eval_split=train", f"ckpt_path={last}"]))
 
 

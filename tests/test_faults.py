@@ -168,3 +168,36 @@ def test_an_evaluation_killed_midway_leaves_no_results(tmp_path):
     proc.wait()
     names = {p.name for p in run.iterdir()}
     assert not names & {"results.json", "table1.md", "table1.csv", "scenes.parquet", "runtime.json"}, names
+
+
+def _global_step(ckpt: Path) -> int:
+    try:
+        return int(torch.load(ckpt, map_location="cpu", weights_only=True)["global_step"])
+    except Exception:  # not there yet
+        return -1
+
+
+@pytest.mark.slow
+def test_training_killed_mid_epoch_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL a 24-step run after its step-12 checkpoint (mid-epoch: 168 batches per epoch),
+    resume from last.ckpt: the final weights and validation metrics equal the uninterrupted run's
+    (the training order continues where it stopped and the RNG state is restored)."""
+    common = ["experiment=train_learned", "trainer.max_steps=24", "trainer.val_check_interval=6", "data.limit_eval_samples=64"]
+    _train_py(tmp_path, "whole", common)
+    proc, _ = _popen(tmp_path, "cut", common)
+    ckpt = tmp_path / "cut" / "checkpoints" / "last.ckpt"
+    _wait_for(lambda: ckpt.is_file() and _global_step(ckpt) >= 12, proc, 300, "the step-12 checkpoint")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    step = _global_step(ckpt)
+    assert 12 <= step < 24, step  # killed mid-run
+    _train_py(tmp_path, "cut", [*common, f"ckpt_path={ckpt}"])
+    whole = json.loads((tmp_path / "whole" / "metrics.json").read_text())
+    resumed = json.loads((tmp_path / "cut" / "metrics.json").read_text())
+    assert resumed["global_step"] == whole["global_step"] == 24
+    a = torch.load(tmp_path / "whole" / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    b = torch.load(ckpt, weights_only=True)["state_dict"]
+    worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+    assert worst <= 1e-6, worst
+    for key in ("val/ADE", "val/minADE", "val/FDE", "val/minFDE"):
+        assert resumed["metrics"][key] == pytest.approx(whole["metrics"][key], rel=1e-6, abs=1e-6), key

@@ -6,3 +6,4 @@ accelerator: gpu
 devices: 2
 num_nodes: 1
 sync_batchnorm: false
+deterministic: warn

@@ -8,5 +8,5 @@ max_steps: -1
 val_check_interval: 1.0
 check_val_every_n_epoch: 1
 log_every_n_steps: 20
-deterministic: false
+deterministic: true          # CPU: bit-identical training for a seed (measured: no cost); GPU configs relax it
 num_sanity_val_steps: 0

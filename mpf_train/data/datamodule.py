@@ -14,7 +14,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from models.batch import AgentBatch, EpisodeBatch
 from mpf_train.data.raw import DataError, Source
@@ -88,6 +88,43 @@ class ShardedBatchSampler(Sampler[list[int]]):
     def __iter__(self):
         for k in range(self.rank, self.num_global_batches, self.world_size):
             yield list(range(k * self.batch_size, min((k + 1) * self.batch_size, self.num_items)))
+
+
+class EpochSampler(Sampler[int]):
+    """The training order: a permutation of ``num_items`` per epoch from a generator seeded by
+    ``(seed, epoch)`` (epoch 0: ``seed`` itself, the order of ``RandomSampler`` with a
+    generator seeded by ``seed``); across processes each takes every ``world_size``-th item of
+    it (truncated to a multiple of ``world_size``). ``set_epoch`` (called by the Trainer) picks
+    the epoch; ``start_at(epoch, n)`` makes the next pass start after the first ``n`` items of
+    that epoch's share, so a run resumed mid-epoch sees exactly the batches it had not yet
+    seen."""
+
+    def __init__(self, num_items: int, seed: int = 0, rank: int = 0, world_size: int = 1) -> None:
+        self.num_items, self.seed, self.rank, self.world_size = int(num_items), int(seed), int(rank), int(world_size)
+        self.epoch = 0
+        self._skip = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        if int(epoch) != self.epoch:
+            self._skip = 0  # a skip applies to the epoch it was set for only
+        self.epoch = int(epoch)
+
+    def start_at(self, epoch: int, items: int) -> None:
+        self.epoch, self._skip = int(epoch), int(items)
+
+    def _order(self) -> list[int]:
+        g = torch.Generator().manual_seed(self.seed + 1_000_003 * self.epoch)
+        perm = torch.randperm(self.num_items, generator=g)
+        usable = self.num_items - self.num_items % self.world_size
+        return perm[:usable][self.rank :: self.world_size].tolist()
+
+    def __len__(self) -> int:  # the whole epoch's share, also when resuming (the Trainer's batch count goes on)
+        return self.num_items // self.world_size
+
+    def __iter__(self):
+        order = self._order()[self._skip :]
+        self._skip = 0
+        return iter(order)
 
 
 def global_batch_index(local_index: int, rank: int = 0, world_size: int = 1) -> int:
@@ -260,11 +297,15 @@ class MPFDataModule(L.LightningDataModule):
                                 f"fewer than the {world} processes: lower data.eval_batch_size / data.episodes_per_batch "
                                 "or use fewer devices")
             return DataLoader(dataset, batch_sampler=sampler, **common)
-        if world > 1:
-            sampler = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=True, seed=self.seed, drop_last=True)
-        else:
-            sampler = RandomSampler(dataset, generator=torch.Generator().manual_seed(self.seed))
-        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, drop_last=True, **common)
+        sampler = EpochSampler(len(dataset), self.seed, rank, world)
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and trainer.fit_loop.restarting:  # resumed from a checkpoint saved mid-epoch
+            done = int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
+            sampler.start_at(trainer.current_epoch, done * batch_size)
+        # its own generator: creating the iterator (each epoch, and on resuming) then draws the
+        # workers' base seed from it, not from the global RNG that the training noise uses
+        loader_rng = torch.Generator().manual_seed(self.seed + 1)
+        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, drop_last=True, generator=loader_rng, **common)
 
     def window_dataset(self, which: str = "train") -> EpisodeDataset:
         split = self.split(which)
