@@ -222,3 +222,19 @@ def test_eta_sweep_runs_and_collects(tmp_path):
     assert sorted(r["eta"] for r in rows) == ["0.1", "1.0"] and "update" not in rows[0]  # only swept keys
     assert all(r["split"] == "val" and r["mdb_all"] >= 0 for r in rows)
     assert (tmp_path / "sweep" / "sweep.md").read_text().count("\n") >= 4
+
+
+def test_evaluate_is_byte_identical_with_0_and_2_workers(tmp_path):
+    """The same seed gives the same results.json whether the episodes are assembled in the main
+    process or in 2 DataLoader workers (the draws come from per-batch generators in the main
+    process, not from the workers' seeds)."""
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "logger=none", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
+              "data.limit_eval_episodes=24", "data.episodes_per_batch=4", "evaluation.num_bootstrap=50"]
+    outs = []
+    for workers in (0, 2):
+        run(_cfg(tmp_path / f"w{workers}", ["experiment=evaluate", *common, f"data.num_workers={workers}"]))
+        outs.append((tmp_path / f"w{workers}" / "out" / "results.json").read_bytes())
+    assert outs[0] == outs[1]
+    assert json.loads(outs[0])["num_scenes"] > 100
