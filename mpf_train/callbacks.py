@@ -63,10 +63,14 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             torch.save(checkpoint, tmp)
 
     def load_checkpoint(self, path, map_location: Any = None, weights_only: bool | None = None) -> dict[str, Any]:
+        """Always ``weights_only=True`` (a request to unpickle is refused: nothing this project
+        writes needs it, and unpickling a file runs whatever code it holds)."""
+        if weights_only is False:
+            raise ValueError(f"refusing to unpickle {path}: checkpoints load with weights_only=True")
         if not Path(path).is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
         try:
-            return torch.load(path, map_location=map_location or "cpu", weights_only=True if weights_only is None else weights_only)
+            return torch.load(path, map_location=map_location or "cpu", weights_only=True)
         except Exception as exc:
             raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
 

@@ -4,6 +4,7 @@ structured, so ``model.fuser.etaa=0.3`` fails to compose)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
@@ -57,6 +58,10 @@ def check_config(cfg: DictConfig) -> None:
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(f"config: data.source.dt = {dt!r} must be a whole multiple of data.source.step_length = {step!r} "
                              "(samples are taken every dt from a simulation advancing step_length at a time)")
+    for key in ("ckpt_path", "model.learned_init", "before_ckpt", "after_ckpt"):
+        value = OmegaConf.select(cfg, key, default=None)
+        if value not in (None, "", "???") and not Path(str(value)).is_file():
+            raise ValueError(f"config: {key} = {value!r} is not a file")
     split = OmegaConf.select(cfg, "eval_split")
     if cfg.get("task") in ("evaluate", "pipeline", "compare_finetune") and split not in ("val", "test"):
         raise ValueError(f"config: eval_split = {split!r} must be 'val' or 'test'")

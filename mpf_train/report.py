@@ -31,6 +31,7 @@ FALLBACK_KEYS = (
     "one_sample_tracks",
     "track_splits_gap",
     "track_splits_jump",
+    "frames_dropped_at_jumps",
     "teleports",
     "lanes_default_speed_limit",
     "successor_links_truncated",

@@ -120,6 +120,8 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     through the fuser (``experiment=finetune_fuser``, validated by rolling MPF over episodes)."""
     model = instantiate(cfg.model)  # first: the predictors' and the fuser's own checks run before the data is built
     dm, _ = _prepare(cfg)
+    if cfg.get("task") == "pipeline":  # the split evaluated after training must exist before training starts
+        _check_eval_split(dm, cfg.get("eval_split", "test"))
     callbacks = _instantiate_list(cfg.get("callbacks"))
     loggers = _instantiate_list(cfg.get("logger"))
     if not loggers:  # `logger=none`: a learning-rate monitor has nothing to write to
@@ -156,6 +158,14 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     return result
 
 
+def _check_eval_split(dm, split: str) -> None:
+    dm.setup()
+    name = dm.split_names.get(split, split)
+    if name not in dm.store.split_names:
+        raise ValueError(f"eval_split={split!r}: the store {dm.store.path.name} has no {name!r} split (it has "
+                         f"{dm.store.split_names}); choose another eval_split or add the split to the data config")
+
+
 def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     """Roll MPF over every episode of ``eval_split`` and evaluate the learned, RH and
     constant-velocity predictors, the static mixture and MPF on the same samples; write Table 1
@@ -189,6 +199,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
         raise ValueError(f"experiment=evaluate cannot run under the spawning strategy {type(trainer.strategy).__name__} "
                          f"(start method {getattr(trainer.strategy, '_start_method', '?')}): the per-scene values would stay "
                          "in the spawned processes. Use strategy=ddp (trainer=ddp or trainer=ddp_cpu)")
+    _check_eval_split(dm, split)
     dm.episode_test = split  # the DataModule serves this split's episodes, sharded across processes
     try:
         trainer.test(model, datamodule=dm, verbose=False)

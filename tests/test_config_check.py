@@ -47,3 +47,45 @@ def test_a_string_where_a_number_belongs_is_named(tmp_path):
 def test_an_unknown_key_fails_to_compose(tmp_path):
     with pytest.raises(ConfigCompositionException, match="etaa"):
         _cfg(tmp_path, ["experiment=evaluate", "model.fuser.etaa=0.3"])
+
+
+@pytest.mark.parametrize("override,key", [("ckpt_path={missing}", "ckpt_path"), ("model.learned_init={missing}", "model.learned_init")])
+def test_a_missing_checkpoint_path_is_named_before_any_work(tmp_path, override, key):
+    from mpf_train.run import run
+
+    missing = tmp_path / "nowhere" / "last.ckpt"
+    task = "experiment=finetune_fuser" if "learned_init" in key else "experiment=evaluate"
+    cfg = _cfg(tmp_path, [task, *TINY_DATA, "logger=none", override.format(missing=missing)])
+    with pytest.raises(ValueError, match=rf"config: {key.replace('.', '[.]')} = '{missing}' is not a file"):
+        run(cfg)
+    assert not (tmp_path / "data").exists()
+
+
+def test_a_run_writes_only_inside_its_run_and_data_folders(tmp_path):
+    """The main job from another working directory: the working directory stays empty, and every
+    file written lies under <root>/data or <root>/logs (the run folder)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root, cwd = tmp_path / "root", tmp_path / "cwd"
+    cwd.mkdir()
+    train = Path(__file__).resolve().parents[1] / "train.py"
+    cmd = [sys.executable, str(train), "experiment=pipeline", *TINY_DATA, "eval_split=val", "logger=none", "trainer.max_steps=2",
+           "trainer.val_check_interval=2", "data.limit_eval_samples=64", "data.limit_eval_episodes=6",
+           "evaluation.num_bootstrap=10", f"paths.root_dir={root}"]
+    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert list(cwd.iterdir()) == []
+    written = [p.relative_to(root) for p in root.rglob("*") if p.is_file()]
+    assert written and {p.parts[0] for p in written} == {"data", "logs"}
+    assert any(p.name == "results.json" for p in written) and any(p.suffix == ".ckpt" for p in written)
+
+
+def test_the_pipeline_checks_its_evaluation_split_before_training(tmp_path):
+    from mpf_train.run import run
+
+    cfg = _cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "logger=none", "eval_split=test"])  # tiny data: no test split
+    with pytest.raises(ValueError, match="eval_split='test': the store .* has no 'test' split"):
+        run(cfg)
+    assert not (tmp_path / "out" / "checkpoints").exists()  # no training step ran

@@ -201,3 +201,14 @@ def test_training_killed_mid_epoch_resumes_to_the_uninterrupted_result(tmp_path)
     assert worst <= 1e-6, worst
     for key in ("val/ADE", "val/minADE", "val/FDE", "val/minFDE"):
         assert resumed["metrics"][key] == pytest.approx(whole["metrics"][key], rel=1e-6, abs=1e-6), key
+
+
+def test_checkpoints_are_never_unpickled(tmp_path):
+    from mpf_train.callbacks import AtomicCheckpointIO
+
+    path = tmp_path / "last.ckpt"
+    torch.save({"state_dict": {}, "payload": Path("x")}, path)  # an object only an unpickler can rebuild
+    with pytest.raises(ValueError, match="unreadable or corrupt"):
+        AtomicCheckpointIO().load_checkpoint(path)
+    with pytest.raises(ValueError, match="refusing to unpickle"):
+        AtomicCheckpointIO().load_checkpoint(path, weights_only=False)

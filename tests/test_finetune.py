@@ -213,5 +213,5 @@ def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
 
     with pytest.raises(InstantiationException, match="does not fit the model: .*size mismatch for decoder"):
         run(_cfg(tmp_path / "b", ["experiment=finetune_fuser", *common, f"model.learned_init={other}"]))
-    with pytest.raises(InstantiationException, match="checkpoint not found"):
+    with pytest.raises(ValueError, match="config: model.learned_init = .*missing.ckpt' is not a file"):  # checked at start-up
         run(_cfg(tmp_path / "c", ["experiment=finetune_fuser", *common, f"model.learned_init={tmp_path / 'missing.ckpt'}"]))

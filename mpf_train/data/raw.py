@@ -112,6 +112,12 @@ class RawRecording:
             raise DataError(f"{where}: agent extents must be finite and > 0 (fill a documented default in the source)")
         if not (self.dt > 0):
             raise DataError(f"{where}: dt must be > 0, got {self.dt}")
+        for name in ("xy", "heading", "speed"):
+            inf = np.isinf(np.asarray(getattr(self, name), dtype=np.float64))
+            if inf.any():
+                t, a = np.argwhere(inf)[0][:2]
+                raise DataError(f"{where}: {name} holds {int(inf.sum())} infinite values (the first at frame {t}, agent "
+                                f"{self.agent_ids[a]!r}); NaN marks an absent agent, inf is not a value")
         present = np.isfinite(self.xy).all(-1)
         if np.any(present != np.isfinite(self.heading)):
             raise DataError(f"{where}: heading is missing where a position is present (or vice versa)")

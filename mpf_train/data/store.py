@@ -63,6 +63,9 @@ class StoreParams:
     lane_radius, lane_forward_offset: lanes within ``lane_radius`` of the point
         ``lane_forward_offset`` metres ahead of the agent are candidates for its sample.
     grid_cell, grid_candidates: lane grid cell (m) and candidates per cell.
+    max_speed: a step between two consecutive frames faster than this (m/s) is a glitch: the
+        frame it lands on is dropped (the track continues after it), counted as
+        ``frames_dropped_at_jumps`` in the statistics.
     """
 
     history_steps: int = 4
@@ -76,13 +79,14 @@ class StoreParams:
     lane_forward_offset: float = 15.0
     grid_cell: float = 10.0
     grid_candidates: int = 64
+    max_speed: float = 100.0
 
     def __post_init__(self) -> None:
         if self.horizon < 1 or self.history_steps < 0 or self.min_history_steps < 0:
             raise DataError(f"invalid store params: {self}")
         if self.min_history_steps > self.history_steps:
             raise DataError(f"min_history_steps ({self.min_history_steps}) > history_steps ({self.history_steps})")
-        if self.max_episode_len < 1 or self.lane_points < 2 or self.segment_length <= 0:
+        if self.max_episode_len < 1 or self.lane_points < 2 or self.segment_length <= 0 or not self.max_speed > 0:
             raise DataError(f"invalid store params: {self}")
 
 
@@ -151,12 +155,19 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
     counts: dict[str, int] = {}
     T, hmin = params.horizon, params.min_history_steps
     one_sample_tracks = 0
+    dropped_at_jumps = 0
     for r, rec in enumerate(data.recordings):
         rec.validate()
         if abs(rec.dt - data.recordings[0].dt) > 1e-9:
             raise DataError(f"recording {rec.name!r}: dt {rec.dt} differs from {data.recordings[0].dt} in the same split")
         Tr, Ar = rec.num_frames, rec.num_agents
         present = np.isfinite(rec.xy).all(-1) & np.isfinite(rec.heading)
+        # glitches: a frame reached from the previous one faster than max_speed is dropped
+        jump = np.zeros_like(present)
+        jump[1:] = present[1:] & present[:-1] & (np.linalg.norm(np.diff(rec.xy.astype(np.float64), axis=0), axis=-1)
+                                                  > params.max_speed * rec.dt)
+        present &= ~jump
+        dropped_at_jumps += int(jump.sum())
         speed = np.where(present, np.nan_to_num(rec.speed, nan=0.0), np.nan)
         trk = np.concatenate((rec.xy, rec.heading[..., None], speed[..., None]), -1).astype(np.float32)
         trk[~present] = np.nan
@@ -240,6 +251,7 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         "samples_without_lanes": int(no_lane),
         "grid_cells_saturated": int((arrays["grid_cand"][:, -1] >= 0).sum()),
         "one_sample_tracks": int(one_sample_tracks),
+        "frames_dropped_at_jumps": int(dropped_at_jumps),
         "duration_s": float(sum(max(r.num_frames - 1, 0) for r in data.recordings) * data.recordings[0].dt),
         **counts,
         **fallbacks,
