@@ -16,8 +16,6 @@ from omegaconf import OmegaConf
 from mpf_train.run import optimized_value
 from tests.test_experiments import TINY_DATA
 
-pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
-pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
 
 ROOT = Path(__file__).resolve().parents[1]
 
