@@ -66,12 +66,6 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def write_bytes_atomic(data: bytes, path: str | Path) -> Path:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-    return Path(path)
-
-
 def write_text_atomic(text: str, path: str | Path) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
@@ -82,4 +76,4 @@ def write_json_atomic(obj, path: str | Path) -> Path:
     return write_text_atomic(json.dumps(obj, indent=2, default=float), path)
 
 
-__all__ = ["atomic_path", "fsync_path", "fsync_tree", "write_bytes_atomic", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_path", "fsync_path", "fsync_tree", "write_json_atomic", "write_text_atomic"]

@@ -37,8 +37,8 @@ def _is_global_zero() -> bool:
 def _trainer(cfg: DictConfig, **kwargs) -> L.Trainer:
     """The config's Trainer, keeping the DataModule's samplers (``use_distributed_sampler=False``):
     across processes they shard the evaluation splits without padding
-    (:class:`mpf_train.data.datamodule.ShardedBatchSampler`) and the training split with a
-    seeded ``DistributedSampler``; checkpoints written atomically and durably
+    (:class:`mpf_train.data.datamodule.ShardedBatchSampler`) and give each process its share of
+    the training order (:class:`mpf_train.data.datamodule.EpochSampler`); checkpoints written atomically and durably
     (:class:`mpf_train.callbacks.AtomicCheckpointIO`)."""
     from mpf_train.callbacks import AtomicCheckpointIO
 

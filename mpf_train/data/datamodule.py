@@ -282,8 +282,8 @@ class MPFDataModule(L.LightningDataModule):
         return EpisodeDataset(split, self.sample_params, ids)
 
     def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
-        """Training (``shuffle``): a seeded random order, incomplete last batch dropped; across
-        processes a seeded ``DistributedSampler`` (its epoch set by the Trainer). Evaluation:
+        """Training (``shuffle``): :class:`EpochSampler` (a seeded order per epoch, each process
+        its share, resumed mid-epoch where the checkpoint stopped), incomplete last batch dropped. Evaluation:
         :class:`ShardedBatchSampler` (in order; across processes every item exactly once).
         The Trainers of ``mpf_train.run`` keep these samplers (``use_distributed_sampler=False``)."""
         rank, world = self._process()
