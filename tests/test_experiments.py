@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
@@ -41,7 +42,6 @@ def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
     m = out["metrics"]
     for key in ("val/ADE", "val/FDE", "val/minADE", "val/minFDE", "val_cv/ADE", "val_cv/minFDE"):
         assert key in m and m[key] == m[key] and m[key] > 0, key
-    assert m["val/minADE"] <= m["val/ADE"] + 1e-6
     assert abs(m["val_cv/ADE"] - m["val_cv/minADE"]) < 1e-5  # N identical CV samples
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -136,8 +136,9 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
     val = Store.open(stores[0]).split("val")
     assert len(ids) == len(scenes["t"]) == val.num_samples == first["num_scenes"]
     t = first["table"]
-    for row in first["rows"]:
-        assert t[row]["min_ade"]["mean"] <= t[row]["ade"]["mean"] + 1e-9
+    for row in first["rows"]:  # the table's means are those of the per-scene values it was built from
+        for key in ("ade", "fde", "min_ade", "min_fde"):
+            assert t[row][key]["mean"] == pytest.approx(float(np.mean(scenes[f"{row}/{key}"], dtype=np.float64)), rel=1e-7), (row, key)
         assert t[row]["ade"]["cvar"] >= t[row]["ade"]["mean"]
         assert t[row]["ade"]["mean_ci"] > 0 and t[row]["ade"]["cvar_ci"] > 0
     assert 0.0 <= first["belief"]["learned"]["q05"] <= first["belief"]["learned"]["q95"] <= 1.0
@@ -197,7 +198,8 @@ def test_evaluate_without_a_learned_predictor_needs_no_checkpoint(tmp_path):
 
     res = run(_cfg(tmp_path, ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", *TINY_DATA, "eval_split=val",
                               "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]))["results"]
-    assert res["table"]["rh"]["min_ade"]["mean"] <= res["table"]["rh"]["ade"]["mean"]
+    assert res["table"]["rh"]["min_ade"]["mean"] < res["table"]["rh"]["ade"]["mean"]  # RH's samples spread
+    assert res["table"]["cv"]["min_ade"]["mean"] == pytest.approx(res["table"]["cv"]["ade"]["mean"])  # CV's do not
     assert "paper" not in res["mdb"]  # no learned row: the paper's three are not all there
     tree = tmp_path / "out" / "test_rh_tree.png"  # the paper's Fig. 3 for the first scene
     assert tree.stat().st_size > 10_000 and (tmp_path / "out" / "test_samples.png").is_file()

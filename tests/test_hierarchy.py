@@ -116,7 +116,6 @@ def test_yaml_reordered_dropped_and_unknown(tmp_path):
 
 
 def test_hydra_config_picks_hierarchy():
-    hydra = pytest.importorskip("hydra")
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
@@ -129,7 +128,6 @@ def test_hydra_config_picks_hierarchy():
     assert type(model).__name__ == "RHPredictor"
     assert model.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
     assert torch.isclose(model.zeta, torch.tensor(0.25))
-    assert hydra is not None
 
 
 def test_rh_yaml_lists_every_parameter_with_the_code_defaults():

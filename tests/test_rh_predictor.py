@@ -260,15 +260,17 @@ def test_sample_api_and_boltzmann_frequencies(model):
     assert torch.equal(pred.positions, again.positions)
     with torch.no_grad():
         dist = model.branch_distribution(b)
-        many = model.sample_branches(dist, 4000, torch.Generator().manual_seed(2))
+        many = model.sample_branches(dist, 20000, torch.Generator().manual_seed(2))
     # map each sample back to its branch and compare frequencies with p = softmax(R / zeta)
     flat = dist.trajectories[..., :2].flatten(2)  # [B, K, 2T]
-    idx = torch.cdist(many.positions.flatten(2), flat).argmin(-1)  # [B, N]
-    freq = torch.stack([torch.bincount(i, minlength=flat.shape[1]) for i in idx]).float() / 4000
+    idx = torch.cdist(many.positions.flatten(2), flat).argmin(-1)  # [B, N]: the first branch with that trajectory
+    K = flat.shape[1]
+    freq = torch.stack([torch.bincount(i, minlength=K) for i in idx]).float() / 20000
     probs = dist.log_probs.exp()
-    # branches with identical trajectories can swap indices: compare by reward level instead
-    assert 0.5 * (freq - probs).abs().sum(-1).max() < 0.1 or torch.allclose(
-        (freq * dist.rewards).sum(-1), (probs * dist.rewards).sum(-1), atol=0.1)
+    # branches with identical trajectories are one outcome: pool their probabilities on the first of them
+    canonical = torch.cdist(flat, flat).argmin(-1)  # [B, K]
+    pooled = torch.zeros_like(probs).scatter_add_(1, canonical, probs)
+    assert 0.5 * (freq - pooled).abs().sum(-1).max() < 0.05  # total variation; 20,000 draws (about 0.02 measured; 0.6 against uniform)
     energy = dist.rewards / model.zeta + model.importance_weight * dist.tree.importance
     expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)

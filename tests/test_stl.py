@@ -8,7 +8,11 @@ import torch
 
 from rules import stl
 
-S = pytest.importorskip("stlcgpp.formula")
+try:  # the oracle, for the comparisons below; the hand-computed tests run without it
+    import stlcgpp.formula as S
+except ImportError:  # pragma: no cover - stlcgpp is a dev dependency
+    S = None
+needs_oracle = pytest.mark.skipif(S is None, reason="stlcgpp (the oracle) is not installed")
 
 SIG = torch.tensor([3.0, 1.0, 4.0, 1.0, 5.0, 9.0, 2.0, 6.0])
 
@@ -129,6 +133,7 @@ def _complete(f, T: int) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("approx", ["true", "logsumexp", "softmax"])
+@needs_oracle
 def test_random_formulas_against_stlcgpp(approx):
     # Only stlcgpp's maxish/minish dispatch is used (through its formulas); its
     # utils.minish_softmax / minish_logsumexp pass their arguments in the wrong order.
@@ -153,6 +158,7 @@ def test_random_formulas_against_stlcgpp(approx):
 
 
 @pytest.mark.parametrize("approx", ["true", "logsumexp", "softmax"])
+@needs_oracle
 def test_bounded_windows_match_stlcgpp_last_padding(approx):
     """Bounded windows past the end: ours holds the last value, like stlcgpp's padding='last'."""
     x = torch.randn(T := 9, generator=torch.Generator().manual_seed(1))

@@ -329,3 +329,52 @@ def test_bf16_autocast_keeps_float32_outputs_close_to_float32():
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in half.decoder_cell.parameters())
     with pytest.raises(ValueError, match="autocast must be one of"):
         Trajectron(autocast="int8")
+
+
+def test_the_hand_written_decoder_gru_equals_nn_grucell():
+    """`decode` unrolls the GRU by hand (the x and z parts of the input projection computed once);
+    the same weights in `nn.GRUCell`, fed [one-hot z, x, previous action] step by step with the
+    output layer's mean action fed back, give the same outputs."""
+    torch.manual_seed(0)
+    m = Trajectron().eval()
+    B, Z, T = 3, 4, 8
+    K, D = m.num_latents, m.x_dim
+    x = torch.randn(B, D)
+    z = torch.randint(0, K, (B, Z))
+    control0 = torch.randn(B, 2)
+    with torch.no_grad():
+        mu, log_sigma, rho = m.decode(x, z, control0, T)
+        onehot = torch.nn.functional.one_hot(z, K).float()  # [B, Z, K]
+        ctx = torch.cat((onehot, x[:, None].expand(B, Z, D)), -1).reshape(B * Z, K + D)
+        h = m.decoder_init(ctx)
+        action = control0[:, None].expand(B, Z, 2).reshape(B * Z, 2)
+        outs = []
+        for _ in range(T):
+            h = m.decoder_cell(torch.cat((ctx, action), -1), h)
+            out = m.decoder_out(h)
+            action = out[:, :2]
+            outs.append(out)
+        ref = torch.stack(outs, 1).reshape(B, Z, T, 5)
+    torch.testing.assert_close(mu, ref[..., :2], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(log_sigma, ref[..., 2:4].clamp(*m.log_sigma_range), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(rho, 0.999 * torch.tanh(ref[..., 4]), rtol=1e-5, atol=1e-5)
+
+
+def test_no_predictor_reads_the_future_when_sampling():
+    """`sample` of every predictor gives the same draws whether the ground-truth future is the real
+    one, shifted by 100 m, or NaN: it never reads `batch.fut` (nor its mask)."""
+    import dataclasses
+
+    from models.constant_velocity import ConstantVelocity
+    from models.rh_predictor import RHPredictor
+
+    torch.manual_seed(0)
+    batch = make_synthetic_batch(6, seed=5)
+    changed = [dataclasses.replace(batch, fut=batch.fut + 100.0),
+               dataclasses.replace(batch, fut=torch.full_like(batch.fut, float("nan")), fut_mask=torch.zeros_like(batch.fut_mask))]
+    for model in (Trajectron().eval(), RHPredictor().eval(), ConstantVelocity()):
+        with torch.no_grad():
+            ref = model.sample(batch, 20, generator=torch.Generator().manual_seed(3))
+            for other in changed:
+                out = model.sample(other, 20, generator=torch.Generator().manual_seed(3))
+                assert torch.equal(out.positions, ref.positions) and torch.equal(out.headings, ref.headings), type(model).__name__
