@@ -86,10 +86,12 @@ def test_default_yaml_matches_code_default():
     h = RuleHierarchy.from_yaml(ROOT / "configs/rules/default.yaml")
     d = RuleHierarchy.default()
     assert h.names == d.names == ["collision", "lane_keeping", "lane_heading", "speed_limit"]
-    for a, b in zip(h.rules, d.rules):
-        assert torch.isclose(a.scale, b.scale)
-        assert vars(a).get("threshold") == vars(b).get("threshold")
-    assert h.base == d.base > 2
+    for a, b in zip(h.rules, d.rules):  # every setting of every rule, not only some
+        public = lambda r: {k: repr(v) for k, v in vars(r).items() if not k.startswith("_") and k != "training"}  # noqa: E731
+        assert public(a) == public(b) and public(a), a.name
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa), a.name
+    assert (h.base, h.step_sharpness) == (d.base, d.step_sharpness) and h.base > 2
 
 
 def test_yaml_reordered_dropped_and_unknown(tmp_path):
