@@ -103,3 +103,16 @@ def test_config_typo_is_an_error():
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         with pytest.raises(Exception, match="max_neighbours"):
             compose(config_name="train", overrides=["data.sample.max_neighbours=3"])
+
+
+def test_split_windows_closer_than_history_plus_future_are_an_error(tmp_path):
+    """SUMO splits are windows of one simulation: a gap under (history + horizon) x dt would let a
+    sample of one split see frames of the next. The defaults: 60 s apart for 6 s needed."""
+    from mpf_train.data.raw import DataError
+    from mpf_train.data.sumo import SumoSource
+
+    close = SumoSource(network="cologne1", duration=240, splits={"train": [0, 150], "val": [153, 240]})
+    with pytest.raises(DataError, match=r"'train' and 'val' split windows are 3 s apart, less than .* = 6 s"):
+        MPFDataModule(close, store_dir=str(tmp_path))
+    far = SumoSource(network="cologne1", duration=240, splits={"train": [0, 150], "val": [156, 240]})
+    MPFDataModule(far, store_dir=str(tmp_path))  # exactly history + future apart: allowed

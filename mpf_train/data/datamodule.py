@@ -237,6 +237,24 @@ class MPFDataModule(L.LightningDataModule):
         self.episode_test: str | None = None
         self.store: Store | None = None
         self._verified = False
+        self._check_split_gaps()
+
+    def _check_split_gaps(self) -> None:
+        """Sources that cut splits from one timeline (``splits`` windows in s, ``dt``): windows
+        closer than history + future steps would let a sample of one split see frames of the
+        next, so they are an error (naming the two splits and both numbers)."""
+        windows = getattr(self.source, "splits", None)
+        dt = getattr(self.source, "dt", None)
+        if not isinstance(windows, dict) or not dt or not all(
+                isinstance(v, (list, tuple)) and len(v) == 2 for v in windows.values()):
+            return
+        need = (self.store_params.history_steps + self.store_params.horizon) * float(dt)
+        spans = sorted((float(v[0]), float(v[1]), k) for k, v in windows.items())
+        for (_, a1, a), (b0, _, b) in zip(spans, spans[1:]):
+            if b0 - a1 < need - 1e-9:
+                raise DataError(f"the {a!r} and {b!r} split windows are {b0 - a1:g} s apart, less than history + future = "
+                                f"({self.store_params.history_steps} + {self.store_params.horizon}) x {float(dt):g} s = {need:g} s: "
+                                "move them apart (data.source.splits)")
 
     # ------------------------------------------------------------------ store
     def prepare_data(self) -> None:
