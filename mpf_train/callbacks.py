@@ -67,12 +67,20 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         writes needs it, and unpickling a file runs whatever code it holds)."""
         if weights_only is False:
             raise ValueError(f"refusing to unpickle {path}: checkpoints load with weights_only=True")
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
-        try:
-            return torch.load(path, map_location=map_location or "cpu", weights_only=True)
-        except Exception as exc:
-            raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+        return read_checkpoint(path, map_location or "cpu")
 
 
-__all__ = ["AtomicCheckpointIO", "LastCheckpoint"]
+def read_checkpoint(path, map_location: Any = "cpu") -> dict[str, Any]:
+    """A checkpoint read with ``weights_only=True``; a missing file is a ``FileNotFoundError``, an
+    unreadable one (or one without a ``state_dict``) a ``ValueError``, both naming the file."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        ckpt["state_dict"]
+    except Exception as exc:
+        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+    return ckpt
+
+
+__all__ = ["AtomicCheckpointIO", "LastCheckpoint", "read_checkpoint"]

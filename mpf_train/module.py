@@ -559,13 +559,10 @@ def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto") -> di
     path = Path(ckpt_path)
     if scope not in LOAD_SCOPES:
         raise ValueError(f"load scope must be one of {LOAD_SCOPES}, got {scope!r}")
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        state = ckpt["state_dict"]
-    except Exception as exc:
-        raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
+    from mpf_train.callbacks import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    state = ckpt["state_dict"]
     train_mode = (ckpt.get("hyper_parameters") or {}).get("train_mode", "learned")
     if scope == "auto":
         scope = "all" if train_mode == "fused" else "learned"
