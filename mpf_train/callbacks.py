@@ -67,17 +67,21 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         writes needs it, and unpickling a file runs whatever code it holds)."""
         if weights_only is False:
             raise ValueError(f"refusing to unpickle {path}: checkpoints load with weights_only=True")
-        return read_checkpoint(path, map_location or "cpu")
+        # not every file written through here is a full checkpoint (ddp_spawn hands the weights back
+        # as a bare state dict), so no "state_dict" key is required
+        return read_checkpoint(path, map_location or "cpu", require_state_dict=False)
 
 
-def read_checkpoint(path, map_location: Any = "cpu") -> dict[str, Any]:
+def read_checkpoint(path, map_location: Any = "cpu", require_state_dict: bool = True) -> dict[str, Any]:
     """A checkpoint read with ``weights_only=True``; a missing file is a ``FileNotFoundError``, an
-    unreadable one (or one without a ``state_dict``) a ``ValueError``, both naming the file."""
+    unreadable one (or, with ``require_state_dict``, one without a ``state_dict``) a
+    ``ValueError``, both naming the file."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
-        ckpt["state_dict"]
+        if require_state_dict:
+            ckpt["state_dict"]
     except Exception as exc:
         raise ValueError(f"checkpoint {path} is unreadable or corrupt ({type(exc).__name__}: {exc})") from exc
     return ckpt
