@@ -1,10 +1,11 @@
 """Data-layer figures (issue targets in brackets); the last line printed is one JSON object.
 
 1. ``cologne8``, one simulated hour: simulate + build the store + index, wall seconds [<= 60].
-2. Sample batches (B = 256) from the warm store, samples/s: in the main process and through
-   the DataLoader with 2 workers [>= 20,000]. Median of several runs.
+2. Sample batches (B = 256) from the warm store, samples/s: in the main process [>= 25,000]
+   and through the DataLoader with 2 workers. Median of several runs.
 3. ``ingolstadt21``, one simulated hour (~2 M agent-steps): peak resident memory of a fresh
-   process that simulates and builds the store [<= 4 GB].
+   process that simulates and builds the store [<= 2 GB], and the store's track rows against
+   the frames x agents cells a dense layout would hold.
 
 Usage: ``python benchmarks/bench_data.py [--skip-ingolstadt] [--repeats 5]``
 """
@@ -46,7 +47,8 @@ def child_peak(network: str) -> None:
         seconds, stats = build_hour(network, tmp)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     steps = sum(s["agent_steps"] for s in stats.values())
-    print(json.dumps({"seconds": seconds, "peak_bytes": peak, "agent_steps": steps}))
+    rows = sum(s["track_rows"] for s in stats.values())
+    print(json.dumps({"seconds": seconds, "peak_bytes": peak, "agent_steps": steps, "track_rows": rows}))
 
 
 def main() -> None:
@@ -103,8 +105,9 @@ def main() -> None:
         out["ingolstadt21_hour_build_s"] = round(child["seconds"], 1)
         out["ingolstadt21_agent_steps"] = child["agent_steps"]
         out["ingolstadt21_peak_rss_gb"] = round(child["peak_bytes"] / 1e9, 2)
+        out["ingolstadt21_track_rows"] = child["track_rows"]
         print(f"ingolstadt21 1 h: {child['agent_steps']:,} agent-steps, build {child['seconds']:.1f} s, peak RSS {out['ingolstadt21_peak_rss_gb']} GB")
-    out["targets"] = {"cologne8_hour_build_s": "<= 60", "samples_per_s": ">= 20000", "ingolstadt21_peak_rss_gb": "<= 4"}
+    out["targets"] = {"cologne8_hour_build_s": "<= 60", "samples_per_s_main_process": ">= 25000", "ingolstadt21_peak_rss_gb": "<= 2"}
     print(json.dumps(out))
 
 

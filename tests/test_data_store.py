@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.geometry import agent_to_world, heading_to_agent, heading_to_world, world_to_agent
+from geometry.frames import agent_to_world, heading_to_agent, heading_to_world, world_to_agent
 from mpf_train.data.datamodule import EpisodeDataset, SampleDataset
+from mpf_train.data.lanes import OX, OY
 from mpf_train.data.raw import DataError, RawLanes
 from mpf_train.data.samples import SampleParams
 from mpf_train.data.store import CorruptStoreError, Store, StoreParams, get_or_build
@@ -79,9 +80,9 @@ def test_corrupt_cache_is_rebuilt(tmp_path, fake_source, damage):
 
 
 def test_stale_temporary_folders_are_removed(tmp_path, fake_source):
-    from mpf_train.data.store import store_path
+    from mpf_train.data.store import code_hash, store_path
 
-    path = store_path(tmp_path, "fake", fake_source.describe(), StoreParams())
+    path = store_path(tmp_path, "fake", fake_source.describe(), StoreParams(), code_hash(fake_source))
     stale = tmp_path / f".{path.name}.tmp-99999-1"
     (stale / "train").mkdir(parents=True)
     get_or_build(fake_source, tmp_path)
@@ -194,8 +195,9 @@ def test_sample_frames_and_velocities(tmp_path, fake_source):
     assert torch.allclose(h[:, :, 7], torch.ones_like(h[:, :, 7]))
     fut = b.fut[full]
     assert torch.allclose(fut[:, :, 0], 5.0 * torch.arange(1, 9).float().expand_as(fut[:, :, 0]), atol=1e-3)
-    # agent frame -> world reproduces the recorded track
-    world = agent_to_world(b.fut[a0][..., :2], b.origin[a0][:, None])
+    # agent frame -> world (+ the map's offset) reproduces the recorded track
+    offset = torch.from_numpy(np.asarray(split["maps"][0, OX : OY + 1], dtype=np.float32))
+    world = agent_to_world(b.fut[a0][..., :2], b.origin[a0][:, None]) + offset
     t = b.t[a0]
     expect_x = 10.0 * (t[:, None] + torch.arange(1, 9)) * 0.5 + 5.0
     assert torch.allclose(world[..., 0], expect_x.float(), atol=1e-3)

@@ -116,3 +116,44 @@ def test_split_windows_closer_than_history_plus_future_are_an_error(tmp_path):
         MPFDataModule(close, store_dir=str(tmp_path))
     far = SumoSource(network="cologne1", duration=240, splits={"train": [0, 150], "val": [156, 240]})
     MPFDataModule(far, store_dir=str(tmp_path))  # exactly history + future apart: allowed
+
+
+def test_empty_or_missing_evaluation_splits_are_clear_errors(tmp_path):
+    """A val or test split without samples (or absent from the store) is a DataError when it is
+    used, like an empty train split, not an empty loop that reports nothing."""
+    from mpf_train.data.raw import DataError
+    from tests.conftest import make_recording
+
+    short = make_recording(name="short")
+    short.xy, short.heading, short.speed = short.xy[:9], short.heading[:9], short.speed[:9]  # < 1 past + 8 future frames
+    src = FakeSource({"train": [make_recording()], "val": [short], "test": [short]}, tag="empty-eval")
+    dm = MPFDataModule(src, store_dir=str(tmp_path), batch_size=16, eval_batch_size=16)
+    dm.prepare_data()
+    dm.setup("fit")
+    with pytest.raises(DataError, match=r"'val' split \(val\) .* has no samples"):
+        dm.val_dataloader()
+    with pytest.raises(DataError, match=r"'test' split \(test\) .* has no samples"):
+        dm.test_dataloader()
+    dm2 = MPFDataModule(FakeSource({"train": [make_recording()]}, tag="no-test"), store_dir=str(tmp_path), eval_batch_size=16)
+    dm2.prepare_data()
+    with pytest.raises(DataError, match=r"has no split 'test' \(data.test_split\); it has \['train'\]"):
+        dm2.test_dataloader()
+
+
+def test_no_dataset_config_evaluates_on_its_model_selection_split():
+    """In every data config, val (model selection) and test are different splits, loaded from
+    different data (split windows / trajdata tags), so a test score is never selected on."""
+    import yaml
+
+    for path in sorted(Path(CONFIGS, "data").glob("*.yaml")):
+        cfg = yaml.safe_load(path.read_text())
+        val, test = cfg.get("val_split", "val"), cfg.get("test_split", "test")
+        assert val != test, f"{path.name}: val_split and test_split are both {val!r}"
+        src = cfg["source"]
+        for key in ("desired_data", "splits"):
+            parts = src.get(key) or {}
+            if isinstance(parts, dict) and val in parts and test in parts:
+                assert parts[val] != parts[test], f"{path.name}: {key} gives val and test the same data"
+        held = (src.get("holdout") or {}).get(val)
+        if held is not None:
+            assert held["from"] != test, f"{path.name}: val is held out of the test split"

@@ -142,7 +142,7 @@ def test_worker_copies_share_the_memory_mapped_store(tmp_path):
     assert len(blob) < 20_000
     copy = pickle.loads(blob)
     reopened = copy.split.arrays
-    assert all(isinstance(a, np.memmap) and not a.flags.writeable for a in reopened.values())
+    assert all(isinstance(a.base, np.memmap) and not a.flags.writeable for a in reopened.values())  # views of the maps
     np.testing.assert_array_equal(reopened["samples"], arrays["samples"])
 
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("pyarrow")
+import pyarrow  # noqa: F401  (a dependency of the project: no skip)
 
 from mpf_train.data.files_source import FilesSource, write_files  # noqa: E402
 from mpf_train.data.raw import DataError  # noqa: E402
@@ -77,7 +77,7 @@ def test_round_trip(tmp_path):
     np.testing.assert_allclose(lanes_out.polylines[0], [[0, 0], [150, 0], [300, 0]])
     np.testing.assert_allclose(lanes_out.speed_limit, [13.9, src.default_speed_limit, 13.9], rtol=1e-6)
     np.testing.assert_allclose(lanes_out.width, [3.5, 3.5, src.default_lane_width], rtol=1e-6)
-    assert lanes_out.fallbacks == {"lanes_default_speed_limit": 1, "lanes_default_width": 1}
+    assert lanes_out.fallbacks == {"lanes_default_speed_limit": 1, "lanes_default_width": 1, "lane_successors_outside_map": 0}
     lanes_out.validate("town")
     # cache identity: describe() changes when a file changes
     d0 = src.describe()
@@ -92,20 +92,24 @@ def test_speed_derived_and_default_type(tmp_path):
     out = FilesSource(path=write(tmp_path, tracks, lanes), default_split="test").build()
     assert list(out) == ["test"]
     r1 = next(r for r in out["test"].recordings if r.name == "r1")
-    np.testing.assert_allclose(r1.speed[:, 1], 10.0, rtol=1e-4)
+    # backward differences; a track's first row has no past: unknown (NaN, the store uses 0)
+    assert np.isnan(r1.speed[0]).all()
+    np.testing.assert_allclose(r1.speed[1:, 1], 10.0, rtol=1e-4)
+    np.testing.assert_allclose(r1.speed[1:, 0], 4.0, rtol=1e-4)
     assert r1.counts["agents_default_type"] == 2
-    assert r1.counts["track_rows_speed_from_positions"] == 82
+    assert r1.counts["track_rows_speed_from_positions"] == 80
+    assert r1.counts["track_rows_speed_unknown"] == 2
 
 
 def test_split_folders_and_fractions(tmp_path):
     tracks, lanes = make_tables()
     del tracks["split"]
-    sel = [i for i, r in enumerate(tracks["recording"]) if r == "r1"]
-    sub = {k: [v[i] for i in sel] for k, v in tracks.items()}
-    write_files(tmp_path / "train", sub, lanes)
-    write_files(tmp_path / "test", sub, lanes)
+    for split, rec in (("train", "r1"), ("test", "r2")):
+        sel = [i for i, r in enumerate(tracks["recording"]) if r == rec]
+        write_files(tmp_path / split, {k: [v[i] for i in sel] for k, v in tracks.items()}, lanes)
     out = FilesSource(path=tmp_path).build()
     assert sorted(out) == ["test", "train"]
+    assert [r.name for r in out["train"].recordings] == ["r1"] and [r.name for r in out["test"].recordings] == ["r2"]
     folder2 = tmp_path / "flat"
     write_files(folder2, tracks, lanes)
     out = FilesSource(path=folder2, split_fractions={"train": 0.5, "val": 0.5}).build()
@@ -198,10 +202,17 @@ def test_lane_speed_kmh(tmp_path):
     _err(tmp_path, tracks, lanes, "looks like km/h")
 
 
-def test_unknown_successor(tmp_path):
+def test_successor_outside_cropped_map_is_dropped_and_counted(tmp_path):
+    """A map cropped to a region links to lanes outside the file: those links are dropped and
+    counted (the statistics table shows them), the rest of the map is kept."""
     tracks, lanes = make_tables()
-    lanes["successors"][0] = ["zz"]
-    _err(tmp_path, tracks, lanes, r"lane 'a' \(row 0\) has successor 'zz'")
+    lanes["successors"][0] = ["zz", "b", "yy"]
+    lanes["successors"][1] = ["zz"]
+    out = FilesSource(path=write(tmp_path, tracks, lanes)).build()
+    town = out["train"].maps["town"]
+    assert town.successors == [[1], [], []]
+    assert town.fallbacks["lane_successors_outside_map"] == 3
+    town.validate("town")
 
 
 def test_missing_map(tmp_path):

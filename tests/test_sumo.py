@@ -6,17 +6,22 @@ import math
 import numpy as np
 import pytest
 
-from mpf_train.data.raw import DataError
+from mpf_train.data.raw import DataError, SplitData
 from mpf_train.data.store import get_or_build
 from mpf_train.data.sumo import SumoSource, read_lanes, resolve_network, split_tracks, sumo_pose_to_centre
 
 SHORT = dict(network="cologne1", duration=240.0, splits={"train": [0.0, 150.0], "val": [160.0, 240.0]})
 
 
+def _dense(splits: dict) -> dict:
+    """The SUMO source's (sparse) recordings as dense ``[T, A]`` ones, for these checks."""
+    return {k: SplitData([r.dense() for r in d.recordings], d.maps) for k, d in splits.items()}
+
+
 @pytest.fixture(scope="module")
 def cologne1():
     src = SumoSource(**SHORT, seed=3)
-    return src, src.build()
+    return src, _dense(src.build())
 
 
 def test_bumper_to_centre_and_angle_convention():
@@ -76,16 +81,16 @@ def test_splits_are_disjoint_windows(cologne1):
 
 def test_deterministic_for_a_seed(cologne1):
     _, a = cologne1
-    b = SumoSource(**SHORT, seed=3).build()
-    c = SumoSource(**SHORT, seed=4).build()
+    b = _dense(SumoSource(**SHORT, seed=3).build())
+    c = _dense(SumoSource(**SHORT, seed=4).build())
     ra, rb, rc = (x["train"].recordings[0] for x in (a, b, c))
     assert np.array_equal(ra.xy, rb.xy, equal_nan=True) and ra.agent_ids == rb.agent_ids
     assert ra.xy.shape != rc.xy.shape or not np.array_equal(ra.xy, rc.xy, equal_nan=True)
 
 
 def test_observation_noise_and_imperfection_configurable():
-    quiet = SumoSource(**SHORT, seed=3, obs_noise_std=0.0).build()["train"].recordings[0]
-    noisy = SumoSource(**SHORT, seed=3, obs_noise_std=0.3).build()["train"].recordings[0]
+    quiet = SumoSource(**SHORT, seed=3, obs_noise_std=0.0).build()["train"].recordings[0].dense()
+    noisy = SumoSource(**SHORT, seed=3, obs_noise_std=0.3).build()["train"].recordings[0].dense()
     diff = (noisy.xy - quiet.xy)[np.isfinite(quiet.xy)]
     assert 0.2 < diff.std() < 0.4
 
@@ -176,5 +181,5 @@ def test_user_network_files():
     net, routes, begin, _ = resolve_network("cologne1", None, None)
     src = SumoSource(net_file=str(net), route_files=[str(r) for r in routes], begin=begin, duration=120.0, splits={"train": [0.0, 120.0]})
     assert src.name == "cologne1" and src.describe()["network"] is None
-    rec = src.build()["train"].recordings[0]
+    rec = src.build()["train"].recordings[0].dense()
     assert rec.num_agents > 5 and np.isfinite(rec.xy).any()

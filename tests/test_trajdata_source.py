@@ -77,7 +77,12 @@ def test_tracks_round_trip(built):
                 np.testing.assert_allclose(rec.xy[present, a], exp[present, :2], atol=1e-3, err_msg=agent)
                 dh = np.angle(np.exp(1j * (rec.heading[present, a] - exp[present, 2])))
                 assert np.abs(dh).max() < 1e-4, agent
-                np.testing.assert_allclose(rec.speed[present, a], exp[present, 3], atol=1e-3, err_msg=agent)
+                # speeds: as recorded, except at a track's first frame (unknown: trajdata may derive
+                # it from the next frame)
+                first = present & ~np.concatenate([[False], present[:-1]])
+                assert np.isnan(rec.speed[first, a]).all(), agent
+                later = present & ~first
+                np.testing.assert_allclose(rec.speed[later, a], exp[later, 3], atol=1e-3, err_msg=agent)
                 if truth.types[agent] == "car":
                     assert rec.agent_type[a] == VEHICLE
                     np.testing.assert_allclose(rec.extent[a], truth.extents[agent], atol=1e-5)
@@ -130,14 +135,15 @@ def test_store_from_trajdata(built, tmp_path):
     assert stats["lanes_default_speed_limit"] == 3 and stats["recordings"] == 2
     assert stats["samples_without_lanes"] == 0
     batch = SampleAssembler(split).assemble(np.arange(split.num_samples))
+    offset = np.asarray(split["maps"])[0, 8:10]
     names = split.names
     samples = np.asarray(split["samples"])
     for row, (r, a, t) in enumerate(samples):
         scene = names["recordings"][r].split("/")[1]
-        agent = names["agents"][int(split["rec"][r, 3]) + a]
+        agent = names["agents"][int(split["rec"][r, 2]) + a]  # rec column AGENT_OFF
         exp = truth.tracks[scene][agent][::STRIDE]
-        # origin = the agent's world pose at t; the future in the agent frame matches the truth
-        np.testing.assert_allclose(batch.origin[row, :2].numpy(), exp[t, :2], atol=1e-3)
+        # origin = the agent's world pose at t (relative to the map offset); the future in the agent frame matches the truth
+        np.testing.assert_allclose(batch.origin[row, :2].numpy() + offset, exp[t, :2], atol=1e-3)
         c, s = math.cos(exp[t, 2]), math.sin(exp[t, 2])
         d = exp[t + 1 : t + 1 + params.horizon, :2] - exp[t, :2]
         local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], -1)
@@ -234,6 +240,80 @@ def test_configs_compose(config, tmp_path, monkeypatch):
         pytest.importorskip("trajdata")
         from hydra.utils import instantiate
 
-        write_interaction_fixture(tmp_path / "ds", num_cases=1)
+        write_interaction_fixture(tmp_path / "ds", num_cases=2)
         out = instantiate(cfg.data.source).build()
-        assert sorted(out) == ["train", "val"] and len(out["val"].recordings) == 1
+        # INTERACTION's val set is the test split; model selection holds out training scenes
+        assert sorted(out) == ["test", "train", "val"] and len(out["test"].recordings) == 2
+        assert len(out["val"].recordings) == 1 and len(out["train"].recordings) == 1
+        assert not {r.name for r in out["val"].recordings} & {r.name for r in out["train"].recordings}
+
+
+def test_describe_follows_the_data_content(built):
+    """Editing a csv in place changes the store key, though the top folder's mtime is restored."""
+    import os
+
+    _, src, _, root = built
+    data = root / "data"
+    d0 = src.describe()
+    csv = sorted(data.glob("train/*.csv"))[0]
+    st = os.stat(data)
+    text = csv.read_text()
+    try:
+        csv.write_text(text.replace(",", ", ", 1))
+        os.utime(data, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert src.describe()["data_dirs"] != d0["data_dirs"]
+    finally:
+        csv.write_text(text)
+    assert src.describe()["data_dirs"] == d0["data_dirs"]
+
+
+def test_later_frames_do_not_change_inputs(built, tmp_path):
+    """Source level: perturbing every csv row after 0.5 s frame t (positions, velocities,
+    headings) leaves the inputs of every sample at <= t unchanged."""
+    import torch
+
+    from mpf_train.data.samples import SampleAssembler
+    from mpf_train.data.store import StoreParams, get_or_build
+    import pandas as pd
+
+    truth, _, _, root = built
+    t_star = 4  # 0.5 s frames; csv frame_id = 1 + 5 t
+    pert = tmp_path / "data"
+    shutil.copytree(root / "data", pert)
+    g = np.random.default_rng(0)
+    for csv in pert.glob("*/*.csv"):
+        df = pd.read_csv(csv)
+        late = df["frame_id"].to_numpy() > 1 + STRIDE * t_star
+        for col, sd in (("x", 1.0), ("y", 1.0), ("vx", 2.0), ("vy", 2.0), ("psi_rad", 0.3)):
+            df.loc[late, col] = df.loc[late, col] + g.normal(0, sd, int(late.sum()))
+        df.to_csv(csv, index=False)
+    params = StoreParams(history_steps=2, horizon=4, min_history_steps=1)
+    splits = []
+    for data_dir, cache in ((root / "data", root / "cache"), (pert, tmp_path / "cache")):
+        splits.append(get_or_build(_source(data_dir, cache), tmp_path / "store", params).split("train"))
+    a, b = splits
+    assert a.path != b.path
+
+    def keyed(split):
+        s = np.asarray(split["samples"])
+        names = split.names
+        keys = [(names["recordings"][r], names["agents"][int(split["rec"][r, 2]) + aa], int(t)) for r, aa, t in s]
+        return {k: i for i, k in enumerate(keys) if k[-1] <= t_star}, SampleAssembler(split).assemble(np.arange(len(s)))
+
+    ka, ba = keyed(a)
+    kb, bb = keyed(b)
+    assert ka.keys() == kb.keys() and len(ka) > 4
+    ia, ib = torch.tensor(list(ka.values())), torch.tensor([kb[k] for k in ka])
+    for name, va in ba.tensors():
+        if name in ("fut", "fut_mask", "recording", "agent"):
+            continue
+        assert torch.allclose(va[ia], getattr(bb, name)[ib], atol=1e-5), name
+
+
+def test_dt_below_the_native_step_is_refused(built, tmp_path):
+    """trajdata would interpolate between recorded frames (every input between two frames
+    would see the later one): refused, naming both steps."""
+    _, _, _, root = built
+    src = _source(root / "data", tmp_path / "cache", dt=0.05)
+    with pytest.raises(DataError, match=r"dt = 0.05 s is below interaction_multi's native step 0.1 s"):
+        src.build()

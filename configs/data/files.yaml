@@ -13,6 +13,11 @@ source:
   default_lane_width: 3.5
   lane_radius: 20.0
   min_lane_coverage: 0.5
+  allowed_splits: [train, val, test]  # other split names in the files are an error
+  time_tol: 0.25            # a timestamp may be this fraction of the time step off its frame (jitter)
+  max_time_gap: 300.0       # s: a recording with no row for longer is an error (stray timestamp)
+  max_dense_factor: 1000.0  # frames x agents of a recording may be at most this many times its rows
+  max_lane_gap: 5000.0      # m: lanes this far from the rest of their map are an error (degrees?)
   name: null
 store_dir: ${paths.data_dir}/store
 store:

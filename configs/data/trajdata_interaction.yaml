@@ -1,7 +1,9 @@
 # INTERACTION (multi-agent prediction layout) through trajdata 1.4.0 (trajdata extra; lanelet2 included).
 # data_dir: the folder with train/, val/ (<NAME>_<split>.csv) and maps/ (<NAME>.osm).
 # INTERACTION cases are 4 s long (8 frames at 0.5 s): 1 s of history and 2.5 s of future fit,
-# not the paper's 4 s horizon. Evaluation uses val (test_split: val; the test set has no futures).
+# not the paper's 4 s horizon. INTERACTION's own test set has no futures, so its val set is the
+# test split, and model selection uses a held-out 10 % of the training scenes (split val, a
+# fixed seeded choice of scenes): val and test never share a scene.
 _target_: mpf_train.data.datamodule.MPFDataModule
 # set on the command line: data.data_dir=/path/to/dataset
 data_dir: ???
@@ -10,7 +12,9 @@ source:
   name: trajdata_interaction
   desired_data:
     train: [interaction_multi-train]
-    val: [interaction_multi-val]
+    test: [interaction_multi-val]
+  holdout:
+    val: {from: train, fraction: 0.1}
   data_dirs:
     interaction_multi: ${data.data_dir}
   dt: 0.5
@@ -56,5 +60,3 @@ limit_eval_episodes: null     # evaluate (MPF over episodes): n episodes evenly 
 train_windows: null           # finetune_fuser: train on windows of this many steps of the training episodes
 windows_per_batch: 32
 episode_validation: false     # validate on episodes (MPF) instead of sample batches
-# INTERACTION's test set has no futures: evaluate on val
-test_split: val

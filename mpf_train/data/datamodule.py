@@ -279,8 +279,25 @@ class MPFDataModule(L.LightningDataModule):
         return (int(trainer.global_rank), int(trainer.world_size)) if trainer is not None else (0, 1)
 
     def split(self, which: str) -> StoreSplit:
+        """The store split serving ``which`` (``train``/``val``/``test`` or a split name); a
+        split the store does not have is a :class:`DataError` naming the ones it has."""
         self.setup()
-        return self.store.split(self.split_names.get(which, which))
+        name = self.split_names.get(which, which)
+        if name not in self.store.split_names:
+            hint = f" (data.{which}_split)" if which in self.split_names else ""
+            raise DataError(f"the store {self.store.path} has no split {name!r}{hint}; it has {self.store.split_names}: "
+                            "define it in the data source (its splits / desired_data) or choose one of those")
+        return self.store.split(name)
+
+    def _nonempty(self, ds: Dataset, which: str, what: str = "samples") -> Dataset:
+        """``ds``, or a :class:`DataError` when the split has nothing to serve (like the train split)."""
+        if len(ds) == 0:
+            raise DataError(
+                f"the {self.split_names.get(which, which)!r} split ({which}) of {self.store.path} has no {what}: its tracks are "
+                f"shorter than {self.store_params.min_history_steps} history + {self.store_params.horizon} future steps, or it "
+                "has no recordings long enough; enlarge it in the data source or point data."
+                f"{which}_split at another split")
+        return ds
 
     def stats(self) -> dict[str, dict]:
         self.setup()
@@ -346,14 +363,16 @@ class MPFDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         if self.episode_validation:
             return self.episode_dataloader("val")
-        return self._loader(self.sample_dataset("val", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
+        ds = self._nonempty(self.sample_dataset("val", self.limit_eval_samples), "val")
+        return self._loader(ds, self.eval_batch_size, shuffle=False)
 
     def test_dataloader(self) -> DataLoader:
         """Sample batches of the test split, or, when ``episode_test`` names a split (set by
         ``experiment=evaluate``), that split's episodes for MPF."""
         if self.episode_test is not None:
             return self.episode_dataloader(self.episode_test)
-        return self._loader(self.sample_dataset("test", self.limit_eval_samples), self.eval_batch_size, shuffle=False)
+        ds = self._nonempty(self.sample_dataset("test", self.limit_eval_samples), "test")
+        return self._loader(ds, self.eval_batch_size, shuffle=False)
 
     def episode_dataloader(self, which: str = "val") -> DataLoader:
         """Episodes of ``which`` in order, ``episodes_per_batch`` per :class:`EpisodeBatch`."""

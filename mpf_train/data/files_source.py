@@ -8,7 +8,13 @@ column and row. Layout of ``path``:
   ``split`` column, else from ``split_fractions`` (by a stable hash of the recording id), else
   every recording goes to ``default_split``;
 - or a folder with one sub-folder per split (``train/tracks.parquet``, ``val/tracks.parquet``,
-  ...) and either one shared ``lanes.parquet`` at the top or one per split folder.
+  ...) and either one shared ``lanes.parquet`` at the top or one per split folder (not both
+  layouts in one folder; a recording in two split folders is an error naming both).
+
+Split names must be among ``allowed_splits``. Recordings are handed to the store with float64
+positions, dense (:class:`RawRecording`) or, where mostly empty as frames x agents, one row per
+agent-step (:class:`SparseRecording`); speeds missing in the file are backward differences,
+never from later rows.
 """
 from __future__ import annotations
 
@@ -17,11 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from models.batch import AGENT_TYPES, VEHICLE
-from mpf_train.data.raw import DataError, RawLanes, RawRecording, SplitData
+from models.batch import VEHICLE
+from mpf_train.data.raw import DataError, RawLanes, RawRecording, SparseRecording, SplitData
 from mpf_train.data.validate_files import (
     TrackColumns,
-    check_lanes_near_agents,
+    coverage_error,
+    group_median,
+    lane_coverage_by_group,
     read_table,
     validate_lanes,
     validate_tracks,
@@ -52,6 +60,15 @@ class FilesSource:
         default_speed_limit, default_lane_width: for lanes without them (counted).
         lane_radius, min_lane_coverage: every recording must have at least this fraction of its
             agent positions within about ``lane_radius`` m of a lane of its map.
+        allowed_splits: the split names a file may use (folders, ``split`` column,
+            ``split_fractions``, ``default_split``); others are an error (a typo would otherwise
+            make a split the data module never reads).
+        time_tol: a timestamp may be this fraction of the time step off its frame (jitter).
+        max_time_gap: s; a recording with no row for longer is an error (a stray timestamp).
+        max_dense_factor: a recording whose frames x agents exceed this multiple of its rows is
+            an error (its dense arrays would blow up memory).
+        max_lane_gap: m; lanes this far from the rest of their map are an error (e.g. one lane
+            in degrees in a metric map; the lane grid covers the map's bounding box).
     """
 
     def __init__(
@@ -65,6 +82,11 @@ class FilesSource:
         default_lane_width: float = 3.5,
         lane_radius: float = 20.0,
         min_lane_coverage: float = 0.5,
+        allowed_splits: tuple[str, ...] | list[str] = ("train", "val", "test"),
+        time_tol: float = 0.25,
+        max_time_gap: float = 300.0,
+        max_dense_factor: float = 1000.0,
+        max_lane_gap: float = 5000.0,
         name: str | None = None,
     ) -> None:
         self.path = Path(path).expanduser()
@@ -82,6 +104,15 @@ class FilesSource:
         self.default_lane_width = float(default_lane_width)
         self.lane_radius = float(lane_radius)
         self.min_lane_coverage = float(min_lane_coverage)
+        self.allowed_splits = tuple(str(v) for v in allowed_splits)
+        self.time_tol = float(time_tol)
+        self.max_time_gap = float(max_time_gap)
+        self.max_dense_factor = float(max_dense_factor)
+        self.max_lane_gap = float(max_lane_gap)
+        if not 0 < self.time_tol < 0.5:
+            raise DataError(f"time_tol must be in (0, 0.5) (a fraction of the time step), got {self.time_tol}")
+        if self.split_fractions is not None:
+            self._check_split_names(self.split_fractions, "data.source.split_fractions")
         self._name = name
         if not self.path.is_dir():
             raise DataError(f"data.path {self.path} is not a folder (expected {TRACKS_FILE} + {LANES_FILE}, or split folders; see docs/data_format.md)")
@@ -94,17 +125,22 @@ class FilesSource:
     def layout(self) -> dict[str | None, tuple[Path, Path]]:
         """``{split or None: (tracks file, lanes file)}``; ``None`` = splits from the file."""
         top_tracks, top_lanes = self.path / TRACKS_FILE, self.path / LANES_FILE
+        subs = sorted(p for p in self.path.iterdir() if p.is_dir() and (p / TRACKS_FILE).is_file())
         if top_tracks.is_file():
+            if subs:
+                raise DataError(
+                    f"{self.path}: both a top-level {TRACKS_FILE} and split folders with their own {TRACKS_FILE} "
+                    f"({[p.name for p in subs]}): use one layout (the top-level file would hide the folders)"
+                )
             if not top_lanes.is_file():
                 raise DataError(f"{top_lanes} not found (lanes for {top_tracks}; see docs/data_format.md)")
             return {None: (top_tracks, top_lanes)}
         out: dict[str | None, tuple[Path, Path]] = {}
-        for sub in sorted(p for p in self.path.iterdir() if p.is_dir()):
-            if (sub / TRACKS_FILE).is_file():
-                lanes = sub / LANES_FILE if (sub / LANES_FILE).is_file() else top_lanes
-                if not lanes.is_file():
-                    raise DataError(f"no lanes for {sub / TRACKS_FILE}: neither {sub / LANES_FILE} nor {top_lanes} exists")
-                out[sub.name] = (sub / TRACKS_FILE, lanes)
+        for sub in subs:
+            lanes = sub / LANES_FILE if (sub / LANES_FILE).is_file() else top_lanes
+            if not lanes.is_file():
+                raise DataError(f"no lanes for {sub / TRACKS_FILE}: neither {sub / LANES_FILE} nor {top_lanes} exists")
+            out[sub.name] = (sub / TRACKS_FILE, lanes)
         if not out:
             raise DataError(
                 f"{self.path}: found neither {TRACKS_FILE} nor <split>/{TRACKS_FILE} (see docs/data_format.md)"
@@ -125,39 +161,92 @@ class FilesSource:
             "default_lane_width": self.default_lane_width,
             "lane_radius": self.lane_radius,
             "min_lane_coverage": self.min_lane_coverage,
+            "allowed_splits": list(self.allowed_splits),
+            "time_tol": self.time_tol,
+            "max_time_gap": self.max_time_gap,
+            "max_dense_factor": self.max_dense_factor,
+            "max_lane_gap": self.max_lane_gap,
+            "layout_version": 2,  # frames by rounding to a snapped step; causal speed fill
         }
 
     # ------------------------------------------------------------------ build
     def build(self) -> dict[str, SplitData]:
+        layout = self.layout()
+        folder_splits = [s for s in layout if s is not None]
+        self._check_split_names(folder_splits, f"split folder(s) of {self.path}")
         out: dict[str, SplitData] = {}
         lanes_cache: dict[Path, dict[str, RawLanes]] = {}
-        for split, (tracks_path, lanes_path) in self.layout().items():
+        seen: dict[str, tuple[str, np.ndarray]] = {}  # split folder -> its recording names
+        for split, (tracks_path, lanes_path) in layout.items():
             if lanes_path not in lanes_cache:
                 lanes_cache[lanes_path] = validate_lanes(
-                    read_table(lanes_path, "lanes"), lanes_path, self.default_speed_limit, self.default_lane_width
+                    read_table(lanes_path, "lanes"), lanes_path, self.default_speed_limit, self.default_lane_width,
+                    max_lane_gap=self.max_lane_gap,
                 )
             maps = lanes_cache[lanes_path]
-            cols = validate_tracks(read_table(tracks_path, "tracks"), tracks_path)
+            cols = validate_tracks(
+                read_table(tracks_path, "tracks"), tracks_path, time_tol=self.time_tol,
+                max_time_gap=self.max_time_gap, max_dense_factor=self.max_dense_factor,
+            )
             ratio = self.dt / cols.dt
-            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            if abs(ratio - round(ratio)) > 1e-4 * max(ratio, 1.0) or round(ratio) < 1:
                 raise DataError(
                     f"{tracks_path}: the files' time step is {cols.dt:g} s; dt={self.dt:g} s must be an integer multiple of it"
                 )
-            missing = sorted({str(m) for m in cols.map} - set(maps))
+            missing = sorted(set(cols.maps) - set(maps))
             if missing:
                 raise DataError(f"{tracks_path}: map(s) {missing} are not in {lanes_path} (it has {sorted(maps)})")
+            if cols.splits is not None and split is None:
+                self._check_split_names(cols.splits, f"{tracks_path}: column 'split'")
+            elif split is None and self.split_fractions is None:
+                self._check_split_names([self.default_split], "data.source.default_split")
+            if split is not None:
+                names = cols.recordings.astype(str)
+                for other, (other_path, other_names) in seen.items():
+                    both = np.intersect1d(names, other_names)
+                    if len(both):
+                        raise DataError(
+                            f"recording {str(both[0])!r} is in two split folders, {other_path} and {tracks_path} "
+                            f"({len(both)} recording(s) in both: {[str(b) for b in both[:5]]}); a recording belongs to one split"
+                        )
+                seen[split] = (tracks_path, names)
+            self._check_coverage(cols, maps, tracks_path)
             for rec_split, rec in self._recordings(cols, int(round(ratio)), split, tracks_path):
-                check_lanes_near_agents(rec.name, rec.xy, maps[rec.map_name], rec.map_name, self.lane_radius, self.min_lane_coverage)
                 data = out.setdefault(rec_split, SplitData([], {}))
                 data.recordings.append(rec)
                 data.maps[rec.map_name] = maps[rec.map_name]
         return out
 
-    def _split_of(self, recording: str, rows_split: np.ndarray | None, folder_split: str | None) -> str:
+    def _check_split_names(self, names, where: str) -> None:
+        bad = sorted({str(n) for n in names} - set(self.allowed_splits))
+        if bad:
+            raise DataError(
+                f"{where}: split name(s) {bad} are not among the splits {list(self.allowed_splits)} that the data module "
+                "uses: rename them, or list them in data.source.allowed_splits (and name them in data.train_split / "
+                "val_split / test_split)"
+            )
+
+    def _check_coverage(self, cols: TrackColumns, maps: dict[str, RawLanes], path: Path) -> None:
+        """Every recording has >= min_lane_coverage of its rows near a lane of its map (one
+        vectorised pass per map; the map's cells are computed once)."""
+        R = cols.num_recordings
+        row_map = cols.rec_map[cols.rec]
+        for mi, m in enumerate(cols.maps):
+            sel = row_map == mi
+            if not sel.any():
+                continue
+            frac = lane_coverage_by_group(np.stack((cols.x[sel], cols.y[sel]), -1), cols.rec[sel], R, maps[m], self.lane_radius)
+            bad = np.flatnonzero((cols.rec_map == mi) & (frac < self.min_lane_coverage))
+            if len(bad):
+                r = int(bad[0])
+                exc = coverage_error(str(cols.recordings[r]), float(frac[r]), m, self.lane_radius, self.min_lane_coverage)
+                raise DataError(f"{path}: {exc}" + (f" ({len(bad)} recording(s) fail)" if len(bad) > 1 else ""))
+
+    def _split_of(self, recording: str, rows_split: str | None, folder_split: str | None) -> str:
         if folder_split is not None:
             return folder_split
         if rows_split is not None:
-            return str(rows_split[0])
+            return rows_split
         if self.split_fractions is not None:
             u = zlib.crc32(recording.encode()) / 2**32
             acc = 0.0
@@ -169,89 +258,80 @@ class FilesSource:
         return self.default_split
 
     def _recordings(self, cols: TrackColumns, stride: int, folder_split: str | None, path: Path):
-        rec_names = cols.recording.astype(str)
-        boundaries = np.flatnonzero(rec_names[1:] != rec_names[:-1]) + 1
-        starts = np.concatenate([[0], boundaries])
-        ends = np.concatenate([boundaries, [len(rec_names)]])
-        type_index = {name: i for i, name in enumerate(AGENT_TYPES)}
-        for s, e in zip(starts, ends):
-            name = rec_names[s]
-            sl = slice(s, e)
-            t = cols.t[sl]
-            t0 = float(t.min())
-            frame_native = np.round((t - t0) / cols.dt).astype(np.int64)
-            agents_all = cols.agent[sl].astype(str)
-            a_names, a_idx = np.unique(agents_all, return_inverse=True)
-            # native-rate speed where the file has none: backward difference (forward at a track start)
-            speed = cols.speed[sl].copy() if cols.speed is not None else np.full(e - s, np.nan)
-            need = ~np.isfinite(speed)
-            n_speed_derived = 0
-            if need.any():
-                x, y = cols.x[sl], cols.y[sl]
-                same = (a_idx[1:] == a_idx[:-1]) & (frame_native[1:] - frame_native[:-1] == 1)
-                v = np.hypot(np.diff(x), np.diff(y)) / cols.dt
-                back = np.full(e - s, np.nan)
-                back[1:][same] = v[same]
-                fwd = np.full(e - s, np.nan)
-                fwd[:-1][same] = v[same]
-                derived = np.where(np.isfinite(back), back, fwd)
-                derived = np.where(np.isfinite(derived), derived, 0.0)
-                speed = np.where(need, derived, speed)
-                n_speed_derived = int(need.sum())
-            keep = frame_native % stride == 0
-            frame = frame_native[keep] // stride
-            ai = a_idx[keep]
-            # agents with no row on the coarse grid vanish; re-index the rest
-            present_agents = np.unique(ai)
-            remap = np.full(len(a_names), -1)
-            remap[present_agents] = np.arange(len(present_agents))
-            ai = remap[ai]
-            T, A = int(frame.max()) + 1, len(present_agents)
-            xy = np.full((T, A, 2), np.nan, dtype=np.float32)
-            heading = np.full((T, A), np.nan, dtype=np.float32)
-            spd = np.full((T, A), np.nan, dtype=np.float32)
-            xy[frame, ai, 0] = cols.x[sl][keep]
-            xy[frame, ai, 1] = cols.y[sl][keep]
-            heading[frame, ai] = cols.heading[sl][keep]
-            spd[frame, ai] = speed[keep]
-            # per-agent constants: type (first row), extent (median of the given values)
-            agent_type = np.full(A, VEHICLE, dtype=np.int8)
-            extent = np.empty((A, 2), dtype=np.float32)
-            n_type_default = n_extent_default = 0
-            rows_of = [np.flatnonzero(a_idx == a) for a in present_agents]
-            for j, rows in enumerate(rows_of):
-                if cols.agent_type is not None:
-                    agent_type[j] = type_index[str(cols.agent_type[sl][rows[0]])]
-                else:
-                    n_type_default += 1
-                ext = []
-                for col in (cols.length, cols.width):
-                    vals = col[sl][rows] if col is not None else np.array([])
-                    vals = vals[np.isfinite(vals)]
-                    ext.append(float(np.median(vals)) if len(vals) else np.nan)
-                if not np.all(np.isfinite(ext)):
-                    n_extent_default += 1
-                    ext = [v if np.isfinite(v) else d for v, d in zip(ext, self.default_extent)]
-                extent[j] = ext
-            rows_split = cols.split[sl] if cols.split is not None else None
-            split = self._split_of(name, rows_split, folder_split)
-            rec = RawRecording(
-                name=name,
-                dt=self.dt,
-                t0=t0,
-                agent_ids=[str(a_names[a]) for a in present_agents],
-                agent_type=agent_type,
-                extent=extent,
-                xy=xy,
-                heading=heading,
-                speed=spd,
-                map_name=str(cols.map[s]),
+        """One recording per recording of ``cols``: a dense :class:`RawRecording` (``xy`` float64
+        ``[T, A, 2]``), or a :class:`SparseRecording` (one row per agent-step) where frames x
+        agents would be more than twice its rows, so memory stays linear in the rows. Everything
+        per row or per agent is computed over the whole file at once; the loop over recordings
+        only slices (and, for dense ones, scatters) each recording's rows."""
+        N, G, R = len(cols.t), len(cols.group_start) - 1, cols.num_recordings
+        # speed where the file has none: backward difference over one native frame (causal);
+        # a track's first row (or the first after a gap) stays NaN = unknown (never from later rows)
+        speed = cols.speed.copy() if cols.speed is not None else np.full(N, np.nan)
+        need = ~np.isfinite(speed)
+        n_derived = n_unknown = np.zeros(R, dtype=np.int64)
+        if need.any():
+            back = np.zeros(N, dtype=bool)
+            back[1:] = (cols.group[1:] == cols.group[:-1]) & (cols.frame[1:] - cols.frame[:-1] == 1)
+            v = np.full(N, np.nan)
+            v[1:] = np.hypot(np.diff(cols.x), np.diff(cols.y)) / cols.dt
+            fill = need & back
+            speed[fill] = v[fill]
+            n_derived = np.bincount(cols.rec[fill], minlength=R)
+            n_unknown = np.bincount(cols.rec[need & ~back], minlength=R)
+        # per-agent constants: type (constant, checked), extent (median of the given values)
+        first_row = cols.group_start[:-1]
+        agent_type = cols.agent_type[first_row] if cols.agent_type is not None else np.full(G, VEHICLE, dtype=np.int8)
+        n_agents = np.diff(cols.rec_group_start)
+        n_type_default = n_agents if cols.agent_type is None else np.zeros(R, dtype=np.int64)
+        ext = np.full((G, 2), np.nan)
+        for j, col in enumerate((cols.length, cols.width)):
+            if col is not None:
+                fin = np.isfinite(col)
+                ext[:, j] = group_median(col[fin], cols.group[fin], G)
+        defaulted = ~np.isfinite(ext).all(-1)
+        ext = np.where(np.isfinite(ext), ext, np.asarray(self.default_extent)[None]).astype(np.float32)
+        n_extent_default = np.bincount(cols.group_rec[defaulted], minlength=R)
+        # subsample to the store's dt: every stride-th native frame from the recording's first
+        keep = cols.frame % stride == 0
+        kg, kf, kr = cols.group[keep], cols.frame[keep] // stride, cols.rec[keep]
+        kx, ky, kh, ks = cols.x[keep], cols.y[keep], cols.heading[keep], speed[keep]
+        kstart = np.searchsorted(kr, np.arange(R + 1))
+        rec_split = None if cols.rec_split is None else [cols.splits[i] for i in cols.rec_split]
+        for r in range(R):
+            sl = slice(kstart[r], kstart[r + 1])
+            g = kg[sl]
+            present = g[np.concatenate(([True], g[1:] != g[:-1]))]  # rows are sorted by agent
+            ai = np.searchsorted(present, g)
+            fr = kf[sl]
+            T, A = int(fr.max()) + 1, len(present)
+            name = str(cols.recordings[r])
+            split = self._split_of(name, None if rec_split is None else rec_split[r], folder_split)
+            meta = dict(
+                name=name, dt=self.dt, t0=float(cols.t0[r]), agent_ids=[str(a) for a in cols.agent_names[present]],
+                agent_type=agent_type[present], extent=ext[present], map_name=cols.maps[int(cols.rec_map[r])],
                 counts={
-                    "agents_default_extent": n_extent_default,
-                    "agents_default_type": n_type_default,
-                    "track_rows_speed_from_positions": n_speed_derived,
+                    "agents_default_extent": int(n_extent_default[r]),
+                    "agents_default_type": int(n_type_default[r]),
+                    "track_rows_speed_from_positions": int(n_derived[r]),
+                    "track_rows_speed_unknown": int(n_unknown[r]),
+                    "agents_without_rows_on_dt_grid": int(n_agents[r] - A),
                 },
             )
+            if T * A > 2 * len(g):  # mostly empty as frames x agents: one row per agent-step
+                rec = SparseRecording(
+                    num_frames=T, frame=fr.astype(np.int64), agent=ai.astype(np.int64),
+                    xy=np.stack((kx[sl], ky[sl]), -1), heading=kh[sl].astype(np.float32),
+                    speed=ks[sl].astype(np.float32), **meta,
+                )
+            else:  # positions stay float64 (world coordinates may be UTM; the store offsets them)
+                xy = np.full((T, A, 2), np.nan, dtype=np.float64)
+                heading = np.full((T, A), np.nan, dtype=np.float32)
+                spd = np.full((T, A), np.nan, dtype=np.float32)
+                xy[fr, ai, 0] = kx[sl]
+                xy[fr, ai, 1] = ky[sl]
+                heading[fr, ai] = kh[sl]
+                spd[fr, ai] = ks[sl]
+                rec = RawRecording(xy=xy, heading=heading, speed=spd, **meta)
             try:
                 rec.validate()
             except DataError as exc:

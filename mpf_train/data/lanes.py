@@ -15,6 +15,11 @@ import numpy as np
 
 from mpf_train.data.raw import RawLanes
 
+# columns of a store's per-map row ``maps [n, 10]`` (float64): segment offset and count, grid
+# origin (relative to the map offset), cell size, grid shape, grid offset, the map's float64
+# world offset (every stored position of the map is relative to it)
+SEG_OFF, N_SEG, X0, Y0, CELL, NX, NY, GRID_OFF, OX, OY = range(10)
+
 
 @dataclass
 class LaneSegments:
@@ -129,3 +134,43 @@ def build_grid(points: np.ndarray, radius: float, cell: float, C: int) -> LaneGr
     cand = np.full((nx * ny, C), -1, dtype=np.int32)
     cand[cell_id[ok], rank[ok]] = seg_of[ok]
     return LaneGrid(origin=lo.astype(np.float64), cell=float(cell), shape=(int(nx), int(ny)), cand=cand)
+
+
+def min_last(a: np.ndarray) -> np.ndarray:
+    """``a.min(-1)`` for a short last axis (NumPy reduces short trailing axes slowly)."""
+    out = np.minimum(a[..., 0], a[..., 1])
+    for i in range(2, a.shape[-1]):
+        np.minimum(out, a[..., i], out=out)
+    return out
+
+
+def coarse_lane_points(lane_points: np.ndarray, segment_length: float) -> np.ndarray:
+    """``[Ls, Q, 2]`` lane points at most ~5 m apart (ends included): distances to them are
+    within ~2.5 m of the exact ones, enough for a radius test and a nearest-first order."""
+    n = lane_points.shape[1]
+    stride = max(1, int(5.0 // (segment_length / max(n - 1, 1))))
+    idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
+    return np.ascontiguousarray(lane_points[:, idx, :2], dtype=np.float32)
+
+
+def lane_candidates(cur: np.ndarray, map_idx: np.ndarray, maps: np.ndarray, grid_cand: np.ndarray, coarse: np.ndarray, sp):
+    """Grid candidates of each agent's lane query point.
+
+    ``cur [B, >=3]`` world (x, y, heading); returns ``cand [B, C]`` (pool indices, 0 where
+    unused), their coarse points ``[B, C, Q, 2]``, ``dq [B, C]`` squared distance from the
+    query point ``lane_forward_offset`` ahead, and ``ok [B, C]`` (a real candidate).
+    """
+    m = maps[map_idx]
+    q = cur[:, :2] + sp.lane_forward_offset * np.stack((np.cos(cur[:, 2]), np.sin(cur[:, 2])), -1)
+    cx = np.floor((q[:, 0] - m[:, X0]) / m[:, CELL]).astype(np.int64)
+    cy = np.floor((q[:, 1] - m[:, Y0]) / m[:, CELL]).astype(np.int64)
+    nxy = m[:, [NX, NY]].astype(np.int64)
+    inside = (cx >= 0) & (cy >= 0) & (cx < nxy[:, 0]) & (cy < nxy[:, 1])
+    cell = np.clip(m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * nxy[:, 1] + np.clip(cy, 0, None), 0, len(grid_cand) - 1)
+    cand = grid_cand[cell].astype(np.int64)
+    ok = (cand >= 0) & inside[:, None]
+    cand = np.where(ok, cand, 0)
+    pts = coarse[cand]
+    dqx = pts[..., 0] - q[:, None, None, 0].astype(np.float32)
+    dqy = pts[..., 1] - q[:, None, None, 1].astype(np.float32)
+    return cand, pts, min_last(dqx * dqx + dqy * dqy), ok

@@ -6,7 +6,8 @@ present at t within ``neighbor_radius`` (with their histories and extents) and t
 nearest lane segments among those within ``lane_radius`` of a point ``lane_forward_offset``
 ahead of the agent (distances to a segment's points at most ~5 m apart, i.e. within ~2.5 m,
 which is all a radius test and a nearest-first order need), all in the agent frame at t. Velocities and accelerations are backward
-differences of past positions: nothing after t enters any input.
+differences of past positions: nothing after t enters any input. ``origin`` is the agent's
+pose at t relative to its map's offset (world = origin + ``split["maps"][map, OX:OY + 1]``).
 """
 from __future__ import annotations
 
@@ -16,11 +17,10 @@ import numpy as np
 import torch
 
 from models.batch import AgentBatch
-from models.geometry import rotate, world_to_agent, wrap_angle
+from geometry.frames import world_to_agent, wrap_angle
 from mpf_train.data.raw import DataError
-from mpf_train.data.store import (
-    A_COL, AGENT_OFF, CELL, CELL_OFF, FRAME_OFF, GRID_OFF, MAP_COL, NX, NY, T_COL, X0, Y0, StoreSplit,
-)
+from mpf_train.data.lanes import coarse_lane_points, lane_candidates, min_last
+from mpf_train.data.store import AGENT_OFF, FRAME_OFF, MAP_COL, SPAN_FIRST, SPAN_LEN, SPAN_ROW, StoreSplit
 
 
 @dataclass
@@ -36,71 +36,67 @@ class SampleParams:
             raise DataError(f"invalid sample params: {self}")
 
 
+def _state_channels(trk: np.ndarray, dt: float, inside: np.ndarray | None = None):
+    """:func:`states_from_track` as separate channels ``x, y, vx, vy, ax, ay, heading`` and
+    ``present``, each ``[..., K - 2]`` (NumPy is slow on a trailing axis of 2: every operation
+    here runs on whole channels). ``inside [..., K]``: rows to use (others count as absent)."""
+    x, y, h, spd = trk[..., 0], trk[..., 1], trk[..., 2], trk[..., 3]
+    pos = np.isfinite(x) & np.isfinite(y) & np.isfinite(h)  # a position and a heading
+    if inside is not None:
+        pos &= inside
+    zero = np.float32(0)
+    x, y, h = np.where(pos, x, zero), np.where(pos, y, zero), np.where(pos, h, zero)
+    both = pos[..., 1:] & pos[..., :-1]
+    s1 = spd[..., 1:]
+    s_known = np.isfinite(s1)
+    s1 = np.where(s_known, s1, zero)
+    h1 = h[..., 1:]
+    fdt = np.float32(dt)
+    vx = np.where(both, (x[..., 1:] - x[..., :-1]) / fdt, s1 * np.cos(h1))  # frames 1..K-1
+    vy = np.where(both, (y[..., 1:] - y[..., :-1]) / fdt, s1 * np.sin(h1))
+    known = pos[..., 1:] & (both | s_known)  # frames 1..K-1 with a velocity
+    vx, vy = np.where(known, vx, zero), np.where(known, vy, zero)
+    k2 = known[..., :-1] & known[..., 1:]  # frames 2..K-1
+    ax = np.where(k2, (vx[..., 1:] - vx[..., :-1]) / fdt, zero)
+    ay = np.where(k2, (vy[..., 1:] - vy[..., :-1]) / fdt, zero)
+    return x[..., 2:], y[..., 2:], vx[..., 1:], vy[..., 1:], ax, ay, h[..., 2:], known[..., 1:]
+
+
 def states_from_track(trk: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """World states from raw track rows (NumPy, float32).
 
     ``trk [..., K, 4]`` (x, y, heading, speed; NaN where absent) over K consecutive frames ->
     ``state [..., K - 2, 6]`` (x, y, vx, vy, ax, ay; world frame) and ``present [..., K - 2]``
     for the last K - 2 frames. Velocity at frame k: ``(p_k - p_{k-1}) / dt`` when both are
-    present, else (first frame of a track) the recorded speed along the heading; acceleration:
-    ``(v_k - v_{k-1}) / dt`` when frame k - 1 is present, else 0. Only frames <= k are used.
+    present, else (first frame of a track) the recorded speed along the heading; where that
+    speed is unknown (NaN) the frame is masked (``present`` False: its velocity is unknown).
+    Acceleration: ``(v_k - v_{k-1}) / dt`` when frame k - 1 has a velocity, else 0. Only
+    frames <= k are used.
     """
-    present = np.isfinite(trk).all(-1)
-    p = np.nan_to_num(trk[..., :2])
-    heading = np.nan_to_num(trk[..., 2])
-    speed = np.nan_to_num(trk[..., 3])
-    both = present[..., 1:] & present[..., :-1]
-    diff_v = (p[..., 1:, :] - p[..., :-1, :]) / np.float32(dt)
-    own_v = speed[..., 1:, None] * np.stack((np.cos(heading[..., 1:]), np.sin(heading[..., 1:])), -1)
-    v = np.where(both[..., None], diff_v, own_v)  # frames 1..K-1
-    v = np.where(present[..., 1:, None], v, np.float32(0))
-    acc = (v[..., 1:, :] - v[..., :-1, :]) / np.float32(dt)  # frames 2..K-1
-    acc = np.where(present[..., 1:-1, None] & present[..., 2:, None], acc, np.float32(0))
-    state = np.concatenate((p[..., 2:, :], v[..., 1:, :], acc), -1)
-    return state, present[..., 2:]
+    *ch, _, present = _state_channels(trk, dt)
+    return np.stack(ch, -1), present
 
 
-def to_agent_frame(state: np.ndarray, heading: np.ndarray, mask: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """World ``state [..., 6]`` + ``heading [...]`` -> agent-frame 8-channel states (zeros where
-    ``mask`` is False). ``origin`` broadcasts against the leading dims of ``state[..., 0]``."""
-    xy = world_to_agent(state[..., :2], origin)
-    v = rotate(state[..., 2:4], -origin[..., 2])
-    a = rotate(state[..., 4:6], -origin[..., 2])
-    h = wrap_angle(heading - origin[..., 2])
-    out = np.concatenate((xy, v, a, np.sin(h)[..., None], np.cos(h)[..., None]), -1)
-    return np.where(mask[..., None], out, np.float32(0)).astype(np.float32, copy=False)
-
-
-def coarse_lane_points(lane_points: np.ndarray, segment_length: float) -> np.ndarray:
-    """``[Ls, Q, 2]`` lane points at most ~5 m apart (ends included): distances to them are
-    within ~2.5 m of the exact ones, enough for a radius test and a nearest-first order."""
-    n = lane_points.shape[1]
-    stride = max(1, int(5.0 // (segment_length / max(n - 1, 1))))
-    idx = np.unique(np.r_[np.arange(0, n, stride), n - 1])
-    return np.ascontiguousarray(lane_points[:, idx, :2], dtype=np.float32)
-
-
-def lane_candidates(cur: np.ndarray, map_idx: np.ndarray, maps: np.ndarray, grid_cand: np.ndarray, coarse: np.ndarray, sp):
-    """Grid candidates of each agent's lane query point.
-
-    ``cur [B, >=3]`` world (x, y, heading); returns ``cand [B, C]`` (pool indices, 0 where
-    unused), their coarse points ``[B, C, Q, 2]``, ``dq [B, C]`` squared distance from the
-    query point ``lane_forward_offset`` ahead, and ``ok [B, C]`` (a real candidate).
-    """
-    m = maps[map_idx]
-    q = cur[:, :2] + sp.lane_forward_offset * np.stack((np.cos(cur[:, 2]), np.sin(cur[:, 2])), -1)
-    cx = np.floor((q[:, 0] - m[:, X0]) / m[:, CELL]).astype(np.int64)
-    cy = np.floor((q[:, 1] - m[:, Y0]) / m[:, CELL]).astype(np.int64)
-    nxy = m[:, [NX, NY]].astype(np.int64)
-    inside = (cx >= 0) & (cy >= 0) & (cx < nxy[:, 0]) & (cy < nxy[:, 1])
-    cell = np.clip(m[:, GRID_OFF].astype(np.int64) + np.clip(cx, 0, None) * nxy[:, 1] + np.clip(cy, 0, None), 0, len(grid_cand) - 1)
-    cand = grid_cand[cell].astype(np.int64)
-    ok = (cand >= 0) & inside[:, None]
-    cand = np.where(ok, cand, 0)
-    pts = coarse[cand]
-    dqx = pts[..., 0] - q[:, None, None, 0].astype(np.float32)
-    dqy = pts[..., 1] - q[:, None, None, 1].astype(np.float32)
-    return cand, pts, _min_last(dqx * dqx + dqy * dqy), ok
+def to_agent_frame(channels, origin: np.ndarray) -> np.ndarray:
+    """:func:`_state_channels` output (world frame) -> agent-frame 8-channel states ``[..., 8]``
+    (x, y, vx, vy, ax, ay, sin, cos of the relative heading; zeros where not present).
+    ``origin [..., 3]`` broadcasts against the channels' leading dims."""
+    x, y, vx, vy, ax, ay, h, mask = channels
+    oh = origin[..., 2]
+    c, s = np.cos(oh), np.sin(oh)
+    out = np.empty(mask.shape + (8,), dtype=np.float32)
+    dx, dy = x - origin[..., 0], y - origin[..., 1]
+    out[..., 0] = c * dx + s * dy
+    out[..., 1] = c * dy - s * dx
+    out[..., 2] = c * vx + s * vy
+    out[..., 3] = c * vy - s * vx
+    out[..., 4] = c * ax + s * ay
+    out[..., 5] = c * ay - s * ax
+    rel = h - oh
+    out[..., 6] = np.sin(rel)
+    out[..., 7] = np.cos(rel)
+    out[~mask] = 0.0
+    return out
 
 
 def _packed(fields: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -119,14 +115,6 @@ def _packed(fields: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
             buf[offset : offset + size] = fields[n].ravel()
             out[n] = flat[offset : offset + size].view(fields[n].shape)
             offset += size
-    return out
-
-
-def _min_last(a: np.ndarray) -> np.ndarray:
-    """``a.min(-1)`` for a short last axis (NumPy reduces short trailing axes slowly)."""
-    out = np.minimum(a[..., 0], a[..., 1])
-    for i in range(2, a.shape[-1]):
-        np.minimum(out, a[..., i], out=out)
     return out
 
 
@@ -150,22 +138,25 @@ class SampleAssembler:
         smp = arr["samples"][ids].astype(np.int64)
         r, a, t = smp[:, 0], smp[:, 1], smp[:, 2]
         rec = arr["rec"][r]
-        cell_off, Tr, Ar = rec[:, CELL_OFF], rec[:, T_COL], rec[:, A_COL]
+        gagent = rec[:, AGENT_OFF]
+        track = arr["track"]
+        last_row = max(len(track) - 1, 0)
         B = len(ids)
 
         # ---- agent history + future (2 extra past frames for velocity / acceleration)
+        span = arr["agent_span"][gagent + a]  # [B, 3]
         steps = np.arange(-H - 2, T + 1)
-        tt = t[:, None] + steps[None]
-        inside = (tt >= 0) & (tt < Tr[:, None])
-        ttc = np.clip(tt, 0, Tr[:, None] - 1)
-        cells = cell_off[:, None] + ttc * Ar[:, None] + a[:, None]
-        trk = arr["track"][cells]
+        k = (t - span[:, SPAN_FIRST])[:, None] + steps[None]  # frame - first frame of the span
+        inside = (k >= 0) & (k < span[:, SPAN_LEN, None])
+        rows = np.minimum(span[:, SPAN_ROW, None] + np.clip(k, 0, span[:, SPAN_LEN, None] - 1), last_row)
+        trk = track[rows]
         trk[~inside] = np.nan
-        origin = trk[:, H + 2, :3].copy()  # [B, 3] world pose at t
-        state, present = states_from_track(trk[:, : H + 3], dt)
-        hist = to_agent_frame(state, np.nan_to_num(trk[:, 2 : H + 3, 2]), present, origin[:, None])
+        origin = trk[:, H + 2, :3].copy()  # [B, 3] pose at t (relative to the map offset)
+        ch = _state_channels(trk[:, : H + 3], dt)
+        present = ch[-1]
+        hist = to_agent_frame(ch, origin[:, None])
         fut_raw = trk[:, H + 3 :]
-        fut_mask = np.isfinite(fut_raw).all(-1)
+        fut_mask = np.isfinite(fut_raw[..., :3]).all(-1)
         fut_xy = world_to_agent(np.nan_to_num(fut_raw[..., :2]), origin[:, None])
         fut_h = wrap_angle(np.nan_to_num(fut_raw[..., 2]) - origin[:, None, 2])
         fut = np.where(fut_mask[..., None], np.concatenate((fut_xy, fut_h[..., None]), -1), np.float32(0))
@@ -178,31 +169,38 @@ class SampleAssembler:
         amax = max(int(cnt.max()) if B else 0, 1)
         slot = np.arange(amax)
         fa = arr["frame_agents"]
-        cand = fa[np.clip(f0[:, None] + slot, 0, len(fa) - 1)].astype(np.int64)
+        fidx = np.minimum(f0[:, None] + slot, len(fa) - 1)
+        cand = fa[fidx].astype(np.int64)
         ok = (slot[None] < cnt[:, None]) & (cand != a[:, None])
-        cpos = arr["track"][cell_off[:, None] + t[:, None] * Ar[:, None] + cand][..., :2]
-        d = np.linalg.norm(cpos - trk[:, H + 2, None, :2], axis=-1)
+        cpos = arr["frame_xy"][fidx]  # [B, amax, 2] positions at t
+        dx = cpos[..., 0] - origin[:, 0, None]
+        dy = cpos[..., 1] - origin[:, 1, None]
+        d = np.sqrt(dx * dx + dy * dy)
         d = np.where(ok & (d <= P.neighbor_radius), d, np.inf)
         if M > 0:
-            k = min(M, amax)
-            part = np.argpartition(d, k - 1, axis=1)[:, :k] if amax > k else np.broadcast_to(slot, (B, amax)).copy()
+            k_nb = min(M, amax)
+            part = np.argpartition(d, k_nb - 1, axis=1)[:, :k_nb] if amax > k_nb else np.broadcast_to(slot, (B, amax)).copy()
             order = np.take_along_axis(part, np.argsort(np.take_along_axis(d, part, 1), axis=1), 1)
             nb = np.take_along_axis(cand, order, 1)
             nvalid = np.isfinite(np.take_along_axis(d, order, 1))
-            if k < M:
-                pad = M - k
+            if k_nb < M:
+                pad = M - k_nb
                 nb = np.pad(nb, ((0, 0), (0, pad)))
                 nvalid = np.pad(nvalid, ((0, 0), (0, pad)))
         else:
             nb = np.zeros((B, 0), dtype=np.int64)
             nvalid = np.zeros((B, 0), dtype=bool)
-        hsteps = ttc[:, : H + 3]
-        ncells = cell_off[:, None, None] + hsteps[:, None, :] * Ar[:, None, None] + nb[:, :, None]
-        ntrk = arr["track"][ncells]  # [B, M, H+3, 4]
-        ntrk[~(nvalid[:, :, None] & inside[:, None, : H + 3])] = np.nan
-        nstate, npresent = states_from_track(ntrk, dt)
-        neigh_hist = to_agent_frame(nstate, np.nan_to_num(ntrk[..., 2:, 2]), npresent, origin[:, None, None])
-        gagent = rec[:, AGENT_OFF]
+        # histories of the occupied slots only (most of the M slots are empty), scattered back
+        bi, si = np.nonzero(nvalid)  # [n] occupied (sample, slot)
+        nspan = arr["agent_span"][gagent[bi] + nb[bi, si]]  # [n, 3]
+        nk = (t[bi] - nspan[:, SPAN_FIRST])[:, None] + steps[None, : H + 3]  # [n, H+3]
+        ninside = (nk >= 0) & (nk < nspan[:, SPAN_LEN, None])
+        nrows = np.minimum(nspan[:, SPAN_ROW, None] + np.clip(nk, 0, np.maximum(nspan[:, SPAN_LEN, None] - 1, 0)), last_row)
+        nch = _state_channels(track[nrows], dt, ninside)  # rows outside a span are clipped into it: masked by ninside
+        npresent = np.zeros((B, M, H + 1), dtype=bool)
+        npresent[bi, si] = nch[-1]
+        neigh_hist = np.zeros((B, M, H + 1, 8), dtype=np.float32)
+        neigh_hist[bi, si] = to_agent_frame(nch, origin[bi, None])
         neigh_extent = arr["agent_extent"][gagent[:, None] + nb] * nvalid[..., None]
         neigh_type = arr["agent_type"][gagent[:, None] + nb].astype(np.int64) * nvalid
 
@@ -252,7 +250,7 @@ class SampleAssembler:
         candc, coarse, dq, cok = lane_candidates(cur, map_idx, arr["maps"], arr["grid_cand"], self._coarse_lanes(), sp)
         dax = coarse[..., 0] - cur[:, None, None, 0].astype(np.float32)
         day = coarse[..., 1] - cur[:, None, None, 1].astype(np.float32)
-        da = np.where(cok & (dq <= sp.lane_radius**2), _min_last(dax * dax + day * day), np.inf)
+        da = np.where(cok & (dq <= sp.lane_radius**2), min_last(dax * dax + day * day), np.inf)
         C = candc.shape[1]
         k = min(L, C)
         part = np.argpartition(da, k - 1, axis=1)[:, :k] if C > k else np.broadcast_to(np.arange(C), (B, C)).copy()
@@ -265,21 +263,29 @@ class SampleAssembler:
             sel = np.pad(sel, ((0, 0), (0, pad)))
             valid = np.pad(valid, ((0, 0), (0, pad)))
             lpts = np.pad(lpts, ((0, 0), (0, pad), (0, 0), (0, 0)))
-        succ_g = arr["lane_succ"][sel].astype(np.int64)  # [B, L, S]
-        # successor segments -> slots of this sample's lane set (-1 if not selected)
+        succ_g = arr["lane_succ"][sel]  # [B, L, S] pool indices (-1 none)
+        # successor segments -> slots of this sample's lane set (-1 if not selected): keys
+        # row * n_pool + segment, sorted within each row (so globally), looked up by bisection
         n_pool = len(arr["lane_points"]) + 1
-        row = np.arange(B)[:, None]
-        keys = np.where(valid, row * n_pool + sel, -1).ravel()
-        order_k = np.argsort(keys, kind="stable")
-        sorted_keys = keys[order_k]
-        look = np.where(succ_g >= 0, row[:, :, None] * n_pool + succ_g, -2).ravel()
-        pos = np.clip(np.searchsorted(sorted_keys, look), 0, len(sorted_keys) - 1)
-        found = sorted_keys[pos] == look
-        succ = np.where(found, order_k[pos] % max(L, 1), -1).reshape(succ_g.shape)
+        row = np.arange(B, dtype=np.int64)[:, None]
+        keys = np.where(valid, sel, -1)
+        slot_of = np.argsort(keys, axis=1)
+        sorted_keys = (np.take_along_axis(keys, slot_of, 1) + row * n_pool).ravel()
+        has = succ_g >= 0
+        look = (row[:, :, None] * n_pool + succ_g)[has]
+        pos = np.minimum(np.searchsorted(sorted_keys, look), max(len(sorted_keys) - 1, 0))
+        succ = np.full(succ_g.shape, -1, dtype=np.int64)
+        succ[has] = np.where(sorted_keys[pos] == look, slot_of.ravel()[pos], -1)
         succ = np.where(valid[:, :, None], succ, -1)
         lanes = np.empty(lpts.shape, dtype=np.float32)
-        lanes[..., :2] = world_to_agent(lpts[..., :2], origin[:, None, None])
-        lanes[..., 2] = wrap_angle(lpts[..., 2] - origin[:, None, None, 2])
+        # channel by channel (NumPy is slow on a trailing axis of 2): x, y into the agent frame
+        h = origin[:, 2].astype(np.float32)
+        c, sn = np.cos(h)[:, None, None], np.sin(h)[:, None, None]
+        dx = lpts[..., 0] - origin[:, 0, None, None]
+        dy = lpts[..., 1] - origin[:, 1, None, None]
+        lanes[..., 0] = c * dx + sn * dy
+        lanes[..., 1] = c * dy - sn * dx
+        lanes[..., 2] = wrap_angle(lpts[..., 2] - h[:, None, None])
         lanes[~valid] = 0.0
         speed = arr["lane_speed"][sel] * valid
         width = arr["lane_width"][sel] * valid

@@ -4,18 +4,29 @@ Layout: ``<root>/<name>-<key>/`` holds ``manifest.json`` and one folder per spli
 ``.npy`` arrays. All recordings of a split are packed into flat pools so that a batch of
 samples from many recordings is gathered in one vectorised step:
 
-- ``track [cells, 4]`` float32 ``x, y, heading, speed`` (NaN where absent); recording r's
-  frame t, agent a is row ``rec[r, CELL_OFF] + t * rec[r, A] + a``.
-- ``rec [R, 6]`` int64: ``CELL_OFF, T, A, AGENT_OFF, MAP, FRAME_OFF``.
-- ``agent_extent [agents, 2]``, ``agent_type [agents]`` (split-global agent index
-  ``rec[r, AGENT_OFF] + a``).
-- ``frame_ptr``/``frame_agents``: per recording frame, the agents present (CSR), for
-  neighbour queries.
+- ``track [rows, 4]`` float32 ``x, y, heading, speed``: one span of rows per agent, from its
+  first to its last present frame (NaN rows where it is absent inside the span; speed NaN
+  where unknown), so the size is linear in the agent-steps, not frames x agents. Positions
+  are relative to the float64 offset of the recording's map (``maps[m, OX:OY + 1]``), so
+  float32 keeps millimetres also at UTM coordinates; lane points and the lane grid use the
+  same offset, and samples (agent frame) never see it.
+- ``agent_span [agents, 3]`` int64 ``FIRST, LEN, ROW`` (split-global agent index
+  ``g = rec[r, AGENT_OFF] + a``): agent g's frame t is row ``ROW + t - FIRST`` when
+  ``0 <= t - FIRST < LEN`` (:func:`track_rows`).
+- ``rec [R, 5]`` int64: ``T, A, AGENT_OFF, MAP, FRAME_OFF``.
+- ``agent_extent [agents, 2]``, ``agent_type [agents]`` (split-global agent index).
+- ``frame_ptr``/``frame_agents``/``frame_xy``: per recording frame, the agents present
+  (CSR, agents ascending) and their positions (float32, map-relative), for neighbour queries.
 - ``samples [S, 3]`` int32 ``(recording, agent, t)``, sorted, so an agent's consecutive
   samples are adjacent; ``episodes [E, 2]`` int64 ``(first sample, length)``.
 - lanes of every map: ``lane_points [Ls, P, 3]``, ``lane_speed [Ls]``, ``lane_width [Ls]``,
-  ``lane_succ [Ls, S]`` (pool indices); ``maps [n, 8]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
-  CELL, NX, NY, GRID_OFF``; ``grid_cand [cells, C]`` (pool indices, -1 padding).
+  ``lane_succ [Ls, S]`` (pool indices); ``maps [n, 10]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
+  CELL, NX, NY, GRID_OFF, OX, OY`` (grid origin relative to the map offset ``OX, OY``, world
+  metres); ``grid_cand [cells, C]`` (pool indices, -1 padding).
+
+The cache key covers the source's description, the store parameters, :data:`STORE_VERSION`
+and a hash of the source code of the modules that build the store (this module, ``raw``,
+``lanes`` and the source's own module), so a change of that code builds a new store.
 
 Writing happens in a temporary folder that is renamed into place only once complete, with the
 manifest (shapes, dtypes, CRC32 of every file) written last; a store whose manifest is
@@ -37,14 +48,14 @@ from pathlib import Path
 import numpy as np
 
 from mpf_train.atomic import fsync_path, fsync_tree
-from mpf_train.data.lanes import build_grid, segment_lanes
-from mpf_train.data.raw import DataError, SplitData, Source
+from mpf_train.data.lanes import build_grid, coarse_lane_points, lane_candidates, segment_lanes
+from mpf_train.data.raw import DataError, RawLanes, SplitData, Source
 
 log = logging.getLogger(__name__)
 
-STORE_VERSION = 1
-CELL_OFF, T_COL, A_COL, AGENT_OFF, MAP_COL, FRAME_OFF = range(6)
-SEG_OFF, N_SEG, X0, Y0, CELL, NX, NY, GRID_OFF = range(8)
+STORE_VERSION = 2
+T_COL, A_COL, AGENT_OFF, MAP_COL, FRAME_OFF = range(5)
+SPAN_FIRST, SPAN_LEN, SPAN_ROW = range(3)
 
 
 class CorruptStoreError(RuntimeError):
@@ -90,8 +101,27 @@ class StoreParams:
             raise DataError(f"invalid store params: {self}")
 
 
-def cache_key(description: dict, params: StoreParams) -> str:
-    blob = json.dumps({"v": STORE_VERSION, "source": description, "params": asdict(params)}, sort_keys=True, default=str)
+def code_hash(source=None) -> str:
+    """SHA-256 of the source code of the modules that build a store: ``raw``, ``lanes``, this
+    module, and the module that defines ``type(source)`` (read from their files, so an edited
+    file changes the hash even before a restart re-imports it)."""
+    import sys
+
+    mods = {__name__, "mpf_train.data.raw", "mpf_train.data.lanes"}
+    if source is not None:
+        mods.add(type(source).__module__)
+    h = hashlib.sha256()
+    for m in sorted(mods):
+        f = getattr(sys.modules.get(m), "__file__", None)
+        h.update(m.encode())
+        if f and os.path.isfile(f):
+            with open(f, "rb") as fh:
+                h.update(hashlib.sha256(fh.read()).digest())
+    return h.hexdigest()
+
+
+def cache_key(description: dict, params: StoreParams, code: str = "") -> str:
+    blob = json.dumps({"v": STORE_VERSION, "code": code, "source": description, "params": asdict(params)}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -103,34 +133,37 @@ def _crc32(path: Path) -> int:
     return crc
 
 
-def _runs(present: np.ndarray, reverse: bool) -> np.ndarray:
-    """Length of the run of consecutive True ending (or, reversed, starting) at each frame."""
-    out = np.zeros(present.shape, dtype=np.int32)
-    rng = range(present.shape[0] - 1, -1, -1) if reverse else range(present.shape[0])
-    prev = np.zeros(present.shape[1], dtype=np.int32)
-    for t in rng:  # a loop over frames, vectorised over agents
-        prev = np.where(present[t], prev + 1, 0)
-        out[t] = prev
-    return out
+def _map_offset(lanes: RawLanes) -> np.ndarray:
+    """The float64 offset ``(x, y)`` of a map: the centre of its lanes' bounding box, rounded
+    to whole metres (a shifted copy of a map gets exactly the shifted offset)."""
+    pts = np.concatenate([np.asarray(p, dtype=np.float64) for p in lanes.polylines], 0)
+    return np.round(0.5 * (pts.min(0) + pts.max(0)))
 
 
-def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndarray], dict, dict]:
-    """Pack one split into arrays + names + statistics."""
+def _shifted(lanes: RawLanes, offset: np.ndarray) -> RawLanes:
+    return RawLanes(ids=lanes.ids, polylines=[np.asarray(p, dtype=np.float64) - offset for p in lanes.polylines],
+                    speed_limit=lanes.speed_limit, width=lanes.width, successors=lanes.successors, fallbacks=lanes.fallbacks)
+
+
+def _pack_split(data: SplitData, params: StoreParams, progress=None) -> tuple[dict[str, np.ndarray], dict, dict]:
+    """Pack one split into arrays + names + statistics (memory linear in the agent-steps)."""
     if not data.recordings:
         raise DataError("a split has no recordings")
     map_names = sorted({r.map_name for r in data.recordings})
     missing = [m for m in map_names if m not in data.maps]
     if missing:
         raise DataError(f"recordings refer to maps that the source did not provide: {missing}")
-    # ---- maps
-    seg_pts, seg_speed, seg_width, seg_succ, map_rows, grids = [], [], [], [], [], []
+    # ---- maps (positions relative to each map's float64 offset)
+    seg_pts, seg_speed, seg_width, seg_succ, map_rows, grids, offsets = [], [], [], [], [], [], []
     seg_off = grid_off = 0
     stats_lanes = lanes_total = 0
     fallbacks: dict[str, int] = {}
     for name in map_names:
         lanes = data.maps[name]
         lanes.validate(f"map {name!r}")
-        segs = segment_lanes(lanes, params.segment_length, params.lane_points, params.max_successors)
+        off = _map_offset(lanes)
+        offsets.append(off)
+        segs = segment_lanes(_shifted(lanes, off), params.segment_length, params.lane_points, params.max_successors)
         grid = build_grid(segs.points, params.lane_radius, params.grid_cell, params.grid_candidates)
         n = len(segs.points)
         seg_pts.append(segs.points)
@@ -138,7 +171,8 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         seg_width.append(segs.width)
         seg_succ.append(np.where(segs.succ >= 0, segs.succ + seg_off, -1).astype(np.int32))
         grids.append(np.where(grid.cand >= 0, grid.cand + seg_off, -1).astype(np.int32))
-        map_rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off])
+        map_rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off,
+                         off[0], off[1]])
         seg_off += n
         grid_off += len(grid.cand)
         lanes_total += len(lanes)
@@ -148,52 +182,77 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         fallbacks["successor_links_truncated"] = fallbacks.get("successor_links_truncated", 0) + segs.succ_truncated
     map_id = {name: i for i, name in enumerate(map_names)}
 
-    # ---- tracks and index
-    tracks, rec_rows, extents, types, frame_ptrs, frame_agents, samples = [], [], [], [], [], [], []
+    # ---- tracks (one span of rows per agent) and index
+    tracks, spans, rec_rows, extents, types, frame_ptrs, frame_agents, frame_xys, samples = [], [], [], [], [], [], [], [], []
     agent_names, rec_names = [], []
-    cell_off = agent_off = frame_off = fa_off = 0
+    row_off = agent_off = frame_off = fa_off = 0
     counts: dict[str, int] = {}
     T, hmin = params.horizon, params.min_history_steps
-    one_sample_tracks = 0
-    dropped_at_jumps = 0
+    one_sample_tracks = dropped_at_jumps = unknown_speed = 0
     for r, rec in enumerate(data.recordings):
         rec.validate()
         if abs(rec.dt - data.recordings[0].dt) > 1e-9:
             raise DataError(f"recording {rec.name!r}: dt {rec.dt} differs from {data.recordings[0].dt} in the same split")
         Tr, Ar = rec.num_frames, rec.num_agents
-        present = np.isfinite(rec.xy).all(-1) & np.isfinite(rec.heading)
+        t, a, xy, h, v = rec.steps()  # sorted by agent, then frame; xy float64 world
+        xy = xy - offsets[map_id[rec.map_name]]
         # glitches: a frame reached from the previous one faster than max_speed is dropped
-        jump = np.zeros_like(present)
-        jump[1:] = present[1:] & present[:-1] & (np.linalg.norm(np.diff(rec.xy.astype(np.float64), axis=0), axis=-1)
-                                                  > params.max_speed * rec.dt)
-        present &= ~jump
+        jump = np.zeros(len(t), dtype=bool)
+        jump[1:] = (a[1:] == a[:-1]) & (t[1:] == t[:-1] + 1) & (
+            np.linalg.norm(np.diff(xy, axis=0), axis=-1) > params.max_speed * rec.dt)
         dropped_at_jumps += int(jump.sum())
-        speed = np.where(present, np.nan_to_num(rec.speed, nan=0.0), np.nan)
-        trk = np.concatenate((rec.xy, rec.heading[..., None], speed[..., None]), -1).astype(np.float32)
-        trk[~present] = np.nan
-        tracks.append(trk.reshape(Tr * Ar, 4))
-        back = _runs(present, reverse=False)
-        fwd = _runs(present, reverse=True)
-        valid = present & (back >= hmin + 1) & (fwd >= T + 1)
-        a_idx, t_idx = np.nonzero(valid.T)  # sorted by agent, then time
-        samples.append(np.stack((np.full_like(a_idx, r), a_idx, t_idx), -1).astype(np.int32))
-        t_p, a_p = np.nonzero(present)  # sorted by frame
-        frame_ptrs.append(fa_off + np.concatenate([[0], np.cumsum(present.sum(1))]))
-        frame_agents.append(a_p.astype(np.int32))
-        rec_rows.append([cell_off, Tr, Ar, agent_off, map_id[rec.map_name], frame_off])
+        if jump.any():
+            keep = ~jump
+            t, a, xy, h, v = t[keep], a[keep], xy[keep], h[keep], v[keep]
+        n = len(t)
+        unknown_speed += int(np.isnan(v).sum())
+        # spans: agent g's frame f is row span_row[g] + f - first[g]
+        cnt = np.bincount(a, minlength=Ar)
+        start = np.cumsum(cnt) - cnt
+        has = cnt > 0
+        first = np.zeros(Ar, dtype=np.int64)
+        length = np.zeros(Ar, dtype=np.int64)
+        first[has] = t[start[has]]
+        length[has] = t[start[has] + cnt[has] - 1] - first[has] + 1
+        span_row = row_off + np.cumsum(length) - length
+        trk = np.full((int(length.sum()), 4), np.nan, dtype=np.float32)
+        rows = span_row[a] - row_off + t - first[a]
+        trk[rows, 0:2] = xy
+        trk[rows, 2] = h
+        trk[rows, 3] = v
+        tracks.append(trk)
+        spans.append(np.stack((first, length, span_row), -1))
+        # runs of consecutive frames: a sample needs hmin past and T future frames in its run
+        brk = np.ones(n, dtype=bool)
+        brk[1:] = (a[1:] != a[:-1]) | (t[1:] != t[:-1] + 1)
+        run_start = np.nonzero(brk)[0]
+        run_id = np.cumsum(brk) - 1
+        run_len = np.diff(np.append(run_start, n))
+        pos = np.arange(n) - run_start[run_id]
+        valid = (pos >= hmin) & (run_len[run_id] - pos >= T + 1)
+        samples.append(np.stack((np.full(int(valid.sum()), r), a[valid], t[valid]), -1).astype(np.int32))
+        # per frame, the agents present (CSR, agents ascending)
+        order = np.lexsort((a, t))
+        frame_ptrs.append(fa_off + np.concatenate([[0], np.cumsum(np.bincount(t, minlength=Tr))]))
+        frame_agents.append(a[order].astype(np.int32))
+        frame_xys.append(xy[order].astype(np.float32))
+        rec_rows.append([Tr, Ar, agent_off, map_id[rec.map_name], frame_off])
         extents.append(rec.extent.astype(np.float32))
         types.append(rec.agent_type.astype(np.int8))
         agent_names.extend(rec.agent_ids)
         rec_names.append(rec.name)
-        one_sample_tracks += int(((present.sum(0) == 1)).sum())
-        for k, v in rec.counts.items():
-            counts[k] = counts.get(k, 0) + int(v)
-        cell_off += Tr * Ar
+        one_sample_tracks += int((cnt == 1).sum())
+        for k, c in rec.counts.items():
+            counts[k] = counts.get(k, 0) + int(c)
+        row_off += len(trk)
         agent_off += Ar
         frame_off += Tr + 1
-        fa_off += len(a_p)
+        fa_off += n
+        if progress is not None:
+            progress.update(1)
     samples_arr = np.concatenate(samples, 0)
     rec_arr = np.asarray(rec_rows, dtype=np.int64)
+    span_arr = np.concatenate(spans, 0).astype(np.int64)
     # episodes: maximal runs of consecutive samples of one agent, cut at max_episode_len
     if len(samples_arr):
         s = samples_arr.astype(np.int64)
@@ -212,13 +271,16 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         n_runs = 0
 
     track_all = np.concatenate(tracks, 0)
+    del tracks
     arrays = {
         "track": track_all,
+        "agent_span": span_arr,
         "rec": rec_arr,
         "agent_extent": np.concatenate(extents, 0),
         "agent_type": np.concatenate(types, 0),
         "frame_ptr": np.concatenate(frame_ptrs, 0).astype(np.int64),
         "frame_agents": np.concatenate(frame_agents, 0),
+        "frame_xy": np.concatenate(frame_xys, 0),
         "samples": samples_arr,
         "episodes": episodes,
         "lane_points": np.concatenate(seg_pts, 0),
@@ -230,9 +292,10 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
     }
     # ---- statistics
     if len(samples_arr):
-        cells = rec_arr[samples_arr[:, 0], CELL_OFF] + samples_arr[:, 2].astype(np.int64) * rec_arr[samples_arr[:, 0], A_COL] + samples_arr[:, 1]
-        st = track_all[cells]
-        mean_speed = float(np.mean(st[:, 3]))
+        st = track_all[track_rows(arrays, samples_arr[:, 0].astype(np.int64), samples_arr[:, 1].astype(np.int64),
+                                  samples_arr[:, 2].astype(np.int64))[0]]
+        sp = st[:, 3][np.isfinite(st[:, 3])]
+        mean_speed = float(sp.mean()) if len(sp) else float("nan")
         no_lane = _samples_without_lanes(st, rec_arr[samples_arr[:, 0], MAP_COL], arrays, params)
         agents_with = int(len(np.unique(samples_arr[:, 0].astype(np.int64) << 32 | samples_arr[:, 1])))
     else:
@@ -242,6 +305,7 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         "agents": int(agent_off),
         "agents_with_samples": agents_with,
         "agent_steps": int(fa_off),
+        "track_rows": int(len(track_all)),
         "scenes": int(len(samples_arr)),
         "episodes": int(len(episodes)),
         "episodes_cut_at_max_len": int(len(episodes) - n_runs),
@@ -252,6 +316,7 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
         "grid_cells_saturated": int((arrays["grid_cand"][:, -1] >= 0).sum()),
         "one_sample_tracks": int(one_sample_tracks),
         "frames_dropped_at_jumps": int(dropped_at_jumps),
+        "agent_steps_unknown_speed": int(unknown_speed),
         "duration_s": float(sum(max(r.num_frames - 1, 0) for r in data.recordings) * data.recordings[0].dt),
         **counts,
         **fallbacks,
@@ -260,11 +325,20 @@ def _pack_split(data: SplitData, params: StoreParams) -> tuple[dict[str, np.ndar
     return arrays, names, stats
 
 
+def track_rows(arrays, r: np.ndarray, a: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of ``track`` for recording ``r``, agent ``a`` (recording-local), frame ``t`` (int64
+    arrays that broadcast together) and whether that frame lies in the agent's span (rows of
+    frames outside it are clipped into the span; their values must be masked)."""
+    span = arrays["agent_span"][arrays["rec"][r, AGENT_OFF] + a]
+    k = t - span[..., SPAN_FIRST]
+    inside = (k >= 0) & (k < span[..., SPAN_LEN])
+    row = span[..., SPAN_ROW] + np.clip(k, 0, np.maximum(span[..., SPAN_LEN] - 1, 0))
+    return np.minimum(row, max(len(arrays["track"]) - 1, 0)), inside
+
+
 def _samples_without_lanes(state: np.ndarray, map_idx: np.ndarray, arrays: dict, params: StoreParams, chunk: int = 32768) -> int:
     """Samples that get no lane segment: none within ``lane_radius`` of their query point,
     by the same test as the sample assembly (``mpf_train.data.samples``)."""
-    from mpf_train.data.samples import coarse_lane_points, lane_candidates
-
     coarse = coarse_lane_points(arrays["lane_points"], params.segment_length)
     missing = 0
     for a in range(0, len(state), chunk):  # bounded memory; vectorised within the chunk
@@ -279,20 +353,23 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
     tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{time.time_ns()}"
     tmp.mkdir()
     try:
-        manifest = {"version": STORE_VERSION, "source": description, "params": asdict(params), "splits": {}}
+        manifest = {"version": STORE_VERSION, "code": code_hash(), "source": description, "params": asdict(params), "splits": {}}
         from tqdm.auto import tqdm
 
-        bar = tqdm(splits.items(), desc=f"store {final.name}", unit="split", total=len(splits), mininterval=1.0)
-        for split, data in bar:
-            bar.set_postfix_str(f"packing {split}: {sum(len(r.agent_ids) for r in data.recordings):,} tracks")
-            arrays, names, stats = _pack_split(data, params)
+        bar = tqdm(total=sum(len(d.recordings) for d in splits.values()), desc=f"store {final.name}", unit="recording",
+                   mininterval=1.0, disable=None)  # disable=None: no bar when not a TTY
+        for split, data in splits.items():
+            bar.set_postfix_str(f"packing {split}: {sum(len(r.agent_ids) for r in data.recordings):,} tracks", refresh=False)
+            arrays, names, stats = _pack_split(data, params, bar)
             d = tmp / split
             d.mkdir()
             files = {}
-            for name, arr in arrays.items():
+            for name in list(arrays):
+                arr = arrays.pop(name)  # freed once written
                 path = d / f"{name}.npy"
                 np.save(path, np.ascontiguousarray(arr))
                 files[name] = {"shape": list(arr.shape), "dtype": str(arr.dtype), "crc32": _crc32(path)}
+                del arr
             with open(d / "names.json", "w") as f:
                 json.dump(names, f)
             files["names.json"] = {"crc32": _crc32(d / "names.json")}
@@ -334,7 +411,9 @@ class StoreSplit:
     @property
     def arrays(self) -> dict[str, np.ndarray]:
         if self._arrays is None:
-            self._arrays = {k: np.load(self.path / f"{k}.npy", mmap_mode="r") for k in self.files if k != "names.json"}
+            # plain ndarray views of the memory maps: gathers from them skip np.memmap's per-call overhead
+            self._arrays = {k: np.load(self.path / f"{k}.npy", mmap_mode="r").view(np.ndarray)
+                            for k in self.files if k != "names.json"}
         return self._arrays
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -361,7 +440,7 @@ class StoreSplit:
 
 
 ARRAY_NAMES = (
-    "track", "rec", "agent_extent", "agent_type", "frame_ptr", "frame_agents", "samples", "episodes",
+    "track", "agent_span", "rec", "agent_extent", "agent_type", "frame_ptr", "frame_agents", "frame_xy", "samples", "episodes",
     "lane_points", "lane_speed", "lane_width", "lane_succ", "maps", "grid_cand",
 )
 
@@ -433,21 +512,31 @@ class Store:
         return cls(path, manifest)
 
 
-def store_path(root: str | Path, name: str, description: dict, params: StoreParams) -> Path:
-    return Path(root) / f"{name}-{cache_key(description, params)}"
+def store_path(root: str | Path, name: str, description: dict, params: StoreParams, code: str = "") -> Path:
+    return Path(root) / f"{name}-{cache_key(description, params, code)}"
 
 
 def get_or_build(source: Source, root: str | Path, params: StoreParams | None = None, verify: bool = True, name: str | None = None) -> Store:
-    """Open the cached store for ``source`` + ``params``, building (or rebuilding) it if needed."""
+    """Open the cached store for ``source`` + ``params``, building (or rebuilding) it if needed.
+
+    Opening an existing store takes a shared lock (processes, e.g. DDP ranks, open it at the
+    same time); building takes the exclusive lock (one builder; the others wait, then open
+    it). ``verify`` checks every file's CRC32 (the data module does so once per node)."""
     params = params or StoreParams()
     description = source.describe()
     name = name or str(getattr(source, "name", description.get("source", "data")))
-    path = store_path(root, name, description, params)
+    path = store_path(root, name, description, params, code_hash(source))
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.parent / f".{path.name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)  # one builder per store; others wait, then open it
+    with open(path.parent / f".{path.name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_SH)
         if path.exists():
             try:
+                return Store.open(path, verify=verify)
+            except CorruptStoreError as exc:
+                log.warning("rebuilding corrupt store: %s", exc)
+        fcntl.flock(lock, fcntl.LOCK_EX)  # one builder per store; others wait, then open it
+        if path.exists():
+            try:  # built (or repaired) by another process while this one waited
                 return Store.open(path, verify=verify)
             except CorruptStoreError as exc:
                 log.warning("rebuilding corrupt store: %s", exc)
@@ -458,5 +547,6 @@ def get_or_build(source: Source, root: str | Path, params: StoreParams | None = 
         log.info("building store %s (cached for later runs)", path)
         splits = source.build()
         _write_store(path, description, params, splits)
+        del splits
         log.info("built store %s in %.1f s", path, time.perf_counter() - t0)
         return Store.open(path, verify=False)

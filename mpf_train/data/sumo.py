@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from models.batch import BICYCLE, MOTORCYCLE, PEDESTRIAN, VEHICLE
-from mpf_train.data.raw import DataError, RawLanes, RawRecording, SplitData
+from mpf_train.data.raw import DataError, RawLanes, SparseRecording, SplitData
 
 ROAD_CLASSES = ("passenger",)
 _VCLASS_TYPE = {
@@ -185,6 +185,34 @@ def split_tracks(present: np.ndarray, xy: np.ndarray, speed: np.ndarray, dt: flo
     return seg, gap, jump
 
 
+def split_track_steps(frame: np.ndarray, veh: np.ndarray, xy: np.ndarray, speed: np.ndarray, dt: float, max_accel: float,
+                      slack: float):
+    """:func:`split_tracks` on agent-steps (memory linear in their number).
+
+    ``frame [n]``, ``veh [n]`` (int), ``xy [n, 2]``, ``speed [n]``, sorted by vehicle, then
+    frame, each (vehicle, frame) once. Returns ``segment [n]`` (the track segment of each step
+    within its vehicle, 0, 1, ...) and the ``[n]`` masks of steps where a track restarts after
+    a gap and after a jump (the same rule as :func:`split_tracks`).
+    """
+    n = len(frame)
+    same = np.zeros(n, dtype=bool)
+    same[1:] = veh[1:] == veh[:-1]
+    prev_present = np.zeros(n, dtype=bool)
+    prev_present[1:] = same[1:] & (frame[1:] == frame[:-1] + 1)
+    step = np.full(n, np.inf, dtype=np.float32)
+    step[1:] = np.linalg.norm(xy[1:] - xy[:-1], axis=-1)
+    vmax = np.zeros(n, dtype=np.float32)
+    vmax[1:] = np.fmax(speed[1:], speed[:-1])
+    limit = vmax * dt + 0.5 * max_accel * dt * dt + slack
+    jump = prev_present & ~(step <= limit)
+    start = ~prev_present | jump
+    gap = ~prev_present & same
+    count = np.cumsum(start, dtype=np.int64)
+    first_of_veh = np.nonzero(~same)[0]
+    base = np.repeat(count[first_of_veh], np.diff(np.append(first_of_veh, n)))
+    return (count - base).astype(np.int32), gap, jump
+
+
 class SumoSource:
     """Headless SUMO simulation recorded into raw tracks (see module doc).
 
@@ -284,7 +312,9 @@ class SumoSource:
 
     # ------------------------------------------------------------------ simulation
     def simulate(self) -> dict:
-        """Run SUMO; return dense world-frame arrays over all recorded frames."""
+        """Run SUMO; return its agent-steps (``frame, veh [n]``, ``xy [n, 2]``, ``heading,
+        speed [n]``, sorted by vehicle, then frame) over all recorded frames, and per vehicle
+        ``ids, length, width, type``."""
         lanes = read_lanes(self.net_path, self.default_speed_limit)
         for p in self.route_paths:
             _check_route_file(p)
@@ -329,7 +359,7 @@ class SumoSource:
             n_frames = int(round((end - self.begin) / self.dt)) + 1
             from tqdm.auto import tqdm
 
-            frames = tqdm(range(n_frames), desc=f"SUMO {self.name}", unit="frame", mininterval=2.0,
+            frames = tqdm(range(n_frames), desc=f"SUMO {self.name}", unit="frame", mininterval=2.0, disable=None,
                           bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} frames of "
                           f"{self.dt:g} s [{{elapsed}}<{{remaining}}]{{postfix}}")
             for frame in frames:
@@ -359,22 +389,23 @@ class SumoSource:
         finally:
             libsumo.close()
 
+        # agent-steps (memory linear in their number), sorted by vehicle, then frame
         T, A = len(frames_vid), len(col)
-        # float32 keeps ~2 mm resolution at 20 km from the origin and halves peak memory
-        xy = np.full((T, A, 2), np.nan, dtype=np.float32)
-        heading = np.full((T, A), np.nan, dtype=np.float32)
-        speed = np.full((T, A), np.nan, dtype=np.float32)
+        frame = np.repeat(np.arange(T, dtype=np.int64), [len(i) for i in frames_vid])
+        veh = np.concatenate(frames_vid) if T else np.zeros(0, dtype=np.int64)
+        vals = np.concatenate(frames_val, 0) if T else np.zeros((0, 4))
+        del frames_vid, frames_val
+        order = np.lexsort((frame, veh))
+        frame, veh, vals = frame[order], veh[order], vals[order]
         length = np.asarray(lengths, dtype=np.float64)
-        for t, (ids, vals) in enumerate(zip(frames_vid, frames_val)):
-            if len(ids) == 0:
-                continue
-            xy[t, ids], heading[t, ids] = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[ids])
-            speed[t, ids] = vals[:, 3]
+        centre, heading = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[veh])
         id_of = [None] * A
         for vid, c in col.items():
             id_of[c] = vid
         return {
-            "xy": xy, "heading": heading, "speed": speed,
+            "num_frames": T, "frame": frame, "veh": veh,
+            # float32 keeps ~2 mm resolution at 20 km from the origin (SUMO networks are local)
+            "xy": centre.astype(np.float32), "heading": heading.astype(np.float32), "speed": vals[:, 3].astype(np.float32),
             "ids": id_of, "length": length, "width": np.asarray(widths, dtype=np.float64),
             "type": np.asarray(vtypes, dtype=np.int8), "lanes": lanes,
             "teleports": np.asarray(teleports, dtype=np.int64),
@@ -382,53 +413,51 @@ class SumoSource:
 
     def build(self) -> dict[str, SplitData]:
         sim = self.simulate()
-        xy = sim["xy"]
-        present = np.isfinite(xy).all(-1)
-        seg, gap, jump = split_tracks(present, xy, np.nan_to_num(sim["speed"]), self.dt, self.max_accel, self.jump_slack)
-        del present
+        frame, veh, xy = sim["frame"], sim["veh"], sim["xy"]
+        seg, gap, jump = split_track_steps(frame, veh, xy, sim["speed"], self.dt, self.max_accel, self.jump_slack)
         maps = {self.name: sim["lanes"]}
         out: dict[str, SplitData] = {}
+        n_seg = int(seg.max()) + 1 if len(seg) else 1
         for k, (split, (s0, s1)) in enumerate(sorted(self.splits.items(), key=lambda kv: kv[1])):
             rng = np.random.default_rng([self.seed, k])
             f0, f1 = int(math.ceil(s0 / self.dt - 1e-9)), int(math.floor(s1 / self.dt + 1e-9))
-            f1 = min(f1, xy.shape[0] - 1)
-            w_seg = seg[f0 : f1 + 1]
-            # one agent column per (vehicle, track segment) present in the window
-            t_idx, v_idx = np.nonzero(w_seg >= 0)
-            if len(t_idx) == 0:
+            f1 = min(f1, sim["num_frames"] - 1)
+            # the window's steps in time-major order (frame, then vehicle): the noise drawn for
+            # a frame does not depend on later frames
+            w = np.nonzero((frame >= f0) & (frame <= f1))[0]
+            if len(w) == 0:
                 raise DataError(
                     f"empty simulation window for split {split!r}: no vehicle between {s0} s and {s1} s "
                     f"after begin={self.begin} on {self.net_path}"
                 )
-            keys = v_idx.astype(np.int64) * (int(seg.max()) + 1) + w_seg[t_idx, v_idx]
+            w = w[np.lexsort((veh[w], frame[w]))]
+            # one agent per (vehicle, track segment) present in the window
+            keys = veh[w] * n_seg + seg[w]
             uniq, col = np.unique(keys, return_inverse=True)
-            n_seg = int(seg.max()) + 1
-            veh = (uniq // n_seg).astype(np.int64)
+            v_of = (uniq // n_seg).astype(np.int64)
             part = (uniq % n_seg).astype(np.int64)
-            T, A = f1 - f0 + 1, len(uniq)
-            r_xy = np.full((T, A, 2), np.nan, dtype=np.float32)
-            r_h = np.full((T, A), np.nan, dtype=np.float32)
-            r_v = np.full((T, A), np.nan, dtype=np.float32)
-            r_xy[t_idx, col] = xy[f0 + t_idx, v_idx]
+            r_xy = xy[w].copy()
             if self.obs_noise_std > 0:  # observation noise, after the jump test on clean tracks
-                r_xy[t_idx, col] += rng.normal(0.0, self.obs_noise_std, size=(len(t_idx), 2)).astype(np.float32)
-            r_h[t_idx, col] = sim["heading"][f0 + t_idx, v_idx]
-            r_v[t_idx, col] = sim["speed"][f0 + t_idx, v_idx]
-            names = [f"{sim['ids'][v]}" if p == 0 else f"{sim['ids'][v]}#{p}" for v, p in zip(veh, part)]
-            rec = RawRecording(
+                r_xy += rng.normal(0.0, self.obs_noise_std, size=(len(w), 2)).astype(np.float32)
+            names = [f"{sim['ids'][v]}" if p == 0 else f"{sim['ids'][v]}#{p}" for v, p in zip(v_of, part)]
+            in_window = (frame > f0) & (frame <= f1)
+            rec = SparseRecording(
                 name=f"{self.name}-{split}",
                 dt=self.dt,
                 t0=self.begin + f0 * self.dt,
                 agent_ids=names,
-                agent_type=sim["type"][veh],
-                extent=np.stack((sim["length"][veh], sim["width"][veh]), -1).astype(np.float32),
+                agent_type=sim["type"][v_of],
+                extent=np.stack((sim["length"][v_of], sim["width"][v_of]), -1).astype(np.float32),
+                num_frames=f1 - f0 + 1,
+                frame=frame[w] - f0,
+                agent=col.astype(np.int64).reshape(-1),
                 xy=r_xy,
-                heading=r_h,
-                speed=r_v,
+                heading=sim["heading"][w],
+                speed=sim["speed"][w],
                 map_name=self.name,
                 counts={
-                    "track_splits_gap": int(gap[f0 + 1 : f1 + 1].sum()),
-                    "track_splits_jump": int(jump[f0 + 1 : f1 + 1].sum()),
+                    "track_splits_gap": int((gap & in_window).sum()),
+                    "track_splits_jump": int((jump & in_window).sum()),
                     "teleports": int(sim["teleports"][f0 + 1 : f1 + 1].sum()),
                 },
             )

@@ -20,10 +20,25 @@ Documented fallbacks (counted in the store's statistics table):
 - ``scenes_dropped_no_lanes``: scenes with fewer than ``min_lane_coverage`` of their agent
   positions within about ``lane_radius`` m of a lane are dropped (an error if a split loses all);
 - ``track_steps_without_heading``: steps with a position but no heading are dropped.
+- ``track_start_speeds_unknown``: the speed at a track's first frame is left unknown (NaN):
+  trajdata's nuScenes and Lyft loaders fill it with a forward difference from the next frame
+  (the future), so it is never used (the store masks that frame's velocity).
+
+No input may depend on later frames: ``dt`` below a dataset's native step is refused
+(trajdata would interpolate between recorded frames), and positions are kept in float64
+until the store subtracts its per-map offset (UTM-sized coordinates keep millimetres).
+trajdata's Waymo loader interpolates positions inside gaps of a track from the frames after
+the gap; those cannot be told apart in its cache (see ``docs/real_datasets.md``).
+
+Splits: ``desired_data`` maps each split to trajdata tags; ``holdout`` carves a split out of
+another one's scenes (e.g. a model-selection ``val`` from ``train`` where the dataset's own
+validation set serves as ``test``), by a stable hash of the scene name and ``seed``.
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import zlib
 from pathlib import Path
 
@@ -134,6 +149,44 @@ def check_data_dir(dataset: str, data_dir: str | Path) -> Path:
     return path
 
 
+# per dataset family, the files whose content identifies the data trajdata reads (globs below
+# data_dir; "../" climbs): index / metadata files are hashed, large files stamped by size + mtime
+_STAMP_GLOBS = {
+    "nusc": ["v1.0-*/*.json", "maps/expansion/*.json"],
+    "nuplan": ["*/*.db", "../maps/**/*"],
+    "lyft": [".zattrs", ".zgroup", "*/.zarray", "../../meta.json", "../../semantic_map/semantic_map.pb"],
+    "waymo": ["**/*"],
+    "interaction": ["**/*.csv", "**/*.osm"],
+}
+_HASH_LIMIT = 64 << 20  # files up to 64 MiB are content-hashed
+
+
+def content_stamp(dataset: str, data_dir: str | Path) -> str:
+    """A hash identifying the content of ``dataset`` at ``data_dir``: for every file trajdata
+    reads for it (per family, :data:`_STAMP_GLOBS`; every file for an unknown family), its
+    relative path and size, and its content hash (files up to 64 MiB: the index and map
+    files) or its modification time (larger ones). Unlike the top folder's modification time,
+    it changes when any of those files is replaced or edited in place."""
+    root = Path(str(data_dir)).expanduser().resolve()
+    globs = _STAMP_GLOBS.get(_family(dataset), ["**/*"])
+    files: set[Path] = set()
+    for g in globs:
+        base = root
+        while g.startswith("../"):
+            base, g = base.parent, g[3:]
+        files.update(p for p in base.glob(g) if p.is_file())
+    h = hashlib.sha256()
+    for p in sorted(files):
+        st = p.stat()
+        h.update(f"{os.path.relpath(p, root)}\0{st.st_size}\0".encode())
+        if st.st_size <= _HASH_LIMIT:
+            with open(p, "rb") as f:
+                h.update(hashlib.sha256(f.read()).digest())
+        else:
+            h.update(str(st.st_mtime_ns).encode())
+    return h.hexdigest()
+
+
 def _point_polyline_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance of each of ``points [N, 2]`` to the polyline ``poly [M, 2]``."""
     a, b = poly[:-1], poly[1:]
@@ -206,6 +259,9 @@ class TrajdataSource:
         scene_fraction: keep this fraction of each split's scenes (the paper: 0.1 of Lyft val),
             a deterministic choice by a stable hash of the scene name and ``seed``.
         max_scenes: keep at most this many scenes per split (after ``scene_fraction``).
+        holdout: ``{split: {"from": other_split, "fraction": f}}``: ``split`` takes the fraction
+            ``f`` of ``other_split``'s scenes (at least one, leaving at least one), chosen by
+            a stable hash of the scene name and ``seed``; ``other_split`` keeps the rest.
         default_speed_limit, default_lane_width, default_extent: documented fallbacks (counted).
         lane_radius, min_lane_coverage: the map-near-agents check (scenes failing it are dropped).
         map_margin: lanes farther than this (m) outside the bounding box of a split's agents are
@@ -222,6 +278,7 @@ class TrajdataSource:
         cache_location: str = "~/.unified_data_cache",
         scene_fraction: float | None = None,
         max_scenes: int | None = None,
+        holdout: dict | None = None,
         seed: int = 0,
         default_speed_limit: float = 13.89,
         default_lane_width: float = 3.5,
@@ -251,6 +308,15 @@ class TrajdataSource:
             for tag in tags:
                 if not set(tag.split("-")) & set(self.data_dirs):
                     raise DataError(f"desired_data[{split!r}] tag {tag!r} names none of the datasets in data_dirs {sorted(self.data_dirs)}")
+        self.holdout = {str(k): {"from": str(v["from"]), "fraction": float(v["fraction"])} for k, v in dict(holdout or {}).items()}
+        for split, h in self.holdout.items():
+            if split in self.desired_data:
+                raise DataError(f"holdout split {split!r} is also in desired_data: a split is either loaded or held out")
+            if h["from"] not in self.desired_data:
+                raise DataError(f"holdout split {split!r} is taken from {h['from']!r}, which desired_data does not define "
+                                f"(it has {sorted(self.desired_data)})")
+            if not 0 < h["fraction"] < 1:
+                raise DataError(f"holdout fraction of split {split!r} must be in (0, 1), got {h['fraction']}")
         self.dt = float(dt)
         self.cache_location = str(Path(cache_location).expanduser())
         if scene_fraction is not None and not 0 < float(scene_fraction) <= 1:
@@ -274,16 +340,12 @@ class TrajdataSource:
     def describe(self) -> dict:
         import trajdata
 
-        def stamp(p: str) -> list:
-            path = Path(p)
-            st = path.stat()
-            return [str(path.resolve()), st.st_mtime_ns]
-
         return {
             "source": "trajdata",
             "trajdata_version": getattr(trajdata, "__version__", "1.4.0"),
             "desired_data": {k: sorted(v) for k, v in sorted(self.desired_data.items())},
-            "data_dirs": {k: stamp(v) for k, v in sorted(self.data_dirs.items())},
+            "holdout": {k: v for k, v in sorted(self.holdout.items())},
+            "data_dirs": {k: [str(Path(v).resolve()), content_stamp(k, v)] for k, v in sorted(self.data_dirs.items())},
             "dt": self.dt,
             "scene_fraction": self.scene_fraction,
             "max_scenes": self.max_scenes,
@@ -353,7 +415,7 @@ class TrajdataSource:
         ts = df.index.get_level_values(1).to_numpy(dtype=np.int64)
         a_idx = np.array([agent_of.get(str(n), -1) for n in ids], dtype=np.int64)
         ok = (a_idx >= 0) & (ts >= 0) & (ts < T)
-        xy = np.full((T, A, 2), np.nan, dtype=np.float32)
+        xy = np.full((T, A, 2), np.nan, dtype=np.float64)  # float64: the store subtracts a per-map offset
         heading = np.full((T, A), np.nan, dtype=np.float32)
         speed = np.full((T, A), np.nan, dtype=np.float32)
         x, y = values[:, col["x"]], values[:, col["y"]]
@@ -369,6 +431,12 @@ class TrajdataSource:
         xy[ts[ok], a_idx[ok], 1] = y[ok]
         heading[ts[ok], a_idx[ok]] = np.angle(np.exp(1j * h[ok]))
         speed[ts[ok], a_idx[ok]] = np.nan_to_num(v[ok])
+        # a track's first frame: trajdata's loaders derive that speed from the next frame (nuScenes,
+        # Lyft: a forward difference), i.e. from the future: leave it unknown
+        present_t = np.isfinite(xy).all(-1)
+        start = present_t.copy()
+        start[1:] &= ~present_t[:-1]
+        speed[start] = np.nan
         agent_type = np.array([_TYPE_MAP.get(a.type.name, OTHER) for a in agents], dtype=np.int8)
         extent = np.empty((A, 2), dtype=np.float32)
         default_extent = np.zeros(A, dtype=bool)
@@ -399,7 +467,8 @@ class TrajdataSource:
             heading=heading[:, keep],
             speed=speed[:, keep],
             map_name=f"{scene.env_name}:{scene.location}",
-            counts={"agents_default_extent": int(default_extent[keep].sum()), "track_steps_without_heading": int(no_heading.sum())},
+            counts={"agents_default_extent": int(default_extent[keep].sum()), "track_steps_without_heading": int(no_heading.sum()),
+                    "track_start_speeds_unknown": int(start[:, keep].sum())},
         )
 
     def _load_map(self, dataset, map_name: str, bbox: np.ndarray) -> RawLanes:
@@ -425,8 +494,17 @@ class TrajdataSource:
             if n == 0:
                 raise DataError(f"split {split!r}: trajdata found no scenes for {tags} in {self.data_dirs}")
             scenes = [dataset.get_scene(i) for i in range(n)]
+            for sc in scenes:
+                native = float(getattr(getattr(sc, "env_metadata", None), "dt", self.dt))
+                if self.dt < native - 1e-9:
+                    raise DataError(f"split {split!r}: dt = {self.dt:g} s is below {sc.env_name}'s native step {native:g} s: trajdata "
+                                    "would interpolate between recorded frames (inputs from later frames); use a multiple of it")
             chosen = self._select([s.name for s in scenes])
-            recordings = [r for r in (self._scene_recording(dataset, scenes[i]) for i in chosen) if r is not None]
+            from tqdm.auto import tqdm
+
+            recordings = [r for r in (self._scene_recording(dataset, scenes[i]) for i in
+                                      tqdm(chosen, desc=f"import {self.config_name} {split}", unit="scene", mininterval=1.0, disable=None))
+                          if r is not None]
             if not recordings:
                 raise DataError(f"split {split!r}: the scenes of {tags} have no agents")
             maps: dict[str, RawLanes] = {}
@@ -457,4 +535,25 @@ class TrajdataSource:
                 r.validate()
             kept[0].counts["scenes_dropped_no_lanes"] = len(recordings) - len(kept)
             out[split] = SplitData(kept, {m: maps[m] for m in sorted({r.map_name for r in kept})})
+        for split, h in sorted(self.holdout.items()):
+            out[h["from"]], out[split] = self._hold_out(out[h["from"]], h["fraction"], split, h["from"])
         return out
+
+    def _hold_out(self, data: SplitData, fraction: float, split: str, source: str) -> tuple[SplitData, SplitData]:
+        """Partition ``data``'s recordings: ``fraction`` of them (by a stable hash of the scene
+        name and ``seed``, at least one) for ``split``, the rest (at least one) stay."""
+        recs = data.recordings
+        if len(recs) < 2:
+            raise DataError(f"holdout split {split!r} needs at least 2 scenes in {source!r}, which has {len(recs)}")
+        keyed = sorted(range(len(recs)), key=lambda i: zlib.crc32(f"{self.seed}:holdout:{recs[i].name}".encode()))
+        k = min(max(1, int(round(fraction * len(recs)))), len(recs) - 1)
+        held = set(keyed[:k])
+        dropped = sum(r.counts.get("scenes_dropped_no_lanes", 0) for r in recs)  # reported once, with the source split
+        parts = []
+        for take in (False, True):
+            rs = [r for i, r in enumerate(recs) if (i in held) == take]
+            for r in rs:
+                r.counts["scenes_dropped_no_lanes"] = 0
+            rs[0].counts["scenes_dropped_no_lanes"] = 0 if take else dropped
+            parts.append(SplitData(rs, {m: data.maps[m] for m in sorted({r.map_name for r in rs})}))
+        return parts[0], parts[1]

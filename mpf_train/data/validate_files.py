@@ -3,10 +3,14 @@ and map sanity checks shared by the real-data sources.
 
 Every check raises :class:`~mpf_train.data.raw.DataError` with a message that names the file,
 the column and the first offending row or key, so a user can fix the file without reading code.
+
+All checks are vectorised group-bys over the rows (sorts, ``np.*.reduceat``, ``np.bincount``):
+the cost is ``O(rows log rows)``, whatever the number of recordings, agents or maps.
 """
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +36,7 @@ TRACK_OPTIONAL: dict[str, tuple[str, str]] = {
     "agent_type": ("str", f"one of {', '.join(AGENT_TYPES)} (absent: vehicle, counted)"),
     "length": ("float?", "metres (absent or null: default_extent, counted)"),
     "width": ("float?", "metres (absent or null: default_extent, counted)"),
-    "split": ("str", "split name (train / val / test / ...)"),
+    "split": ("str", "split name (train / val / test)"),
 }
 LANE_COLUMNS: dict[str, tuple[str, str]] = {
     "map": ("str", "map name"),
@@ -47,10 +51,13 @@ LANE_OPTIONAL: dict[str, tuple[str, str]] = {
 }
 
 MAX_SPEED_LIMIT = 70.0  # m/s (252 km/h): larger values are km/h or mph
+MAX_MEDIAN_SPEED_LIMIT = 40.0  # m/s (144 km/h): a map whose median limit is higher is in km/h or mph
 MAX_LANE_WIDTH = 15.0  # m
 MAX_PLAUSIBLE_SPEED = 90.0  # m/s: faster median motion means positions / time in wrong units
 HEADING_RANGE = 2 * math.pi + 1e-3  # |heading| beyond this is degrees
 MAX_HEADING_MISMATCH = math.radians(60.0)  # median |heading - direction of motion|
+MIN_UNIT_STEPS = 5  # moving steps a recording needs before its own unit checks apply
+SPEED_UNITS = "m/s only (km/h: divide by 3.6; mph: multiply by 0.44704)"
 
 
 def schema_hint(kind: str) -> str:
@@ -61,9 +68,13 @@ def schema_hint(kind: str) -> str:
 
 
 # ------------------------------------------------------------------------------ reading
+def _is_list(pa, t) -> bool:
+    return pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+
+
 def read_table(path: Path, kind: str):
     """Read a Parquet file (``kind`` is "tracks" or "lanes") and check its columns' presence
-    and types; return the pyarrow Table."""
+    and types; return the pyarrow Table. List columns may be variable- or fixed-size lists."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -87,9 +98,9 @@ def read_table(path: Path, kind: str):
             or pa.types.is_dictionary(col_type),
             "float": pa.types.is_floating(col_type) or pa.types.is_integer(col_type),
             "float?": pa.types.is_floating(col_type) or pa.types.is_integer(col_type) or pa.types.is_null(col_type),
-            "list<float>": (pa.types.is_list(col_type) or pa.types.is_large_list(col_type))
+            "list<float>": _is_list(pa, col_type)
             and (pa.types.is_floating(col_type.value_type) or pa.types.is_integer(col_type.value_type)),
-            "list<str>": (pa.types.is_list(col_type) or pa.types.is_large_list(col_type))
+            "list<str>": _is_list(pa, col_type)
             and (pa.types.is_string(col_type.value_type) or pa.types.is_integer(col_type.value_type)
                  or pa.types.is_null(col_type.value_type)),
         }[ctype]
@@ -110,6 +121,7 @@ def _first_null(column) -> int:
 
 
 def str_column(table, name: str) -> np.ndarray:
+    """A string column as an object array (one Python string per row: for small tables)."""
     import pyarrow as pa
 
     col = table.column(name)
@@ -118,6 +130,34 @@ def str_column(table, name: str) -> np.ndarray:
     if not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
         col = col.cast(pa.string())
     return np.asarray(col.to_pylist(), dtype=object)
+
+
+def code_column(table, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A string (or integer) column as ``codes [N]`` int64 into ``names [K]`` (sorted unique
+    strings, object array), so that ``names[codes]`` is the column; nulls get code -1. No
+    Python string is made per row."""
+    import pyarrow as pa
+
+    col = table.column(name)
+    if pa.types.is_dictionary(col.type):
+        if not (pa.types.is_string(col.type.value_type) or pa.types.is_large_string(col.type.value_type)):
+            col = col.cast(pa.string())
+    elif not (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)):
+        col = col.cast(pa.string())
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    enc = arr if pa.types.is_dictionary(arr.type) else arr.dictionary_encode()
+    codes = np.asarray(enc.indices.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+    names = np.asarray(enc.dictionary.to_pylist(), dtype=object)
+    used = np.bincount(codes[codes >= 0], minlength=len(names)) > 0
+    if not used.all():  # a dictionary column may hold values no row uses
+        new = np.cumsum(used) - 1
+        codes = np.where(codes >= 0, new[np.maximum(codes, 0)], -1)
+        names = names[used]
+    perm = np.argsort(names.astype(str), kind="stable")
+    rank = np.empty(len(names), dtype=np.int64)
+    rank[perm] = np.arange(len(names))
+    codes = np.where(codes >= 0, rank[np.maximum(codes, 0)], -1)
+    return codes, names[perm]
 
 
 def float_column(table, name: str) -> np.ndarray:
@@ -130,15 +170,84 @@ def float_column(table, name: str) -> np.ndarray:
     return np.asarray(col.cast(pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
+# ------------------------------------------------------------------------------ group-by helpers
+def group_median(values: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+    """Median of ``values [n]`` per group (``groups [n]`` ints in ``[0, n_groups)``), by one sort;
+    NaN for groups without values. Same result as ``np.median`` of each group (to ~1e-9
+    relative for non-negative values, which take a faster single-key sort)."""
+    values = np.asarray(values, dtype=np.float64)
+    groups = np.asarray(groups, dtype=np.int64)
+    out = np.full(n_groups, np.nan)
+    if len(values) == 0:
+        return out
+    counts = np.bincount(groups, minlength=n_groups)
+    starts = np.cumsum(counts) - counts
+    has = counts > 0
+    lo = starts[has] + (counts[has] - 1) // 2
+    hi = starts[has] + counts[has] // 2
+    if values.min() >= 0 and n_groups < 2**40 and np.isfinite(values).all():
+        # key = group + v / (1 + v): one float sort orders by group, then by value
+        key = values / (1.0 + values)
+        key += groups
+        key.sort()
+        gk = np.floor(key)
+        np.subtract(key, gk, out=key)
+        key = np.minimum(key, 1.0 - 1e-16)
+        v = key / (1.0 - key)
+    else:
+        v = values[np.lexsort((values, groups))]
+    out[has] = 0.5 * (v[lo] + v[hi])
+    return out
+
+
+def _snap_step(dt: float) -> float:
+    """Snap an estimated time step to the nearest whole millisecond or whole-Hz period
+    (``1 / n``) when one is within 0.1 %, e.g. 0.0999999 -> 0.1, 0.033334 -> 1 / 30."""
+    cands = [round(dt * 1000.0) / 1000.0]
+    if dt < 1.0:
+        cands.append(1.0 / round(1.0 / dt))
+    best = min((c for c in cands if c > 0), key=lambda c: abs(c - dt), default=dt)
+    return float(best) if abs(best - dt) <= 1e-3 * dt else float(dt)
+
+
+def _base_step(steps: np.ndarray, tol: float, max_div: int = 10) -> float:
+    """The time step from the positive steps between consecutive timestamps of an agent: their
+    median ``m``, or ``m / j`` for the smallest ``j <= max_div`` such that >= 95 % of the steps
+    are within ``tol`` of a multiple of it (tracks with many missing frames have a median of
+    several steps). Steps far below the grid (near-duplicates) count as fitting: they are
+    reported as duplicates later."""
+    m = float(np.median(steps))
+    sample = steps if len(steps) <= 1_000_000 else steps[:: len(steps) // 1_000_000 + 1]
+    for j in range(1, max_div + 1):
+        q = sample / (m / j)
+        fit = (np.abs(q - np.rint(q)) <= tol) | (q < 0.5)
+        if fit.mean() >= 0.95:
+            return m / j
+    return m
+
+
 # ------------------------------------------------------------------------------ tracks
 @dataclass
 class TrackColumns:
-    """Validated track rows (numpy arrays of one length, rows grouped by recording then agent,
-    time-sorted within each agent) plus the inferred source time step ``dt``."""
+    """Validated track rows, sorted by (recording, agent, time); ``N`` rows, ``G`` agents
+    (tracks: one per (recording, agent)), ``R`` recordings.
 
-    recording: np.ndarray
-    map: np.ndarray
-    agent: np.ndarray
+    Per row ``[N]``: ``group`` (agent index in the file, int64, sorted), ``rec`` (recording
+    index, int64, sorted), ``frame`` (int64 frame on the recording's grid ``t0 + frame * dt``,
+    0 at the recording's first timestamp), ``t`` (s, as in the file), ``x``, ``y`` (m),
+    ``heading`` (rad), ``speed`` (m/s, NaN where null), ``length`` / ``width`` (m, NaN where null),
+    ``agent_type`` (int8 index into ``AGENT_TYPES``); the optional columns are ``None`` when the
+    file has no such column.
+
+    Per agent ``[G]``: ``group_start [G + 1]`` row offsets, ``group_rec`` recording index,
+    ``agent_names`` agent id (object array). Per recording ``[R]``: ``rec_start [R + 1]`` row
+    offsets, ``rec_group_start [R + 1]`` agent offsets, ``recordings`` names, ``rec_map`` index
+    into ``maps``, ``rec_split`` index into ``splits`` (``None`` without a split column), ``t0``
+    (s). ``dt``: the files' time step (s)."""
+
+    group: np.ndarray
+    rec: np.ndarray
+    frame: np.ndarray
     t: np.ndarray
     x: np.ndarray
     y: np.ndarray
@@ -147,23 +256,60 @@ class TrackColumns:
     agent_type: np.ndarray | None
     length: np.ndarray | None
     width: np.ndarray | None
-    split: np.ndarray | None
+    group_start: np.ndarray
+    group_rec: np.ndarray
+    agent_names: np.ndarray
+    rec_start: np.ndarray
+    rec_group_start: np.ndarray
+    recordings: np.ndarray
+    rec_map: np.ndarray
+    maps: list[str]
+    rec_split: np.ndarray | None
+    splits: list[str] | None
+    t0: np.ndarray
     dt: float
 
+    @property
+    def num_recordings(self) -> int:
+        return len(self.recordings)
 
-def validate_tracks(table, path: Path, time_tol: float = 0.01) -> TrackColumns:
-    """Value checks on a tracks table (see module doc); returns the columns as arrays.
-    ``time_tol``: allowed distance of a timestamp from the time grid, as a fraction of dt."""
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask)[0])
+
+
+def validate_tracks(
+    table,
+    path: Path,
+    time_tol: float = 0.25,
+    max_time_gap: float = 300.0,
+    max_dense_factor: float = 1000.0,
+) -> TrackColumns:
+    """Value checks on a tracks table (see module doc); returns the sorted, grouped columns.
+
+    Time grid: the files' step ``dt`` is the median of the positive differences between
+    consecutive timestamps of an agent (or its largest divisor that >= 95 % of them are
+    multiples of, see :func:`_base_step`), refined by a least-squares fit of every timestamp to
+    its frame and snapped to a whole millisecond or whole-Hz period (so seconds since 1970 at
+    10 Hz give exactly 0.1 s); each row's frame is ``round((t - phase) / dt)`` with a per-recording
+    phase (the mean offset), and a row farther than ``time_tol * dt`` from its frame is an error
+    (jitter up to ``dt / 4`` is accepted). Two rows of one agent on one frame are duplicates.
+
+    Outliers that would blow up the dense frame x agent arrays are errors: a recording with no
+    row at all for more than ``max_time_gap`` s (a stray timestamp), or one whose frames (first
+    to last timestamp) times agents exceed ``max_dense_factor`` times its rows.
+    """
     names = table.column_names
-    rec = str_column(table, "recording")
-    agent = str_column(table, "agent")
-    mp = str_column(table, "map")
+    n = table.num_rows
+    rec_c, rec_names = code_column(table, "recording")
+    agent_c, agent_u = code_column(table, "agent")
+    map_c, map_u = code_column(table, "map")
     t = float_column(table, "t")
     x, y, h = (float_column(table, c) for c in ("x", "y", "heading"))
     for name, arr in (("t", t), ("x", x), ("y", y), ("heading", h)):
         bad = ~np.isfinite(arr)
         if bad.any():
-            raise DataError(f"{path}: column {name!r} has non-finite values, first at row {int(np.flatnonzero(bad)[0])}")
+            raise DataError(f"{path}: column {name!r} has non-finite values, first at row {_first(bad)}")
     if np.abs(h).max() > HEADING_RANGE:
         row = int(np.argmax(np.abs(h)))
         raise DataError(
@@ -174,123 +320,283 @@ def validate_tracks(table, path: Path, time_tol: float = 0.01) -> TrackColumns:
     if speed is not None:
         neg = np.isfinite(speed) & (speed < 0)
         if neg.any():
-            raise DataError(f"{path}: column 'speed' is negative at row {int(np.flatnonzero(neg)[0])} (speed is a magnitude, m/s)")
+            raise DataError(f"{path}: column 'speed' is negative at row {_first(neg)} (speed is a magnitude, m/s)")
     atype = None
     if "agent_type" in names:
-        atype = str_column(table, "agent_type")
-        known = np.isin(atype, np.asarray(AGENT_TYPES, dtype=object))
-        if not known.all():
-            bad = sorted({str(v) for v in atype[~known]})[:5]
-            raise DataError(f"{path}: column 'agent_type' has unknown value(s) {bad} (row {int(np.flatnonzero(~known)[0])}); allowed: {list(AGENT_TYPES)}")
+        at_c, at_u = code_column(table, "agent_type")
+        lookup = np.asarray([AGENT_TYPES.index(v) if v in AGENT_TYPES else -1 for v in at_u] + [-1], dtype=np.int64)
+        atype = lookup[at_c]  # code -1 (null) -> lookup[-1] = -1
+        if (atype < 0).any():
+            bad_rows = atype < 0
+            bad = sorted({str(at_u[c]) if c >= 0 else "null" for c in np.unique(at_c[bad_rows])})[:5]
+            raise DataError(f"{path}: column 'agent_type' has unknown value(s) {bad} (row {_first(bad_rows)}); allowed: {list(AGENT_TYPES)}")
+        atype = atype.astype(np.int8)
     length = float_column(table, "length") if "length" in names else None
     width = float_column(table, "width") if "width" in names else None
     for name, arr in (("length", length), ("width", width)):
         if arr is not None:
             bad = np.isfinite(arr) & (arr <= 0)
             if bad.any():
-                raise DataError(f"{path}: column {name!r} must be > 0 (metres) or null, row {int(np.flatnonzero(bad)[0])} has {arr[bad][0]}")
-    split = str_column(table, "split") if "split" in names else None
-    if split is not None and any(v is None for v in split):
-        raise DataError(f"{path}: column 'split' has null values, first at row {int(np.flatnonzero(split == None)[0])}")  # noqa: E711
+                raise DataError(f"{path}: column {name!r} must be > 0 (metres) or null, row {_first(bad)} has {arr[bad][0]}")
+    split_c = split_u = None
+    if "split" in names:
+        split_c, split_u = code_column(table, "split")
+        if (split_c < 0).any():
+            raise DataError(f"{path}: column 'split' has null values, first at row {_first(split_c < 0)}")
 
-    # group rows: (recording, agent) keys, keep file order inside each group
-    key = np.char.add(np.char.add(rec.astype(str), "\x1f"), agent.astype(str))
-    _, group = np.unique(key, return_inverse=True)
-    by_time = np.lexsort((np.arange(len(t)), t, group))
-    dup = (group[by_time][1:] == group[by_time][:-1]) & (t[by_time][1:] == t[by_time][:-1])
-    if dup.any():
-        i = int(np.flatnonzero(dup)[0])
-        a, b = int(by_time[i]), int(by_time[i + 1])
-        raise DataError(
-            f"{path}: {int(dup.sum())} duplicated row(s) for the same (recording, agent, t); first: "
-            f"recording={rec[a]!r} agent={agent[a]!r} t={t[a]} at rows {sorted((a, b))}"
-        )
-    order = np.lexsort((np.arange(len(t)), group))
-    g, ts = group[order], t[order]
-    same = g[1:] == g[:-1]
-    back = same & (ts[1:] < ts[:-1])
-    if back.any():
-        i = int(np.flatnonzero(back)[0])
-        raise DataError(
-            f"{path}: time is not increasing for recording={rec[order[i]]!r} agent={agent[order[i]]!r}: "
-            f"t={ts[i]} at row {int(order[i])} is followed by t={ts[i + 1]} at row {int(order[i + 1])} "
-            "(rows of one agent must be in time order)"
-        )
-    # per-map consistency: one map per recording
-    rec_u, rec_idx = np.unique(rec.astype(str), return_inverse=True)
-    for r in range(len(rec_u)):
-        maps_r = np.unique(mp[rec_idx == r].astype(str))
-        if len(maps_r) > 1:
-            raise DataError(f"{path}: recording {rec_u[r]!r} refers to several maps {list(maps_r)}; one map per recording")
-    if split is not None:
-        for r in range(len(rec_u)):
-            s = np.unique(split[rec_idx == r].astype(str))
-            if len(s) > 1:
-                raise DataError(f"{path}: recording {rec_u[r]!r} has rows in several splits {list(s)}; split by recording")
-    # time step: smallest positive step over all agents; every timestamp on that grid
-    steps = np.diff(ts)[same]
+    # ---- group rows by (recording, agent); keep file order inside each group (stable sort)
+    key = rec_c * max(len(agent_u), 1) + agent_c
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    ts = t[order]
+    same = ks[1:] == ks[:-1]  # row i + 1 continues the track of row i
+    d = np.diff(ts)
+    if (same & (d <= 0)).any():
+        _time_order_error(path, t, key, order, same, d, rec_names, agent_u, rec_c, agent_c)
+    del key, ks, t
+    # from here on every per-row array is in sorted order; the file's row of sorted row i is order[i]
+    xs, ys, hs = x[order], y[order], h[order]
+    del x, y, h
+    speed, length, width = (None if a is None else a[order] for a in (speed, length, width))
+    agent_s = agent_c[order].astype(np.int32)
+    del agent_c
+    brk = np.flatnonzero(~same) + 1
+    group_start = np.concatenate([[0], brk, [n]]).astype(np.int64)
+    del brk
+    G = len(group_start) - 1
+    group = np.repeat(np.arange(G, dtype=np.int32 if G < 2**31 else np.int64), np.diff(group_start))
+    rec_s = rec_c[order].astype(np.int32)
+    del rec_c
+    group_rec = rec_s[group_start[:-1]].astype(np.int64)
+    R = len(rec_names)
+    rec_start = np.searchsorted(rec_s, np.arange(R + 1)).astype(np.int64)
+    rec_group_start = np.searchsorted(group_rec, np.arange(R + 1)).astype(np.int64)
+    same_rec = rec_s[1:] == rec_s[:-1]
+
+    # ---- one map (and one split) per recording
+    def per_recording(codes: np.ndarray, names: np.ndarray, problem: str) -> np.ndarray:
+        """The one code per recording of a row column (sorted rows), or a DataError naming
+        the first recording with several."""
+        bad = same_rec & (codes[1:] != codes[:-1])
+        if bad.any():
+            r = rec_s[_first(bad)]
+            sel = codes[rec_start[r]:rec_start[r + 1]]
+            raise DataError(f"{path}: recording {rec_names[r]!r} {problem.format(sorted(names[np.unique(sel)].tolist()))}")
+        return codes[rec_start[:-1]]
+
+    rec_map = per_recording(map_c[order], map_u, "refers to several maps {}; one map per recording")
+    del map_c
+    rec_split = None
+    if split_c is not None:
+        rec_split = per_recording(split_c[order], split_u, "has rows in several splits {}; split by recording")
+
+    # ---- agent type constant per agent
+    at_s = None
+    if atype is not None:
+        at_s = atype[order]
+        del atype
+        bad = same & (at_s[1:] != at_s[:-1])
+        if bad.any():
+            i = _first(bad)
+            raise DataError(
+                f"{path}: agent {agent_u[agent_s[i]]!r} of recording {rec_names[rec_s[i]]!r} changes 'agent_type' from "
+                f"{AGENT_TYPES[at_s[i]]!r} (row {int(order[i])}) to {AGENT_TYPES[at_s[i + 1]]!r} (row {int(order[i + 1])}): "
+                "an agent has one type; give a re-classified agent a new id"
+            )
+
+    # ---- time step: robust estimate, least-squares refinement, snap; frames by rounding
+    steps = d[same]
     if len(steps) == 0:
         raise DataError(f"{path}: no agent has two timestamps: cannot infer the time step")
-    dt = float(np.min(steps))
-    if dt >= 10.0:
-        raise DataError(f"{path}: the time step is {dt:g} in column 't': this looks like milliseconds; expected seconds")
-    t0 = np.full(len(rec_u), np.inf)
-    np.minimum.at(t0, rec_idx, t)
-    k = (t - t0[rec_idx]) / dt
-    off = np.abs(k - np.round(k))
+    dt0 = _base_step(steps, time_tol)
+    if dt0 >= 10.0:
+        raise DataError(f"{path}: the time step is {dt0:g} in column 't': this looks like milliseconds; expected seconds")
+    tmin = np.minimum.reduceat(ts, rec_start[:-1])
+    tr = ts - tmin[rec_s]  # seconds since the recording's first timestamp (exact to ~1e-7 s at 1.7e9 s)
+    cnt = np.diff(rec_start).astype(np.float64)
+    kc = np.rint(tr / dt0)
+    kc -= (np.bincount(rec_s, kc, R) / cnt)[rec_s]
+    den = float(np.dot(kc, kc))
+    dt_fit = float(np.dot(kc, tr - (np.bincount(rec_s, tr, R) / cnt)[rec_s]) / den) if den > 0 else dt0
+    del kc
+    dt = _snap_step(dt_fit if dt_fit > 0 else dt0)
+    phase = np.bincount(rec_s, tr - np.rint(tr / dt) * dt, R) / cnt
+    rel = tr - phase[rec_s]
+    del tr
+    k = np.rint(rel / dt)
+    off = np.abs(rel - k * dt) / dt
+    del rel
     if off.max() > time_tol:
         i = int(np.argmax(off))
+        r = rec_s[i]
         raise DataError(
-            f"{path}: irregular time step: t={t[i]} (row {i}, recording {rec[i]!r}) is not on the {dt:g} s grid "
-            f"starting at {t0[rec_idx[i]]} s (timestamps of a recording must be t0 + k * dt)"
+            f"{path}: irregular time step: t={float(ts[i])!r} (row {int(order[i])}, recording {rec_names[r]!r}) is "
+            f"{off[i] * dt:.3g} s off the {dt:g} s grid starting at {float(tmin[r] + phase[r])!r} s (timestamps of a "
+            f"recording must be t0 + k * dt, within {time_tol:g} dt; the time step is the median step of the agents)"
         )
-    # physical plausibility of units: motion speed and heading vs direction of motion
-    xs, ys, hs = x[order], y[order], h[order]
-    step_ok = same & (np.abs(np.diff(ts) - dt) < 0.01 * dt)
+    del off
+    k = k.astype(np.int64)
+    kmin = np.minimum.reduceat(k, rec_start[:-1])
+    frame = k - kmin[rec_s]
+    del k
+    t0 = tmin + phase + kmin * dt
+    dup = same & (frame[1:] == frame[:-1])
+    if dup.any():
+        i = _first(dup)
+        raise DataError(
+            f"{path}: {int(dup.sum())} duplicated row(s): two rows of one agent on the same {dt:g} s frame; first: "
+            f"recording={rec_names[rec_s[i]]!r} agent={agent_u[agent_s[i]]!r} t={float(ts[i])!r} and t={float(ts[i + 1])!r} "
+            f"at rows {sorted((int(order[i]), int(order[i + 1])))}"
+        )
+
+    # ---- outliers in time that would blow up the dense frame x agent arrays
+    T_r = np.maximum.reduceat(frame, rec_start[:-1]) + 1
+    width_f = int(T_r.max()) + 1
+    fkey = rec_s * width_f + frame
+    if R * width_f <= 4 * n:  # dense enough for a bitmap of (recording, frame)
+        occ = np.flatnonzero(np.bincount(fkey, minlength=R * width_f))
+    else:
+        fkey.sort()
+        occ = fkey[np.concatenate(([True], fkey[1:] != fkey[:-1]))]
+    del fkey
+    occ_rec = occ // width_f
+    gaps = np.diff(occ) * dt
+    gaps[occ_rec[1:] != occ_rec[:-1]] = 0.0
+    if len(gaps) and gaps.max() > max_time_gap:
+        j = int(np.argmax(gaps))
+        r = int(occ_rec[j])
+        fa, fb = occ[j] % width_f, occ[j + 1] % width_f
+        rows_r = slice(rec_start[r], rec_start[r + 1])
+        before = int(np.sum(frame[rows_r] <= fa))
+        after = int(rec_start[r + 1] - rec_start[r]) - before
+        row_b = int(order[rec_start[r] + int(np.argmax(frame[rows_r] == fb))])
+        raise DataError(
+            f"{path}: recording {rec_names[r]!r} has no row for {gaps[j]:.6g} s, from t={float(t0[r] + fa * dt)!r} to "
+            f"t={float(t0[r] + fb * dt)!r} (row {row_b}), which splits it into {before} row(s) before and {after} after: a stray "
+            f"timestamp, or two recordings under one id? (gaps over max_time_gap={max_time_gap:g} s are an error: the "
+            "recording's frames span its first to its last timestamp)"
+        )
+    A_r = np.diff(rec_group_start)
+    cells = T_r.astype(np.float64) * A_r
+    bad = cells > max_dense_factor * cnt
+    if bad.any():
+        r = _first(bad)
+        raise DataError(
+            f"{path}: recording {rec_names[r]!r} spans {int(T_r[r])} frames of {dt:g} s ({(T_r[r] - 1) * dt:.6g} s) for "
+            f"{int(A_r[r])} agents but has only {int(cnt[r])} rows: its frame x agent arrays would be more than "
+            f"max_dense_factor={max_dense_factor:g} times its rows (a stray timestamp or agent id?)"
+        )
+
+    # ---- physical plausibility of units, over the file and per recording
+    step_ok = same & (frame[1:] - frame[:-1] == 1)
     dx, dy = np.diff(xs)[step_ok], np.diff(ys)[step_ok]
     vel = np.hypot(dx, dy) / dt
+    step_rec = rec_s[1:][step_ok]
+    moving = vel > 2.0
+    mrec = step_rec[moving]
+
+    def per_rec(values: np.ndarray, rec_of: np.ndarray, bad_fn):
+        """(median per recording, recordings with >= MIN_UNIT_STEPS values whose median fails ``bad_fn``)."""
+        med = group_median(values, rec_of, R)
+        ok_n = np.bincount(rec_of, minlength=R) >= MIN_UNIT_STEPS
+        return med, np.flatnonzero(ok_n & bad_fn(med))
+
+    def rec_list(bad_r, med, fmt):
+        shown = ", ".join(f"{rec_names[r]!r} ({fmt(med[r])})" for r in bad_r[:5])
+        return f"{len(bad_r)} of {R} recording(s), first {shown}"
+
     if len(vel):
-        moving = vel > 2.0
         med = float(np.median(vel[moving])) if moving.any() else 0.0
         if med > MAX_PLAUSIBLE_SPEED:
             raise DataError(
                 f"{path}: agents move at a median {med:.0f} m/s: positions are not in metres or 't' not in seconds"
             )
-        if moving.sum() >= 5:
+        med_r, bad_r = per_rec(vel[moving], mrec, lambda m: m > MAX_PLAUSIBLE_SPEED)
+        if len(bad_r):
+            raise DataError(
+                f"{path}: agents move at a median over {MAX_PLAUSIBLE_SPEED:g} m/s in {rec_list(bad_r, med_r, lambda v: f'{v:.0f} m/s')}: "
+                "positions are not in metres or 't' not in seconds there"
+            )
+        if moving.sum() >= MIN_UNIT_STEPS:
             motion_dir = np.arctan2(dy[moving], dx[moving])
             h_mid = hs[1:][step_ok][moving]
-            mismatch = np.abs(np.angle(np.exp(1j * (h_mid - motion_dir))))
+            mismatch = np.abs(np.mod(h_mid - motion_dir + math.pi, 2 * math.pi) - math.pi)
+            hint = "expected radians counter-clockwise from +x (not a compass angle clockwise from north)"
             if float(np.median(mismatch)) > MAX_HEADING_MISMATCH:
                 raise DataError(
                     f"{path}: column 'heading' disagrees with the direction of motion (median difference "
-                    f"{math.degrees(float(np.median(mismatch))):.0f} deg): expected radians counter-clockwise "
-                    "from +x (not a compass angle clockwise from north)"
+                    f"{math.degrees(float(np.median(mismatch))):.0f} deg): {hint}"
+                )
+            med_r, bad_r = per_rec(mismatch, mrec, lambda m: m > MAX_HEADING_MISMATCH)
+            if len(bad_r):
+                raise DataError(
+                    f"{path}: column 'heading' disagrees with the direction of motion (median difference over "
+                    f"{math.degrees(MAX_HEADING_MISMATCH):.0f} deg) in {rec_list(bad_r, med_r, lambda v: f'{math.degrees(v):.0f} deg')}: {hint}"
                 )
             if speed is not None:
-                sp = speed[order][1:][step_ok][moving]
+                sp = speed[1:][step_ok][moving]
                 fin = np.isfinite(sp)
-                if fin.sum() >= 5:
-                    ratio = float(np.median(sp[fin] / vel[moving][fin]))
+                if fin.sum() >= MIN_UNIT_STEPS:
+                    ratios = sp[fin] / vel[moving][fin]
+
+                    def speed_hint(ratio):
+                        return " (km/h? divide by 3.6)" if 3.0 < ratio < 4.3 else (" (mph? multiply by 0.44704)" if 1.9 < ratio < 2.5 else "")
+
+                    ratio = float(np.median(ratios))
                     if ratio > 2.0 or ratio < 0.5:
-                        hint = " (km/h? divide by 3.6)" if 3.0 < ratio < 4.3 else (" (mph? multiply by 0.447)" if 1.9 < ratio < 2.5 else "")
                         raise DataError(
-                            f"{path}: column 'speed' is {ratio:.2f} x the speed implied by positions and time{hint}; "
-                            "expected m/s"
+                            f"{path}: column 'speed' is {ratio:.2f} x the speed implied by positions and time{speed_hint(ratio)}; "
+                            f"accepted: {SPEED_UNITS}"
+                        )
+                    med_r, bad_r = per_rec(ratios, mrec[fin], lambda m: (m > 2.0) | (m < 0.5))
+                    if len(bad_r):
+                        raise DataError(
+                            f"{path}: column 'speed' is not the speed implied by positions and time in "
+                            f"{rec_list(bad_r, med_r, lambda v: f'{v:.2f} x' + speed_hint(v))}; accepted: {SPEED_UNITS}"
                         )
     return TrackColumns(
-        recording=rec[order], map=mp[order], agent=agent[order], t=ts, x=xs, y=ys, heading=hs,
-        speed=None if speed is None else speed[order],
-        agent_type=None if atype is None else atype[order],
-        length=None if length is None else length[order],
-        width=None if width is None else width[order],
-        split=None if split is None else split[order],
-        dt=dt,
+        group=group, rec=rec_s, frame=frame, t=ts, x=xs, y=ys, heading=hs,
+        speed=speed, agent_type=at_s, length=length, width=width,
+        group_start=group_start, group_rec=group_rec,
+        agent_names=agent_u[agent_s[group_start[:-1]]],
+        rec_start=rec_start, rec_group_start=rec_group_start,
+        recordings=rec_names, rec_map=rec_map, maps=[str(m) for m in map_u],
+        rec_split=rec_split, splits=None if split_u is None else [str(s) for s in split_u],
+        t0=t0, dt=dt,
+    )
+
+
+def _time_order_error(path, t, key, order, same, d, rec_names, agent_u, rec_c, agent_c):
+    """Raise the duplicate / non-monotonic time error (only called when one exists)."""
+    by_time = np.lexsort((np.arange(len(t)), t, key))
+    kt, tt = key[by_time], t[by_time]
+    dup = (kt[1:] == kt[:-1]) & (tt[1:] == tt[:-1])
+    if dup.any():
+        i = _first(dup)
+        a, b = int(by_time[i]), int(by_time[i + 1])
+        raise DataError(
+            f"{path}: {int(dup.sum())} duplicated row(s) for the same (recording, agent, t); first: "
+            f"recording={rec_names[rec_c[a]]!r} agent={agent_u[agent_c[a]]!r} t={float(t[a])} at rows {sorted((a, b))}"
+        )
+    i = _first(same & (d < 0))
+    a, b = int(order[i]), int(order[i + 1])
+    raise DataError(
+        f"{path}: time is not increasing for recording={rec_names[rec_c[a]]!r} agent={agent_u[agent_c[a]]!r}: "
+        f"t={float(t[a])} at row {a} is followed by t={float(t[b])} at row {b} "
+        "(rows of one agent must be in time order)"
     )
 
 
 # ------------------------------------------------------------------------------ lanes
-def validate_lanes(table, path: Path, default_speed_limit: float, default_lane_width: float) -> dict[str, RawLanes]:
-    """Check a lanes table and turn it into one :class:`RawLanes` per map."""
+def validate_lanes(
+    table, path: Path, default_speed_limit: float, default_lane_width: float, max_lane_gap: float = 5000.0
+) -> dict[str, RawLanes]:
+    """Check a lanes table and turn it into one :class:`RawLanes` per map.
+
+    Successor ids that are not lanes of the map (a map cropped to a region) are dropped and
+    counted as ``lane_successors_outside_map`` in the map's fallbacks. A group of lanes farther
+    than ``max_lane_gap`` m (bounding box to bounding box, along x or y) from the rest of its map
+    is an error naming them: the lane grid covers the map's bounding box."""
     names = table.column_names
     maps = str_column(table, "map")
     lane = str_column(table, "lane")
@@ -301,26 +607,27 @@ def validate_lanes(table, path: Path, default_speed_limit: float, default_lane_w
     succ = table.column("successors").to_pylist() if "successors" in names else [None] * len(lane)
     bad = np.isfinite(speed) & ((speed <= 0) | (speed > MAX_SPEED_LIMIT))
     if bad.any():
-        i = int(np.flatnonzero(bad)[0])
+        i = _first(bad)
         raise DataError(
             f"{path}: lane {lane[i]!r} (row {i}) has speed_limit {speed[i]:g}: expected m/s in (0, {MAX_SPEED_LIMIT:g}]"
-            + (" (this looks like km/h)" if speed[i] > MAX_SPEED_LIMIT else "")
+            + (" (this looks like km/h or mph)" if speed[i] > MAX_SPEED_LIMIT else "") + f"; accepted: {SPEED_UNITS}"
         )
     bad = np.isfinite(width) & ((width <= 0) | (width > MAX_LANE_WIDTH))
     if bad.any():
-        i = int(np.flatnonzero(bad)[0])
+        i = _first(bad)
         raise DataError(f"{path}: lane {lane[i]!r} (row {i}) has width {width[i]:g}: expected metres in (0, {MAX_LANE_WIDTH:g}]")
+    map_u, map_idx = np.unique(maps.astype(str), return_inverse=True)
     out: dict[str, RawLanes] = {}
-    for m in sorted(set(maps)):
-        rows = np.flatnonzero(maps == m)
+    for mi, m in enumerate(map_u.tolist()):
+        rows = np.flatnonzero(map_idx == mi)
         ids = [str(lane[i]) for i in rows]
-        seen: dict[str, int] = {}
-        for i, lid in zip(rows, ids):
-            if lid in seen:
-                raise DataError(f"{path}: lane id {lid!r} appears twice in map {m!r} (rows {seen[lid]} and {int(i)})")
-            seen[lid] = int(i)
-        index = {lid: j for j, lid in enumerate(ids)}
+        index: dict[str, int] = {}
+        for j, (i, lid) in enumerate(zip(rows, ids)):
+            if lid in index:
+                raise DataError(f"{path}: lane id {lid!r} appears twice in map {m!r} (rows {int(rows[index[lid]])} and {int(i)})")
+            index[lid] = j
         polylines, successors = [], []
+        dropped = 0
         for i, lid in zip(rows, ids):
             px, py = xs[i], ys[i]
             if px is None or py is None or len(px) != len(py):
@@ -331,56 +638,138 @@ def validate_lanes(table, path: Path, default_speed_limit: float, default_lane_w
             if float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) <= 0:
                 raise DataError(f"{path}: lane {lid!r} (row {int(i)}) has zero length")
             polylines.append(p)
-            s_ids = succ[i] or []
-            s_idx = []
-            for s in s_ids:
-                s = str(s)
-                if s not in index:
-                    raise DataError(f"{path}: lane {lid!r} (row {int(i)}) has successor {s!r}, which is not a lane of map {m!r}")
-                if index[s] not in s_idx:
-                    s_idx.append(index[s])
+            s_idx: list[int] = []
+            for s in succ[i] or []:
+                j = index.get(str(s))
+                if j is None:
+                    dropped += 1  # a link out of a cropped map
+                elif j not in s_idx:
+                    s_idx.append(j)
             successors.append(s_idx)
+        _check_lane_outliers(path, m, ids, rows, polylines, max_lane_gap)
         sp, wd = speed[rows].copy(), width[rows].copy()
+        given = sp[np.isfinite(sp)]
+        if len(given) and float(np.median(given)) > MAX_MEDIAN_SPEED_LIMIT:
+            raise DataError(
+                f"{path}: map {m!r} has a median speed_limit of {float(np.median(given)):g}: over "
+                f"{MAX_MEDIAN_SPEED_LIMIT:g} m/s ({MAX_MEDIAN_SPEED_LIMIT * 3.6:g} km/h), this looks like km/h or mph; "
+                f"accepted: {SPEED_UNITS}"
+            )
         no_sp, no_wd = ~np.isfinite(sp), ~np.isfinite(wd)
         sp[no_sp] = default_speed_limit
         wd[no_wd] = default_lane_width
         out[m] = RawLanes(
             ids=ids, polylines=polylines,
             speed_limit=sp.astype(np.float32), width=wd.astype(np.float32), successors=successors,
-            fallbacks={"lanes_default_speed_limit": int(no_sp.sum()), "lanes_default_width": int(no_wd.sum())},
+            fallbacks={"lanes_default_speed_limit": int(no_sp.sum()), "lanes_default_width": int(no_wd.sum()),
+                       "lane_successors_outside_map": int(dropped)},
         )
     return out
 
 
+def _check_lane_outliers(path, m: str, ids: list[str], rows: np.ndarray, polylines: list[np.ndarray], max_gap: float) -> None:
+    """Error when the lanes' bounding boxes fall into groups more than ``max_gap`` m apart
+    along x or y (a sweep over the boxes sorted by their lower edge), naming the smaller group."""
+    if len(polylines) < 2:
+        return
+    lo = np.stack([p.min(0) for p in polylines])
+    hi = np.stack([p.max(0) for p in polylines])
+    for axis, name in ((0, "x"), (1, "y")):
+        o = np.argsort(lo[:, axis], kind="stable")
+        reach = np.maximum.accumulate(hi[o, axis])
+        gap = lo[o[1:], axis] - reach[:-1]
+        j = int(np.argmax(gap))
+        if gap[j] > max_gap:
+            a, b = o[: j + 1], o[j + 1 :]
+            small, big = (a, b) if len(a) <= len(b) else (b, a)
+            shown = ", ".join(f"{ids[i]!r} (row {int(rows[i])})" for i in small[:5])
+            raise DataError(
+                f"{path}: map {m!r}: {len(small)} lane(s) {shown}{' ...' if len(small) > 5 else ''} lie {gap[j] / 1000:.4g} km "
+                f"(along {name}) from the other {len(big)} lane(s) of the map, beyond max_lane_gap={max_gap / 1000:g} km: "
+                "coordinates in other units (degrees?) or another map's lanes? (the lane grid covers the map's bounding box)"
+            )
+
+
 # ------------------------------------------------------------------------------ map sanity
-def lane_coverage(points: np.ndarray, lanes: RawLanes, radius: float) -> float:
-    """Fraction of ``points [N, 2]`` that have a lane centre point within about ``radius`` m
-    (cells of ``radius`` m: a point counts as covered when its cell or one of the 8 neighbouring
-    cells holds a lane point; lanes are densified to <= radius / 2 spacing first)."""
+_OCCUPANCY: dict[int, tuple] = {}  # id(lanes) -> (weakref, radius, n_lanes, sorted occupied cell keys)
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    return cells[..., 0].astype(np.int64) * 4294967296 + (cells[..., 1].astype(np.int64) + 2147483648)
+
+
+def lane_occupancy(lanes: RawLanes, radius: float) -> np.ndarray:
+    """Sorted int64 keys of the ``radius``-m cells within one cell of a lane centre point
+    (lanes densified to <= radius / 2 spacing), cached per map object and radius."""
+    hit = _OCCUPANCY.get(id(lanes))
+    if hit is not None and hit[0]() is lanes and hit[1] == radius and hit[2] == len(lanes.polylines):
+        return hit[3]
+    polys = [np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in lanes.polylines]
+    if not polys:
+        return np.zeros(0, dtype=np.int64)
+    pts = np.concatenate(polys, 0)
+    n_pts = np.array([len(p) for p in polys])
+    last = np.cumsum(n_pts) - 1
+    seg_ok = np.ones(len(pts) - 1, dtype=bool)
+    seg_ok[last[:-1]] = False  # no segment from one lane's end to the next lane's start
+    a, b = pts[:-1][seg_ok], pts[1:][seg_ok]
+    k = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / (radius / 2)).astype(np.int64))
+    seg = np.repeat(np.arange(len(a)), k)
+    u = (np.arange(int(k.sum())) - np.repeat(np.cumsum(k) - k, k)) / k[seg]
+    dense = np.concatenate([a[seg] + u[:, None] * (b[seg] - a[seg]), pts[last]], 0)
+    cell = np.floor(dense / radius).astype(np.int64)
+    shifts = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=np.int64)
+    keys = np.unique(_cell_keys(cell[:, None, :] + shifts[None]))
+    if len(_OCCUPANCY) > 256:
+        _OCCUPANCY.clear()
+    _OCCUPANCY[id(lanes)] = (weakref.ref(lanes), radius, len(lanes.polylines), keys)
+    return keys
+
+
+def lane_hits(points: np.ndarray, lanes: RawLanes, radius: float) -> np.ndarray:
+    """``points [N, 2]`` (m) -> ``[N]`` bool: the point's ``radius``-m cell is within one cell
+    of a lane centre point; False for non-finite points."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    points = points[np.isfinite(points).all(-1)]
-    if len(points) == 0:
+    occ = lane_occupancy(lanes, radius)
+    fin = np.isfinite(points).all(-1)
+    out = np.zeros(len(points), dtype=bool)
+    if len(occ) == 0 or not fin.any():
+        return out
+    q = _cell_keys(np.floor(points[fin] / radius))
+    pos = np.clip(np.searchsorted(occ, q), 0, len(occ) - 1)
+    out[fin] = occ[pos] == q
+    return out
+
+
+def lane_coverage(points: np.ndarray, lanes: RawLanes, radius: float) -> float:
+    """Fraction of the finite ``points [N, 2]`` that have a lane centre point within about
+    ``radius`` m (cells of ``radius`` m: a point counts as covered when its cell or one of the 8
+    neighbouring cells holds a lane point; lanes are densified to <= radius / 2 spacing first).
+    1.0 when there is no finite point. The map's cells are computed once per map and radius."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    fin = np.isfinite(points).all(-1)
+    if not fin.any():
         return 1.0
-    dense = []
-    for p in lanes.polylines:
-        p = np.asarray(p, dtype=np.float64)
-        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-        n = np.maximum(1, np.ceil(seg / (radius / 2)).astype(int))
-        for a, b, k in zip(p[:-1], p[1:], n):
-            u = np.arange(k)[:, None] / k
-            dense.append(a + u * (b - a))
-        dense.append(p[-1:])
-    lane_pts = np.concatenate(dense, 0)
-    cell = np.floor(lane_pts / radius).astype(np.int64)
-    occupied = set()
-    for dx in (-1, 0, 1):
-        for dy in (-1, 0, 1):
-            c = cell + np.array([dx, dy])
-            occupied.update(zip(c[:, 0].tolist(), c[:, 1].tolist()))
-    q = np.floor(points / radius).astype(np.int64)
-    uq, inv = np.unique(q, axis=0, return_inverse=True)
-    hit = np.array([(int(a), int(b)) in occupied for a, b in uq])
-    return float(hit[inv.reshape(-1)].mean())
+    return float(lane_hits(points[fin], lanes, radius).mean())
+
+
+def lane_coverage_by_group(points: np.ndarray, groups: np.ndarray, n_groups: int, lanes: RawLanes, radius: float) -> np.ndarray:
+    """:func:`lane_coverage` of each group of ``points [N, 2]`` (``groups [N]`` in
+    ``[0, n_groups)``) in one pass -> ``[n_groups]`` (1.0 for groups without finite points)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    fin = np.isfinite(points).all(-1)
+    hits = lane_hits(points, lanes, radius)
+    tot = np.bincount(groups[fin], minlength=n_groups)
+    got = np.bincount(groups[fin], weights=hits[fin].astype(np.float64), minlength=n_groups)
+    return np.where(tot > 0, got / np.maximum(tot, 1), 1.0)
+
+
+def coverage_error(name: str, frac: float, map_name: str, radius: float, min_fraction: float) -> DataError:
+    return DataError(
+        f"recording {name!r}: only {100 * frac:.0f}% of agent positions are within {radius:g} m of a lane of map "
+        f"{map_name!r} (need {100 * min_fraction:.0f}%): the map has no lanes near the agents "
+        "(wrong map, or tracks and lanes in different coordinate frames?)"
+    )
 
 
 def check_lanes_near_agents(
@@ -390,9 +779,5 @@ def check_lanes_near_agents(
     ``xy [..., 2]`` of recording ``name`` lie within about ``radius`` m of a lane of ``map_name``."""
     frac = lane_coverage(np.asarray(xy).reshape(-1, 2), lanes, radius)
     if frac < min_fraction:
-        raise DataError(
-            f"recording {name!r}: only {100 * frac:.0f}% of agent positions are within {radius:g} m of a lane of map "
-            f"{map_name!r} (need {100 * min_fraction:.0f}%): the map has no lanes near the agents "
-            "(wrong map, or tracks and lanes in different coordinate frames?)"
-        )
+        raise coverage_error(name, frac, map_name, radius, min_fraction)
     return frac
