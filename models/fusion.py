@@ -24,7 +24,7 @@ keeps ``b' = b``; ``Gamma = inf`` for some gives them ``b'`` in proportion to ``
 
 Frames: the predictions made at ``t`` are in the agent frame at ``t``; the state observed at
 ``t + 1`` arrives in the frame at ``t + 1`` and is moved exactly into the frame at ``t``
-(:func:`models.geometry.change_frame`).
+(:func:`geometry.frames.change_frame`).
 
 Belief sampler (:meth:`Fuser.sample_counts`, :meth:`Fuser.combine`): ``sampler="random"`` draws
 the N predictor labels from ``b`` (the paper), ``sampler="rounded"`` takes the
@@ -48,7 +48,7 @@ from torch import Tensor, nn
 
 from models.batch import AgentBatch, EpisodeBatch, Prediction
 from models.density import LOG_2PI
-from models.geometry import change_frame
+from geometry.frames import change_frame
 
 UPDATE_FORMS = ("paper", "likelihood")
 SAMPLERS = ("random", "rounded")
@@ -358,7 +358,7 @@ class MPF(nn.Module):
     two) with ``fuser``; ``num_samples`` N per predictor and for the fused prediction.
 
     Every predictor has ``sample(batch, num_samples, generator=..., density_steps=..., **kw)``
-    (``sample_kwargs[name]`` holds its extra arguments, e.g. ``{"mode": "full"}``) and
+    (``sample_kwargs[name]`` holds its extra arguments, e.g. ``{"mode": "z_sample"}``) and
     ``log_prob(batch, future, mask)``. ``non_iid``: what to do with predictions that are not
     i.i.d. (``Prediction.log_weights`` set): ``"resample"`` (N draws with replacement by their
     weights) or ``"error"``. ``max_batch``: the predictors are called on at most this many
@@ -409,7 +409,7 @@ class MPF(nn.Module):
                 raise TypeError(f"MPF: the performance metric needs a density, predictor {name!r} has none")
             if non_iid == "error" and kwargs.get(name, {}).get("mode") == "per_z":
                 raise ValueError(f"MPF: predictor {name!r} samples one trajectory per latent (mode='per_z'), not "
-                                 "i.i.d.; use mode='full' or non_iid='resample'")
+                                 "i.i.d.; use mode='z_sample' (or 'full_dist') or non_iid='resample'")
         self.predictors = nn.ModuleDict(dict(predictors))
         self.fuser = fuser
         self.num_samples = num_samples

@@ -5,9 +5,11 @@
    projection onto the segment); segments farther than ``max_distance`` or misoriented by more
    than ``max_heading`` are out of reach. No segment in reach: the agent is *lane-free*.
 2. :func:`enumerate_paths`: the chosen segment extended forward through ``lane_succ`` up to
-   ``depth`` segments. Hypothesis 0 always takes successor slot 0 (the paper's single lane);
+   ``depth`` segments. The successors of every lane are first ordered by heading continuity
+   (:func:`order_successors`: the smallest turn first, never the map's order). Hypothesis 0
+   always takes the first successor (the paper's single lane: straight on through forks);
    with ``num_hypotheses > 1`` the distinct paths through the forks ahead are enumerated
-   (successor slots in lexicographic order, so hypothesis 0 stays the paper's) and the first
+   (successor ranks in lexicographic order, so hypothesis 0 stays the paper's) and the first
    ``num_hypotheses`` valid ones kept.
 3. :func:`build_route`: each path's centre polylines concatenated and resampled uniformly in
    arc length from ``back`` metres behind the agent's projection to ``length`` metres ahead;
@@ -26,7 +28,8 @@ import torch
 from torch import Tensor
 
 from models.batch import AgentBatch
-from models.geometry import wrap_angle
+from geometry.frames import wrap_angle
+from geometry.polyline import lane_lengths, project_to_polyline
 
 _EPS = 1e-6
 
@@ -40,6 +43,11 @@ class Route:
     - ``speed_limit [B, H, R]`` (m/s) and ``width [B, H, R]`` (m) of the lane at each point.
     - ``valid [B, H]`` hypothesis exists (false for every hypothesis of a lane-free agent).
     - ``lanes [B, H, D]`` lane slots along each hypothesis (-1 past its end).
+    - ``off_map [B, H]`` the hypothesis' lanes end (no successor in the batch's map) before the
+      requested length: the route continues straight along the end heading beyond that point.
+    - ``side_offset [B, 2]`` signed lateral offsets (m, positive left) of the adjacent
+      same-direction lanes' centres (right, left) at the agent, ``side_valid [B, 2]`` whether they
+      exist (:func:`adjacent_lanes`).
     """
 
     points: Tensor
@@ -48,6 +56,9 @@ class Route:
     width: Tensor
     valid: Tensor
     lanes: Tensor
+    off_map: Tensor | None = None
+    side_offset: Tensor | None = None
+    side_valid: Tensor | None = None
 
     @property
     def lane_free(self) -> Tensor:
@@ -72,57 +83,6 @@ class Route:
         xy = p0[..., :2] + w * (p1[..., :2] - p0[..., :2])
         heading = p0[..., 2] + w[..., 0].clamp(0, 1) * wrap_angle(p1[..., 2] - p0[..., 2])
         return torch.cat((xy, wrap_angle(heading)[..., None]), -1)
-
-
-def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Project ``points [B, Q, 2]`` onto polylines ``poly [B, H, R, 3]``.
-
-    Nearest vertex by one batched matmul, refined on its two adjacent segments (the first and
-    last segments extend to infinity). Returns, each ``[B, H, Q]``: signed lateral offset (m,
-    positive to the left of the driving direction), arc-length index position ``i + t`` (a
-    float vertex index), the polyline heading there (rad), and the index of the segment start
-    vertex (long).
-    """
-    B, H, R, _ = poly.shape
-    Q = points.shape[1]
-    xy = poly[..., :2]
-    q = points[:, None]  # [B, 1, Q, 2]
-    # nearest vertex: |q - r|^2 up to the per-query constant |q|^2 is |r|^2 - 2 q.r, one bmm
-    # of the augmented vectors (-2 q, 1) . (r, |r|^2)
-    qa = torch.cat((-2.0 * points, torch.ones_like(points[..., :1])), -1)  # [B, Q, 3]
-    qa = qa if H == 1 else qa[:, None].expand(B, H, Q, 3).reshape(B * H, Q, 3)
-    ra = torch.cat((xy, (xy * xy).sum(-1, keepdim=True)), -1).reshape(B * H, R, 3)
-    j = torch.bmm(qa, ra.transpose(1, 2)).min(-1).indices.reshape(B, H, Q)
-    best = None
-    for start in (j - 1, j):  # the two segments adjacent to the nearest vertex
-        a = start.clamp(0, R - 2)
-        pa = xy.gather(2, a[..., None].expand(*a.shape, 2))
-        pb = xy.gather(2, (a + 1)[..., None].expand(*a.shape, 2))
-        seg = pb - pa
-        seg_len2 = (seg * seg).sum(-1).clamp_min(_EPS)
-        rel = q - pa
-        t = (rel * seg).sum(-1) / seg_len2
-        t = torch.where(a == 0, t.clamp(max=1.0), torch.where(a == R - 2, t.clamp(min=0.0), t.clamp(0.0, 1.0)))
-        foot = pa + t[..., None] * seg
-        diff = q - foot
-        dist2 = (diff * diff).sum(-1)
-        lateral = (seg[..., 0] * rel[..., 1] - seg[..., 1] * rel[..., 0]) / seg_len2.sqrt()
-        cand = (dist2, lateral, a.float() + t, a)
-        if best is None:
-            best = cand
-        else:
-            take = cand[0] < best[0]
-            best = tuple(torch.where(take, c, b) for c, b in zip(cand, best))
-    _, lateral, index, a = best
-    ha = poly[..., 2].gather(2, a)
-    hb = poly[..., 2].gather(2, a + 1)
-    heading = wrap_angle(ha + (index - a).clamp(0, 1) * wrap_angle(hb - ha))
-    return lateral, index, heading, a
-
-
-def lane_lengths(lanes: Tensor) -> Tensor:
-    """Segment lengths ``[..., P - 1]`` (m) of polylines ``lanes [..., P, 3]``."""
-    return torch.linalg.vector_norm(lanes[..., 1:, :2] - lanes[..., :-1, :2], dim=-1)
 
 
 def choose_lane(
@@ -151,6 +111,58 @@ def choose_lane(
         t.reshape(B, -1).gather(1, flat_i) * seg_len.reshape(B, -1).gather(1, flat_i)
     )[:, 0]
     return lane, torch.isfinite(flat.values), offset
+
+
+def adjacent_lanes(batch: AgentBatch, route: "Route", max_heading: float = 0.3,
+                   spacing: tuple[float, float] = (0.6, 1.5)) -> tuple[Tensor, Tensor]:
+    """The same-direction lanes beside the followed one at the agent: signed lateral offsets (m,
+    positive left) of the nearest lane centre on the right and on the left of the route's first
+    hypothesis, ``side_offset [B, 2]`` (right, left), and whether there is one, ``side_valid [B, 2]``.
+
+    A lane slot is a neighbour when the agent projects onto its interior, its heading there is
+    within ``max_heading`` (rad) of the route's, and its centre lies ``spacing`` (fractions) times
+    half the two lanes' widths (``batch.lane_width``, m) from the route's centre: a lane next to
+    the followed one, not that lane itself, nor one two lanes over."""
+    lanes = batch.lanes
+    B, L, P, _ = lanes.shape
+    origin = torch.zeros(B, 1, 2, dtype=lanes.dtype, device=lanes.device)
+    lat_l, index_l, head_l, _ = project_to_polyline(origin, lanes)  # [B, L, 1]
+    lat_r, _, head_r, _ = project_to_polyline(origin, route.points[:, :1])  # [B, 1, 1]
+    d = (lat_r - lat_l)[..., 0]  # [B, L] each lane's centre relative to the route's (positive left)
+    inside = (index_l[..., 0] >= 0) & (index_l[..., 0] <= P - 1)
+    aligned = wrap_angle(head_l[..., 0] - head_r[..., 0]).abs() <= max_heading
+    own = route.lanes[:, 0, 0].clamp(min=0)  # the followed lane's slot
+    half = 0.5 * (batch.lane_width + batch.lane_width.gather(1, own[:, None]))  # [B, L]
+    ok = (batch.lane_mask & inside & aligned & (d.abs() >= spacing[0] * half) & (d.abs() <= spacing[1] * half)
+          & route.valid[:, :1] & torch.isfinite(d))
+    offsets, valid = [], []
+    for sign in (-1.0, 1.0):  # right, left
+        mag = torch.where(ok & (d * sign > 0), d.abs(), torch.full_like(d, math.inf)).amin(-1)
+        valid.append(torch.isfinite(mag))
+        offsets.append(torch.where(valid[-1], sign * mag, torch.zeros_like(mag)))
+    return torch.stack(offsets, -1), torch.stack(valid, -1)
+
+
+def order_successors(lanes: Tensor, lane_succ: Tensor, lane_mask: Tensor | None = None) -> Tensor:
+    """``lane_succ [B, L, S]`` with each lane's successor slots reordered by heading continuity:
+    the successor that turns least, its heading at its last point closest to the lane's heading at
+    its last point, first (ties in slot order, a stable sort; missing successors ``-1`` last). ``lanes [B, L, P,
+    3]`` the centre polylines (x, y, heading), ``lane_mask [B, L]`` (successors into masked slots
+    count as missing). So hypothesis 0 goes straight on through a fork, never by map order."""
+    B, L, S = lane_succ.shape
+    exists = lane_succ >= 0
+    idx = lane_succ.clamp(min=0)
+    if lane_mask is not None:
+        exists = exists & lane_mask.gather(1, idx.reshape(B, L * S)).reshape(B, L, S)
+    # the polylines' heading channel: the lane's at its last point, each successor's at its last
+    # point (a junction-internal successor starts along the incoming lane and turns along its length)
+    h_end = lanes[:, :, -1, 2]
+    h_next = h_end.gather(1, idx.reshape(B, L * S)).reshape(B, L, S)
+    turn = wrap_angle(h_next - h_end[..., None]).abs().nan_to_num(math.pi)
+    key = torch.where(exists, turn, torch.full_like(turn, math.inf))
+    order = torch.sort(key, dim=-1, stable=True).indices
+    out = lane_succ.gather(2, order)
+    return torch.where(exists.gather(2, order), out, torch.full_like(out, -1))
 
 
 def enumerate_paths(
@@ -262,6 +274,7 @@ def build_route(
         width=width.gather(2, seg_idx),
         valid=path_valid,
         lanes=paths,
+        off_map=path_valid & (total[..., 0] < s_agent + length[:, None]),
     )
 
 
@@ -278,20 +291,26 @@ class LaneRouter:
         num_hypotheses: int = 1,
         num_points: int = 32,
         back: float = 5.0,
+        adjacent: bool = True,
     ):
         if num_hypotheses < 1 or depth < 1 or num_points < 2:
             raise ValueError("num_hypotheses, depth >= 1 and num_points >= 2 required")
         self.max_distance, self.max_heading, self.heading_weight = max_distance, max_heading, heading_weight
         self.depth, self.num_hypotheses, self.num_points, self.back = depth, num_hypotheses, num_points, back
+        self.adjacent = adjacent  # find the adjacent same-direction lanes (lane-change terminals)
 
     def __call__(self, batch: AgentBatch, length: Tensor) -> Route:
         """Routes for ``batch`` (``batch_shape [B]``) covering ``length [B]`` metres ahead."""
         lane, in_reach, offset = choose_lane(batch, self.max_distance, self.max_heading, self.heading_weight)
         lengths = lane_lengths(batch.lanes).sum(-1)
+        succ = order_successors(batch.lanes, batch.lane_succ, batch.lane_mask)
         paths, valid = enumerate_paths(
-            batch.lane_succ, lengths, lane, offset, in_reach, length, self.depth, self.num_hypotheses
+            succ, lengths, lane, offset, in_reach, length, self.depth, self.num_hypotheses
         )
-        return build_route(batch, paths, valid, offset, length, self.num_points, self.back)
+        route = build_route(batch, paths, valid, offset, length, self.num_points, self.back)
+        if self.adjacent:
+            route.side_offset, route.side_valid = adjacent_lanes(batch, route)
+        return route
 
 
-__all__ = ["Route", "LaneRouter", "lane_lengths", "choose_lane", "enumerate_paths", "build_route", "project_to_polyline"]
+__all__ = ["Route", "LaneRouter", "choose_lane", "adjacent_lanes", "order_successors", "enumerate_paths", "build_route"]

@@ -3,8 +3,9 @@
 The target of every agent is the valid tree branch closest to its ground truth (ADE over the
 observed future steps; the tree is fixed, so this is a classification over the ``K`` branches).
 :func:`calibrate` minimises the mean negative log-likelihood of that branch under
-``p ~ exp(R / zeta + w I)`` over ``log zeta`` (always), the importance weight ``w`` (optional,
-see :class:`models.rh_predictor.RHPredictor`) and the rules' ``log_scale`` (optional). The
+the predictor's own logits (:func:`models.rh_predictor.branch_logits`, one function for both)
+over ``log zeta`` (always), the prior share ``lambda`` in ``[0, 1]`` (``importance_weight``,
+optional, fitted through its logit) and the rules' ``log_scale`` (optional). The
 tree, route and per-step rule signals are computed once; only the robustness, the reward and
 the softmax are re-evaluated per iteration, with the reward the predictor evaluates with (the
 exact step unless ``smooth_reward``; fine-tuning trains with the smooth one).
@@ -31,8 +32,7 @@ import torch
 from torch import Tensor
 
 from models.batch import AgentBatch
-from models.rh_predictor import RHPredictor
-from models.spline_tree import FIXED_CONSTANT
+from models.rh_predictor import RHPredictor, branch_logits
 
 
 def _minimise(params: list[Tensor], loss_fn, max_iter: int) -> None:
@@ -65,14 +65,20 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
     with torch.no_grad():
         route, tree, signals = model.plan(batch)
     valid = tree.valid
-    usable = valid | (~valid.any(-1, keepdim=True) & (tree.kinds == FIXED_CONSTANT).all(-1))
+    usable = model.usable_branches(tree)
     target, has_future = closest_branch(tree.positions, usable, batch)
     rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
+    importance_unit = model.tree.normalised_importance(tree.importance)
 
     log_zeta = model.log_zeta.detach().clone().requires_grad_(True)
-    weight = model.importance_weight.detach().clone().requires_grad_(importance)
+    # the prior share lambda in [0, 1], fitted through its logit (clamped away from 0 and 1)
+    lam0 = float(model.importance_weight.detach().clamp(1e-4, 1 - 1e-4))
+    logit_w = torch.tensor(math.log(lam0 / (1 - lam0))).requires_grad_(importance)
     log_scales = [r.log_scale.detach().clone().requires_grad_(scales) for r in model.hierarchy.rules]
-    params = [log_zeta] + ([weight] if importance else []) + (log_scales if scales else [])
+    params = [log_zeta] + ([logit_w] if importance else []) + (log_scales if scales else [])
+
+    def weight() -> Tensor:
+        return torch.sigmoid(logit_w) if importance else model.importance_weight.detach()
     with torch.no_grad():
         raw = torch.stack([r.raw_robustness(signals, model.stl_approx, model.stl_temperature)
                            for r in model.hierarchy.rules], -1)  # [B, K, n]
@@ -82,8 +88,9 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
     def nll() -> Tensor:
         rho = torch.tanh(torch.stack(log_scales).exp() * raw)
         reward = model.hierarchy.reward(rho, rule_mask[:, None], smooth=model.smooth_reward)
-        logits = reward / log_zeta.exp() + weight * tree.importance
-        logp = torch.log_softmax(logits.masked_fill(~usable, -math.inf), -1)
+        logits = branch_logits(model.hierarchy, rho, reward, rule_mask[:, None], importance_unit, usable,
+                               log_zeta.exp(), weight())
+        logp = torch.log_softmax(logits, -1)
         return -logp.gather(1, target[:, None])[:, 0][has_future].mean()
 
     with torch.no_grad():
@@ -91,11 +98,11 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
     _minimise(params, nll, max_iter)
     with torch.no_grad():
         model.log_zeta.copy_(log_zeta)
-        model.importance_weight.copy_(weight)
+        model.importance_weight.copy_(weight())
         for r, ls in zip(model.hierarchy.rules, log_scales):
             r.log_scale.copy_(ls)
         after = float(nll())
-    out = {"temperature": float(log_zeta.detach().exp()), "importance_weight": float(weight.detach()),
+    out = {"temperature": float(log_zeta.detach().exp()), "importance_weight": float(weight().detach()),
            "nll_before": before, "nll_after": after}
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
     return out

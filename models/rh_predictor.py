@@ -10,9 +10,12 @@ Pipeline per batch of agents (everything batched, in the agent frame, on the bat
    (grid and fixed terminals only) and their lane rules are dropped;
 3. the rule hierarchy's robustness ``[B, K, n]`` and rank-preserving reward ``R [B, K]`` of each
    branch, with the other agents at constant velocity;
-4. the Boltzmann distribution ``p = softmax(R / zeta)`` over the valid branches and ``N`` i.i.d.
-   samples (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
-   ``importance_weight > 0`` adds the tree's importance prior as a base measure.
+4. the Boltzmann distribution over the valid branches, ``p = softmax(R' / zeta)`` with the tree's
+   importance prior in the reward's bounded tail (:func:`branch_logits`: ``R' = R + lambda (2 I -
+   1 - mean rho)``, ``lambda = importance_weight`` in ``[0, 1]``, ``I`` the prior normalised to
+   ``[0, 1]``), so the prior orders branches of equal rank and never reorders two of different
+   rank (``importance_weight = 0``: the paper's ``softmax(R / zeta)``), and ``N`` i.i.d. samples
+   (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
 5. a density over future positions for ``log_prob``: the Boltzmann distribution is an explicit
    mixture over the branches, smoothed by an isotropic Gaussian around each branch whose
    spread grows with the lead time (``density_sigma`` + ``density_sigma_rate`` x time, m,
@@ -58,7 +61,8 @@ class BranchDistribution:
     - ``rewards [B, K]``, ``robustness [B, K, n]`` (squashed, rule order of ``rule_names``),
       ``rule_mask [B, n]`` rules in force (lane rules are dropped for lane-free agents).
     - ``lane_free [B]`` no lane in reach; ``no_feasible [B]`` no feasible branch (the
-      constant-speed branch is then used alone).
+      constant-speed branch is then used alone); ``off_map [B]`` the followed route (hypothesis
+      0) runs off the end of the map within the horizon's reach (continued straight there).
     - ``route`` the followed lane hypotheses; ``tree`` the raw tree; ``dt`` the step (s).
     """
 
@@ -71,6 +75,7 @@ class BranchDistribution:
     rule_mask: Tensor
     lane_free: Tensor
     no_feasible: Tensor
+    off_map: Tensor
     rule_names: list[str]
     route: Route
     tree: TrajectoryTree
@@ -93,6 +98,30 @@ def _as_hierarchy(hierarchy) -> RuleHierarchy:
     raise TypeError(f"hierarchy: expected a RuleHierarchy, YAML path, mapping or list, got {type(hierarchy)}")
 
 
+def branch_logits(hierarchy: RuleHierarchy, robustness: Tensor, rewards: Tensor, rule_mask: Tensor | None,
+                  importance: Tensor, usable: Tensor, zeta: Tensor, prior_share: Tensor | float) -> Tensor:
+    """The Boltzmann logits of the branches (shared by :class:`RHPredictor` and
+    :func:`models.rh_calibration.calibrate`): ``(R + lambda (2 I - 1 - mean rho)) / zeta`` on the
+    ``usable [B, K]`` branches, ``-inf`` elsewhere.
+
+    ``robustness [B, K, n]`` squashed, ``rewards [B, K]`` eq. (1) on it (``rule_mask`` the
+    rules in force, ``[B, 1, n]`` or ``None``), ``importance [B, K]`` the tree prior normalised to
+    ``[0, 1]`` (:meth:`SplineTree.normalised_importance`), ``zeta`` the temperature and
+    ``prior_share`` ``lambda``, clamped to ``[0, 1]``.
+
+    The prior takes the share ``lambda`` of the reward's bounded tail: ``R' = sum_i a^(n-i+1)
+    step(rho_i) + (1 - lambda) mean(rho) + lambda (2 I - 1)``. The tail still spans less than 2,
+    and eq. (1)'s argument (a rank step is worth at least ``a > 2``) holds unchanged, so the prior
+    can never reorder two branches of different rank: it only orders branches of equal rank
+    (a plain ``R / zeta + w I`` with the tree prior's range of 0..6 nats let a collision outweigh
+    a lane departure). Its strength among equal-rank branches is ``2 lambda / zeta`` nats."""
+    lam = torch.as_tensor(prior_share, dtype=rewards.dtype, device=rewards.device).clamp(0.0, 1.0)
+    mean_rho = hierarchy.mean_robustness(robustness, rule_mask)
+    energy = rewards + lam * (2.0 * importance.to(rewards.dtype) - 1.0 - mean_rho)
+    energy = energy / zeta.to(rewards.dtype)
+    return torch.where(usable, energy, torch.full_like(energy, -math.inf))
+
+
 class RHPredictor(nn.Module):
     """Rule-hierarchy predictor with the shared ``sample(batch, num_samples)`` API.
 
@@ -104,18 +133,25 @@ class RHPredictor(nn.Module):
         num_lane_hypotheses: route hypotheses planned along (1 = the paper).
         route_depth, route_points, route_back, lane_max_distance, lane_max_heading,
             lane_heading_weight: see :class:`LaneRouter`.
-        num_stages, max_children, lane_accels, lane_offsets, grid_offsets, grid_accels,
-            grid_heading_changes, brake_decel, feasibility limits, importance penalties:
-            see :class:`SplineTree`.
+        num_stages, max_children, lane_accels, lane_changes, grid_offsets, grid_accels,
+            grid_heading_changes, brake_decel, feasibility limits (``v_min``, ``v_max``,
+            ``max_heading``, ``a_min``, ``a_max``, ``max_yaw_rate``, ``max_lateral_accel``,
+            ``max_curvature``), importance penalties (``accel_penalty``, ``offset_penalty``,
+            ``heading_penalty``, ``lane_change_penalty``): see :class:`SplineTree`.
         brake_prior: importance of the hard-brake terminal (the constant-speed one has 3, lane
             terminals 2 - penalties, the grid 1 - penalties); 0 makes it an emergency option
             that enters the tree only where fewer than ``max_children`` better candidates are
             feasible (see :class:`SplineTree`).
         dedup_tolerance: siblings whose segments coincide within this distance (m) are kept once.
-        importance_weight: ``w`` of an optional base measure, ``p ~ exp(R / zeta + w I)`` with
-            ``I`` the branch's summed tree importance (0 = the paper's ``softmax(R / zeta)``).
-            The defaults ``temperature = 4.4``, ``importance_weight = 1.0`` are the maximum-
-            likelihood fit (:mod:`models.rh_calibration`) on 4,096 SUMO Cologne training samples.
+        importance_weight: the prior share ``lambda`` in ``[0, 1]`` (clamped; learnable) of
+            :func:`branch_logits`: the branch's summed tree importance, normalised to ``[0, 1]``,
+            takes that share of the reward's bounded tail (the mean robustness keeps ``1 -
+            lambda``), worth up to ``2 lambda / zeta`` nats among branches of equal rank and never
+            enough to reorder two ranks (0 = the paper's ``softmax(R / zeta)``). The default 1.0
+            is the maximum-likelihood fit (:mod:`models.rh_calibration`, at its bound) on 4,096
+            SUMO Cologne training samples; the default temperature 0.3 was chosen on the training
+            split for the mean ADE (the maximum-likelihood temperature, 2.12, spreads the mass over
+            the coarse tree: record ``docs/calibration/rh_boltzmann.json``).
         smooth_reward: use the smooth step in the reward (for gradients through the step).
         train_smooth_reward: use the smooth step whenever the module is in training mode (the
             hard step gives the rule scales a gradient only through the tie-break term), the
@@ -126,7 +162,7 @@ class RHPredictor(nn.Module):
             :meth:`log_prob` at the first step (learnable unless ``learn_density_sigma`` is false).
         density_sigma_rate: growth of that spread with the lead time (m/s): step ``k`` (0-based)
             has ``sigma_k = density_sigma + density_sigma_rate * k * dt``; learnable with it. The
-            defaults 0.18 m and 0.9 m/s are the maximum-likelihood fit over the 4 s horizon on
+            defaults 0.188 m and 0.986 m/s are the maximum-likelihood fit over the 4 s horizon on
             4,096 SUMO Cologne training samples (``python -m mpf_train.rh_calibrate
             --density-sigma --steps 8``, record in ``docs/calibration/rh_density_sigma.json``).
     """
@@ -134,9 +170,9 @@ class RHPredictor(nn.Module):
     def __init__(
         self,
         hierarchy: RuleHierarchy | str | Mapping | Sequence | None = None,
-        temperature: float = 4.4,
+        temperature: float = 0.3,
         learn_temperature: bool = True,
-        num_lane_hypotheses: int = 1,
+        num_lane_hypotheses: int = 2,
         route_depth: int = 6,
         route_points: int = 32,
         route_back: float = 5.0,
@@ -146,7 +182,7 @@ class RHPredictor(nn.Module):
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
         lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
-        lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
+        lane_changes: Sequence[int] = (-1, 0, 1),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
         grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
         grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
@@ -157,10 +193,12 @@ class RHPredictor(nn.Module):
         a_min: float = -6.0,
         a_max: float = 4.0,
         max_yaw_rate: float = 8.0,
-        curvature_factor: float = 0.5,
+        max_lateral_accel: float = 10.0,
+        max_curvature: float = 0.25,
         accel_penalty: float = 0.3,
         offset_penalty: float = 0.4,
         heading_penalty: float = 2.0,
+        lane_change_penalty: float = 0.8,
         brake_prior: float = 0.0,
         dedup_tolerance: float = 0.2,
         importance_weight: float = 1.0,
@@ -169,8 +207,8 @@ class RHPredictor(nn.Module):
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
         stl_temperature: float = 0.1,
-        density_sigma: float = 0.18,
-        density_sigma_rate: float = 0.9,
+        density_sigma: float = 0.188,
+        density_sigma_rate: float = 0.986,
         learn_density_sigma: bool = True,
     ):
         super().__init__()
@@ -196,11 +234,13 @@ class RHPredictor(nn.Module):
         self.router = LaneRouter(lane_max_distance, lane_max_heading, lane_heading_weight, route_depth,
                                  num_lane_hypotheses, route_points, route_back)
         self.tree = SplineTree(
-            num_stages=num_stages, max_children=max_children, lane_accels=lane_accels, lane_offsets=lane_offsets,
+            num_stages=num_stages, max_children=max_children, lane_accels=lane_accels, lane_changes=lane_changes,
             grid_offsets=grid_offsets, grid_accels=grid_accels, grid_heading_changes=grid_heading_changes,
             brake_decel=brake_decel, v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
-            max_yaw_rate=max_yaw_rate, curvature_factor=curvature_factor, accel_penalty=accel_penalty,
-            offset_penalty=offset_penalty, heading_penalty=heading_penalty, brake_prior=brake_prior,
+            max_yaw_rate=max_yaw_rate, max_lateral_accel=max_lateral_accel, max_curvature=max_curvature,
+            accel_penalty=accel_penalty,
+            offset_penalty=offset_penalty, heading_penalty=heading_penalty, lane_change_penalty=lane_change_penalty,
+            brake_prior=brake_prior,
             dedup_tolerance=dedup_tolerance,
         )
         self.importance_weight = nn.Parameter(torch.tensor(float(importance_weight)))
@@ -212,6 +252,7 @@ class RHPredictor(nn.Module):
         self.register_buffer("agents_seen", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("lane_free_count", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("no_feasible_count", torch.zeros((), dtype=torch.long), persistent=False)
+        self.register_buffer("off_map_count", torch.zeros((), dtype=torch.long), persistent=False)
 
     @property
     def zeta(self) -> Tensor:
@@ -235,8 +276,16 @@ class RHPredictor(nn.Module):
         return self.router.num_hypotheses
 
     def reset_counters(self) -> None:
-        for b in (self.agents_seen, self.lane_free_count, self.no_feasible_count):
+        for b in (self.agents_seen, self.lane_free_count, self.no_feasible_count, self.off_map_count):
             b.zero_()
+
+    def fallback_counts(self) -> dict[str, int]:
+        """The fallbacks since the last :meth:`reset_counters` (one host sync): agents seen,
+        lane-free agents (lane-free tree, lane rules dropped), agents with no feasible branch
+        (the constant-speed branch alone) and agents whose route runs off the end of the map
+        (continued straight)."""
+        values = torch.stack((self.agents_seen, self.lane_free_count, self.no_feasible_count, self.off_map_count))
+        return dict(zip(("agents", "lane_free", "no_feasible", "off_map"), (int(v) for v in values.tolist())))
 
     # ------------------------------------------------------------------ the distribution
     def plan(self, batch: AgentBatch) -> tuple[Route, TrajectoryTree, TrajectorySignals]:
@@ -249,10 +298,13 @@ class RHPredictor(nn.Module):
         tree = self.tree.grow(speed, route, T, dt)
         neigh_valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
         neigh_xy, neigh_heading = RuleContext.constant_velocity(batch.neigh_hist[:, :, -1], neigh_valid, T, dt)
+        # the lane rules score each branch against the lane it is in: the hypotheses and their
+        # adjacent lanes (a lane change is scored against the new lane once there)
         context = RuleContext(
             ego_extent=batch.agent_extent, neigh_xy=neigh_xy, neigh_heading=neigh_heading,
             neigh_extent=batch.neigh_extent, neigh_valid=neigh_valid,
             route_points=route.points, route_speed_limit=route.speed_limit, route_valid=route.valid,
+            route_side_offset=route.side_offset, route_side_valid=route.side_valid,
             neigh_follower=RuleContext.followers(batch.neigh_hist[:, :, -1], batch.neigh_extent, batch.agent_extent),
         )
         signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces)
@@ -269,32 +321,48 @@ class RHPredictor(nn.Module):
         rule_mask = ~(lane_free[:, None] & self.hierarchy.needs_lane[None])  # [B, n]
         valid = tree.valid
         no_feasible = ~valid.any(-1)
-        fallback = (tree.kinds == FIXED_CONSTANT).all(-1)  # the constant-speed branch
-        usable = valid | (no_feasible[:, None] & fallback)
-        robustness, rewards, log_probs = self.distribution_from_raw(raw, tree.importance, usable, rule_mask)
+        usable = self.usable_branches(tree)
+        robustness, rewards, log_probs = self.distribution_from_raw(
+            raw, self.tree.normalised_importance(tree.importance), usable, rule_mask)
 
         self.agents_seen += B
         self.lane_free_count += lane_free.sum()
         self.no_feasible_count += no_feasible.sum()
+        off_map = route.off_map[:, 0] if route.off_map is not None else torch.zeros_like(lane_free)
+        self.off_map_count += off_map.sum()
         return BranchDistribution(
             trajectories=tree.states, speeds=tree.speeds, log_probs=log_probs, valid=valid, rewards=rewards,
-            robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible,
+            robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible, off_map=off_map,
             rule_names=self.hierarchy.names, route=route, tree=tree, dt=float(batch.dt),
         )
+
+    @staticmethod
+    def usable_branches(tree: TrajectoryTree) -> Tensor:
+        """``[B, K]`` the branches the distribution covers: the valid ones; where none is valid,
+        the constant-speed branch alone (the first leaf if the tree has none), so that no agent
+        is left without a distribution (and ``log_softmax`` never sees a row of ``-inf``)."""
+        valid = tree.valid
+        no_feasible = ~valid.any(-1, keepdim=True)
+        fallback = (tree.kinds == FIXED_CONSTANT).all(-1)
+        first = torch.zeros_like(valid)
+        first[:, 0] = True
+        fallback = torch.where(fallback.any(-1, keepdim=True), fallback, first)
+        return valid | (no_feasible & fallback)
 
     def distribution_from_raw(self, raw: Tensor, importance: Tensor, usable: Tensor, rule_mask: Tensor,
                               smooth: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """The differentiable tail of :meth:`branch_distribution`: raw robustness ``[B, K, n]``
-        -> squashed robustness, rewards ``[B, K]`` and ``log_probs = log_softmax(R / zeta + w I)``
-        over the ``usable [B, K]`` branches (``importance [B, K]``, ``rule_mask [B, n]``).
+        -> squashed robustness, rewards ``[B, K]`` and ``log_probs`` = log-softmax of
+        :func:`branch_logits` over the ``usable [B, K]`` branches (``importance [B, K]`` normalised
+        to ``[0, 1]``, ``rule_mask [B, n]``).
         ``smooth``: the smooth step in the reward (default: ``smooth_reward``, or training mode
         with ``train_smooth_reward``)."""
         if smooth is None:
             smooth = self.smooth_reward or (self.training and self.train_smooth_reward)
         robustness = self.hierarchy.squash(raw)
         rewards = self.hierarchy.reward(robustness, rule_mask[:, None], smooth=smooth)
-        energy = rewards / self.zeta.to(rewards.dtype) + self.importance_weight.to(rewards.dtype) * importance.to(rewards.dtype)
-        logits = torch.where(usable, energy, torch.full_like(rewards, -math.inf))
+        logits = branch_logits(self.hierarchy, robustness, rewards, rule_mask[:, None], importance, usable, self.zeta,
+                               self.importance_weight)
         return robustness, rewards, torch.log_softmax(logits, -1)
 
     # ------------------------------------------------------------------ density

@@ -11,18 +11,27 @@ axis between (position, velocity) states, velocity = ``v (cos psi, sin psi)``. C
   where fewer than ``max_children`` nominal candidates are feasible; with a high prior every node
   had a brake child and a Boltzmann distribution over the leaves put a fixed share on stopping);
 - lane terminals, per route hypothesis: at the arc length reached with each acceleration of
-  ``lane_accels`` (m/s^2) from the node's projection onto the route, offset laterally by each
-  of ``lane_offsets`` (m, positive left), with the route heading;
+  ``lane_accels`` (m/s^2) from the node's projection onto the route, in each lane of
+  ``lane_changes`` (-1 the adjacent same-direction lane on the right, 0 the followed one, 1 the
+  one on the left: at that lane's centre, found from the batch's lane map with the lane widths,
+  ``Route.side_offset``; a side without such a lane has no terminal), with the route heading;
+  the lanes are absolute (the route's and its neighbours), and each terminal off the followed
+  lane costs ``lane_change_penalty`` of prior;
 - a body-frame grid: ``grid_offsets`` (m, lateral) x ``grid_accels`` x ``grid_heading_changes``
   (rad), the all-zero combination left out (it equals the constant-speed terminal).
 
-Each candidate segment is checked at every sample by the feasibility filter (speed in
-``[v_min, v_max)`` m/s, ``|heading| <= max_heading`` rad in the agent frame, longitudinal
-acceleration in ``[a_min, a_max]`` m/s^2, ``|yaw rate| <= max_yaw_rate`` rad/s,
-``|curvature| <= curvature_factor * max(|v|, 0.5)`` 1/m); the top ``max_children`` candidates
-per node by an importance score (a fixed prior per candidate: fixed terminals first, then lane
-terminals, then the grid, each penalised by ``|accel|``, ``|offset|`` and ``|heading change|``;
-infeasible candidates last) become its children. So ``K = prod(max_children)`` leaves per agent
+Each candidate segment is checked at every sample and at its start ``u = 0`` by the
+feasibility filter (speed in ``[v_min, v_max]`` m/s, ``|heading| <= max_heading`` rad in the
+agent frame, longitudinal acceleration in ``[a_min, a_max]`` m/s^2, lateral acceleration
+``v^2 |curvature| <= max_lateral_accel`` m/s^2, ``|curvature| <= max_curvature`` 1/m, ``|yaw
+rate| <= max_yaw_rate`` rad/s). A cubic Hermite's acceleration is linear in ``u``, so its
+extremes lie at ``u = 0`` and at the stage boundary ``u = 1``: both are among the checked
+samples (at ``u = 0`` only the derivatives: the start state is the parent's end state). The top
+``max_children`` candidates per node by an importance score (a fixed prior per candidate: fixed
+terminals first, then lane terminals, then the grid, each penalised by ``|accel|``,
+``|offset|`` and ``|heading change|``; infeasible candidates last; equal scores in candidate
+order, by a stable sort, so the tree does not depend on how a ``topk`` breaks ties) become its
+children. So ``K = prod(max_children)`` leaves per agent
 with a validity mask (a leaf is valid when every segment on its branch is feasible).
 
 Siblings whose segments coincide within ``dedup_tolerance`` m (middle and end samples) are
@@ -43,8 +52,9 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from models.geometry import wrap_angle
-from models.lane_route import Route, project_to_polyline
+from geometry.frames import wrap_angle
+from geometry.polyline import project_to_polyline
+from models.lane_route import Route
 
 FIXED_CONSTANT, FIXED_BRAKE, LANE, GRID = range(4)  # terminal kinds
 
@@ -60,6 +70,8 @@ class TrajectoryTree:
     - ``importance [B, K]`` sum over the stages of the importance prior of the branch's terminals.
     - ``kinds [B, K, num_stages]`` terminal kind per stage (``FIXED_CONSTANT`` ...),
       ``hypothesis [B, K, num_stages]`` route hypothesis of lane terminals (-1 otherwise).
+    - ``candidate [B, K, num_stages]`` the index of each stage's terminal among its node's
+      candidates (fixed terminals, then lane terminals per hypothesis, then the grid).
     - ``num_children`` children per node, per stage.
     - ``pieces``: per stage, the unique segment samples before expansion to the leaves:
       ``(positions [B, N_s, n_s, 2], headings, speeds [B, N_s, n_s], first step)`` with
@@ -75,6 +87,7 @@ class TrajectoryTree:
     importance: Tensor
     kinds: Tensor
     hypothesis: Tensor
+    candidate: Tensor
     num_children: tuple[int, ...]
     pieces: list[tuple[Tensor, Tensor, Tensor, int]]
 
@@ -88,10 +101,11 @@ class TrajectoryTree:
         return torch.cat((self.positions, self.headings[..., None]), -1)
 
 
-def hermite_basis(num_steps: int, duration: float, device=None) -> Tensor:
+def hermite_basis(num_steps: int, duration: float, device=None, include_start: bool = False) -> Tensor:
     """``[3, num_steps, 4]`` cubic Hermite basis (position, d/dt, d2/dt2) at ``t = j * duration /
-    num_steps``, ``j = 1..num_steps``, for the coefficients ``(p0, duration * v0, p1, duration * v1)``."""
-    u = torch.arange(1, num_steps + 1, dtype=torch.float32, device=device) / num_steps
+    num_steps``, ``j = 1..num_steps`` (``j = 0..num_steps``, ``[3, num_steps + 1, 4]``, with
+    ``include_start``), for the coefficients ``(p0, duration * v0, p1, duration * v1)``."""
+    u = torch.arange(0 if include_start else 1, num_steps + 1, dtype=torch.float32, device=device) / num_steps
     pos = torch.stack((2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2), -1)
     vel = torch.stack((6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u), -1) / duration
     acc = torch.stack((12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2), -1) / duration**2
@@ -101,12 +115,14 @@ def hermite_basis(num_steps: int, duration: float, device=None) -> Tensor:
 class SplineTree:
     """Grows :class:`TrajectoryTree` s (see the module doc for every parameter's meaning)."""
 
+    _dedup_blocks = 4  # row blocks of the pairwise distances in :meth:`_duplicates` (speed only)
+
     def __init__(
         self,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
         lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
-        lane_offsets: Sequence[float] = (-2.0, 0.0, 2.0),
+        lane_changes: Sequence[int] = (-1, 0, 1),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
         grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
         grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
@@ -117,10 +133,12 @@ class SplineTree:
         a_min: float = -6.0,
         a_max: float = 4.0,
         max_yaw_rate: float = 8.0,
-        curvature_factor: float = 0.5,
+        max_lateral_accel: float = 10.0,
+        max_curvature: float = 0.25,
         accel_penalty: float = 0.3,
         offset_penalty: float = 0.4,
         heading_penalty: float = 2.0,
+        lane_change_penalty: float = 0.8,
         brake_prior: float = 0.0,
         dedup_tolerance: float = 0.2,
     ):
@@ -133,17 +151,28 @@ class SplineTree:
         self.brake_decel = float(brake_decel)
         self.brake_prior, self.dedup_tolerance = float(brake_prior), float(dedup_tolerance)
         self.limits = dict(v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
-                           max_yaw_rate=max_yaw_rate, curvature_factor=curvature_factor)
-        lane = list(itertools.product(lane_accels, lane_offsets))
+                           max_yaw_rate=max_yaw_rate, max_lateral_accel=max_lateral_accel,
+                           max_curvature=max_curvature)
+        if any(int(c) != c or abs(c) > 1 for c in lane_changes):
+            raise ValueError(f"lane_changes: lanes to the right (-1), the followed one (0), to the left (1); got {lane_changes}")
+        lane = list(itertools.product(lane_accels, [int(c) for c in lane_changes]))
         grid = [c for c in itertools.product(grid_offsets, grid_accels, grid_heading_changes) if any(x != 0 for x in c)]
         self.lane_accel = torch.tensor([a for a, _ in lane], dtype=torch.float32)
-        self.lane_offset = torch.tensor([o for _, o in lane], dtype=torch.float32)
+        self.lane_change = torch.tensor([o for _, o in lane], dtype=torch.long)
         self.grid_offset = torch.tensor([g[0] for g in grid], dtype=torch.float32)
         self.grid_accel = torch.tensor([g[1] for g in grid], dtype=torch.float32)
         self.grid_heading = torch.tensor([g[2] for g in grid], dtype=torch.float32)
-        self.lane_prior = 2.0 - accel_penalty * self.lane_accel.abs() - offset_penalty * self.lane_offset.abs()
+        self.lane_prior = 2.0 - accel_penalty * self.lane_accel.abs() - lane_change_penalty * self.lane_change.abs().float()
         self.grid_prior = (1.0 - accel_penalty * self.grid_accel.abs() - offset_penalty * self.grid_offset.abs()
                            - heading_penalty * self.grid_heading.abs())
+        priors = torch.cat((torch.tensor([3.0, self.brake_prior]), self.lane_prior, self.grid_prior))
+        self.prior_bounds = (float(priors.min()), float(priors.max()))  # of one terminal
+
+    def normalised_importance(self, importance: Tensor) -> Tensor:
+        """A leaf's summed prior ``importance [B, K]`` mapped to ``[0, 1]``: 0 at ``num_stages``
+        times the lowest terminal prior, 1 at ``num_stages`` times the highest."""
+        lo, hi = (self.num_stages * b for b in self.prior_bounds)
+        return ((importance - lo) / max(hi - lo, 1e-6)).clamp(0.0, 1.0)
 
     # ------------------------------------------------------------------ helpers
     def stage_steps(self, horizon: int) -> list[int]:
@@ -159,7 +188,7 @@ class SplineTree:
     def _candidates(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float):
         """Terminal states of every node: ``p [B, N, 2]``, ``h, v [B, N]`` -> end position
         ``[B, N, C, 2]``, heading, speed ``[B, N, C]``, availability ``[B, N, C]`` (bool),
-        prior ``[B, N, C]``, kind ``[C]``, hypothesis ``[C]``."""
+        prior ``[C]`` (the same for every node), kind ``[C]``, hypothesis ``[C]``."""
         dev = p.device
         B, N = h.shape
         vp = v.clamp_min(0.0)
@@ -178,27 +207,35 @@ class SplineTree:
         heads.append(h[..., None].expand(B, N, 2))
         speeds.append(torch.cat((v[..., None], brake_v), -1))
         avail.append(torch.ones(B, N, 2, dtype=torch.bool, device=dev))
-        prior.append(torch.tensor([3.0, self.brake_prior], device=dev).expand(B, N, 2))
+        prior.append(torch.tensor([3.0, self.brake_prior], device=dev))
         kind.append(torch.tensor([FIXED_CONSTANT, FIXED_BRAKE], device=dev))
         hyp.append(torch.full((2,), -1, device=dev))
         # lane terminals
         if route is not None:
             H = route.num_hypotheses
-            la, lo = self.lane_accel.to(dev), self.lane_offset.to(dev)
+            la, change = self.lane_accel.to(dev), self.lane_change.to(dev)
+            if route.side_offset is not None:  # the adjacent lanes' centres (m), where they exist
+                side = torch.cat((route.side_offset, torch.zeros_like(route.side_offset[:, :1])), 1)  # right, left, 0
+                side_ok = torch.cat((route.side_valid, torch.ones_like(route.side_valid[:, :1])), 1)
+                pick = torch.where(change < 0, 0, torch.where(change > 0, 1, 2))
+                lo, lo_ok = side[:, pick], side_ok[:, pick]  # [B, Cl]
+            else:  # no lane map around: nominal 3.5 m lanes
+                lo = (3.5 * change.float())[None].expand(B, -1)
+                lo_ok = torch.ones_like(lo, dtype=torch.bool)
             Cl = la.numel()
             dist, v1 = travel(la)  # [B, N, Cl]
             s_node = self._route_position(p, route)  # [B, H, N]
             s_end = s_node[..., None] + dist[:, None]  # [B, H, N, Cl]
             pose = route.interpolate(s_end.reshape(B, H, N * Cl)).reshape(B, H, N, Cl, 3)
             normal = torch.stack((-pose[..., 2].sin(), pose[..., 2].cos()), -1)
-            xy = pose[..., :2] + lo[..., None] * normal
+            xy = pose[..., :2] + lo[:, None, None, :, None] * normal
             ends.append(xy.permute(0, 2, 1, 3, 4).reshape(B, N, H * Cl, 2))
             heads.append(pose[..., 2].permute(0, 2, 1, 3).reshape(B, N, H * Cl))
             speeds.append(v1[:, :, None].expand(B, N, H, Cl).reshape(B, N, H * Cl))
-            avail.append(route.valid[:, None, :, None].expand(B, N, H, Cl).reshape(B, N, H * Cl))
+            avail.append((route.valid[:, None, :, None] & lo_ok[:, None, None]).expand(B, N, H, Cl).reshape(B, N, H * Cl))
             # ties between hypotheses broken so that they interleave
             tie = 1e-4 * torch.arange(H, device=dev, dtype=torch.float32)[:, None]
-            prior.append((self.lane_prior.to(dev)[None] - tie).reshape(-1).expand(B, N, H * Cl))
+            prior.append((self.lane_prior.to(dev)[None] - tie).reshape(-1))
             kind.append(torch.full((H * Cl,), LANE, device=dev))
             hyp.append(torch.arange(H, device=dev).repeat_interleave(Cl))
         # body-frame grid
@@ -211,11 +248,11 @@ class SplineTree:
         heads.append(wrap_angle(h[..., None] + gh))
         speeds.append(v1)
         avail.append(torch.ones_like(v1, dtype=torch.bool))
-        prior.append(self.grid_prior.to(dev).expand_as(v1))
+        prior.append(self.grid_prior.to(dev))
         kind.append(torch.full((go.numel(),), GRID, device=dev))
         hyp.append(torch.full((go.numel(),), -1, device=dev))
         return (torch.cat(ends, 2), torch.cat(heads, 2), torch.cat(speeds, 2), torch.cat(avail, 2),
-                torch.cat(prior, 2), torch.cat(kind), torch.cat(hyp))
+                torch.cat(prior), torch.cat(kind), torch.cat(hyp))
 
     @staticmethod
     def _route_position(p: Tensor, route: Route) -> Tensor:
@@ -230,18 +267,18 @@ class SplineTree:
         candidates ``(p1 [B, N, C, 2], h1, v1 [B, N, C])`` at ``n`` steps. Time-first tensors
         ``[n, B, N, C]``: ``x, y`` (m), unit heading vector ``cos, sin``, signed ``speed`` (m/s),
         longitudinal ``accel`` (m/s^2), ``yaw_rate`` (rad/s), ``curvature`` (1/m)."""
-        basis = hermite_basis(n, tau, p0.device).reshape(3 * n, 4)
+        basis = hermite_basis(n, tau, p0.device, include_start=True).reshape(3 * (n + 1), 4)
         m0 = v0[..., None] * torch.stack((h0.cos(), h0.sin()), -1)  # [B, N, 2]
         m1 = v1[..., None] * torch.stack((h1.cos(), h1.sin()), -1)  # [B, N, C, 2]
         shape = p1.shape
         coeffs = torch.stack((p0[:, :, None].expand(shape), tau * m0[:, :, None].expand(shape), p1, tau * m1), 0)
         coeffs = coeffs.movedim(-1, 1).reshape(4, -1)  # [4, 2 * B N C], coordinate-major
-        out = (basis @ coeffs).reshape(3, n, 2, *shape[:-1])  # [quantity, n, xy, B, N, C]
+        out = (basis @ coeffs).reshape(3, n + 1, 2, *shape[:-1])  # [quantity, n + 1, xy, B, N, C]
         x, y = out[0, :, 0], out[0, :, 1]
         vx, vy = out[1, :, 0], out[1, :, 1]
         ax, ay = out[2, :, 0], out[2, :, 1]
-        u = (torch.arange(1, n + 1, device=p0.device, dtype=torch.float32) / n).reshape(n, 1, 1, 1)
-        h_lin = h0[None, ..., None] + u * wrap_angle(h1 - h0[..., None])[None]  # [n, B, N, C]
+        u = (torch.arange(0, n + 1, device=p0.device, dtype=torch.float32) / n).reshape(n + 1, 1, 1, 1)
+        h_lin = h0[None, ..., None] + u * wrap_angle(h1 - h0[..., None])[None]  # [n + 1, B, N, C]
         cl, sl = h_lin.cos(), h_lin.sin()
         speed_abs = torch.sqrt(vx * vx + vy * vy)
         sign = torch.where(vx * cl + vy * sl < 0, -1.0, 1.0)  # moving against the interpolated heading
@@ -250,20 +287,27 @@ class SplineTree:
         c = torch.where(slow, cl, vx * inv)
         s = torch.where(slow, sl, vy * inv)
         v_safe = speed_abs.clamp_min(0.5)
-        yaw = (vx * ay - vy * ax) / (v_safe * v_safe)
-        return dict(x=x, y=y, cos=c, sin=s, speed=sign * speed_abs, accel=ax * c + ay * s, yaw_rate=yaw,
-                    curvature=yaw / v_safe)
+        lateral = ay * c - ax * s  # acceleration normal to the direction of motion (m/s^2)
+        yaw = lateral / v_safe
+        return dict(x=x, y=y, cos=c, sin=s, speed=sign * speed_abs, accel=ax * c + ay * s, lateral_accel=lateral,
+                    yaw_rate=yaw, curvature=yaw / v_safe)
 
-    def _check(self, heading_ok: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
+    def _check(self, heading_ok: Tensor, speed: Tensor, accel: Tensor, lateral_accel: Tensor, yaw_rate: Tensor,
+               curvature: Tensor) -> Tensor:
         lim, eps = self.limits, 1e-3
-        return ((speed >= lim["v_min"] - eps) & (speed < lim["v_max"]) & heading_ok
+        return ((speed >= lim["v_min"] - eps) & (speed <= lim["v_max"] + eps) & heading_ok
                 & (accel >= lim["a_min"] - eps) & (accel <= lim["a_max"] + eps)
+                & (lateral_accel.abs() <= lim["max_lateral_accel"] + eps)
                 & (yaw_rate.abs() <= lim["max_yaw_rate"] + eps)
-                & (curvature.abs() <= lim["curvature_factor"] * speed.abs().clamp_min(0.5) + eps))
+                & (curvature.abs() <= lim["max_curvature"] + eps))
 
-    def feasible(self, heading: Tensor, speed: Tensor, accel: Tensor, yaw_rate: Tensor, curvature: Tensor) -> Tensor:
-        """Feasibility filter per sample (same shapes in, bool out); 1e-3 tolerance on bounds."""
-        return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, yaw_rate, curvature)
+    def feasible(self, heading: Tensor, speed: Tensor, accel: Tensor, lateral_accel: Tensor, yaw_rate: Tensor,
+                 curvature: Tensor) -> Tensor:
+        """Feasibility filter per sample (same shapes in, bool out; rad, m/s, m/s^2, m/s^2,
+        rad/s, 1/m); 1e-3 tolerance on every bound. ``lateral_accel = v^2 kappa``, the
+        acceleration normal to the motion; ``curvature`` is ``lateral_accel / max(|v|, 0.5)^2``."""
+        return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, lateral_accel, yaw_rate,
+                           curvature)
 
     def _duplicates(self, seg: dict[str, Tensor], ok: Tensor, prior: Tensor) -> Tensor:
         """``[B, N, C]``: the candidate's segment coincides (every sample within
@@ -271,22 +315,93 @@ class SplineTree:
         Without this, near-identical branches (e.g. every non-accelerating child of a node that has
         braked to a stop, or the constant-speed and zero-acceleration lane terminals on a
         straight lane) each carry their own Boltzmann weight, so a single trajectory gets the mass
-        of its multiplicity in the tree."""
+        of its multiplicity in the tree.
+
+        ``prior [C]`` (the same for every node, as :meth:`_candidates` gives it) or ``[B, N, C]``.
+        Computed as: the distance to the nearest (by the larger of the two sample distances)
+        feasible sibling that outranks the candidate is within the tolerance. The distances are
+        :func:`torch.cdist`'s (squared distances from one matmul of augmented vectors, then the
+        square root), with the root taken after the minimum (it is monotone), and, for a shared
+        prior, only over the pairs where one outranks the other: in rank order the needed pairs
+        form a strict lower triangle: the rows are taken in ``_dedup_blocks`` blocks, each against the
+        columns up to its last row (``(nb + 1) / (2 nb)`` of the pairs)."""
         n, B, N, C = seg["x"].shape
-        gap = None
-        for j in sorted({(n - 1) // 2, n - 1}):  # the segment's middle and end samples
-            xy = torch.stack((seg["x"][j], seg["y"][j]), -1).reshape(B * N, C, 2)
-            d = torch.cdist(xy, xy).reshape(B, N, C, C)
-            gap = d if gap is None else torch.maximum(gap, d)
-        idx = torch.arange(C, device=gap.device)
-        before = (prior[..., None, :] > prior[..., :, None]) | (
-            (prior[..., None, :] == prior[..., :, None]) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
-        return ((gap <= self.dedup_tolerance) & before & ok[..., None, :]).any(-1)
+        n -= 1  # sample 0 is the start u = 0
+        samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples (sample 0 is u = 0)
+        dev = seg["x"].device
+        idx = torch.arange(C, device=dev)
+        if prior.dim() == 1:  # rank order: a candidate outranks every later one
+            order = torch.sort(prior, descending=True, stable=True).indices
+            rank_ok = ok[..., order].reshape(B * N, C)
+        else:
+            order, rank_ok = None, ok.reshape(B * N, C)
+
+        def augmented(j: int, mask_infeasible: bool) -> tuple[Tensor, Tensor]:
+            """cdist's augmented vectors ``(-2 x, |x|^2, 1)`` ``[B N, C, 4]`` (a transposed view)
+            and ``(x, 1, |x|^2)`` ``[B N, 4, C]``; with ``mask_infeasible`` the second is ``(0, 0,
+            0, inf)`` for infeasible siblings, so their squared distance to every candidate is
+            ``inf`` (they never count)."""
+            x, y = seg["x"][j].reshape(B * N, C), seg["y"][j].reshape(B * N, C)
+            if order is not None:
+                x, y = x[:, order], y[:, order]
+            norm = x.pow(2) + y.pow(2)
+            pad = torch.ones_like(norm)
+            b = torch.stack((x, y, pad, norm), 1)
+            if mask_infeasible:
+                never = torch.tensor([0.0, 0.0, 0.0, math.inf], dtype=b.dtype, device=dev)
+                b = torch.where(rank_ok[:, None, :], b, never[:, None])
+            return torch.stack((x.mul(-2), y.mul(-2), norm, pad), 1).transpose(1, 2), b
+
+        aug = [augmented(j, i == len(samples) - 1) for i, j in enumerate(samples)]
+
+        def nearest(rows: slice, cols: slice, drop: Tensor | None, r0: int = 0) -> Tensor:
+            """Squared gap of the nearest counted sibling ``[B N, rows]``; ``drop [.., rows, rows]``
+            masks the columns ``r0..`` (the diagonal block of the rank order)."""
+            gap = None
+            for a, b in aug:
+                d2 = torch.bmm(a[:, rows], b[:, :, cols])
+                gap = d2 if gap is None else torch.maximum(gap, d2, out=gap)
+            if drop is not None:
+                gap[:, :, r0:].masked_fill_(drop, math.inf)
+            return gap.amin(-1)
+
+        if order is not None:  # rows in blocks, each against the columns that outrank some of its rows
+            not_below = idx[None, :] >= idx[:, None]  # [j, i]: i not earlier in rank order
+            bounds = [C * r // self._dedup_blocks for r in range(self._dedup_blocks + 1)]
+            d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+                            for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
+        else:
+            pj, pi = prior[..., :, None], prior[..., None, :]
+            outranks = (pi > pj) | ((pi == pj) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
+            d2 = nearest(slice(0, C), slice(0, C), ~outranks.reshape(-1, C, C))
+        dup = d2.clamp_min_(0).sqrt_() <= self.dedup_tolerance  # [B N, C]
+        if order is not None:
+            dup = dup[:, torch.argsort(order)]
+        return dup.reshape(B, N, C)
 
     def _feasible_segments(self, seg: dict[str, Tensor]) -> Tensor:
-        """``[B, N, C]``: every sample of the segment passes the filter (heading via its cosine)."""
-        heading_ok = seg["cos"] >= math.cos(self.limits["max_heading"]) - 1e-6
-        return self._check(heading_ok, seg["speed"], seg["accel"], seg["yaw_rate"], seg["curvature"]).all(0)
+        """``[B, N, C]``: every sample of the segment, its start ``u = 0`` included, passes the
+        filter (heading via its cosine). The acceleration of a cubic Hermite is linear in ``u``,
+        so its extremes are at ``u = 0`` and ``u = 1`` (the stage boundary): both are checked.
+        The start state (speed, heading) is the parent's end state (the root's is given): at
+        ``u = 0`` only the segment's own derivatives (accelerations, yaw rate, curvature) are checked.
+
+        Every bound holds at all samples iff it holds for the samples' minimum / maximum, so each
+        quantity is reduced over the samples first (one pass) and compared once per segment (the
+        same result as :meth:`feasible` per sample, NaN included: it fails either way)."""
+        lim, eps = self.limits, 1e-3
+        v_lo, v_hi = torch.aminmax(seg["speed"][1:], dim=0)  # u = 0: the parent's speed
+        a_lo, a_hi = torch.aminmax(seg["accel"], dim=0)
+        ok = ((v_lo >= lim["v_min"] - eps) & (v_hi <= lim["v_max"] + eps)
+              & (seg["cos"][1:].amin(0) >= math.cos(lim["max_heading"]) - 1e-6)
+              & (a_lo >= lim["a_min"] - eps) & (a_hi <= lim["a_max"] + eps))
+        for key, bound in (("lateral_accel", "max_lateral_accel"), ("yaw_rate", "max_yaw_rate"),
+                           ("curvature", "max_curvature")):
+            lo, hi = torch.aminmax(seg[key], dim=0)
+            ok &= torch.maximum(-lo, hi) <= lim[bound] + eps  # max |x|
+        if not (lim["v_min"] - eps <= 0.0 <= lim["v_max"] + eps):  # the start sample's speed counts as 0
+            ok = torch.zeros_like(ok)
+        return ok
 
     # ------------------------------------------------------------------ growing
     def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
@@ -298,7 +413,7 @@ class SplineTree:
         v = speed[:, None].float()
         node_valid = torch.ones(B, 1, dtype=torch.bool, device=dev)
         importance = torch.zeros(B, 1, device=dev)
-        stages, kinds, hyps, children = [], [], [], []
+        stages, kinds, hyps, cands, children = [], [], [], [], []
         for stage, n in enumerate(self.stage_steps(horizon)):
             tau = n * dt
             end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
@@ -306,25 +421,27 @@ class SplineTree:
             ok = avail & self._feasible_segments(seg)
             if self.dedup_tolerance > 0:
                 ok = ok & ~self._duplicates(seg, ok, prior)
-            score = torch.where(ok, prior, prior - 1e3)
+            score = torch.where(ok, prior, prior - 1e3)  # [B, N, C]
             k = min(self.max_children[stage], score.shape[-1])
-            idx = score.topk(k, dim=-1).indices  # [B, N, k]
+            # deterministic ties (equal priors): the lower candidate index first
+            idx = torch.sort(score, dim=-1, descending=True, stable=True).indices[..., :k]  # [B, N, k]
             N = p.shape[1]
 
             def pick(x: Tensor) -> Tensor:  # [B, N, C, ...] -> [B, N * k, ...]
                 ix = idx.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
                 return x.gather(2, ix).reshape(B, N * k, *x.shape[3:])
 
-            def pick_t(x: Tensor) -> Tensor:  # time-first [n, B, N, C] -> [B, N * k, n]
-                return x.gather(3, idx[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
+            def pick_t(x: Tensor) -> Tensor:  # time-first [n + 1, B, N, C] -> [B, N * k, n] (u = 0 dropped)
+                return x[1:].gather(3, idx[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
 
             node_valid = (node_valid[..., None] & ok.gather(2, idx)).reshape(B, N * k)
             pos = torch.stack((pick_t(seg["x"]), pick_t(seg["y"])), -1)
             heading = torch.atan2(pick_t(seg["sin"]), pick_t(seg["cos"]))
             stages.append((pos, heading, pick_t(seg["speed"]), pick_t(seg["accel"]), pick_t(seg["yaw_rate"])))
-            importance = (importance[..., None] + prior.gather(2, idx)).reshape(B, N * k)
+            importance = (importance[..., None] + prior[idx]).reshape(B, N * k)
             kinds.append(kind[idx].reshape(B, N * k))
             hyps.append(hyp[idx].reshape(B, N * k))
+            cands.append(idx.reshape(B, N * k))
             children.append(k)
             p, h, v = pick(end_p), pick(end_h), pick(end_v)
 
@@ -344,6 +461,7 @@ class SplineTree:
             yaw_rates=fields[4], valid=node_valid, importance=importance,
             kinds=torch.stack([expand(x, s) for s, x in enumerate(kinds)], -1),
             hypothesis=torch.stack([expand(x, s) for s, x in enumerate(hyps)], -1),
+            candidate=torch.stack([expand(x, s) for s, x in enumerate(cands)], -1),
             num_children=tuple(children), pieces=pieces,
         )
 

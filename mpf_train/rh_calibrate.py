@@ -1,12 +1,26 @@
-"""Command line for :func:`models.rh_calibration.calibrate` on a store's training split."""
+"""Command line for :func:`models.rh_calibration.calibrate` (and ``fit_density_sigma``) on a
+store's training split.
+
+Every run writes a record of what it fitted to a JSON file: the fitted values, the loss before
+and after, the data (store, split, samples), the predictor's settings, the date and the command
+line; by default ``rh_calibration.json`` in a fresh run folder ``logs/rh_calibrate/<date>``
+(``--out`` to choose the file). The shipped defaults in ``configs/predictor/rh.yaml`` cite such a
+record, copied to ``docs/calibration/``.
+
+    python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --importance \\
+        --set num_lane_hypotheses=2 --out docs/calibration/rh_boltzmann.json
+"""
 from __future__ import annotations
 
 import argparse
 import datetime
 import json
+import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from models.rh_calibration import calibrate, fit_density_sigma
 from models.rh_predictor import RHPredictor
@@ -14,34 +28,66 @@ from mpf_train.data.datamodule import SampleDataset
 from mpf_train.data.store import Store
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+def _settings(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set expects key=value (an RHPredictor argument), got {pair!r}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--store", required=True)
     ap.add_argument("--split", default="train", choices=["train"], help="calibrate on training data only")
     ap.add_argument("--samples", type=int, default=4096)
-    ap.add_argument("--importance", action="store_true", help="fit the importance weight too")
+    ap.add_argument("--importance", action="store_true", help="fit the prior share (importance_weight) too")
     ap.add_argument("--scales", action="store_true", help="fit the rule scales too")
     ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an RHPredictor argument for the calibrated model (repeatable), e.g. num_lane_hypotheses=2")
     ap.add_argument("--density-sigma", action="store_true",
                     help="fit only the spread of the RH density (density_sigma) by maximum likelihood")
     ap.add_argument("--steps", type=int, default=1, help="with --density-sigma: future steps in the likelihood")
-    ap.add_argument("--out", default=None, help="also write the fit, with its command and data, to this JSON file")
+    ap.add_argument("--max-iter", type=int, default=100, help="L-BFGS iterations")
+    ap.add_argument("--out", default=None,
+                    help="the record's JSON file (default: logs/rh_calibrate/<date>/rh_calibration.json)")
     args = ap.parse_args(argv)
+    argv_list = list(argv) if argv is not None else sys.argv[1:]
+    settings = _settings(args.set)
     ds = SampleDataset(Store.open(args.store).split(args.split))
     batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
-    model = RHPredictor(hierarchy=args.hierarchy)
+    model = RHPredictor(hierarchy=args.hierarchy, **settings)
     if args.density_sigma:
         fit = fit_density_sigma(model, batch, steps=args.steps)
     else:
-        fit = calibrate(model, batch, importance=args.importance, scales=args.scales)
+        fit = calibrate(model, batch, importance=args.importance, scales=args.scales, max_iter=args.max_iter)
     print(json.dumps(fit))
-    if args.out:
-        record = {"fit": fit, "store": str(Path(args.store).name), "split": args.split, "samples": len(batch),
-                  "argv": argv if argv is not None else __import__("sys").argv[1:],
-                  "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-        from mpf_train.atomic import write_text_atomic
+    now = datetime.datetime.now(datetime.timezone.utc)
+    record = {
+        "fit": fit,
+        "loss": ({"name": "mean log-likelihood of the observed positions (higher is better)",
+                  "before": fit["log_lik_before"], "after": fit["log_lik_after"]} if args.density_sigma else
+                 {"name": "mean NLL of the closest valid branch under the Boltzmann distribution",
+                  "before": fit["nll_before"], "after": fit["nll_after"]}),
+        "fitted": (["density_sigma"] + (["density_sigma_rate"] if args.steps > 1 else [])) if args.density_sigma else
+                  (["temperature"] + (["importance_weight"] if args.importance else [])
+                   + ([f"scale_{r.name}" for r in model.hierarchy.rules] if args.scales else [])),
+        "store": Path(args.store).name, "split": args.split, "samples": len(batch),
+        "settings": settings, "hierarchy": args.hierarchy or "rules.hierarchy.DEFAULT_RULES",
+        "argv": argv_list,
+        "command": "python -m mpf_train.rh_calibrate " + " ".join(shlex.quote(a) for a in argv_list),
+        "date": now.isoformat(timespec="seconds"),
+    }
+    out = Path(args.out) if args.out else Path("logs/rh_calibrate") / now.strftime("%Y-%m-%d_%H-%M-%S") / "rh_calibration.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from mpf_train.atomic import write_text_atomic
 
-        write_text_atomic(json.dumps(record, indent=2) + "\n", args.out)
+    write_text_atomic(json.dumps(record, indent=2) + "\n", out)
+    print(f"record: {out}")
+    return record
 
 
 if __name__ == "__main__":

@@ -132,11 +132,16 @@ class RuleHierarchy(nn.Module):
     def reward(self, rho: Tensor, rule_mask: Tensor | None = None, smooth: bool = False) -> Tensor:
         """Eq. (1) on ``rho [..., n]`` -> ``[...]``; ``rule_mask [..., n]`` (bool) keeps rules."""
         step = self.step(rho, smooth)
+        if rule_mask is not None:
+            step = torch.where(rule_mask, step, torch.zeros_like(step))
+        return (step * self.weights).sum(-1) + self.mean_robustness(rho, rule_mask)
+
+    def mean_robustness(self, rho: Tensor, rule_mask: Tensor | None = None) -> Tensor:
+        """The tail of eq. (1): the mean of ``rho [..., n]`` over the kept rules ``[...]``."""
         if rule_mask is None:
-            return (step * self.weights).sum(-1) + rho.mean(-1)
-        zero = torch.zeros_like(rho)
+            return rho.mean(-1)
         kept = rule_mask.to(rho.dtype).sum(-1).clamp_min(1.0)
-        return (torch.where(rule_mask, step, zero) * self.weights).sum(-1) + torch.where(rule_mask, rho, zero).sum(-1) / kept
+        return torch.where(rule_mask, rho, torch.zeros_like(rho)).sum(-1) / kept
 
     def rank(self, rho: Tensor, rule_mask: Tensor | None = None) -> Tensor:
         """Rank ``[...]`` (long, 1 = best) of the satisfaction pattern of ``rho [..., n]``."""

@@ -237,6 +237,15 @@ class _Temporal(Formula):
             return sub.threshold - self._window(x, self._dual, approx, temperature)
         return self._window(sub.robustness_trace(inputs, approx, temperature), self._reduce, approx, temperature)
 
+    def steps_read(self, horizon: int) -> int:
+        """How many leading steps of a ``horizon``-step signal :meth:`robustness` (``t = 0``)
+        reads: ``min(b + 1, horizon)`` over a pointwise predicate with a bounded window (its
+        trace at step ``t`` depends on step ``t`` alone), else ``horizon``. Evaluating
+        :meth:`robustness` on the signal cut to that many steps gives the same value."""
+        if self.b is None or self.a >= horizon or not isinstance(self.subformula, Predicate):
+            return horizon
+        return min(self.b + 1, horizon)
+
     def _dual(self, x, dim, approx, temperature, valid=None):
         return -self._reduce(-x, dim, approx, temperature, valid)
 

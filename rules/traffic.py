@@ -15,7 +15,8 @@ paper's hierarchy:
   ``candidates`` nearest other agents by a bounding-circle lower bound; the others enter
   through that bound (exact whenever the nearest clearance is below the next bound,
   conservative otherwise).
-- ``lane_keeping``: ``|lateral offset|`` to the followed lane's centre polyline < ``threshold`` (m).
+- ``lane_keeping``: ``|lateral offset|`` to the centre polyline of the lane the trajectory is in
+  (at each step the nearest of the context's lanes) < ``threshold`` (m).
 - ``lane_heading``: ``|heading - lane heading|`` < ``threshold`` (rad).
 - ``speed_limit``: ``speed - lane speed limit`` < ``tolerance`` (m/s).
 
@@ -34,8 +35,8 @@ from typing import Sequence
 import torch
 from torch import Tensor, nn
 
-from models.geometry import wrap_angle
-from models.lane_route import project_to_polyline
+from geometry.frames import wrap_angle
+from geometry.polyline import project_to_polyline
 from rules.stl import Always, Formula, GreaterThan, LessThan
 
 FAR = 1e3  # clearance (m) when there is no other agent
@@ -52,6 +53,10 @@ class RuleContext:
       [B, H, R]`` (m/s), ``route_valid [B, H]``; ``None`` when there is no lane at all.
     - ``neigh_follower [B, M]`` (optional) the others that follow the ego (see :meth:`followers`),
       left out of the collision rule when it ``ignore_followers``.
+    - ``route_side_offset [B, 2]`` (optional) signed lateral offsets (m, positive left) of the
+      adjacent same-direction lanes' centres on the right and the left of the route,
+      ``route_side_valid [B, 2]`` whether they exist: the lane rules then score a branch against
+      the lane it is in, the route's or an adjacent one (parallel to it).
     """
 
     ego_extent: Tensor
@@ -63,15 +68,22 @@ class RuleContext:
     route_speed_limit: Tensor | None = None
     route_valid: Tensor | None = None
     neigh_follower: Tensor | None = None
+    route_side_offset: Tensor | None = None
+    route_side_valid: Tensor | None = None
 
     @staticmethod
-    def followers(neigh_state: Tensor, neigh_extent: Tensor, ego_extent: Tensor, max_heading: float = math.pi / 4) -> Tensor:
+    def followers(neigh_state: Tensor, neigh_extent: Tensor, ego_extent: Tensor, max_heading: float = math.pi / 4,
+                  lateral_margin: float = 0.5) -> Tensor:
         """``[B, M]`` followers: other agents entirely behind the ego's rear bumper at the current
-        step (agent frame: ego at the origin, heading 0) and driving the same way (heading
-        within ``max_heading``). ``neigh_state [B, M, 8]``, extents ``[B, M, 2]`` / ``[B, 2]``."""
+        step (agent frame: ego at the origin, heading 0), driving the same way (heading within
+        ``max_heading``) and in the ego's track: lateral centre distance at most half the two
+        widths plus ``lateral_margin`` (m). A car beside and slightly behind, in the next lane,
+        is no follower (it may cut in or be cut off). ``neigh_state [B, M, 8]`` (x, y, vx, vy,
+        ax, ay, sin, cos of the heading), extents ``[B, M, 2]`` / ``[B, 2]`` (length, width, m)."""
         front = neigh_state[..., 0] + 0.5 * neigh_extent[..., 0]
         same_way = neigh_state[..., 7] > math.cos(max_heading) * torch.sqrt(neigh_state[..., 6] ** 2 + neigh_state[..., 7] ** 2)
-        return (front < -0.5 * ego_extent[:, None, 0]) & same_way
+        in_track = neigh_state[..., 1].abs() <= 0.5 * (neigh_extent[..., 1] + ego_extent[:, None, 1]) + lateral_margin
+        return (front < -0.5 * ego_extent[:, None, 0]) & same_way & in_track
 
     @staticmethod
     def constant_velocity(neigh_state: Tensor, neigh_valid: Tensor, horizon: int, dt: float) -> tuple[Tensor, Tensor]:
@@ -99,10 +111,31 @@ class TrajectorySignals:
         self.xy, self.heading, self.speed, self.context = xy, heading, speed, context
         self.pieces = pieces if pieces is not None else [(xy, heading, speed, 0)]
         self._clearance: dict[tuple[int, bool], Tensor] = {}
+        self._truncated: dict[int, TrajectorySignals] = {}
 
     @property
     def num_branches(self) -> int:
         return self.xy.shape[1]
+
+    @property
+    def num_steps(self) -> int:
+        return self.xy.shape[2]
+
+    def truncated(self, steps: int) -> "TrajectorySignals":
+        """The signals of the first ``steps`` steps (``xy [B, K, steps, 2]`` ..., the pieces cut
+        there, the same context; cached): a rule whose window ends before the horizon computes its
+        per-step signal only where it is read (e.g. the collision rule's first 2 s skip the
+        tree's later stages). ``self`` when ``steps`` covers the horizon."""
+        if steps >= self.num_steps:
+            return self
+        if steps < 1:
+            raise ValueError(f"TrajectorySignals.truncated: steps must be >= 1, got {steps}")
+        if steps not in self._truncated:
+            pieces = [(xy[:, :, :steps - t0], h[:, :, :steps - t0], v[:, :, :steps - t0], t0)
+                      for xy, h, v, t0 in self.pieces if t0 < steps]
+            self._truncated[steps] = TrajectorySignals(self.xy[:, :, :steps], self.heading[:, :, :steps],
+                                                       self.speed[:, :, :steps], self.context, pieces)
+        return self._truncated[steps]
 
     def _assemble(self, parts: list[Tensor]) -> Tensor:
         """Per-piece ``[B, *, N, n]`` -> ``[B, *, K, T]`` (parent-major expansion, time concat)."""
@@ -187,28 +220,55 @@ class TrajectorySignals:
     @cached_property
     def lane(self) -> tuple[Tensor, Tensor, Tensor]:
         """Lateral offset (m), heading error (rad) and speed limit (m/s) ``[B, K, T]`` w.r.t.
-        the followed lane; each branch follows the route hypothesis it stays closest to."""
+        the lane the branch is in at each step: the nearest valid lane of the context (route
+        hypotheses and their adjacent lanes, ``route_side_offset``: the lateral offset to a lane
+        parallel to the route at offset ``d`` is ``lateral - d``), so a branch that changes lane or
+        takes a fork is scored against the lane it moves into."""
         ctx = self.context
         B, K, T, _ = self.xy.shape
         if ctx.route_points is None:
             z = self.xy.new_zeros(B, K, T)
             return z, z, self.xy.new_full((B, K, T), math.inf)
         H = ctx.route_points.shape[1]
-        lat_p, err_p, lim_p = [], [], []
-        for xy, heading, _, _ in self.pieces:
-            N, ns = xy.shape[1], xy.shape[2]
-            lateral, _, lane_heading, seg = project_to_polyline(xy.reshape(B, N * ns, 2), ctx.route_points)
-            limit = ctx.route_speed_limit.gather(2, seg)  # [B, H, N n_s]
-            lat_p.append(lateral.reshape(B, H, N, ns))
-            err_p.append(wrap_angle(heading[:, None] - lane_heading.reshape(B, H, N, ns)))
-            lim_p.append(limit.reshape(B, H, N, ns))
-        lateral, error, limit = self._assemble(lat_p), self._assemble(err_p), self._assemble(lim_p)  # [B, H, K, T]
-        if H > 1:
-            cost = lateral.abs().mean(-1)
-            cost = torch.where(ctx.route_valid[..., None], cost, torch.full_like(cost, math.inf))
-            pick = cost.argmin(1)[:, None, :, None].expand(B, 1, K, T)
-            lateral, error, limit = (x.gather(1, pick) for x in (lateral, error, limit))
-        return lateral[:, 0], error[:, 0], limit[:, 0]
+        valid = ctx.route_valid if ctx.route_valid is not None else torch.ones(B, H, dtype=torch.bool, device=self.xy.device)
+        side = ctx.route_side_offset is not None
+        if side:  # the adjacent lanes, parallel to each hypothesis: groups (route, right, left) x H
+            d = ctx.route_side_offset.to(self.xy.dtype)
+            valid = torch.cat((valid, valid & ctx.route_side_valid[:, :1], valid & ctx.route_side_valid[:, 1:]), 1)
+        # all pieces' unique samples in one projection; the lane choice per unique sample, before
+        # the expansion to the K branches (it is pointwise)
+        sizes = [xy.shape[1] * xy.shape[2] for xy, _, _, _ in self.pieces]
+        points = torch.cat([xy.reshape(B, -1, 2) for xy, _, _, _ in self.pieces], 1)  # [B, Q, 2]
+        heading = torch.cat([h.reshape(B, -1) for _, h, _, _ in self.pieces], 1)  # [B, Q]
+        lateral, _, lane_heading, seg = project_to_polyline(points, ctx.route_points)  # [B, H, Q]
+        limit = ctx.route_speed_limit.gather(2, seg)
+        error = wrap_angle(heading[:, None] - lane_heading)
+        groups = 3 if side else 1
+        if groups * H > 1:  # at every step the lane the branch is in: the nearest valid polyline
+            # a running argmin over the (group, hypothesis) lanes, first minimum on ties; the
+            # adjacent lanes share their hypothesis' heading and speed limit
+            best_cost = best_lat = best_err = best_lim = None
+            for g in range(groups):
+                for h in range(H):
+                    lat = lateral[:, h] if g == 0 else lateral[:, h] - d[:, g - 1, None]
+                    cost = torch.where(valid[:, g * H + h, None], lat.abs(), torch.full_like(lat, math.inf))
+                    if best_cost is None:
+                        best_cost, best_lat, best_err, best_lim = cost, lat, error[:, h], limit[:, h]
+                        continue
+                    take = cost < best_cost
+                    best_cost = torch.where(take, cost, best_cost)
+                    best_lat = torch.where(take, lat, best_lat)
+                    best_err = torch.where(take, error[:, h], best_err)
+                    best_lim = torch.where(take, limit[:, h], best_lim)
+            lateral, error, limit = best_lat, best_err, best_lim  # [B, Q]
+        else:
+            lateral, error, limit = lateral[:, 0], error[:, 0], limit[:, 0]
+        parts = []
+        for x in (lateral, error, limit):
+            chunks = x.split(sizes, 1)
+            parts.append(self._assemble([c.reshape(B, xy.shape[1], xy.shape[2])
+                                         for c, (xy, _, _, _) in zip(chunks, self.pieces)]))
+        return parts[0], parts[1], parts[2]
 
 
 class Rule(nn.Module):
@@ -295,6 +355,12 @@ class CollisionAvoidance(Rule):
 
     def predicate(self) -> Formula:
         return GreaterThan(functools.partial(_clearance, self), self.margin, name="clearance")
+
+    def raw_robustness(self, signals: TrajectorySignals, approx: str = "true", temperature: float = 0.1) -> Tensor:
+        """``[B, K]``: the clearance is computed only over the steps the ``interval`` reads
+        (:meth:`rules.stl.Always.steps_read`), the most expensive signal of the hierarchy."""
+        return self.formula.robustness(signals.truncated(self.formula.steps_read(signals.num_steps)), approx,
+                                       temperature)
 
 
 @register_rule("lane_keeping")

@@ -15,7 +15,7 @@ from models.constant_velocity import ConstantVelocity
 from models.density import TrajectoryMixture
 from models.fusion import (MPF, ExactLikelihood, ExpNegADE, ExpNegMinDistance, Fuser, KDELikelihood, compact_episodes,
                            first_step)
-from models.geometry import agent_to_world, change_frame, world_to_agent
+from geometry.frames import agent_to_world, change_frame, world_to_agent
 from mpf_train.data.datamodule import MPFDataModule
 from mpf_train.data.raw import RawRecording
 from mpf_train.data.synthetic import make_synthetic_batch

@@ -13,7 +13,7 @@ import torch
 from hypothesis import given, settings
 
 from models.batch import Prediction
-from models.geometry import agent_to_world, change_frame, world_to_agent
+from geometry.frames import agent_to_world, change_frame, world_to_agent
 from mpf_train.data.synthetic import make_synthetic_batch
 from mpf_train.metrics import displacement_errors
 from rules.hierarchy import DEFAULT_RULES, RuleHierarchy

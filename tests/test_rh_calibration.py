@@ -38,9 +38,46 @@ def test_calibration_command_line(tmp_path, capsys):
     from tests.conftest import FakeSource
 
     store = get_or_build(FakeSource(), tmp_path)
-    main(["--store", str(store.path), "--samples", "48"])
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["temperature"] > 0 and "importance_weight" in out
+    record_path = tmp_path / "cal" / "record.json"
+    argv = ["--store", str(store.path), "--samples", "48", "--importance", "--set", "num_lane_hypotheses=2",
+            "--max-iter", "5", "--out", str(record_path)]
+    returned = main(argv)
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[0])
+    assert out["temperature"] > 0 and 0.0 <= out["importance_weight"] <= 1.0
+    # the record: values, loss, data, split, date and command, as written
+    record = json.loads(record_path.read_text())
+    assert record == returned and record["fit"] == out
+    assert record["loss"]["before"] == out["nll_before"] and record["loss"]["after"] == out["nll_after"]
+    assert record["fitted"] == ["temperature", "importance_weight"] and record["settings"] == {"num_lane_hypotheses": 2}
+    assert record["store"] == store.path.name and record["split"] == "train" and record["samples"] == 48
+    assert record["argv"] == argv and record["command"].startswith("python -m mpf_train.rh_calibrate --store ")
+    import datetime
+
+    assert datetime.datetime.fromisoformat(record["date"]).tzinfo is not None
+
+
+def test_shipped_defaults_cite_their_calibration_record():
+    """configs/predictor/rh.yaml cites docs/calibration/ records whose fitted values are the
+    shipped defaults of the Boltzmann distribution and the density."""
+    import json
+    import re
+    from pathlib import Path
+
+    import yaml
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "configs/predictor/rh.yaml").read_text()
+    cfg = yaml.safe_load(text)
+    cited = sorted(set(re.findall(r"docs/calibration/[\w.-]+\.json", text)))
+    assert "docs/calibration/rh_boltzmann.json" in cited and "docs/calibration/rh_density_sigma.json" in cited
+    boltzmann = json.loads((root / "docs/calibration/rh_boltzmann.json").read_text())
+    for key in ("importance_weight",):
+        assert cfg[key] == pytest.approx(boltzmann["fit"][key], abs=5e-3), key
+    for key, value in boltzmann["settings"].items():
+        assert cfg[key] == value, key
+    density = json.loads((root / "docs/calibration/rh_density_sigma.json").read_text())
+    for key in ("density_sigma", "density_sigma_rate"):
+        assert cfg[key] == pytest.approx(density["fit"][key], abs=5e-3), key
 
 
 def test_density_sigma_fit_is_the_likelihood_maximum():

@@ -36,20 +36,22 @@ def _distance_to_arc(xy: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------------- feasibility
 def test_feasibility_filter_bounds():
     tree = SplineTree()
-    ok = dict(heading=0.0, speed=10.0, accel=0.0, yaw_rate=0.0, curvature=0.0)
+    names = ("heading", "speed", "accel", "lateral_accel", "yaw_rate", "curvature")
+    ok = dict(heading=0.0, speed=10.0, accel=0.0, lateral_accel=0.0, yaw_rate=0.0, curvature=0.0)
 
     def feasible(**change):
         values = {**ok, **change}
-        return bool(tree.feasible(*(torch.tensor(values[k]) for k in ("heading", "speed", "accel", "yaw_rate", "curvature"))))
+        return bool(tree.feasible(*(torch.tensor(values[k]) for k in names)))
 
     assert feasible()
     assert feasible(speed=-2.0) and not feasible(speed=-2.5)
-    assert feasible(speed=29.9) and not feasible(speed=30.0)
+    assert feasible(speed=30.0) and not feasible(speed=30.1)  # v <= v_max (not strict)
     assert feasible(heading=0.74 * math.pi) and not feasible(heading=-0.76 * math.pi)
     assert feasible(accel=-6.0) and feasible(accel=4.0) and not feasible(accel=-6.5) and not feasible(accel=4.5)
     assert feasible(yaw_rate=-7.9) and not feasible(yaw_rate=8.5)
-    assert feasible(curvature=4.9) and not feasible(curvature=5.1)  # 0.5 * max(|v|, 0.5) at v = 10
-    assert not feasible(speed=0.1, curvature=0.3)  # 0.5 * 0.5 = 0.25
+    # v^2 |kappa| <= 10 m/s^2 and |kappa| <= 0.25 1/m, whatever the speed (the old bound grew with v)
+    assert feasible(lateral_accel=-9.9) and not feasible(lateral_accel=10.2)
+    assert feasible(curvature=0.24) and not feasible(curvature=-0.3)
 
 
 def test_tree_structure_and_every_valid_sample_feasible():
@@ -76,10 +78,10 @@ def test_tree_structure_and_every_valid_sample_feasible():
     # default) only where nominal candidates are infeasible (above 30 m/s), and at every node with
     # the reference planner's high brake importance
     assert (tree.kinds[..., 0] == FIXED_CONSTANT).any(-1).all()
-    assert (tree.kinds[..., 0] == FIXED_BRAKE).any(-1).tolist() == [False, False, False, True]
+    assert ((tree.kinds[..., 0] == FIXED_BRAKE) & tree.valid).any(-1).tolist() == [False, False, False, True]
     ref = SplineTree(brake_prior=2.9).grow(b.current_speed, route, b.horizon, b.dt)
     # (at speed 0 the brake is the constant-speed standstill again and is kept once, as that)
-    assert (ref.kinds[..., 0] == FIXED_BRAKE).any(-1).tolist() == [False, True, True, True]
+    assert ((ref.kinds[..., 0] == FIXED_BRAKE) & ref.valid).any(-1).tolist() == [False, True, True, True]
     tree_brake = ref
     assert (tree.kinds == LANE).any()
     t = torch.arange(1, T + 1) * b.dt
@@ -271,7 +273,10 @@ def test_sample_api_and_boltzmann_frequencies(model):
     canonical = torch.cdist(flat, flat).argmin(-1)  # [B, K]
     pooled = torch.zeros_like(probs).scatter_add_(1, canonical, probs)
     assert 0.5 * (freq - pooled).abs().sum(-1).max() < 0.05  # total variation; 20,000 draws (about 0.02 measured; 0.6 against uniform)
-    energy = dist.rewards / model.zeta + model.importance_weight * dist.tree.importance
+    # (R + lambda (2 I - 1 - mean rho)) / zeta, I the tree prior normalised to [0, 1]
+    lam = float(model.importance_weight)
+    unit = (dist.tree.importance - 2 * -0.5) / (2 * 3.0 - 2 * -0.5)  # terminal priors span -0.5 .. 3
+    energy = (dist.rewards + lam * (2 * unit - 1 - dist.robustness.mean(-1))) / model.zeta
     expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)
     # importance_weight = 0: the paper's softmax(R / zeta)
@@ -290,7 +295,8 @@ def test_gradients_reach_zeta_and_rule_scales():
     nh[:, 0, :, 0] = 28.0  # a stopped car 28 m ahead in the agent's lane
     nh[:, 0, :, 1:6] = 0.0
     b = dataclasses.replace(b, neigh_hist=nh)
-    model = RHPredictor()
+    # a prior share below 1 keeps the mean robustness in the logits (with 1 the scales act through the step alone)
+    model = RHPredictor(importance_weight=0.5)
     dist = model.branch_distribution(b)
     target = (dist.trajectories[..., :2] - b.fut[:, None, :, :2]).norm(dim=-1).mean(-1)
     target = target.masked_fill(~dist.valid, math.inf).argmin(-1)

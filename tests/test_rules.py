@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from models.geometry import rotate
+from geometry.frames import rotate
 from rules.traffic import (FAR, RULES, CollisionAvoidance, LaneHeading, LaneKeeping, RuleContext, SpeedLimit,
                            TrajectorySignals)
 
@@ -221,3 +221,34 @@ def test_saturation_relative_tolerance_and_followers():
     assert CollisionAvoidance(ignore_followers=True)(sig3)[0, 0] > 0
     with pytest.raises(ValueError):
         SpeedLimit(saturation=0.0)
+
+
+def test_followers_use_the_lateral_separation():
+    """A car beside and slightly behind, in the next lane (3.5 m to the left), is no follower:
+    the collision rule keeps it, so a branch that cuts into its lane collides; a car directly
+    behind in the same lane still is one."""
+    T, dt = 6, 0.5
+    ego_ext = torch.tensor([[4.0, 2.0]])
+    nb_ext = torch.tensor([[[4.0, 2.0, ], [4.0, 2.0]]])
+    # slot 0: next lane, rear bumper 5 m behind the ego's (front 1 m behind the ego's rear), same speed;
+    # slot 1: same lane, 10 m behind
+    state = torch.tensor([[[-5.0, 3.5, 10.0, 0.0, 0, 0, 0.0, 1.0], [-10.0, 0.2, 10.0, 0.0, 0, 0, 0.0, 1.0]]])
+    follower = RuleContext.followers(state, nb_ext, ego_ext)
+    assert follower.tolist() == [[False, True]]
+    # both are entirely behind the rear bumper: the longitudinal test alone called both followers
+    assert ((state[..., 0] + 2.0) < -2.0).all()
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    nxy, nh = RuleContext.constant_velocity(state, valid, T, dt)
+    ctx = RuleContext(ego_extent=ego_ext, neigh_xy=nxy, neigh_heading=nh, neigh_extent=nb_ext, neigh_valid=valid,
+                      neigh_follower=follower)
+    # the ego, slower (6 m/s), moves over into the left lane within the first second
+    t = torch.arange(1, T + 1) * dt
+    y = torch.clamp(t / 1.0, max=1.0) * 3.5
+    xy = torch.stack((6.0 * t, y), -1)[None, None]
+    sig = TrajectorySignals(xy, torch.zeros(1, 1, T), torch.full((1, 1, T), 6.0), ctx)
+    assert CollisionAvoidance(ignore_followers=True)(sig)[0, 0] < 0
+    # staying in its lane, the same slow ego is not charged for the same-lane follower
+    xy_keep = torch.stack((6.0 * t, torch.zeros(T)), -1)[None, None]
+    sig_keep = TrajectorySignals(xy_keep, torch.zeros(1, 1, T), torch.full((1, 1, T), 6.0), ctx)
+    assert CollisionAvoidance(ignore_followers=True)(sig_keep)[0, 0] > 0
+    assert CollisionAvoidance(ignore_followers=False)(sig_keep)[0, 0] < 0

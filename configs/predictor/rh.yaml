@@ -14,9 +14,13 @@ defaults:
 _target_: models.rh_predictor.RHPredictor
 _convert_: all
 
-temperature: 4.4            # Boltzmann zeta (learnable); ML fit on train: python -m mpf_train.rh_calibrate --importance
+temperature: 0.3            # Boltzmann zeta (learnable). Chosen on the train split for the mean ADE; the maximum-likelihood
+                            # fit (2.12, docs/calibration/rh_boltzmann.json) spreads the mass over the coarse tree
+                            # (val at 2.3: mean ADE 2.67 m against 2.34 m at 0.3, minADE 1.18 against 1.20)
 learn_temperature: true
-num_lane_hypotheses: 1      # 1 = the paper; > 1 plans along the branches at forks ahead
+num_lane_hypotheses: 2      # 1 = the paper; > 1 plans along the branches at forks ahead (successors by heading
+                            # continuity). Val, 200 episodes: 1 / 2 / 3 give ADE 2.319 / 2.341 / 2.340 m, minADE
+                            # 1.232 / 1.204 / 1.196 m: 2 takes most of the minADE gain at two thirds of 3's cost
 route_depth: 6              # lane segments followed from the chosen one
 route_points: 32            # resampled route points
 route_back: 5.0             # m of route kept behind the agent
@@ -26,30 +30,36 @@ lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |headi
 num_stages: 2
 max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
 lane_accels: [-1.0, -0.5, 0.0, 0.5, 1.0]        # m/s^2 (the reference tree: -1, 0, 1)
-lane_offsets: [-2.0, 0.0, 2.0]                  # m, positive left
+lane_changes: [-1, 0, 1]    # lane terminals in the adjacent lane on the right (-1), the followed one, on the left (1): at
+                            # the lane centres from the batch's lane map (lane widths), none where there is no such lane
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
 grid_accels: [-1.0, 0.0, 1.0]                   # m/s^2
 grid_heading_changes: [-0.3, 0.0, 0.3]          # rad
 brake_decel: -6.0           # m/s^2, the hard-brake terminal
-v_min: -2.0                 # feasibility: speed in [v_min, v_max) m/s
+v_min: -2.0                 # feasibility: speed in [v_min, v_max] m/s
 v_max: 30.0
 max_heading: 2.356194490192345  # 0.75 pi rad
 a_min: -6.0                 # m/s^2
 a_max: 4.0
 max_yaw_rate: 8.0           # rad/s
-curvature_factor: 0.5       # |curvature| <= factor * max(|v|, 0.5)
+max_lateral_accel: 10.0     # m/s^2, v^2 |curvature| (checked at every sample, u = 0 included): about 1 g, what tyres
+                            # give. Val (3,000 samples) minADE at 6 / 8 / 10 / 12: 1.266 / 1.206 / 1.157 / 1.145 m
+max_curvature: 0.25         # 1/m, curvature cap (a 4 m turning radius)
 accel_penalty: 0.3          # importance score of a terminal: prior - penalties
 offset_penalty: 0.4
 heading_penalty: 2.0
+lane_change_penalty: 0.8     # prior cost of a lane change
 brake_prior: 0.0            # importance of the hard brake: an emergency option, below the nominal terminals
 dedup_tolerance: 0.2        # m, sibling segments this close are kept once (no weight by multiplicity)
-importance_weight: 1.0      # p ~ exp(R / zeta + w * importance); 0 = the paper's softmax(R / zeta); ML fit on train
+importance_weight: 1.0      # prior share lambda in [0, 1]: R' = R + lambda (2 I - 1 - mean rho), I the tree prior in [0, 1],
+                            # p ~ exp(R' / zeta); never reorders ranks; 0 = the paper's softmax(R / zeta). ML fit on train
+                            # (at its bound): docs/calibration/rh_boltzmann.json
 smooth_reward: false        # smooth step in the reward (gradients through the step)
 train_smooth_reward: true   # the smooth step whenever the module trains (fine-tuning), the exact one in evaluation
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
-density_sigma: 0.18         # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
-density_sigma_rate: 0.9     # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
+density_sigma: 0.188        # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
+density_sigma_rate: 0.986   # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
                             # fit over 4 s on 4,096 train samples: docs/calibration/rh_density_sigma.json
 learn_density_sigma: true

@@ -1,0 +1,77 @@
+"""Feasibility of the RH spline tree: the start of every segment is checked, a lateral-
+acceleration limit plus a curvature cap, ``v <= v_max`` inclusive, deterministic ties."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from models.lane_route import LaneRouter
+from models.spline_tree import FIXED_CONSTANT, SplineTree
+from mpf_train.data.synthetic import make_synthetic_batch
+
+
+def _segment(tree: SplineTree, v0: float, end_xy, v1: float, tau: float, n: int = 4):
+    p0, h0, vv0 = torch.zeros(1, 1, 2), torch.zeros(1, 1), torch.tensor([[v0]])
+    p1, h1, vv1 = torch.tensor(end_xy, dtype=torch.float32).reshape(1, 1, 1, 2), torch.zeros(1, 1, 1), torch.tensor([[[v1]]])
+    seg = tree._segments(p0, h0, vv0, p1, h1, vv1, n, tau)
+    return seg, bool(tree._feasible_segments(seg)[0, 0, 0])
+
+
+def _hermite_accel(p0, m0, p1, m1, u, tau):
+    """NumPy reference: d2/dt2 of the cubic Hermite (tangents m = tau * v)."""
+    return ((12 * u - 6) * p0 + (6 * u - 4) * m0 + (-12 * u + 6) * p1 + (6 * u - 2) * m1) / tau**2
+
+
+def test_acceleration_checked_at_the_segment_start():
+    # v0 = v1 = 10 m/s over 2 s, 23.33 m: the acceleration falls linearly from +5 m/s^2 at u = 0
+    # (above a_max = 4) to -5 at u = 1; the samples u = 0.25 .. 1 alone (2.5, 0, -2.5, -5) pass
+    tree, tau, d = SplineTree(), 2.0, (4 * 5.0 + 12 * 10.0) / 6
+    seg, ok = _segment(tree, 10.0, [d, 0.0], 10.0, tau)
+    u = np.linspace(0, 1, 5)
+    ref = _hermite_accel(0.0, tau * 10.0, d, tau * 10.0, u, tau)
+    assert np.allclose(seg["accel"][:, 0, 0, 0].numpy(), ref, atol=1e-3) and ref[0] > 4.0 and ref[1:].max() < 4.0
+    assert not ok
+    # the mirror case, the extreme at the stage boundary u = 1, is caught too
+    _, ok_end = _segment(tree, 10.0, [(12 * 10.0 - 4 * 5.0) / 6, 0.0], 10.0, tau)
+    assert not ok_end
+    # a gentle segment passes
+    assert _segment(tree, 10.0, [20.5, 0.0], 10.5, tau)[1]
+
+
+def test_lateral_acceleration_limit_not_growing_with_speed():
+    tree = SplineTree()  # 10 m/s^2, curvature <= 0.25 1/m
+    # a 2 m sideways step in 1 s at 25 m/s: lateral acceleration 6 * 2 / 1^2 = 12 m/s^2 at u = 0
+    # (|curvature| 12 / 625 = 0.019 1/m: the old bound 0.5 * 25 = 12.5 1/m let it pass)
+    seg, ok = _segment(tree, 25.0, [25.0, 2.0], 25.0, 1.0)
+    assert abs(float(seg["lateral_accel"][0].abs().max()) - 12.0) < 0.1 and not ok
+    # a lane change of 3.5 m over 4 s at 14 m/s (6 * 3.5 / 16 = 1.3 m/s^2) is feasible
+    assert _segment(tree, 14.0, [56.0, 3.5], 14.0, 4.0, n=8)[1]
+    # the curvature cap: a tight turn at walking speed (lateral acceleration small, radius < 4 m)
+    seg, ok = _segment(tree, 1.0, [1.5, 1.2], 1.0, 2.0)
+    assert float(seg["lateral_accel"].abs().max()) < 10.0 and float(seg["curvature"].abs().max()) > 0.25 and not ok
+
+
+def test_speed_limit_is_inclusive():
+    b = make_synthetic_batch(2, speed=torch.tensor([30.0, 30.5]), curvature=0.0)
+    route = LaneRouter()(b, b.current_speed * 4 + 40)
+    tree = SplineTree().grow(b.current_speed, route, b.horizon, b.dt)
+    const = (tree.kinds == FIXED_CONSTANT).all(-1)
+    # exactly at v_max = 30 m/s the constant-speed branch is feasible; above it is not
+    assert tree.valid[0][const[0]].all() and not tree.valid[1][const[1]].any()
+
+
+def test_equal_priors_break_ties_by_candidate_order():
+    # no penalties: all 15 lane terminals tie at prior 2 (the grid at 1): with 10 children the
+    # constant-speed terminal and the first 9 available lane terminals are kept, in candidate order
+    # (0 constant, 1 brake, then (accel, lane) pairs; the synthetic road has no lane on the right,
+    # so the terminals 2, 5, 8, ... there are unavailable)
+    tree_gen = SplineTree(accel_penalty=0.0, offset_penalty=0.0, heading_penalty=0.0, lane_change_penalty=0.0,
+                          dedup_tolerance=0.0)
+    b = make_synthetic_batch(3, speed=torch.tensor([8.0, 10.0, 12.0]), curvature=0.0)
+    route = LaneRouter()(b, b.current_speed * 4 + 40)
+    tree = tree_gen.grow(b.current_speed, route, b.horizon, b.dt)
+    first = tree.candidate[:, ::10, 0]  # the root's 10 children, in the order chosen
+    expected = [0] + [c for c in range(2, 17) if (c - 2) % 3 != 0][:9]
+    assert first.tolist() == [expected] * 3
+    again = tree_gen.grow(b.current_speed, route, b.horizon, b.dt)
+    assert torch.equal(tree.candidate, again.candidate) and torch.equal(tree.positions, again.positions)
