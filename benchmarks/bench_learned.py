@@ -1,23 +1,42 @@
-"""Throughput of the learned predictor (models.trajectron.Trajectron, default sizes).
+"""Throughput of the learned predictor (models.trajectron.Trajectron, default sizes) at the
+default data config's sizes.
 
-Training: samples/s of one optimiser step (loss over all K latents, backward, value clip 1.0,
-Adam) at B = 256 on a synthetic batch with 8 neighbours and the default lanes (6 x 20 points).
-Inference: agents/s of ``sample`` at B = 256, N = 20, T = 8 in every mode (and gmm_mode), and
-of ``log_prob``. Median of ``--repeats`` timed runs after one warm-up. The last line printed is
-one JSON object with every figure.
+The sizes (batch size, history and future steps, neighbour and lane slots, points per lane) are
+read from ``configs/data/<--data>.yaml`` (default ``sumo_cologne8``: B = 256, 5 history steps,
+T = 8, 16 neighbour slots, 48 lanes of 10 points); the predictor's settings from
+``configs/predictor/trajectron.yaml`` (``--feedback`` overrides its ``feedback``).
 
-    python benchmarks/bench_learned.py [--threads 2] [--repeats 5]
+Model alone, on a synthetic batch of those sizes (``--present`` of the neighbour slots occupied,
+default all: the worst case for the encoder, which runs its LSTM on the occupied slots only):
+
+- training: samples/s of one optimiser step (loss over all K latents, backward, value clip 1.0,
+  Adam);
+- inference: agents/s of ``sample`` (N = 20) in every sampling mode, with and without
+  ``gmm_mode``, and of ``log_prob``.
+
+End to end (``--e2e-steps``, 0 skips it): samples/s of the real ``experiment=train_learned``
+training loop (the DataModule on the prepared store, the LightningModule, the Lightning Trainer;
+no validation, logging or checkpoints), timed per optimiser step by a callback after
+``--e2e-warmup`` steps; needs the store (``python train.py experiment=prepare_data``).
+
+Each figure is the median of ``--repeats`` (>= 7 by default) timed runs after one warm-up. The
+last line printed is one JSON object with every figure.
+
+    python benchmarks/bench_learned.py [--threads 2] [--repeats 7] [--e2e-steps 30]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from models.trajectron import SAMPLE_MODES, Trajectron  # noqa: E402
 
@@ -30,30 +49,123 @@ def median_seconds(fn, repeats: int) -> float:
     return median_time(fn, repeats, warmup=True)
 
 
+def data_sizes(data: str) -> dict[str, int]:
+    """The padded sizes of ``configs/data/<data>.yaml``: batch size, history steps (current one
+    included), horizon, neighbour and lane slots, points per lane."""
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.load(ROOT / "configs" / "data" / f"{data}.yaml")
+    return {
+        "batch_size": int(cfg.batch_size),
+        "num_hist": int(cfg.store.history_steps) + 1,
+        "horizon": int(cfg.store.horizon),
+        "num_neighbors": int(cfg.sample.max_neighbors),
+        "num_lanes": int(cfg.sample.max_lanes),
+        "lane_points": int(cfg.store.lane_points),
+    }
+
+
+def predictor_kwargs(feedback: str | None) -> dict:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "configs" / "predictor" / "trajectron.yaml"))
+    cfg.pop("_target_", None)
+    if feedback is not None:
+        cfg["feedback"] = feedback
+    return cfg
+
+
+def end_to_end(steps: int, warmup: int, data: str, feedback: str | None) -> dict[str, float]:
+    """Samples/s of the real train_learned loop: median and mean over the optimiser steps after
+    ``warmup`` (each interval between consecutive batch ends: data loading, transfer, forward,
+    backward, clipping, Adam and Lightning's bookkeeping)."""
+    import lightning as L
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    import tempfile
+
+    out_dir = tempfile.mkdtemp(prefix="bench_learned_")  # nothing is written there (no logger, no checkpoints)
+    overrides = ["experiment=train_learned", f"data={data}", f"paths.root_dir={ROOT}", f"paths.output_dir={out_dir}"]
+    if feedback is not None:
+        overrides.append(f"model.learned.feedback={feedback}")
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose("train", overrides=overrides)
+
+    class StepTimer(L.Callback):
+        def __init__(self):
+            self.ends: list[float] = []
+
+        def on_train_batch_end(self, *args, **kwargs):
+            self.ends.append(time.perf_counter())
+
+    timer = StepTimer()
+    L.seed_everything(int(cfg.seed), verbose=False)
+    model = instantiate(cfg.model)
+    dm = instantiate(cfg.data)
+    trainer = instantiate(
+        cfg.trainer, max_steps=warmup + steps + 1, max_epochs=-1, limit_val_batches=0, num_sanity_val_steps=0,
+        val_check_interval=None, check_val_every_n_epoch=None, logger=False, enable_checkpointing=False,
+        enable_progress_bar=False, enable_model_summary=False, callbacks=[timer], use_distributed_sampler=False,
+    )
+    trainer.fit(model, datamodule=dm)
+    intervals = [b - a for a, b in zip(timer.ends[warmup:], timer.ends[warmup + 1:])]
+    if len(intervals) < 1:
+        raise RuntimeError(f"end-to-end run gave {len(timer.ends)} steps, fewer than warm-up {warmup} + 2")
+    B = int(cfg.data.batch_size)
+    return {
+        "e2e_train_samples_per_s": round(B / statistics.median(intervals), 1),
+        "e2e_train_samples_per_s_mean": round(B * len(intervals) / sum(intervals), 1),
+        "e2e_timed_steps": len(intervals),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--data", default="sumo_cologne8", help="configs/data/<name>.yaml gives the sizes")
+    parser.add_argument("--batch-size", type=int, default=None, help="default: the data config's batch_size")
     parser.add_argument("--num-samples", type=int, default=20)
+    parser.add_argument("--present", type=float, default=1.0, help="fraction of neighbour slots occupied (synthetic batch)")
+    parser.add_argument("--feedback", choices=("mean", "sample"), default=None, help="default: the predictor config's")
+    parser.add_argument("--e2e-steps", type=int, default=30, help="timed steps of the real training loop (0: skip)")
+    parser.add_argument("--e2e-warmup", type=int, default=5)
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    B, N = args.batch_size, args.num_samples
-    # the default data config's lane slots (48 segments of 10 points) and the reference's 8 neighbours
-    batch = make_synthetic_batch(B, num_hist=5, horizon=8, num_neighbors=8, num_lanes=48, lane_points=10, seed=0)
-    model = Trajectron()
+    sizes = data_sizes(args.data)
+    B = args.batch_size or sizes["batch_size"]
+    N = args.num_samples
+    batch = make_synthetic_batch(B, num_hist=sizes["num_hist"], horizon=sizes["horizon"], num_neighbors=sizes["num_neighbors"],
+                                 num_lanes=sizes["num_lanes"], lane_points=sizes["lane_points"], seed=0)
+    if args.present < 1.0:
+        import dataclasses
+
+        keep = torch.rand(batch.neigh_mask.shape, generator=torch.Generator().manual_seed(1)) < args.present
+        batch = dataclasses.replace(batch, neigh_mask=batch.neigh_mask & keep, neigh_hist_mask=batch.neigh_hist_mask & keep[..., None])
+    model = Trajectron(**predictor_kwargs(args.feedback))
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     results: dict[str, float | int | str] = {
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
+        "data_config": args.data,
         "batch_size": B,
         "num_samples": N,
+        "history_steps": batch.hist.shape[1],
         "horizon": batch.horizon,
         "num_neighbors": batch.neigh_mask.shape[1],
+        "neighbors_present": round(float(batch.neigh_mask.float().mean()), 3),
         "num_lanes": batch.lane_mask.shape[1],
+        "lane_points": batch.lanes.shape[2],
+        "feedback": model.feedback,
+        "repeats": args.repeats,
     }
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, B={B}, N={N}, T={batch.horizon}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, B={B}, N={N}, T={batch.horizon}, "
+          f"{results['num_neighbors']} neighbour slots ({results['neighbors_present']:.0%} present), "
+          f"{results['num_lanes']} lanes x {results['lane_points']} points, feedback={model.feedback}, {args.repeats} timed runs")
 
     model.train()
     step = [0]
@@ -68,7 +180,7 @@ def main() -> None:
 
     t = median_seconds(train_step, args.repeats)
     results["train_samples_per_s"] = round(B / t, 1)
-    print(f"training: {B / t:9.1f} samples/s ({1000 * t:.1f} ms per batch)")
+    print(f"training (model alone): {B / t:9.1f} samples/s ({1000 * t:.1f} ms per batch)")
 
     model.eval()
     with torch.inference_mode():
@@ -83,6 +195,12 @@ def main() -> None:
         print(f"log_prob: {B / t:9.1f} agents/s ({1000 * t:.1f} ms)")
     infer = [v for k, v in results.items() if k.startswith("infer_")]
     results["infer_min_agents_per_s"] = min(infer)
+
+    if args.e2e_steps > 0:
+        e2e = end_to_end(args.e2e_steps, args.e2e_warmup, args.data, args.feedback)
+        results.update(e2e)
+        print(f"training end to end (experiment=train_learned, {e2e['e2e_timed_steps']} steps after {args.e2e_warmup} warm-up): "
+              f"{e2e['e2e_train_samples_per_s']:9.1f} samples/s (median step; mean {e2e['e2e_train_samples_per_s_mean']:.1f})")
     print(json.dumps(results))
 
 

@@ -8,7 +8,7 @@ Plain dataclasses of tensors, importable without Lightning or Hydra. One type pe
 - :class:`Prediction`: what every predictor's ``sample(batch, num_samples)`` returns.
 
 Everything is in the agent frame at the sample's current time ``t`` (see
-:mod:`models.geometry`): metres, radians, seconds. Time index conventions: history index
+:mod:`geometry.frames`): metres, radians, seconds. Time index conventions: history index
 ``H`` (the last) is the current step ``t``; future index ``k`` is ``t + k + 1``.
 
 State channels (``STATE_DIM = 8``), the Trajectron++ layout:
@@ -52,7 +52,9 @@ class AgentBatch:
       ``lane_mask [*b, L]`` (slot used; nearest first), ``lane_speed_limit [*b, L]`` (m/s),
       ``lane_width [*b, L]`` (m), ``lane_succ [*b, L, S]`` successor slots (index into the
       sample's own L lanes, -1 for none or for a successor outside the sample's lane set).
-    - ``origin [*b, 3]`` world pose (x, y, heading) of the agent frame (for plots / world metrics).
+    - ``origin [*b, 3]`` pose (x, y, heading) of the agent frame, positions relative to the
+      float64 offset of the sample's map in the store (world = origin + the map's ``OX, OY``;
+      for plots and map-frame metrics).
     - ``recording, agent, t [*b]`` (long) identify the sample in the store.
     - ``dt`` seconds between steps (a float, the same for the whole batch).
     """

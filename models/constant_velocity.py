@@ -62,7 +62,7 @@ class ConstantVelocity(nn.Module):
         self,
         batch: AgentBatch,
         num_samples: int,
-        mode: str = "full",
+        mode: str = "z_sample",
         gmm_mode: bool = False,
         generator: torch.Generator | None = None,
         density_steps: int = 0,

@@ -18,13 +18,29 @@ linearisation is exact). Where it is not (large heading-rate noise bends the dis
 banana), the density is the Gaussian with the linearised mean and covariance: its pointwise
 log density is off by tenths of a nat (tests/test_log_prob.py measures it).
 
-Decoder feedback: the decoder is fed its own *mean* control of the previous step (the current
+Decoder feedback (``feedback``, see :meth:`Trajectron.decode`). With ``"mean"`` (this
+project's choice) the decoder is fed its own *mean* control of the previous step (the current
 heading rate and acceleration estimated from the history at the first step), in training, in
-``log_prob`` and in sampling. The control Gaussians given ``(x, z)`` are therefore
-deterministic, so the training loss and ``log_prob`` are exact and deterministic (no sampled
-feedback), a sample is ``mean + Cholesky * noise`` integrated by the dynamics (exactly the
-process whose linearisation gives the likelihood), and the decoder runs once per
-``(agent, latent)`` rather than once per sample.
+``log_prob`` and in sampling. The control Gaussians given ``(x, z)`` are then deterministic, so
+the training loss and ``log_prob`` are exact and deterministic, a ``z_sample`` draw is ``mean +
+Cholesky * noise`` integrated by the dynamics (exactly the process whose linearisation gives the
+likelihood), and the decoder runs once per ``(agent, latent)`` rather than once per sample.
+With ``"sample"`` (Trajectron++) the GRU is fed the control actually drawn at the previous step:
+a sample's control Gaussians depend on its own earlier draws, and the decoder runs once per
+sample (``full_dist``: once per sample and latent). The density (``loss``, ``density``,
+``log_prob``) is then that of *one* random feedback draw per (agent, latent): each latent's
+stream is fed one draw of its own controls, and its position Gaussian is the linearisation of
+the control Gaussians conditional on that draw, as if they were independent of it (the
+per-step Gaussians Trajectron++ integrates; it ignores how the noise fed back moves later
+means, so it is narrower than the sampler's spread). It is random (a ``generator`` makes it
+reproducible), its exponential is an unbiased one-draw estimate of a density, not the
+sampler's exact marginal; Trajectron++'s training shares one per-step mixture draw between the
+streams instead.
+
+Sampling modes (:meth:`Trajectron.sample`): ``z_sample`` (one z per trajectory; the process
+``log_prob`` scores), ``full_dist`` (Trajectron++'s default: the latent is re-drawn at every
+step from ``p(z|x)``, a per-step GMM over the K streams), ``most_likely``, ``per_z``. The former
+name ``full`` (which meant ``z_sample``) raises an error naming both.
 
 Training loss (Trajectron++): for every step, ``log sum_z q(z|x,y) N(y_k; mu_kz, P_kz)``
 (all K latents enumerated, no sampling of z), capped at ``log_p_yt_max`` per step and summed over
@@ -44,9 +60,15 @@ from torch import Tensor, nn
 from models.batch import AgentBatch, Prediction, STATE_DIM
 from models.density import TrajectoryMixture, gaussian2d_log_prob
 from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_rollout
-from models.geometry import wrap_angle
+from geometry.frames import wrap_angle
 
-SAMPLE_MODES = ("full", "z_sample", "most_likely", "per_z")
+SAMPLE_MODES = ("z_sample", "full_dist", "most_likely", "per_z")
+# removed mode names -> what to use instead (a clear error rather than a silent change of meaning)
+RENAMED_MODES = {
+    "full": "'full' was renamed: it drew one z per trajectory, which is mode='z_sample'; "
+    "Trajectron++'s default per-step mixture (full_dist=True) is mode='full_dist'",
+}
+FEEDBACK_MODES = ("mean", "sample")
 AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -106,6 +128,8 @@ class Trajectron(nn.Module):
     history inputs in training mode (0 disables). ``augment``: whether training mode applies
     that noise and the history dropout at all (in ``loss``, ``sample`` and ``log_prob`` alike);
     fine-tuning through the fuser can switch them off without leaving training mode.
+    ``feedback``: ``"mean"`` or ``"sample"``, what the decoder GRU is fed back (module doc); a
+    plain attribute, not saved with the weights, so checkpoints of either load into either.
     """
 
     def __init__(
@@ -141,8 +165,12 @@ class Trajectron(nn.Module):
         fut_scale: float = 20.0,
         speed_scale: float = 20.0,
         autocast: str | None = None,
+        feedback: str = "mean",
     ):
         super().__init__()
+        if feedback not in FEEDBACK_MODES:
+            raise ValueError(f"feedback must be one of {FEEDBACK_MODES}, got {feedback!r}")
+        self.feedback = feedback
         if autocast is not None and autocast not in AUTOCAST_DTYPES:
             raise ValueError(f"autocast must be one of {sorted(AUTOCAST_DTYPES)} or None, got {autocast!r}")
         self.autocast = autocast
@@ -215,11 +243,17 @@ class Trajectron(nn.Module):
 
         M = batch.neigh_mask.shape[1]
         if M > 0:
-            neigh = self._normalise(batch.neigh_hist, batch.neigh_hist_mask)
-            joint = torch.cat((hist[:, None].expand(-1, M, -1, -1), neigh), -1).reshape(B * M, S, 2 * STATE_DIM)
-            seq, count = _compact(joint, batch.neigh_hist_mask.reshape(B * M, S))
-            h_neigh = _read_last(self.neigh_lstm(seq)[0], count).reshape(B, M, -1)
-            present = batch.neigh_mask & (count.reshape(B, M) > 0)
+            # only the present slots (mask set, at least one observed step) go through the LSTM:
+            # gather them, encode the packed set, scatter back (zeros elsewhere; the attention
+            # masks those slots out), so the padding never reaches the output
+            neigh = self._normalise(batch.neigh_hist, batch.neigh_hist_mask)  # full shape: the same noise draws as unpacked
+            present = batch.neigh_mask & batch.neigh_hist_mask.any(-1)  # [B, M]
+            rows = present.reshape(B * M).nonzero().squeeze(-1)  # [P]
+            b_idx = torch.div(rows, M, rounding_mode="floor")
+            joint = torch.cat((hist[b_idx], neigh.reshape(B * M, S, STATE_DIM)[rows]), -1)  # [P, S, 16]
+            seq, count = _compact(joint, batch.neigh_hist_mask.reshape(B * M, S)[rows])
+            packed = _read_last(self.neigh_lstm(seq)[0], count)  # [P, H]
+            h_neigh = packed.new_zeros(B * M, packed.shape[-1]).index_copy(0, rows, packed).reshape(B, M, -1)
         else:
             h_neigh = hist.new_zeros(B, 0, self.neigh_lstm.hidden_size)
             present = batch.neigh_mask
@@ -289,18 +323,55 @@ class Trajectron(nn.Module):
         state = torch.where(batch.hist_mask[:, -1:], state, torch.zeros_like(state))
         return torch.nan_to_num(state), torch.nan_to_num(controls)
 
-    def decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+    def decode(
+        self, x: Tensor, z: Tensor, control0: Tensor, horizon: int, noise: Tensor | None = None, component: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Control Gaussians for latent values ``z [B, Z]`` (long): ``mu [B, Z, T, 2]``,
         ``log_sigma [B, Z, T, 2]``, ``rho [B, Z, T]``. One GRU stream per (agent, latent);
-        the z and x parts of the GRU input projection are computed once. With ``autocast`` the
-        GRU and its projections run in that precision; the outputs are float32, so the draws,
-        the dynamics and the densities stay in float32."""
-        with self._autocast(x.device):
-            return self._decode(x, z, control0, horizon)
+        the z and x parts of the GRU input projection are computed once.
 
-    def _decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+        What the GRU is fed back after each step:
+
+        - ``noise=None``: each stream's own mean control (``feedback="mean"``, and ``gmm_mode``).
+        - ``noise [B, Z, T, 2]`` (standard normal), ``component=None``: each stream's own draw
+          ``mu_t + L_t noise_t`` (``L_t`` = :func:`scale_tril_2d`), so the returned Gaussians are
+          conditional on the draws fed back; :meth:`draw_controls` on the returned values and the
+          same ``noise`` gives exactly the controls that were fed back.
+        - ``noise [B, G, T, 2]`` and ``component [B, G, T]`` (long, ``< C``) with ``Z = G * C``:
+          the streams form ``G`` groups of ``C`` consecutive streams; at step ``t`` every stream of
+          group ``g`` is fed the draw of its stream ``component[:, g, t]`` (the per-step mixture
+          of ``sample(mode="full_dist")`` under ``feedback="sample"``).
+
+        With ``autocast`` the GRU and its projections run in that precision; the outputs are
+        float32, so the draws, the dynamics and the densities stay in float32."""
+        with self._autocast(x.device):
+            return self._decode(x, z, control0, horizon, noise, component)
+
+    def _gaussian_params(self, out: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Raw decoder outputs ``[..., 5]`` -> ``mu [..., 2]``, clamped ``log_sigma [..., 2]``,
+        ``rho [...]`` in (-0.999, 0.999)."""
+        return out[..., :2], out[..., 2:4].clamp(*self.log_sigma_range), 0.999 * torch.tanh(out[..., 4])
+
+    @staticmethod
+    def draw_controls(mu: Tensor, log_sigma: Tensor, rho: Tensor, eps: Tensor) -> Tensor:
+        """``mu + L eps`` with ``L = scale_tril_2d(log_sigma, rho)``: ``mu, log_sigma, eps
+        [..., 2]``, ``rho [...]`` -> controls ``[..., 2]`` (rad/s, m/s^2)."""
+        sigma = log_sigma.exp()
+        noise0 = sigma[..., 0] * eps[..., 0]
+        noise1 = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho * rho) * eps[..., 1])
+        return mu + torch.stack((noise0, noise1), -1)
+
+    def _decode(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int, noise: Tensor | None, component: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         B, Z = z.shape
         K, D, H = self.num_latents, self.x_dim, self.dec_hidden
+        if noise is not None:
+            G = noise.shape[1]
+            if noise.shape != (B, G, horizon, 2) or (component is None and G != Z):
+                raise ValueError(f"decode: noise must be [B, Z, T, 2] = {(B, Z, horizon, 2)} (or [B, G, T, 2] with component), got {tuple(noise.shape)}")
+            if component is not None and (component.shape != (B, G, horizon) or Z % G):
+                raise ValueError(f"decode: component must be [B, G, T] = {(B, G, horizon)} with Z = {Z} a multiple of G, got {tuple(component.shape)}")
+        elif component is not None:
+            raise ValueError("decode: component needs noise (the per-step mixture feeds back draws)")
         w_ih = self.decoder_cell.weight_ih  # [3H, K + D + 2]
         gi_x = F.linear(x, w_ih[:, K : K + D], self.decoder_cell.bias_ih)  # [B, 3H]
         gi_const = (gi_x[:, None] + w_ih[:, :K].t()[z]).reshape(B * Z, 3 * H)
@@ -310,8 +381,8 @@ class Trajectron(nn.Module):
         w_hh, b_hh = self.decoder_cell.weight_hh.t(), self.decoder_cell.bias_hh
         action = control0[:, None].expand(B, Z, 2).reshape(B * Z, 2)
         outs = []
-        for _ in range(horizon):
-            gi = torch.addmm(gi_const, action, w_a)
+        for t in range(horizon):
+            gi = torch.addmm(gi_const, action.to(gi_const.dtype), w_a)
             gh = torch.addmm(b_hh, h, w_hh)
             i_r, i_u, i_n = gi.chunk(3, -1)
             h_r, h_u, h_n = gh.chunk(3, -1)
@@ -320,24 +391,38 @@ class Trajectron(nn.Module):
             n = torch.tanh(torch.addcmul(i_n, r, h_n))
             h = torch.lerp(n, h.to(n.dtype), u.to(n.dtype))  # (1 - u) n + u h; .to: no-op unless autocast
             out = self.decoder_out(h)
-            action = out[:, :2]
             outs.append(out)
+            if noise is None:
+                action = out[:, :2]
+            elif component is None:
+                action = self.draw_controls(*self._gaussian_params(out.float()), noise[:, :, t].reshape(B * Z, 2))
+            else:
+                G = noise.shape[1]
+                grouped = out.float().reshape(B, G, Z // G, 5)
+                chosen = grouped.gather(2, component[:, :, t, None, None].expand(B, G, 1, 5)).squeeze(2)  # [B, G, 5]
+                drawn = self.draw_controls(*self._gaussian_params(chosen), noise[:, :, t])  # [B, G, 2]
+                action = drawn[:, :, None].expand(B, G, Z // G, 2).reshape(B * Z, 2)
         out = torch.stack(outs, 1).reshape(B, Z, horizon, 5)
         out = out.to(torch.promote_types(out.dtype, torch.float32))  # dynamics at >= fp32 under autocast
-        log_sigma = out[..., 2:4].clamp(*self.log_sigma_range)
-        rho = 0.999 * torch.tanh(out[..., 4])
-        return out[..., :2], log_sigma, rho
+        return self._gaussian_params(out)
 
-    def future_distribution(self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None) -> dict[str, Tensor]:
+    def future_distribution(
+        self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
         """Per-latent Gaussians over future positions for a flat batch, all K latents:
         ``mean [B, K, T, 2]`` (m), ``cov [B, K, T, 2, 2]`` (m^2), ``heading [B, K, T]`` (rad,
-        mean controls), ``log_pz [B, K]``, plus ``x``."""
+        mean controls), ``log_pz [B, K]``, plus ``x``. Under ``feedback="sample"`` each latent's
+        stream is fed one draw of its own controls (``generator``, or the global RNG) and the
+        Gaussians are conditional on that draw (see the module doc)."""
         x = self.encode(batch) if x is None else x
         T = batch.horizon if horizon is None else horizon
         B, K = x.shape[0], self.num_latents
         state0, control0 = self.initial_state(batch)
         z = torch.arange(K, device=x.device).expand(B, K)
-        mu, log_sigma, rho = self.decode(x, z, control0, T)
+        noise = None
+        if self.feedback == "sample":
+            noise = torch.randn((B, K, T, 2), generator=generator, device=x.device, dtype=x.dtype)
+        mu, log_sigma, rho = self.decode(x, z, control0, T, noise=noise)
         states, cov = unicycle_position_gaussian(state0[:, None], mu, scale_tril_2d(log_sigma, rho), batch.dt)
         cov = cov + (self.pos_std_floor**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
         return {"mean": states[..., :2], "cov": cov, "heading": states[..., 2], "log_pz": self.p_z_log_probs(x), "x": x}
@@ -383,65 +468,55 @@ class Trajectron(nn.Module):
         }
 
     # ------------------------------------------------------------------ inference
-    def density(self, batch: AgentBatch, horizon: int | None = None, x: Tensor | None = None) -> TrajectoryMixture:
+    def density(
+        self, batch: AgentBatch, horizon: int | None = None, x: Tensor | None = None, generator: torch.Generator | None = None
+    ) -> TrajectoryMixture:
         """The model's density over the first ``horizon`` future steps (default the batch's),
         one Gaussian component per latent value: weights ``p(z|x)``, means and covariances of
-        the linearised dynamics (see the module doc). Batch dims follow ``batch.batch_shape``."""
+        the linearised dynamics (see the module doc). Batch dims follow ``batch.batch_shape``.
+        Deterministic under ``feedback="mean"``; under ``"sample"`` one random feedback draw per
+        (agent, latent) (``generator`` makes it reproducible; see the module doc)."""
         shape = batch.batch_shape
         flat = batch.flatten() if len(shape) != 1 else batch
-        dist = self.future_distribution(flat, x=x, horizon=horizon)
+        dist = self.future_distribution(flat, x=x, horizon=horizon, generator=generator)
         return TrajectoryMixture(dist["log_pz"], dist["mean"], dist["cov"]).reshape(*shape)
 
-    def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None) -> Tensor:
+    def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
         """Log-likelihood ``[*b]`` of future positions ``future [*b, T, 2 or 3]`` (headings are
         ignored; ``T`` may be shorter than the batch's horizon), marginalising z with p(z|x):
         ``log sum_z p(z|x) prod_k N(y_k; mu_kz, P_kz)`` over the steps in ``mask [*b, T]``
-        (default all). No per-step cap (that is a training device)."""
+        (default all). No per-step cap (that is a training device). Under ``feedback="sample"``
+        the density of one random feedback draw (``generator``; see the module doc)."""
         T = future.shape[-2]
-        return self.density(batch, horizon=T).log_prob(torch.nan_to_num(future[..., :2]), mask)
+        return self.density(batch, horizon=T, generator=generator).log_prob(torch.nan_to_num(future[..., :2]), mask)
 
-    def sample(
+    def sample_controls(
         self,
         batch: AgentBatch,
         num_samples: int,
-        mode: str = "full",
+        mode: str = "z_sample",
         gmm_mode: bool = False,
         generator: torch.Generator | None = None,
-        density_steps: int = 0,
-    ) -> Prediction:
-        """``num_samples`` futures per agent over ``batch.horizon`` steps of ``batch.dt``.
-
-        Modes (``N = num_samples``):
-
-        - ``"full"``: the full mixture; each sample draws its own ``z ~ p(z|x)`` and then a
-          trajectory from that component (i.i.d. samples of the model's marginal).
-        - ``"z_sample"``: alias of ``"full"`` (Trajectron++'s name for "z drawn from p(z|x)";
-          with one Gaussian per z the two are the same distribution here).
-        - ``"most_likely"``: every sample uses ``argmax_z p(z|x)``.
-        - ``"per_z"``: one sample per latent value, the ``N`` most likely values in decreasing
-          ``p(z|x)`` (all K distinct values when ``N == K``; ``N > K`` raises). ``log_weights``
-          holds ``log p(z|x)`` renormalised over the chosen values.
-
-        ``gmm_mode=True`` takes the mean controls instead of a draw (so ``most_likely`` gives N
-        identical copies). ``generator`` (on the batch's device) makes the draws reproducible.
-        Returns positions ``[*b, N, T, 2]`` and wrapped headings ``[*b, N, T]`` in the agent frame;
-        with ``density_steps > 0`` also the model's density over that many first steps (the
-        encoding is shared with the samples).
-
-        Only ``"full"`` / ``"z_sample"`` give i.i.d. draws of the model's own distribution;
-        ``"per_z"`` marks its samples with ``log_weights`` (not i.i.d.).
-        """
+        x: Tensor | None = None,
+    ) -> dict[str, Tensor | None]:
+        """The control draws behind :meth:`sample` for a flat batch (``B`` agents, ``N =
+        num_samples``, ``T = batch.horizon``): ``controls [B, N, T, 2]`` (heading rate rad/s,
+        acceleration m/s^2), ``latents [B, N, T]`` (long: the latent value each sample's control
+        at each step came from), ``log_weights [B, N]`` (``per_z`` only, else None), ``x``,
+        ``state0 [B, 4]``. Modes and feedback: see :meth:`sample`."""
+        if mode in RENAMED_MODES:
+            raise ValueError(f"sample mode {mode!r} no longer exists: {RENAMED_MODES[mode]}")
         if mode not in SAMPLE_MODES:
             raise ValueError(f"unknown sample mode {mode!r}; expected one of {SAMPLE_MODES}")
-        shape = batch.batch_shape
-        flat = batch.flatten() if len(shape) != 1 else batch
-        N, K, T = num_samples, self.num_latents, flat.horizon
-        x = self.encode(flat)
+        N, K, T = num_samples, self.num_latents, batch.horizon
+        x = self.encode(batch) if x is None else x
         B = x.shape[0]
         log_pz = self.p_z_log_probs(x)
         log_weights = None
-        if mode in ("full", "z_sample"):
+        if mode == "z_sample":
             z = torch.multinomial(log_pz.exp(), N, replacement=True, generator=generator)  # [B, N]
+        elif mode == "full_dist":
+            z = torch.multinomial(log_pz.exp(), N * T, replacement=True, generator=generator).reshape(B, N, T)
         elif mode == "most_likely":
             z = log_pz.argmax(-1, keepdim=True)  # [B, 1]
         else:
@@ -451,24 +526,88 @@ class Trajectron(nn.Module):
             z = top.indices
             log_weights = torch.log_softmax(top.values, -1)
 
-        state0, control0 = self.initial_state(flat)
-        if z.shape[1] >= K:  # decode every latent value once, then pick per sample
-            mu, log_sigma, rho = self.decode(x, torch.arange(K, device=x.device).expand(B, K), control0, T)
-            pick = z[..., None, None].expand(-1, -1, T, 2)
-            mu, log_sigma, rho = mu.gather(1, pick), log_sigma.gather(1, pick), rho.gather(1, pick[..., 0])
+        state0, control0 = self.initial_state(batch)
+        fed_draws = self.feedback == "sample" and not gmm_mode
+        eps = None if gmm_mode else torch.randn((B, N, T, 2), generator=generator, device=x.device, dtype=x.dtype)
+        every = torch.arange(K, device=x.device)
+        if mode == "full_dist":
+            latents = z
+            if fed_draws:  # all K streams of a sample, each fed that sample's per-step mixture draw
+                mu, log_sigma, rho = self.decode(x, every.repeat(N).expand(B, N * K), control0, T, noise=eps, component=z)
+                pick = z[:, :, None, :].expand(B, N, 1, T)
+                mu = mu.reshape(B, N, K, T, 2).gather(2, pick[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)
+                log_sigma = log_sigma.reshape(B, N, K, T, 2).gather(2, pick[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)
+                rho = rho.reshape(B, N, K, T).gather(2, pick).squeeze(2)
+            else:  # the K streams are fed their own means: decode once, pick per step
+                mu, log_sigma, rho = self.decode(x, every.expand(B, K), control0, T)
+                b = torch.arange(B, device=x.device)[:, None, None]
+                t = torch.arange(T, device=x.device)
+                mu, log_sigma, rho = mu[b, z, t], log_sigma[b, z, t], rho[b, z, t]
         else:
-            mu, log_sigma, rho = self.decode(x, z, control0, T)
-        if mode == "most_likely":
-            mu, log_sigma, rho = mu.expand(B, N, T, 2), log_sigma.expand(B, N, T, 2), rho.expand(B, N, T)
+            if mode == "most_likely":
+                z = z.expand(B, N)
+            latents = z[..., None].expand(B, N, T)
+            if fed_draws:  # one stream per sample, fed its own draws
+                mu, log_sigma, rho = self.decode(x, z, control0, T, noise=eps)
+            elif mode == "most_likely":
+                mu, log_sigma, rho = self.decode(x, z[:, :1], control0, T)
+                mu, log_sigma, rho = mu.expand(B, N, T, 2), log_sigma.expand(B, N, T, 2), rho.expand(B, N, T)
+            elif N >= K:  # decode every latent value once, then pick per sample
+                mu, log_sigma, rho = self.decode(x, every.expand(B, K), control0, T)
+                pick = z[..., None, None].expand(-1, -1, T, 2)
+                mu, log_sigma, rho = mu.gather(1, pick), log_sigma.gather(1, pick), rho.gather(1, pick[..., 0])
+            else:
+                mu, log_sigma, rho = self.decode(x, z, control0, T)
+        controls = mu if gmm_mode else self.draw_controls(mu, log_sigma, rho, eps)
+        return {"controls": controls, "latents": latents, "log_weights": log_weights, "x": x, "state0": state0}
 
-        controls = mu
-        if not gmm_mode:
-            eps = torch.randn((B, N, T, 2), generator=generator, device=x.device, dtype=x.dtype)
-            sigma = log_sigma.exp()
-            noise0 = sigma[..., 0] * eps[..., 0]
-            noise1 = sigma[..., 1] * (rho * eps[..., 0] + torch.sqrt(1.0 - rho * rho) * eps[..., 1])
-            controls = mu + torch.stack((noise0, noise1), -1)  # mu + L eps, L = scale_tril_2d(...)
-        states = unicycle_rollout(state0[:, None], controls, flat.dt)
+    def sample(
+        self,
+        batch: AgentBatch,
+        num_samples: int,
+        mode: str = "z_sample",
+        gmm_mode: bool = False,
+        generator: torch.Generator | None = None,
+        density_steps: int = 0,
+    ) -> Prediction:
+        """``num_samples`` futures per agent over ``batch.horizon`` steps of ``batch.dt``.
+
+        Modes (``N = num_samples``):
+
+        - ``"z_sample"`` (default): each sample draws one ``z ~ p(z|x)`` and a whole trajectory
+          from that latent's decoder stream (Trajectron++'s ``z_mode=False, full_dist=False``).
+          Under ``feedback="mean"`` these are i.i.d. draws of exactly the process whose
+          linearisation :meth:`log_prob` scores.
+        - ``"full_dist"``: Trajectron++'s default (``full_dist=True``): the K latent streams run
+          side by side and at *every step* the control is drawn from the per-step mixture
+          ``sum_z p(z|x) N(mu_tz, Sigma_tz)``, i.e. the component is re-drawn i.i.d. from
+          ``p(z|x)`` at each step (it changes between consecutive steps with probability
+          ``1 - sum_z p(z|x)^2``). Under ``feedback="sample"`` the drawn control is fed back into
+          all K streams (as in Trajectron++; K times the decoder work of ``z_sample``), under
+          ``"mean"`` each stream is fed its own mean. i.i.d. across samples, but not draws of
+          :meth:`log_prob`'s density past the first step (that density is the z_sample process).
+        - ``"most_likely"``: every sample uses ``argmax_z p(z|x)`` (Trajectron++'s ``z_mode``).
+        - ``"per_z"``: one sample per latent value, the ``N`` most likely values in decreasing
+          ``p(z|x)`` (all K distinct values when ``N == K``; ``N > K`` raises). ``log_weights``
+          holds ``log p(z|x)`` renormalised over the chosen values.
+
+        ``"full"`` (this project's former name of ``z_sample``) raises a ValueError naming both
+        replacements. ``gmm_mode=True`` takes the mean controls instead of a draw, and feeds the
+        means back, under either feedback (so ``most_likely`` gives N identical copies; in
+        ``full_dist`` the per-step component is still drawn). ``generator`` (on the batch's
+        device) makes the draws reproducible. Returns positions ``[*b, N, T, 2]`` and wrapped
+        headings ``[*b, N, T]`` in the agent frame; with ``density_steps > 0`` also the model's
+        density over that many first steps (the encoding is shared with the samples).
+
+        ``"z_sample"`` / ``"full_dist"`` (and ``most_likely``) carry no ``log_weights`` (i.i.d.);
+        ``"per_z"`` marks its samples with ``log_weights`` (not i.i.d.).
+        """
+        shape = batch.batch_shape
+        flat = batch.flatten() if len(shape) != 1 else batch
+        N, T = num_samples, flat.horizon
+        drawn = self.sample_controls(flat, N, mode=mode, gmm_mode=gmm_mode, generator=generator)
+        x, log_weights = drawn["x"], drawn["log_weights"]
+        states = unicycle_rollout(drawn["state0"][:, None], drawn["controls"], flat.dt)
         positions = states[..., :2]
         if not gmm_mode and self.pos_std_floor > 0:  # the density's isotropic floor, so samples and log_prob agree
             positions = positions + self.pos_std_floor * torch.randn(positions.shape, generator=generator, device=x.device, dtype=positions.dtype)
@@ -476,12 +615,12 @@ class Trajectron(nn.Module):
         headings = wrap_angle(states[..., 2]).reshape(*shape, N, T)
         if log_weights is not None:
             log_weights = log_weights.reshape(*shape, N)
-        density = self.density(flat, horizon=density_steps, x=x).reshape(*shape) if density_steps > 0 else None
+        density = self.density(flat, horizon=density_steps, x=x, generator=generator).reshape(*shape) if density_steps > 0 else None
         return Prediction(positions, headings, log_weights, density)
 
-    def forward(self, batch: AgentBatch, num_samples: int = 20, mode: str = "full", gmm_mode: bool = False) -> Prediction:
+    def forward(self, batch: AgentBatch, num_samples: int = 20, mode: str = "z_sample", gmm_mode: bool = False) -> Prediction:
         """Same as :meth:`sample`."""
         return self.sample(batch, num_samples, mode=mode, gmm_mode=gmm_mode)
 
 
-__all__ = ["Trajectron", "SAMPLE_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]  # gaussian2d_log_prob: from models.density
+__all__ = ["Trajectron", "SAMPLE_MODES", "FEEDBACK_MODES", "RENAMED_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]  # gaussian2d_log_prob: from models.density

@@ -258,7 +258,7 @@ def test_full_mixture_latent_frequencies_follow_prior():
     batch = make_synthetic_batch(2)
     n = 4000
     with torch.no_grad():
-        pred = m.sample(batch, n, mode="full", gmm_mode=True, generator=torch.Generator().manual_seed(0))
+        pred = m.sample(batch, n, mode="z_sample", gmm_mode=True, generator=torch.Generator().manual_seed(0))
         dist = m.future_distribution(batch)
     d = torch.cdist(pred.positions.flatten(2), dist["mean"].flatten(2), compute_mode="donot_use_mm_for_euclid_dist")  # [B, n, K]
     assert d.min(-1).values.max() < 1e-4  # every sample is one component's mean

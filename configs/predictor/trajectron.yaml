@@ -31,3 +31,4 @@ acc_scale: 3.0
 fut_scale: 20.0
 speed_scale: 20.0
 autocast: null              # bf16 | fp16: encoder and decoder under torch.autocast (outputs float32); README: accuracy effect
+feedback: mean              # mean | sample: what the decoder GRU is fed back (its mean control, or the drawn one as in Trajectron++); README: measured on val
