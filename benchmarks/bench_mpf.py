@@ -84,7 +84,7 @@ def main() -> None:
     steps = int(eb.mask.sum())
     learned, rh = Trajectron().eval().to(device), RHPredictor().eval().to(device)
     max_batch = args.max_batch or None
-    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "full"}},
+    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "z_sample"}},
               max_batch=max_batch).to(device)
     gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
     out: dict = {"device": str(device), "threads": args.threads, "B": B, "W": W, "agent_steps_per_call": steps,
@@ -165,7 +165,7 @@ def main() -> None:
     from models.constant_velocity import ConstantVelocity
 
     module = MPFModule(learned=learned, rh=rh, cv=ConstantVelocity(), fuser=Fuser(num_predictors=2), num_samples=20,
-                       sample_kwargs={"learned": {"mode": "full"}}, max_batch=max_batch).to(device).eval()
+                       sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch).to(device).eval()
     loader = dm.episode_dataloader("val")
     n_batches = 6
     with torch.no_grad():
@@ -191,7 +191,7 @@ def main() -> None:
     pick = np.linspace(0, len(windows) - 1, 32).astype(int)
     wb = windows.__getitems__(pick).to(device)
     tuned = MPFModule(learned=Trajectron(), rh=RHPredictor(), fuser=Fuser(num_predictors=2), num_samples=20,
-                      sample_kwargs={"learned": {"mode": "full"}}, max_batch=max_batch, train_mode="fused",
+                      sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch, train_mode="fused",
                       optimizer=functools.partial(torch.optim.Adam, lr=3e-4)).to(device).train()
     opt = tuned.configure_optimizers()
     opt = opt["optimizer"] if isinstance(opt, dict) else opt

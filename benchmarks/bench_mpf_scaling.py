@@ -55,7 +55,7 @@ def one(args) -> dict:
     steps = int(eb.mask.sum())
     rh = RHPredictor(max_children=CHILDREN[args.K]).eval().to(device)
     mpf = MPF({"learned": Trajectron().eval().to(device), "rh": rh}, Fuser(), num_samples=args.N,
-              sample_kwargs={"learned": {"mode": "full"}}, max_batch=256).to(device)
+              sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=256).to(device)
     gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
     with torch.no_grad():
         if device.type == "cuda":

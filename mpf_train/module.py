@@ -59,7 +59,7 @@ class MPFModule(L.LightningModule):
             hydra config is a ``_partial_``); MPF fuses the predictors named in ``fused`` (at
             least two, in the order of the fuser's belief; default: learned and RH).
         num_samples: N, per predictor and for the fused prediction.
-        sample_kwargs: extra ``sample`` arguments per predictor (``{"learned": {"mode": "full"}}``).
+        sample_kwargs: extra ``sample`` arguments per predictor (``{"learned": {"mode": "z_sample"}}``).
         non_iid: MPF's handling of not-i.i.d. samples (``"resample"`` or ``"error"``).
         train_predictor: the predictor ``train_learned`` trains with its own ``loss``; every
             other parameter is frozen in this mode.
@@ -380,6 +380,11 @@ class MPFModule(L.LightningModule):
         self._computed_steps = 0
         self.scene_table: dict[str, np.ndarray] = {}
         self.runtime: dict[str, float] = {}
+        self.fallbacks: dict[str, dict[str, int]] = {}
+        for name in getattr(self, "predictor_names", []):  # the planners' fallback counters, per evaluation
+            reset = getattr(self.predictor(name), "reset_counters", None)
+            if reset is not None:
+                reset()
 
     def evaluate_episodes(self, batch: EpisodeBatch, batch_idx: int, stage: str = "test") -> tuple[dict[str, Prediction], torch.Tensor]:
         """Roll MPF over ``batch``, evaluate every row on its valid steps, keep the per-scene
@@ -543,6 +548,35 @@ class MPFModule(L.LightningModule):
             self.runtime["mpf_ms_per_agent_step"] = sum(
                 self.runtime.get(f"{k}_ms_per_agent_step", 0.0) for k in [*self.fused_names, "fuser"])
             self.runtime["agent_steps"] = float(self._computed_steps)
+        self._report_fallbacks()
+
+    def _report_fallbacks(self) -> None:
+        """``self.fallbacks``: per predictor with ``fallback_counts`` (the RH planner: lane-free
+        agents, no feasible branch, route off the end of the map), summed over processes, and
+        logged (TensorBoard: ``<stage>/<row>/fallback_<kind>``, counts and fractions of the agents)."""
+        counts = {}
+        for name in self.predictor_names:
+            fn = getattr(self.predictor(name), "fallback_counts", None)
+            if fn is not None:
+                counts[name] = fn()
+        trainer = self._trainer
+        if counts and trainer is not None and trainer.world_size > 1 and torch.distributed.is_available() \
+                and torch.distributed.is_initialized():
+            gathered: list = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(gathered, counts)
+            counts = {n: {k: sum(g[n][k] for g in gathered) for k in c} for n, c in counts.items()}
+        self.fallbacks = counts
+        if trainer is None or trainer.sanity_checking:
+            return
+        stage = "test" if trainer.testing else "val"
+        for name, c in counts.items():
+            seen = max(c.get("agents", 0), 1)
+            for kind, value in c.items():
+                if kind == "agents":
+                    continue
+                self.log(f"{self._prefix(stage, name)}/fallback_{kind}", float(value), sync_dist=False, rank_zero_only=True)
+                self.log(f"{self._prefix(stage, name)}/fallback_{kind}_fraction", value / seen, sync_dist=False,
+                         rank_zero_only=True)
 
 
 LEARNED_PREFIXES = ("mpf.predictors.learned.", "others.learned.", "net.")  # MPFModule; earlier checkpoints: net.

@@ -216,6 +216,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     results["split"] = split
     results["ckpt_path"] = cfg.get("ckpt_path")
     results["num_samples"] = int(model.hparams.num_samples)
+    results["fallbacks"] = model.fallbacks  # per planner: agents seen, lane-free, no feasible branch, off the map
     if model.fuser is not None:
         f = model.fuser
         results["fuser"] = {"eta": float(f.eta), "gamma": float(f.gamma), "update": f.update_form, "sampler": f.sampler,

@@ -135,6 +135,9 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
     assert len(stores) == 1, stores  # one store; its lock file sits beside it
     val = Store.open(stores[0]).split("val")
     assert len(ids) == len(scenes["t"]) == val.num_samples == first["num_scenes"]
+    fb = first["fallbacks"]["rh"]  # the RH planner saw each evaluated agent-step exactly once
+    assert fb["agents"] == first["num_scenes"], fb
+    assert set(fb) == {"agents", "lane_free", "no_feasible", "off_map"} and all(0 <= v <= fb["agents"] for v in fb.values())
     t = first["table"]
     for row in first["rows"]:  # the table's means are those of the per-scene values it was built from
         for key in ("ade", "fde", "min_ade", "min_fde"):

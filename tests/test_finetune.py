@@ -127,7 +127,7 @@ def test_gradcheck_rh_log_prob():
     rule_mask = dist.rule_mask
     d = lambda t: t.double()  # noqa: E731
     rh = rh.double()
-    wrap = _RHTail(rh, d(raw), d(tree.importance), usable, rule_mask, d(dist.trajectories), d(batch.fut[..., :2]),
+    wrap = _RHTail(rh, d(raw), d(rh.tree.normalised_importance(tree.importance)), usable, rule_mask, d(dist.trajectories), d(batch.fut[..., :2]),
                    batch.fut_mask, float(batch.dt))
     # the tail reproduces log_prob (same plan, the smooth reward of training mode)
     with torch.no_grad():
@@ -136,7 +136,10 @@ def test_gradcheck_rh_log_prob():
     names = ["rh.log_zeta", "rh.importance_weight", "rh.log_density_sigma", "rh.log_density_sigma_rate",
              "rh.hierarchy.rules.0.log_scale", "rh.hierarchy.rules.1.log_scale", "rh.hierarchy.rules.3.log_scale"]
     params = dict(wrap.named_parameters())
-    inputs = tuple(params[n].detach().clone().requires_grad_(True) for n in names)
+    # the prior share is clamped to [0, 1] and defaults to its bound 1, where the clamp has no
+    # two-sided derivative: check the gradients at an interior value
+    point = {"rh.importance_weight": torch.tensor(0.7, dtype=torch.float64)}
+    inputs = tuple(point.get(n, params[n]).detach().clone().requires_grad_(True) for n in names)
     assert torch.autograd.gradcheck(lambda *xs: functional_call(wrap, dict(zip(names, xs)), ()), inputs)
 
 
