@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from models.batch import AgentBatch
+from models.branch_prior import prior_logit
 from models.rh_predictor import RHPredictor, branch_logits
 
 
@@ -58,24 +59,71 @@ def closest_branch(positions: Tensor, valid: Tensor, batch: AgentBatch) -> tuple
     return ade.argmin(-1), batch.fut_mask.any(-1)
 
 
+def expected_min_error(probs: Tensor, errors: Tensor, num_samples: int) -> Tensor:
+    """``E[min_j e_(k_j)] [B]`` over ``num_samples`` i.i.d. draws ``k_j ~ probs [B, K]`` of the
+    per-branch errors ``errors [B, K]`` (the expected minADE / minFDE of ``num_samples`` samples;
+    differentiable in ``probs``): with the branches sorted by error and ``F_j`` the mass of the
+    ``j`` best, ``P(min = e_(j)) = (1 - F_(j-1))^N - (1 - F_j)^N``."""
+    e = torch.where(probs > 0, errors, torch.full_like(errors, torch.finfo(errors.dtype).max))
+    order = e.argsort(-1)
+    e_sorted, p_sorted = errors.gather(-1, order), probs.gather(-1, order)
+    F = p_sorted.cumsum(-1).clamp(0.0, 1.0)
+    F_before = torch.cat((torch.zeros_like(F[..., :1]), F[..., :-1]), -1)
+    weight = (1.0 - F_before).clamp_min(0.0) ** num_samples - (1.0 - F).clamp_min(0.0) ** num_samples
+    return (weight * torch.where(weight > 0, e_sorted, torch.zeros_like(e_sorted))).sum(-1)
+
+
 def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, scales: bool = False,
+              prior: bool = False, objective: str = "nll", beta: float = 3.0, num_samples: int = 20,
               max_iter: int = 100) -> dict[str, float]:
-    """Fit ``model``'s temperature (and optionally importance weight / rule scales) in place on
-    ``batch`` (``batch_shape [B]``); returns the fitted values and the NLL before / after."""
+    """Fit ``model``'s temperature (and optionally the importance weight, the rule scales and
+    the fitted branch prior's weights) in place on ``batch`` (``batch_shape [B]``); returns the
+    fitted values and the loss before / after.
+
+    ``objective``: ``"nll"`` the mean NLL of the closest valid branch (maximum likelihood of a
+    classification over the branches); ``"metrics"`` the expected mean ADE plus ``beta`` times
+    the expected minADE of ``num_samples`` samples (:func:`expected_min_error`), i.e. the two
+    displacement figures the evaluation reports for the distribution, traded off by ``beta``.
+    ``prior=True`` fits the :class:`models.branch_prior.BranchPrior` weights (the model must
+    use ``branch_prior="fitted"`` or a mapping)."""
+    if objective not in ("nll", "metrics"):
+        raise ValueError(f"calibrate: objective must be 'nll' or 'metrics', got {objective!r}")
+    if prior and model.branch_prior is None:
+        raise ValueError("calibrate(prior=True) needs a model with a fitted branch prior (branch_prior='fitted')")
     with torch.no_grad():
         route, tree, signals = model.plan(batch)
-    valid = tree.valid
     usable = model.usable_branches(tree)
     target, has_future = closest_branch(tree.positions, usable, batch)
+    mask = batch.fut_mask.to(tree.positions.dtype)
+    with torch.no_grad():
+        err = torch.linalg.vector_norm(tree.positions - torch.nan_to_num(batch.fut[:, None, :, :2]), dim=-1)
+        ade = (err * mask[:, None]).sum(-1) / mask.sum(-1).clamp_min(1)[:, None]
+        ade = torch.where(usable, ade, torch.zeros_like(ade))
     rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
-    importance_unit = model.tree.normalised_importance(tree.importance)
+    bp = model.branch_prior
+    if bp is not None:
+        H = route.num_hypotheses if route is not None else 0
+        cand_feats = model.tree.candidate_features(H, device=tree.candidate.device)
+        agent = bp.agent_features(batch, route)
+        prior_params = [bp.stage_weights.detach().clone().requires_grad_(prior),
+                        bp.accel_interactions.detach().clone().requires_grad_(prior),
+                        bp.bias.detach().clone().requires_grad_(prior)]
+    else:
+        importance_unit = model.tree.normalised_importance(tree.importance)
+        prior_params = []
+
+    def importance_of() -> Tensor:
+        if bp is None:
+            return importance_unit
+        return torch.sigmoid(prior_logit(cand_feats, tree.candidate, agent, *prior_params))
 
     log_zeta = model.log_zeta.detach().clone().requires_grad_(True)
     # the prior share lambda in [0, 1], fitted through its logit (clamped away from 0 and 1)
     lam0 = float(model.importance_weight.detach().clamp(1e-4, 1 - 1e-4))
     logit_w = torch.tensor(math.log(lam0 / (1 - lam0))).requires_grad_(importance)
     log_scales = [r.log_scale.detach().clone().requires_grad_(scales) for r in model.hierarchy.rules]
-    params = [log_zeta] + ([logit_w] if importance else []) + (log_scales if scales else [])
+    params = ([log_zeta] + ([logit_w] if importance else []) + (log_scales if scales else [])
+              + (prior_params if prior else []))
 
     def weight() -> Tensor:
         return torch.sigmoid(logit_w) if importance else model.importance_weight.detach()
@@ -85,26 +133,40 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         sat = torch.tensor([math.inf if r.saturation is None else r.saturation for r in model.hierarchy.rules])
         raw = torch.minimum(raw, sat.to(raw))
 
-    def nll() -> Tensor:
+    def loss() -> Tensor:
         rho = torch.tanh(torch.stack(log_scales).exp() * raw)
         reward = model.hierarchy.reward(rho, rule_mask[:, None], smooth=model.smooth_reward)
-        logits = branch_logits(model.hierarchy, rho, reward, rule_mask[:, None], importance_unit, usable,
+        logits = branch_logits(model.hierarchy, rho, reward, rule_mask[:, None], importance_of(), usable,
                                log_zeta.exp(), weight())
         logp = torch.log_softmax(logits, -1)
-        return -logp.gather(1, target[:, None])[:, 0][has_future].mean()
+        if objective == "nll":
+            return -logp.gather(1, target[:, None])[:, 0][has_future].mean()
+        p = logp.exp()
+        mean_ade = (p * ade).sum(-1)
+        return (mean_ade + beta * expected_min_error(p, ade, num_samples))[has_future].mean()
 
     with torch.no_grad():
-        before = float(nll())
-    _minimise(params, nll, max_iter)
+        before = float(loss())
+    _minimise(params, loss, max_iter)
     with torch.no_grad():
         model.log_zeta.copy_(log_zeta)
         model.importance_weight.copy_(weight())
         for r, ls in zip(model.hierarchy.rules, log_scales):
             r.log_scale.copy_(ls)
-        after = float(nll())
+        if prior:
+            bp.stage_weights.copy_(prior_params[0])
+            bp.accel_interactions.copy_(prior_params[1])
+            bp.bias.copy_(prior_params[2])
+        after = float(loss())
     out = {"temperature": float(log_zeta.detach().exp()), "importance_weight": float(weight().detach()),
-           "nll_before": before, "nll_after": after}
+           "objective": objective, "loss_before": before, "loss_after": after}
+    if objective == "metrics":
+        out.update(beta=float(beta), num_samples=int(num_samples))
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
+    if prior:
+        out["branch_prior"] = {"stage_weights": [[round(float(x), 5) for x in row] for row in bp.stage_weights.detach()],
+                               "accel_interactions": [[round(float(x), 5) for x in row] for row in bp.accel_interactions.detach()],
+                               "bias": round(float(bp.bias.detach()), 5)}
     return out
 
 

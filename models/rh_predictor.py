@@ -10,12 +10,13 @@ Pipeline per batch of agents (everything batched, in the agent frame, on the bat
    (grid and fixed terminals only) and their lane rules are dropped;
 3. the rule hierarchy's robustness ``[B, K, n]`` and rank-preserving reward ``R [B, K]`` of each
    branch, with the other agents at constant velocity;
-4. the Boltzmann distribution over the valid branches, ``p = softmax(R' / zeta)`` with the tree's
-   importance prior in the reward's bounded tail (:func:`branch_logits`: ``R' = R + lambda (2 I -
-   1 - mean rho)``, ``lambda = importance_weight`` in ``[0, 1]``, ``I`` the prior normalised to
-   ``[0, 1]``), so the prior orders branches of equal rank and never reorders two of different
-   rank (``importance_weight = 0``: the paper's ``softmax(R / zeta)``), and ``N`` i.i.d. samples
-   (plain, or straight-through Gumbel-softmax when ``differentiable=True``).
+4. the Boltzmann distribution over the valid branches, ``p = softmax(R' / zeta)`` with a prior
+   ``I`` in ``[0, 1]`` (by default the fitted :class:`models.branch_prior.BranchPrior`) in the
+   reward's bounded tail (:func:`branch_logits`: ``R' = R + lambda (2 I - 1 - mean rho)``,
+   ``lambda = importance_weight`` in ``[0, 1]``), so the prior orders branches of equal rank and
+   never reorders two of different rank (``importance_weight = 0``: the paper's
+   ``softmax(R / zeta)``), and ``N`` i.i.d. samples (plain, or straight-through Gumbel-softmax
+   when ``differentiable=True``).
 5. a density over future positions for ``log_prob``: the Boltzmann distribution is an explicit
    mixture over the branches, smoothed by an isotropic Gaussian around each branch whose
    spread grows with the lead time (``density_sigma`` + ``density_sigma_rate`` x time, m,
@@ -45,6 +46,7 @@ import torch
 from torch import Tensor, nn
 
 from models.batch import AgentBatch, Prediction
+from models.branch_prior import FITTED, BranchPrior
 from models.density import TrajectoryMixture, isotropic_cov
 from models.lane_route import LaneRouter, Route
 from models.spline_tree import FIXED_CONSTANT, SplineTree, TrajectoryTree
@@ -144,14 +146,20 @@ class RHPredictor(nn.Module):
             feasible (see :class:`SplineTree`).
         dedup_tolerance: siblings whose segments coincide within this distance (m) are kept once.
         importance_weight: the prior share ``lambda`` in ``[0, 1]`` (clamped; learnable) of
-            :func:`branch_logits`: the branch's summed tree importance, normalised to ``[0, 1]``,
-            takes that share of the reward's bounded tail (the mean robustness keeps ``1 -
-            lambda``), worth up to ``2 lambda / zeta`` nats among branches of equal rank and never
-            enough to reorder two ranks (0 = the paper's ``softmax(R / zeta)``). The default 1.0
-            is the maximum-likelihood fit (:mod:`models.rh_calibration`, at its bound) on 4,096
-            SUMO Cologne training samples; the default temperature 0.3 was chosen on the training
-            split for the mean ADE (the maximum-likelihood temperature, 2.12, spreads the mass over
-            the coarse tree: record ``docs/calibration/rh_boltzmann.json``).
+            :func:`branch_logits`: the branch's prior ``I`` in ``[0, 1]`` takes that share of the
+            reward's bounded tail (the mean robustness keeps ``1 - lambda``), worth up to ``2
+            lambda / zeta`` nats among branches of equal rank and never enough to reorder two
+            ranks (0 = the paper's ``softmax(R / zeta)``). The default 1.0 is the bound, where the
+            maximum-likelihood fit with the tree's prior ended (record
+            ``docs/calibration/rh_boltzmann.json``).
+        branch_prior: what ``I`` is. ``"fitted"`` (default): :class:`models.branch_prior.BranchPrior`
+            with the shipped weights :data:`models.branch_prior.FITTED`, a log-linear score of the
+            branch's terminals and the agent's acceleration, speed-limit gap and standstill,
+            fitted with the temperature on 4,096 SUMO Cologne training samples for the expected
+            mean ADE + 3 x the expected minADE of 20 samples (record
+            ``docs/calibration/rh_branch_prior.json``); a mapping of weights (see
+            :class:`BranchPrior`); ``"tree"``: the tree's hand-set importance, normalised.
+            The default temperature 0.326 comes from the same fit.
         smooth_reward: use the smooth step in the reward (for gradients through the step).
         train_smooth_reward: use the smooth step whenever the module is in training mode (the
             hard step gives the rule scales a gradient only through the tie-break term), the
@@ -162,7 +170,7 @@ class RHPredictor(nn.Module):
             :meth:`log_prob` at the first step (learnable unless ``learn_density_sigma`` is false).
         density_sigma_rate: growth of that spread with the lead time (m/s): step ``k`` (0-based)
             has ``sigma_k = density_sigma + density_sigma_rate * k * dt``; learnable with it. The
-            defaults 0.188 m and 0.986 m/s are the maximum-likelihood fit over the 4 s horizon on
+            defaults 0.175 m and 0.798 m/s are the maximum-likelihood fit over the 4 s horizon on
             4,096 SUMO Cologne training samples (``python -m mpf_train.rh_calibrate
             --density-sigma --steps 8``, record in ``docs/calibration/rh_density_sigma.json``).
     """
@@ -170,7 +178,7 @@ class RHPredictor(nn.Module):
     def __init__(
         self,
         hierarchy: RuleHierarchy | str | Mapping | Sequence | None = None,
-        temperature: float = 0.3,
+        temperature: float = 0.326,
         learn_temperature: bool = True,
         num_lane_hypotheses: int = 2,
         route_depth: int = 6,
@@ -181,7 +189,7 @@ class RHPredictor(nn.Module):
         lane_heading_weight: float = 2.0,
         num_stages: int = 2,
         max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
+        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.0, 2.0),
         lane_changes: Sequence[int] = (-1, 0, 1),
         grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
         grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
@@ -202,13 +210,14 @@ class RHPredictor(nn.Module):
         brake_prior: float = 0.0,
         dedup_tolerance: float = 0.2,
         importance_weight: float = 1.0,
+        branch_prior: str | Mapping | None = "fitted",
         smooth_reward: bool = False,
         train_smooth_reward: bool = True,
         gumbel_temperature: float = 1.0,
         stl_approx: str = "true",
         stl_temperature: float = 0.1,
-        density_sigma: float = 0.188,
-        density_sigma_rate: float = 0.986,
+        density_sigma: float = 0.175,
+        density_sigma_rate: float = 0.798,
         learn_density_sigma: bool = True,
     ):
         super().__init__()
@@ -244,6 +253,12 @@ class RHPredictor(nn.Module):
             dedup_tolerance=dedup_tolerance,
         )
         self.importance_weight = nn.Parameter(torch.tensor(float(importance_weight)))
+        if isinstance(branch_prior, str) and branch_prior not in ("fitted", "tree"):
+            raise ValueError(f"RHPredictor: branch_prior must be 'fitted', 'tree' or a mapping of weights, got {branch_prior!r}")
+        if branch_prior is None or branch_prior == "tree":
+            self.branch_prior = None
+        else:
+            self.branch_prior = BranchPrior(num_stages, FITTED if branch_prior == "fitted" else branch_prior)
         self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
         self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
         self.train_smooth_reward = train_smooth_reward
@@ -323,7 +338,7 @@ class RHPredictor(nn.Module):
         no_feasible = ~valid.any(-1)
         usable = self.usable_branches(tree)
         robustness, rewards, log_probs = self.distribution_from_raw(
-            raw, self.tree.normalised_importance(tree.importance), usable, rule_mask)
+            raw, self.prior(tree, route, batch), usable, rule_mask)
 
         self.agents_seen += B
         self.lane_free_count += lane_free.sum()
@@ -335,6 +350,14 @@ class RHPredictor(nn.Module):
             robustness=robustness, rule_mask=rule_mask, lane_free=lane_free, no_feasible=no_feasible, off_map=off_map,
             rule_names=self.hierarchy.names, route=route, tree=tree, dt=float(batch.dt),
         )
+
+    def prior(self, tree: TrajectoryTree, route: Route, batch: AgentBatch) -> Tensor:
+        """``I [B, K]`` in ``[0, 1]``, the prior among branches of equal rank: the fitted
+        :class:`models.branch_prior.BranchPrior` (default), or the tree's hand-set importance
+        normalised (``branch_prior="tree"``)."""
+        if self.branch_prior is None:
+            return self.tree.normalised_importance(tree.importance)
+        return self.branch_prior(self.tree, tree, route, batch)
 
     @staticmethod
     def usable_branches(tree: TrajectoryTree) -> Tensor:

@@ -57,6 +57,8 @@ from geometry.polyline import project_to_polyline
 from models.lane_route import Route
 
 FIXED_CONSTANT, FIXED_BRAKE, LANE, GRID = range(4)  # terminal kinds
+CANDIDATE_FEATURES = ("constant", "brake", "lane", "grid", "accel", "accel_sq", "lane_change", "other_route",
+                      "grid_offset", "grid_heading")  # columns of SplineTree.candidate_features
 
 
 @dataclass
@@ -184,6 +186,31 @@ class SplineTree:
 
     def num_candidates(self, num_hypotheses: int) -> int:
         return 2 + num_hypotheses * self.lane_accel.numel() + self.grid_offset.numel()
+
+    def candidate_features(self, num_hypotheses: int, device=None) -> Tensor:
+        """``[C, len(CANDIDATE_FEATURES)]`` what each candidate terminal of a node is, in the
+        candidate order of :meth:`_candidates` (the index ``TrajectoryTree.candidate`` holds):
+        one-hot kind (constant, brake, lane, grid), its acceleration (m/s^2: 0, ``brake_decel``,
+        the lane or grid acceleration) and its square, ``|lane change|`` (lanes), whether the lane
+        terminal follows another route hypothesis than the first, ``|lateral offset|`` (m) and
+        ``|heading change|`` (rad) of grid terminals. ``num_hypotheses = 0``: no lane terminals."""
+        Cl, G = self.lane_accel.numel(), self.grid_offset.numel()
+        H = int(num_hypotheses)
+        out = torch.zeros(2 + H * Cl + G, len(CANDIDATE_FEATURES))
+        out[0, 0] = 1.0
+        out[1, 1], out[1, 4] = 1.0, self.brake_decel
+        lane = slice(2, 2 + H * Cl)
+        out[lane, 2] = 1.0
+        out[lane, 4] = self.lane_accel.repeat(H)
+        out[lane, 6] = self.lane_change.abs().float().repeat(H)
+        out[lane, 7] = (torch.arange(H) > 0).float().repeat_interleave(Cl)
+        grid = slice(2 + H * Cl, None)
+        out[grid, 3] = 1.0
+        out[grid, 4] = self.grid_accel
+        out[grid, 8] = self.grid_offset.abs()
+        out[grid, 9] = self.grid_heading.abs()
+        out[:, 5] = out[:, 4] ** 2
+        return out.to(device)
 
     def _candidates(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float):
         """Terminal states of every node: ``p [B, N, 2]``, ``h, v [B, N]`` -> end position
@@ -466,4 +493,4 @@ class SplineTree:
         )
 
 
-__all__ = ["SplineTree", "TrajectoryTree", "hermite_basis", "FIXED_CONSTANT", "FIXED_BRAKE", "LANE", "GRID"]
+__all__ = ["SplineTree", "TrajectoryTree", "hermite_basis", "CANDIDATE_FEATURES", "FIXED_CONSTANT", "FIXED_BRAKE", "LANE", "GRID"]

@@ -45,6 +45,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--samples", type=int, default=4096)
     ap.add_argument("--importance", action="store_true", help="fit the prior share (importance_weight) too")
     ap.add_argument("--scales", action="store_true", help="fit the rule scales too")
+    ap.add_argument("--prior", action="store_true", help="fit the branch prior's weights too (models.branch_prior)")
+    ap.add_argument("--objective", default="nll", choices=["nll", "metrics"],
+                    help="nll: likelihood of the closest branch; metrics: expected ADE + beta x expected minADE")
+    ap.add_argument("--beta", type=float, default=3.0, help="with --objective metrics: weight of the expected minADE")
+    ap.add_argument("--num-samples", type=int, default=20, help="with --objective metrics: N of the minADE")
     ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="an RHPredictor argument for the calibrated model (repeatable), e.g. num_lane_hypotheses=2")
@@ -63,18 +68,22 @@ def main(argv: list[str] | None = None) -> dict:
     if args.density_sigma:
         fit = fit_density_sigma(model, batch, steps=args.steps)
     else:
-        fit = calibrate(model, batch, importance=args.importance, scales=args.scales, max_iter=args.max_iter)
+        fit = calibrate(model, batch, importance=args.importance, scales=args.scales, prior=args.prior,
+                        objective=args.objective, beta=args.beta, num_samples=args.num_samples, max_iter=args.max_iter)
     print(json.dumps(fit))
     now = datetime.datetime.now(datetime.timezone.utc)
     record = {
         "fit": fit,
         "loss": ({"name": "mean log-likelihood of the observed positions (higher is better)",
                   "before": fit["log_lik_before"], "after": fit["log_lik_after"]} if args.density_sigma else
-                 {"name": "mean NLL of the closest valid branch under the Boltzmann distribution",
-                  "before": fit["nll_before"], "after": fit["nll_after"]}),
+                 {"name": ("mean NLL of the closest valid branch under the Boltzmann distribution"
+                           if args.objective == "nll" else
+                           f"expected mean ADE + {args.beta} x expected minADE of {args.num_samples} samples (m)"),
+                  "before": fit["loss_before"], "after": fit["loss_after"]}),
         "fitted": (["density_sigma"] + (["density_sigma_rate"] if args.steps > 1 else [])) if args.density_sigma else
                   (["temperature"] + (["importance_weight"] if args.importance else [])
-                   + ([f"scale_{r.name}" for r in model.hierarchy.rules] if args.scales else [])),
+                   + ([f"scale_{r.name}" for r in model.hierarchy.rules] if args.scales else [])
+                   + (["branch_prior"] if args.prior else [])),
         "store": Path(args.store).name, "split": args.split, "samples": len(batch),
         "settings": settings, "hierarchy": args.hierarchy or "rules.hierarchy.DEFAULT_RULES",
         "argv": argv_list,

@@ -102,14 +102,15 @@ class _RHTail(nn.Module):
     """log p(y) of the RH predictor from a fixed plan (tree, raw robustness): the part of
     ``log_prob`` every parameter enters (the tree and the STL signals depend on the data only)."""
 
-    def __init__(self, rh: RHPredictor, raw, importance, usable, rule_mask, trajectories, future, mask, dt):
+    def __init__(self, rh: RHPredictor, raw, plan, usable, rule_mask, trajectories, future, mask, dt):
         super().__init__()
         self.rh = rh
-        self.inputs = (raw, importance, usable, rule_mask)
+        self.raw, self.plan, self.usable, self.rule_mask = raw, plan, usable, rule_mask
         self.trajectories, self.future, self.mask, self.dt = trajectories, future, mask, dt
 
     def forward(self):
-        _, _, log_probs = self.rh.distribution_from_raw(*self.inputs, smooth=True)
+        importance = self.rh.prior(*self.plan)  # the fitted branch prior: its weights are parameters
+        _, _, log_probs = self.rh.distribution_from_raw(self.raw, importance, self.usable, self.rule_mask, smooth=True)
         T = self.future.shape[-2]
         covs = isotropic_cov(self.rh.density_spread(T, self.dt))
         density = TrajectoryMixture(log_probs, self.trajectories[..., :T, :2], covs.expand(1, 1, T, 2, 2))
@@ -127,14 +128,15 @@ def test_gradcheck_rh_log_prob():
     rule_mask = dist.rule_mask
     d = lambda t: t.double()  # noqa: E731
     rh = rh.double()
-    wrap = _RHTail(rh, d(raw), d(rh.tree.normalised_importance(tree.importance)), usable, rule_mask, d(dist.trajectories), d(batch.fut[..., :2]),
+    wrap = _RHTail(rh, d(raw), (tree, route, batch), usable, rule_mask, d(dist.trajectories), d(batch.fut[..., :2]),
                    batch.fut_mask, float(batch.dt))
     # the tail reproduces log_prob (same plan, the smooth reward of training mode)
     with torch.no_grad():
         torch.testing.assert_close(wrap().float(), RHPredictor().train().log_prob(batch, batch.fut[..., :2], batch.fut_mask),
                                    atol=1e-3, rtol=1e-4)
     names = ["rh.log_zeta", "rh.importance_weight", "rh.log_density_sigma", "rh.log_density_sigma_rate",
-             "rh.hierarchy.rules.0.log_scale", "rh.hierarchy.rules.1.log_scale", "rh.hierarchy.rules.3.log_scale"]
+             "rh.hierarchy.rules.0.log_scale", "rh.hierarchy.rules.1.log_scale", "rh.hierarchy.rules.3.log_scale",
+             "rh.branch_prior.stage_weights", "rh.branch_prior.accel_interactions", "rh.branch_prior.bias"]
     params = dict(wrap.named_parameters())
     # the prior share is clamped to [0, 1] and defaults to its bound 1, where the clamp has no
     # two-sided derivative: check the gradients at an interior value

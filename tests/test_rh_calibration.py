@@ -18,7 +18,7 @@ def test_closest_branch_and_calibration_lowers_the_nll():
     err = (dist.trajectories[..., :2] - b.fut[:, None, :, :2]).norm(dim=-1).mean(-1).masked_fill(~dist.valid, 1e9)
     assert torch.equal(target, err.argmin(-1)) and has.all()
     out = calibrate(model, b, importance=True, scales=True, max_iter=30)
-    assert out["nll_after"] < out["nll_before"]
+    assert out["loss_after"] < out["loss_before"]
     assert torch.isclose(model.zeta, torch.tensor(out["temperature"]), rtol=1e-5)
     assert torch.isclose(model.importance_weight, torch.tensor(out["importance_weight"]))
     # the fitted model's own NLL of the closest branch (in evaluation mode: the exact reward the
@@ -27,7 +27,7 @@ def test_closest_branch_and_calibration_lowers_the_nll():
     with torch.no_grad():
         dist = model.branch_distribution(b)
     nll = -dist.log_probs.gather(1, target[:, None]).mean()
-    assert abs(float(nll) - out["nll_after"]) < 1e-3
+    assert abs(float(nll) - out["loss_after"]) < 1e-3
 
 
 def test_calibration_command_line(tmp_path, capsys):
@@ -47,7 +47,7 @@ def test_calibration_command_line(tmp_path, capsys):
     # the record: values, loss, data, split, date and command, as written
     record = json.loads(record_path.read_text())
     assert record == returned and record["fit"] == out
-    assert record["loss"]["before"] == out["nll_before"] and record["loss"]["after"] == out["nll_after"]
+    assert record["loss"]["before"] == out["loss_before"] and record["loss"]["after"] == out["loss_after"]
     assert record["fitted"] == ["temperature", "importance_weight"] and record["settings"] == {"num_lane_hypotheses": 2}
     assert record["store"] == store.path.name and record["split"] == "train" and record["samples"] == 48
     assert record["argv"] == argv and record["command"].startswith("python -m mpf_train.rh_calibrate --store ")
@@ -69,11 +69,18 @@ def test_shipped_defaults_cite_their_calibration_record():
     text = (root / "configs/predictor/rh.yaml").read_text()
     cfg = yaml.safe_load(text)
     cited = sorted(set(re.findall(r"docs/calibration/[\w.-]+\.json", text)))
-    assert "docs/calibration/rh_boltzmann.json" in cited and "docs/calibration/rh_density_sigma.json" in cited
+    assert {"docs/calibration/rh_boltzmann.json", "docs/calibration/rh_density_sigma.json",
+            "docs/calibration/rh_branch_prior.json"} <= set(cited)
     boltzmann = json.loads((root / "docs/calibration/rh_boltzmann.json").read_text())
-    for key in ("importance_weight",):
-        assert cfg[key] == pytest.approx(boltzmann["fit"][key], abs=5e-3), key
-    for key, value in boltzmann["settings"].items():
+    assert cfg["importance_weight"] == pytest.approx(boltzmann["fit"]["importance_weight"], abs=5e-3)
+    prior = json.loads((root / "docs/calibration/rh_branch_prior.json").read_text())
+    assert prior["split"] == "train" and prior["fit"]["objective"] == "metrics"
+    assert cfg["temperature"] == pytest.approx(prior["fit"]["temperature"], abs=5e-3)
+    assert cfg["branch_prior"] == "fitted" and cfg["importance_weight"] == prior["fit"]["importance_weight"]
+    from models.branch_prior import FITTED
+
+    assert FITTED == prior["fit"]["branch_prior"]
+    for key, value in prior["settings"].items():  # the tree it was fitted with is the shipped one
         assert cfg[key] == value, key
     density = json.loads((root / "docs/calibration/rh_density_sigma.json").read_text())
     for key in ("density_sigma", "density_sigma_rate"):

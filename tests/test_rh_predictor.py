@@ -273,12 +273,36 @@ def test_sample_api_and_boltzmann_frequencies(model):
     canonical = torch.cdist(flat, flat).argmin(-1)  # [B, K]
     pooled = torch.zeros_like(probs).scatter_add_(1, canonical, probs)
     assert 0.5 * (freq - pooled).abs().sum(-1).max() < 0.05  # total variation; 20,000 draws (about 0.02 measured; 0.6 against uniform)
-    # (R + lambda (2 I - 1 - mean rho)) / zeta, I the tree prior normalised to [0, 1]
+    # (R + lambda (2 I - 1 - mean rho)) / zeta, I the fitted prior: sigmoid of a per-leaf score,
+    # here summed leaf by leaf and stage by stage from the shipped weights
+    from models.branch_prior import FITTED, BranchPrior
+    from models.spline_tree import CANDIDATE_FEATURES
+
     lam = float(model.importance_weight)
-    unit = (dist.tree.importance - 2 * -0.5) / (2 * 3.0 - 2 * -0.5)  # terminal priors span -0.5 .. 3
+    route = dist.route
+    table = model.tree.candidate_features(route.num_hypotheses).tolist()
+    x = BranchPrior.agent_features(b, route).tolist()
+    unit = torch.zeros_like(probs)
+    for i in range(unit.shape[0]):
+        for k in range(unit.shape[1]):
+            z = FITTED["bias"]
+            for st, c in enumerate(dist.tree.candidate[i, k].tolist()):
+                z += sum(w * f for w, f in zip(FITTED["stage_weights"][st], table[c]))
+                z += table[c][CANDIDATE_FEATURES.index("accel")] * sum(
+                    u * a for u, a in zip(FITTED["accel_interactions"][st], x[i]))
+            unit[i, k] = 1.0 / (1.0 + math.exp(-z))
     energy = (dist.rewards + lam * (2 * unit - 1 - dist.robustness.mean(-1))) / model.zeta
     expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)
+    # branch_prior="tree": I the tree's hand-set importance normalised to [0, 1]
+    tree_model = RHPredictor(branch_prior="tree")
+    with torch.no_grad():
+        dt_ = tree_model.branch_distribution(b)
+    lo, hi = -0.5, 3.0  # terminal priors: the grid's lowest 1 - 0.3 - 0.4 x 1.5 - 2 x 0.3, the constant's 3
+    unit = (dt_.tree.importance - 2 * lo) / (2 * hi - 2 * lo)
+    energy = (dt_.rewards + lam * (2 * unit - 1 - dt_.robustness.mean(-1))) / tree_model.zeta
+    expected = torch.softmax(energy.masked_fill(~dt_.valid, -math.inf), -1)
+    assert torch.allclose(dt_.log_probs.exp(), expected, atol=1e-6)
     # importance_weight = 0: the paper's softmax(R / zeta)
     paper = RHPredictor(importance_weight=0.0)
     with torch.no_grad():

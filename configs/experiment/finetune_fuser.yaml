@@ -3,7 +3,7 @@
 # log-likelihood of the ground-truth futures under the fused mixture, -log sum_m b_m p_m(y), on
 # windows of the training episodes (the belief carried over each window from b0), plus the
 # learned predictor's own loss as a regulariser, backpropagated into the learned predictor, the
-# RH temperature / importance weight / rule scales / density spread and the fuser's eta / gamma /
+# RH temperature / importance weight / branch prior / rule scales / density spread and the fuser's eta / gamma /
 # scale of Gamma. Starts from the learned weights of a train_learned checkpoint:
 #   python train.py experiment=finetune_fuser model.learned_init=logs/.../checkpoints/last.ckpt
 # Freeze groups with model.train_groups=[fuser] (etc.); resume with ckpt_path=.../last.ckpt.

@@ -14,9 +14,8 @@ defaults:
 _target_: models.rh_predictor.RHPredictor
 _convert_: all
 
-temperature: 0.3            # Boltzmann zeta (learnable). Chosen on the train split for the mean ADE; the maximum-likelihood
-                            # fit (2.12, docs/calibration/rh_boltzmann.json) spreads the mass over the coarse tree
-                            # (val at 2.3: mean ADE 2.67 m against 2.34 m at 0.3, minADE 1.18 against 1.20)
+temperature: 0.326          # Boltzmann zeta (learnable), fitted with the branch prior (below) on the train split:
+                            # docs/calibration/rh_branch_prior.json
 learn_temperature: true
 num_lane_hypotheses: 2      # 1 = the paper; > 1 plans along the branches at forks ahead (successors by heading
                             # continuity). Val, 200 episodes: 1 / 2 / 3 give ADE 2.319 / 2.341 / 2.340 m, minADE
@@ -29,7 +28,9 @@ lane_max_heading: 0.8       # rad, lanes misoriented by more are out of reach
 lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |heading diff|
 num_stages: 2
 max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
-lane_accels: [-1.0, -0.5, 0.0, 0.5, 1.0]        # m/s^2 (the reference tree: -1, 0, 1)
+lane_accels: [-3.0, -1.5, -0.5, 0.0, 0.5, 1.0, 2.0]  # m/s^2 (the reference tree: -1, 0, 1). Chosen on train by the
+                            # fitted objective (below; 4.76 m against 4.89 for [-3, -1.5, -0.5, 0, 0.5, 1.5] and 5.58
+                            # for the former [-1, -0.5, 0, 0.5, 1]): real traffic brakes harder than 1 m/s^2 at junctions
 lane_changes: [-1, 0, 1]    # lane terminals in the adjacent lane on the right (-1), the followed one, on the left (1): at
                             # the lane centres from the batch's lane map (lane widths), none where there is no such lane
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
@@ -51,15 +52,18 @@ heading_penalty: 2.0
 lane_change_penalty: 0.8     # prior cost of a lane change
 brake_prior: 0.0            # importance of the hard brake: an emergency option, below the nominal terminals
 dedup_tolerance: 0.2        # m, sibling segments this close are kept once (no weight by multiplicity)
-importance_weight: 1.0      # prior share lambda in [0, 1]: R' = R + lambda (2 I - 1 - mean rho), I the tree prior in [0, 1],
-                            # p ~ exp(R' / zeta); never reorders ranks; 0 = the paper's softmax(R / zeta). ML fit on train
-                            # (at its bound): docs/calibration/rh_boltzmann.json
+importance_weight: 1.0      # prior share lambda in [0, 1]: R' = R + lambda (2 I - 1 - mean rho), I the branch prior in
+                            # [0, 1], p ~ exp(R' / zeta); never reorders ranks; 0 = the paper's softmax(R / zeta). 1 is the
+                            # bound, where the ML fit with the tree prior ended: docs/calibration/rh_boltzmann.json
+branch_prior: fitted        # I: fitted (models/branch_prior.py: log-linear in the branch's terminals and the agent's
+                            # acceleration, limit gap, standstill; weights fitted on train for expected mean ADE + 3 x
+                            # expected minADE@20: docs/calibration/rh_branch_prior.json) | tree (the hand-set importance)
 smooth_reward: false        # smooth step in the reward (gradients through the step)
 train_smooth_reward: true   # the smooth step whenever the module trains (fine-tuning), the exact one in evaluation
 gumbel_temperature: 1.0     # differentiable sampling
 stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
-density_sigma: 0.188        # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
-density_sigma_rate: 0.986   # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
+density_sigma: 0.175        # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
+density_sigma_rate: 0.798   # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
                             # fit over 4 s on 4,096 train samples: docs/calibration/rh_density_sigma.json
 learn_density_sigma: true
