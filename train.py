@@ -2,6 +2,8 @@
 import hydra
 from omegaconf import DictConfig
 
+import mpf_train  # noqa: F401  (registers the ${mpf_cwd:} resolver the paths config uses)
+
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig):

@@ -1,1 +1,12 @@
-"""The training / evaluation framework: data sources, store, DataModule, LightningModules."""
+"""The training / evaluation framework: data sources, store, DataModule, LightningModules.
+
+Importing the package registers the ``${mpf_cwd:}`` config resolver (the absolute working
+directory at resolution time), which ``configs/paths/default.yaml`` uses as the default
+project root: unlike ``${hydra:runtime.cwd}`` it resolves before Hydra's config is set, which a
+multirun's sweep directory (``hydra.sweep.dir`` under ``paths.log_dir``) needs.
+"""
+import os
+
+from omegaconf import OmegaConf
+
+OmegaConf.register_new_resolver("mpf_cwd", os.getcwd, replace=True)

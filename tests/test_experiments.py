@@ -210,23 +210,30 @@ def test_evaluate_without_a_learned_predictor_needs_no_checkpoint(tmp_path):
 
 def test_eta_sweep_runs_and_collects(tmp_path):
     """hparams_search=eta_sweep composes; a two-job multirun (eta 0.1 and 1.0) through hydra's
-    local launcher, then the collector builds the MDB table."""
+    local launcher, then the collector builds the MDB table. Run as the README runs it: the
+    default paths (project root = the working directory) and the default sweep folder under
+    logs/ (a root taken from ${hydra:runtime.cwd} cannot resolve the sweep folder: a multirun
+    failed before its first job)."""
+    import os
     import subprocess
     import sys
 
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, str(root / "train.py"), "experiment=evaluate", "hparams_search=eta_sweep", "model.learned=null",
            "model.fused=[rh,cv]", *TINY_DATA, "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=10",
-           "model.fuser.eta=0.1,1.0", "model.fuser.update=likelihood", "model.fuser.performance_metric.scale=1.0", f"paths.root_dir={tmp_path}",
-           "hydra.sweep.dir=" + str(tmp_path / "sweep")]
-    proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+           "model.fuser.eta=0.1,1.0", "model.fuser.update=likelihood", "model.fuser.performance_metric.scale=1.0"]
+    env = {k: v for k, v in os.environ.items() if k != "MPF_ROOT"}
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    sweeps = list((tmp_path / "logs" / "evaluate" / "multiruns").iterdir())
+    assert len(sweeps) == 1 and (tmp_path / "data" / "store").is_dir()  # data and logs under the working directory
     from mpf_train.sweep import main as collect
 
-    rows = collect([str(tmp_path / "sweep")])
+    rows = collect([str(sweeps[0])])
     assert sorted(r["eta"] for r in rows) == ["0.1", "1.0"] and "update" not in rows[0]  # only swept keys
     assert all(r["split"] == "val" and r["mdb_all"] >= 0 for r in rows)
-    assert (tmp_path / "sweep" / "sweep.md").read_text().count("\n") >= 4
+    assert (sweeps[0] / "sweep.md").read_text().count("\n") >= 4
 
 
 def test_evaluate_is_byte_identical_with_0_and_2_workers(tmp_path):
