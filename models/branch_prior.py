@@ -26,7 +26,10 @@ other route hypothesis, grid offset and heading change), ``a(c)`` its accelerati
 
 so that an agent that is braking, below the limit or standing gets the accelerations that fit.
 ``stage_weights [S, F]``, ``accel_interactions [S, A]`` and ``bias`` are parameters (fine-tuning
-moves them). The shipped values :data:`FITTED` come from :func:`models.rh_calibration.calibrate`
+moves them). The four kind columns of a stage sum to 1, so ``bias`` and a constant shift of one
+stage's kind weights are the same score: the fitted numbers are one of a family of equal priors
+(compare scores, not single weights). Checkpoints written before this module existed load with
+the shipped weights (a warning says so). The shipped values :data:`FITTED` come from :func:`models.rh_calibration.calibrate`
 (``prior=True``) on the training split, record ``docs/calibration/rh_branch_prior.json``.
 """
 from __future__ import annotations
@@ -101,14 +104,19 @@ class BranchPrior(nn.Module):
         self.bias = nn.Parameter(torch.tensor(float(weights.get("bias") or 0.0)))
 
     @staticmethod
-    def agent_features(batch: AgentBatch, route: Route) -> Tensor:
-        """``x [B, len(AGENT_FEATURES)]`` (see the module doc)."""
+    def agent_features(batch: AgentBatch, route: Route | None) -> Tensor:
+        """``x [B, len(AGENT_FEATURES)]`` (see the module doc); without a route (or for lane-free
+        agents, or an unknown speed limit) the limit gap is 0."""
         last = batch.hist[..., -1, :].float()
         observed = batch.hist_mask[..., -1]
         accel = torch.where(observed, torch.nan_to_num(last[..., 4]), torch.zeros_like(last[..., 4])).clamp(-6.0, 6.0)
         speed = torch.nan_to_num(batch.current_speed.float())
-        limit = torch.nan_to_num(route.speed_limit[:, 0, 0].float())
-        gap = torch.where(route.lane_free, torch.zeros_like(speed), ((limit - speed) / 5.0).clamp(-2.0, 2.0))
+        if route is None:
+            gap = torch.zeros_like(speed)
+        else:
+            limit = route.speed_limit[:, 0, 0].float().to(speed.device)
+            known = torch.isfinite(limit) & ~route.lane_free.to(speed.device)
+            gap = torch.where(known, ((torch.nan_to_num(limit) - speed) / 5.0).clamp(-2.0, 2.0), torch.zeros_like(speed))
         return torch.stack((accel, gap, (speed < 1.0).to(speed.dtype)), -1)
 
     def score(self, candidate_features: Tensor, leaf_candidates: Tensor, agent: Tensor) -> Tensor:
@@ -120,10 +128,7 @@ class BranchPrior(nn.Module):
         """``I [B, K]`` in ``(0, 1)`` for ``tree`` (grown by ``tree_builder`` along ``route``)."""
         H = route.num_hypotheses if route is not None else 0
         feats = tree_builder.candidate_features(H, device=tree.candidate.device)
-        if route is None:
-            agent = torch.zeros(tree.candidate.shape[0], len(AGENT_FEATURES), device=feats.device)
-        else:
-            agent = self.agent_features(batch, route).to(feats.device)
+        agent = self.agent_features(batch, route).to(feats.device)
         return torch.sigmoid(self.score(feats, tree.candidate, agent))
 
 

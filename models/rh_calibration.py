@@ -1,23 +1,27 @@
-"""Calibrating the RH predictor's Boltzmann distribution by maximum likelihood.
+"""Calibrating the RH predictor's Boltzmann distribution on training data.
 
-The target of every agent is the valid tree branch closest to its ground truth (ADE over the
-observed future steps; the tree is fixed, so this is a classification over the ``K`` branches).
-:func:`calibrate` minimises the mean negative log-likelihood of that branch under
-the predictor's own logits (:func:`models.rh_predictor.branch_logits`, one function for both)
-over ``log zeta`` (always), the prior share ``lambda`` in ``[0, 1]`` (``importance_weight``,
-optional, fitted through its logit) and the rules' ``log_scale`` (optional). The
-tree, route and per-step rule signals are computed once; only the robustness, the reward and
-the softmax are re-evaluated per iteration, with the reward the predictor evaluates with (the
-exact step unless ``smooth_reward``; fine-tuning trains with the smooth one).
+The tree, route and per-step rule signals are computed once; only the robustness, the reward,
+the branch prior and the softmax are re-evaluated per iteration (with the reward the predictor
+evaluates with: the exact step unless ``smooth_reward``; fine-tuning trains with the smooth one),
+through the predictor's own logits (:func:`models.rh_predictor.branch_logits` and
+:func:`models.branch_prior.prior_logit`, one function each for both). :func:`calibrate` fits
+``log zeta`` (always), the prior share ``lambda`` in ``[0, 1]`` (``importance_weight``,
+optional, through its logit), the rules' ``log_scale`` (optional) and the fitted branch prior's
+weights (optional), for one of two objectives:
+
+- ``nll``: maximum likelihood of the valid branch closest to each agent's ground truth (ADE
+  over the observed future steps; a classification over the ``K`` branches);
+- ``metrics``: the expected mean ADE plus ``beta`` times the expected minADE of ``N`` i.i.d.
+  samples (:func:`expected_min_error`), the displacement figures the evaluation reports.
 
 Calibrate on the TRAINING split only (the command line lives in ``mpf_train.rh_calibrate``,
-since it reads the store)::
+since it reads the store; it writes a record of the fit)::
 
     python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --split train --samples 4096 \
-        [--importance] [--scales]
+        [--importance] [--scales] [--prior --objective metrics --beta 3 --num-samples 20]
 
-prints one JSON line with the fitted values (put them into ``configs/predictor/rh.yaml`` and
-``configs/rules/*.yaml``).
+prints one JSON line with the fitted values (put them into ``configs/predictor/rh.yaml``,
+``configs/rules/*.yaml`` and :data:`models.branch_prior.FITTED`).
 
 :func:`fit_density_sigma` fits the spread of the Gaussian around each branch in the predictor's
 density (``density_sigma``) by maximum likelihood of the observed positions over the first
@@ -63,7 +67,10 @@ def expected_min_error(probs: Tensor, errors: Tensor, num_samples: int) -> Tenso
     """``E[min_j e_(k_j)] [B]`` over ``num_samples`` i.i.d. draws ``k_j ~ probs [B, K]`` of the
     per-branch errors ``errors [B, K]`` (the expected minADE / minFDE of ``num_samples`` samples;
     differentiable in ``probs``): with the branches sorted by error and ``F_j`` the mass of the
-    ``j`` best, ``P(min = e_(j)) = (1 - F_(j-1))^N - (1 - F_j)^N``."""
+    ``j`` best, ``P(min = e_(j)) = (1 - F_(j-1))^N - (1 - F_j)^N``. ``probs`` must sum to 1
+    per row (a softmax); branches without mass never count."""
+    if int(num_samples) < 1:
+        raise ValueError(f"expected_min_error: num_samples must be >= 1, got {num_samples}")
     e = torch.where(probs > 0, errors, torch.full_like(errors, torch.finfo(errors.dtype).max))
     order = e.argsort(-1)
     e_sorted, p_sorted = errors.gather(-1, order), probs.gather(-1, order)

@@ -107,8 +107,9 @@ def branch_logits(hierarchy: RuleHierarchy, robustness: Tensor, rewards: Tensor,
     ``usable [B, K]`` branches, ``-inf`` elsewhere.
 
     ``robustness [B, K, n]`` squashed, ``rewards [B, K]`` eq. (1) on it (``rule_mask`` the
-    rules in force, ``[B, 1, n]`` or ``None``), ``importance [B, K]`` the tree prior normalised to
-    ``[0, 1]`` (:meth:`SplineTree.normalised_importance`), ``zeta`` the temperature and
+    rules in force, ``[B, 1, n]`` or ``None``), ``importance [B, K]`` the branch prior ``I`` in
+    ``[0, 1]`` (:meth:`RHPredictor.prior`: the fitted :class:`models.branch_prior.BranchPrior` or
+    :meth:`SplineTree.normalised_importance`), ``zeta`` the temperature and
     ``prior_share`` ``lambda``, clamped to ``[0, 1]``.
 
     The prior takes the share ``lambda`` of the reward's bounded tail: ``R' = sum_i a^(n-i+1)
@@ -257,6 +258,10 @@ class RHPredictor(nn.Module):
             raise ValueError(f"RHPredictor: branch_prior must be 'fitted', 'tree' or a mapping of weights, got {branch_prior!r}")
         if branch_prior is None or branch_prior == "tree":
             self.branch_prior = None
+        elif branch_prior == "fitted" and num_stages != len(FITTED["stage_weights"]):
+            raise ValueError(f"RHPredictor: the shipped fitted branch prior is for {len(FITTED['stage_weights'])} stages, "
+                             f"got num_stages={num_stages}: use branch_prior='tree', a mapping of weights, or refit "
+                             "(python -m mpf_train.rh_calibrate --prior)")
         else:
             self.branch_prior = BranchPrior(num_stages, FITTED if branch_prior == "fitted" else branch_prior)
         self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
@@ -268,6 +273,22 @@ class RHPredictor(nn.Module):
         self.register_buffer("lane_free_count", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("no_feasible_count", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("off_map_count", torch.zeros((), dtype=torch.long), persistent=False)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):
+        # checkpoints written before the fitted branch prior existed have no branch_prior.* entries:
+        # they keep this module's (shipped) prior weights, with a warning, instead of failing to load
+        names = ("stage_weights", "accel_interactions", "bias")
+        if self.branch_prior is not None and not any(k.startswith(prefix + "branch_prior.") for k in state_dict):
+            if any(k.startswith(prefix) for k in state_dict):
+                import warnings
+
+                warnings.warn("RHPredictor: the checkpoint has no branch prior weights (written before "
+                              "models/branch_prior.py): keeping the shipped ones", stacklevel=2)
+                for n in names:
+                    state_dict[prefix + "branch_prior." + n] = getattr(self.branch_prior, n).detach().clone()
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)
 
     @property
     def zeta(self) -> Tensor:

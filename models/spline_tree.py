@@ -193,7 +193,15 @@ class SplineTree:
         one-hot kind (constant, brake, lane, grid), its acceleration (m/s^2: 0, ``brake_decel``,
         the lane or grid acceleration) and its square, ``|lane change|`` (lanes), whether the lane
         terminal follows another route hypothesis than the first, ``|lateral offset|`` (m) and
-        ``|heading change|`` (rad) of grid terminals. ``num_hypotheses = 0``: no lane terminals."""
+        ``|heading change|`` (rad) of grid terminals. ``num_hypotheses = 0``: no lane terminals.
+        Built once per (hypotheses, device) and cached (the candidates are fixed at construction)."""
+        key = (int(num_hypotheses), str(torch.device(device) if device is not None else "cpu"))
+        cache = self.__dict__.setdefault("_feature_cache", {})
+        if key not in cache:
+            cache[key] = self._candidate_features(int(num_hypotheses)).to(device)
+        return cache[key]
+
+    def _candidate_features(self, num_hypotheses: int) -> Tensor:
         Cl, G = self.lane_accel.numel(), self.grid_offset.numel()
         H = int(num_hypotheses)
         out = torch.zeros(2 + H * Cl + G, len(CANDIDATE_FEATURES))
@@ -210,7 +218,7 @@ class SplineTree:
         out[grid, 8] = self.grid_offset.abs()
         out[grid, 9] = self.grid_heading.abs()
         out[:, 5] = out[:, 4] ** 2
-        return out.to(device)
+        return out
 
     def _candidates(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float):
         """Terminal states of every node: ``p [B, N, 2]``, ``h, v [B, N]`` -> end position

@@ -9,6 +9,13 @@ record, copied to ``docs/calibration/``.
 
     python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --importance \\
         --set num_lane_hypotheses=2 --out docs/calibration/rh_boltzmann.json
+    python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --prior --objective metrics \\
+        --beta 3 --num-samples 20 --out docs/calibration/rh_branch_prior.json
+    python -m mpf_train.rh_calibrate --store data/store/cologne8-XXXX --density-sigma --steps 8 \\
+        --out docs/calibration/rh_density_sigma.json
+
+Each record also holds the values before the fit (``start``: the fit is local) and the tree it
+was made with (``model``).
 """
 from __future__ import annotations
 
@@ -38,6 +45,26 @@ def _settings(pairs: list[str]) -> dict:
     return out
 
 
+def _state(model: RHPredictor) -> dict:
+    """The values a calibration can move, as they are now."""
+    out = {"temperature": model.zeta.item(), "importance_weight": model.importance_weight.item(),
+           "density_sigma": model.density_sigma.item(), "density_sigma_rate": model.density_sigma_rate.item()}
+    bp = model.branch_prior
+    out["branch_prior"] = "tree" if bp is None else {
+        "stage_weights": bp.stage_weights.detach().tolist(), "accel_interactions": bp.accel_interactions.detach().tolist(),
+        "bias": bp.bias.item()}
+    return out
+
+
+def _model_settings(model: RHPredictor) -> dict:
+    """The tree and route settings the fit was made with (the records must name the tree)."""
+    t = model.tree
+    return {"num_lane_hypotheses": model.num_lane_hypotheses, "num_stages": t.num_stages,
+            "max_children": list(t.max_children), "lane_accels": sorted(set(t.lane_accel.tolist())),
+            "lane_changes": sorted(set(t.lane_change.tolist())), "branch_prior": "tree" if model.branch_prior is None else "fitted",
+            "rules": model.hierarchy.names}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--store", required=True)
@@ -50,6 +77,10 @@ def main(argv: list[str] | None = None) -> dict:
                     help="nll: likelihood of the closest branch; metrics: expected ADE + beta x expected minADE")
     ap.add_argument("--beta", type=float, default=3.0, help="with --objective metrics: weight of the expected minADE")
     ap.add_argument("--num-samples", type=int, default=20, help="with --objective metrics: N of the minADE")
+    ap.add_argument("--temperature-init", type=float, default=None,
+                    help="the temperature the fit starts from (default: the settings' or the code default)")
+    ap.add_argument("--prior-init", default="zeros", choices=["zeros", "shipped"],
+                    help="with --prior: start from a zero prior (default; I = 0.5 everywhere) or the shipped weights")
     ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="an RHPredictor argument for the calibrated model (repeatable), e.g. num_lane_hypotheses=2")
@@ -62,9 +93,17 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     argv_list = list(argv) if argv is not None else sys.argv[1:]
     settings = _settings(args.set)
+    if args.objective == "metrics" and (args.beta < 0 or args.num_samples < 1):
+        raise SystemExit(f"--beta must be >= 0 and --num-samples >= 1, got {args.beta}, {args.num_samples}")
+    init = dict(settings)  # the model the fit starts from: the settings, a zero prior, a start temperature
+    if args.prior and args.prior_init == "zeros":
+        init.setdefault("branch_prior", {})  # the fit does not start from its own earlier result
+    if args.temperature_init is not None:
+        init["temperature"] = args.temperature_init
     ds = SampleDataset(Store.open(args.store).split(args.split))
     batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
-    model = RHPredictor(hierarchy=args.hierarchy, **settings)
+    model = RHPredictor(hierarchy=args.hierarchy, **init)
+    start = _state(model)
     if args.density_sigma:
         fit = fit_density_sigma(model, batch, steps=args.steps)
     else:
@@ -86,6 +125,8 @@ def main(argv: list[str] | None = None) -> dict:
                    + (["branch_prior"] if args.prior else [])),
         "store": Path(args.store).name, "split": args.split, "samples": len(batch),
         "settings": settings, "hierarchy": args.hierarchy or "rules.hierarchy.DEFAULT_RULES",
+        "start": start,  # the calibrated values before the fit (the fit is local: it depends on them)
+        "model": _model_settings(model),
         "argv": argv_list,
         "command": "python -m mpf_train.rh_calibrate " + " ".join(shlex.quote(a) for a in argv_list),
         "date": now.isoformat(timespec="seconds"),

@@ -35,28 +35,80 @@ def test_expected_min_error_equals_exact_enumeration():
 
 
 def test_candidate_features_describe_the_grown_terminals():
-    """Physical check of the feature table against the tree it indexes: the first stage's speed
-    change equals the feature's acceleration for lane and grid terminals (where the speed stays
-    positive), the kinds agree, and lane-change features sit only on lane terminals."""
+    """Physical check of the feature table against the tree it indexes, at the first stage's
+    end: the speed change equals the feature's acceleration (lane and grid terminals where the
+    speed stays positive); grid terminals sit at their lateral offset with their heading change
+    (agent frame, root heading 0); lane-change terminals end about a lane width off the followed
+    route, the others on it; the kinds agree with the tree's."""
+    from geometry.polyline import project_to_polyline
+
     b = make_synthetic_batch(12, seed=3, speed=torch.linspace(4.0, 15.0, 12))
     model = RHPredictor(branch_prior="tree")
     with torch.no_grad():
         route, tree, _ = model.plan(b)
+    col = CANDIDATE_FEATURES.index
     feats = model.tree.candidate_features(route.num_hypotheses)
     assert feats.shape == (model.tree.num_candidates(route.num_hypotheses), len(CANDIDATE_FEATURES))
+    assert torch.equal(feats[:, col("accel_sq")], feats[:, col("accel")] ** 2)
     f = feats[tree.candidate]  # [B, K, S, F]
-    for col, kind in ((0, FIXED_CONSTANT), (1, FIXED_BRAKE), (2, LANE), (3, GRID)):
-        assert torch.equal(f[..., col] == 1, tree.kinds == kind)
+    for c, kind in ((0, FIXED_CONSTANT), (1, FIXED_BRAKE), (2, LANE), (3, GRID)):
+        assert torch.equal(f[..., c] == 1, tree.kinds == kind)
     n0 = model.tree.stage_steps(b.horizon)[0]
     tau = n0 * float(b.dt)
     v0 = b.current_speed.float()[:, None]
     accel = (tree.speeds[:, :, n0 - 1] - v0) / tau
-    a = f[:, :, 0, CANDIDATE_FEATURES.index("accel")]
-    moving = (v0 + a * tau > 0.5) & tree.valid & (f[:, :, 0, 1] == 0)
+    f0 = f[:, :, 0]
+    a = f0[..., col("accel")]
+    moving = (v0 + a * tau > 0.5) & tree.valid & (f0[..., 1] == 0)
     assert moving.sum() > 50
     assert torch.allclose(accel[moving], a[moving], atol=0.05)
-    change = f[..., CANDIDATE_FEATURES.index("lane_change")]
-    assert (change[tree.kinds != LANE] == 0).all() and (change[tree.kinds == LANE] > 0).any()
+    end_xy, end_h = tree.positions[:, :, n0 - 1], tree.headings[:, :, n0 - 1]
+    grid = (tree.kinds[:, :, 0] == GRID) & tree.valid
+    assert grid.any()
+    assert torch.allclose(end_xy[..., 1][grid].abs(), f0[..., col("grid_offset")][grid], atol=1e-3)
+    assert torch.allclose(end_h[grid].abs(), f0[..., col("grid_heading")][grid], atol=1e-3)
+    lane = (tree.kinds[:, :, 0] == LANE) & tree.valid & (tree.hypothesis[:, :, 0] == 0)
+    change = f0[..., col("lane_change")]
+    lateral = project_to_polyline(end_xy, route.points[:, :1])[0][:, 0]  # [B, K] off hypothesis 0
+    assert (lane & (change == 1)).any() and (lane & (change == 0)).any()
+    assert (lateral[lane & (change == 1)].abs() > 2.5).all()
+    assert (lateral[lane & (change == 0)].abs() < 0.5).all()
+    assert (f[..., col("lane_change")][tree.kinds != LANE] == 0).all()
+
+
+def test_other_route_feature_follows_the_hypothesis_at_a_fork():
+    from tests.test_rh_predictor import _fork_batch
+
+    b = _fork_batch(9.0)
+    model = RHPredictor(branch_prior="tree", num_lane_hypotheses=2)
+    with torch.no_grad():
+        route, tree, _ = model.plan(b)
+    assert route.valid[0].tolist() == [True, True]
+    f = model.tree.candidate_features(route.num_hypotheses)[tree.candidate]
+    other = f[..., CANDIDATE_FEATURES.index("other_route")] == 1
+    lane = tree.kinds == LANE
+    assert torch.equal(other, lane & (tree.hypothesis > 0))
+    assert (other & tree.valid[..., None]).any()
+    accel = f[..., CANDIDATE_FEATURES.index("accel")]
+    assert set(accel[lane].unique().tolist()) <= set(model.tree.lane_accel.tolist())
+
+
+def test_agent_features_by_hand():
+    b = make_synthetic_batch(4, seed=2, speed=torch.tensor([0.5, 10.0, 20.0, 10.0]))
+    hist = b.hist.clone()
+    hist[:, -1, 4] = torch.tensor([1.0, -2.0, 9.0, float("nan")])
+    b = dataclasses.replace(b, hist=hist, lane_speed_limit=torch.full_like(b.lane_speed_limit, 15.0))
+    model = RHPredictor()
+    with torch.no_grad():
+        route, _, _ = model.plan(b)
+    x = BranchPrior.agent_features(b, route)
+    assert torch.allclose(x[:, 0], torch.tensor([1.0, -2.0, 6.0, 0.0]))  # clamped to 6, NaN -> 0
+    assert torch.allclose(x[:, 1], torch.tensor([2.0, 1.0, -1.0, 1.0]), atol=1e-2)  # (15 - v) / 5 clamped to +-2
+    assert x[:, 2].tolist() == [1.0, 0.0, 0.0, 0.0]
+    free = dataclasses.replace(route, valid=torch.zeros_like(route.valid))  # lane-free: no limit gap
+    assert (BranchPrior.agent_features(b, free)[:, 1] == 0).all()
+    assert torch.equal(BranchPrior.agent_features(b, None)[:, [0, 2]], x[:, [0, 2]])
+    assert (BranchPrior.agent_features(b, None)[:, 1] == 0).all()
 
 
 def test_any_prior_weights_keep_the_rank_order_and_stay_finite():
@@ -109,6 +161,9 @@ def test_bad_prior_settings_are_clear_errors():
         RHPredictor(branch_prior={"stage_weights": [[0.0] * 3]})
     with pytest.raises(ValueError, match="unknown keys"):
         RHPredictor(branch_prior={"weights": []})
+    with pytest.raises(ValueError, match="shipped fitted branch prior is for 2 stages"):
+        RHPredictor(num_stages=3, max_children=[4, 4, 4])
+    RHPredictor(num_stages=3, max_children=[4, 4, 4], branch_prior="tree")
     with pytest.raises(ValueError, match="fitted branch prior"):
         calibrate(RHPredictor(branch_prior="tree"), make_synthetic_batch(4), prior=True)
 
@@ -122,7 +177,7 @@ def test_metrics_calibration_lowers_its_loss_and_the_model_reproduces_it():
     model = RHPredictor(branch_prior={"bias": 0.0}).eval()
     out = calibrate(model, b, prior=True, objective="metrics", beta=2.0, num_samples=5, max_iter=20)
     assert out["loss_after"] < out["loss_before"]
-    assert out["branch_prior"]["bias"] == pytest.approx(float(model.branch_prior.bias), abs=1e-4)
+    assert out["branch_prior"]["bias"] == pytest.approx(model.branch_prior.bias.item(), abs=1e-4)
     with torch.no_grad():
         dist = model.branch_distribution(b)
         m = b.fut_mask.float()
@@ -133,3 +188,18 @@ def test_metrics_calibration_lowers_its_loss_and_the_model_reproduces_it():
         p = dist.log_probs.exp()
         loss = ((p * ade).sum(-1) + 2.0 * expected_min_error(p, ade, 5)).mean()
     assert float(loss) == pytest.approx(out["loss_after"], rel=1e-4)
+
+
+def test_checkpoints_from_before_the_prior_load_with_the_shipped_weights():
+    model = RHPredictor()
+    old = {k: v for k, v in RHPredictor().state_dict().items() if not k.startswith("branch_prior.")}
+    old["log_zeta"] = torch.tensor(0.5)
+    with torch.no_grad():
+        model.branch_prior.bias.fill_(7.0)  # whatever the module holds is kept
+    with pytest.warns(UserWarning, match="no branch prior weights"):
+        model.load_state_dict(old, strict=True)
+    assert model.log_zeta.item() == 0.5 and model.branch_prior.bias.item() == 7.0
+    # a checkpoint with the prior loads it
+    new = RHPredictor().state_dict()
+    model.load_state_dict(new, strict=True)
+    assert model.branch_prior.bias.item() == pytest.approx(float(new["branch_prior.bias"]))

@@ -74,15 +74,25 @@ def test_shipped_defaults_cite_their_calibration_record():
     boltzmann = json.loads((root / "docs/calibration/rh_boltzmann.json").read_text())
     assert cfg["importance_weight"] == pytest.approx(boltzmann["fit"]["importance_weight"], abs=5e-3)
     prior = json.loads((root / "docs/calibration/rh_branch_prior.json").read_text())
+    density = json.loads((root / "docs/calibration/rh_density_sigma.json").read_text())
     assert prior["split"] == "train" and prior["fit"]["objective"] == "metrics"
     assert cfg["temperature"] == pytest.approx(prior["fit"]["temperature"], abs=5e-3)
     assert cfg["branch_prior"] == "fitted" and cfg["importance_weight"] == prior["fit"]["importance_weight"]
     from models.branch_prior import FITTED
 
     assert FITTED == prior["fit"]["branch_prior"]
-    for key, value in prior["settings"].items():  # the tree it was fitted with is the shipped one
-        assert cfg[key] == value, key
-    density = json.loads((root / "docs/calibration/rh_density_sigma.json").read_text())
+    for record in (prior, density):  # the tree they were fitted with is the shipped one
+        for key, value in record["settings"].items():
+            assert cfg[key] == value, key
+        model = record["model"]
+        assert model["lane_accels"] == sorted(cfg["lane_accels"]) and model["lane_changes"] == sorted(cfg["lane_changes"])
+        assert model["num_lane_hypotheses"] == cfg["num_lane_hypotheses"] and model["num_stages"] == cfg["num_stages"]
+        assert model["max_children"] == [cfg["max_children"]] * cfg["num_stages"]
+        assert model["branch_prior"] == cfg["branch_prior"]
+    # the density was fitted under the shipped Boltzmann distribution
+    assert density["start"]["temperature"] == pytest.approx(cfg["temperature"], abs=1e-4)
+    for key in ("stage_weights", "accel_interactions", "bias"):
+        assert torch.allclose(torch.tensor(density["start"]["branch_prior"][key]), torch.tensor(FITTED[key]), atol=1e-5), key
     for key in ("density_sigma", "density_sigma_rate"):
         assert cfg[key] == pytest.approx(density["fit"][key], abs=5e-3), key
 

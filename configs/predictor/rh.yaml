@@ -18,7 +18,7 @@ temperature: 0.326          # Boltzmann zeta (learnable), fitted with the branch
                             # docs/calibration/rh_branch_prior.json
 learn_temperature: true
 num_lane_hypotheses: 2      # 1 = the paper; > 1 plans along the branches at forks ahead (successors by heading
-                            # continuity). Val, 200 episodes: 1 / 2 / 3 give ADE 2.319 / 2.341 / 2.340 m, minADE
+                            # continuity). Val, 200 episodes, with the former tree and prior: 1 / 2 / 3 give ADE 2.319 / 2.341 / 2.340 m, minADE
                             # 1.232 / 1.204 / 1.196 m: 2 takes most of the minADE gain at two thirds of 3's cost
 route_depth: 6              # lane segments followed from the chosen one
 route_points: 32            # resampled route points
@@ -29,8 +29,9 @@ lane_heading_weight: 2.0    # m/rad in the lane choice score distance + w |headi
 num_stages: 2
 max_children: 10            # per node (int or one per stage): K = 10 x 10 = 100 leaves
 lane_accels: [-3.0, -1.5, -0.5, 0.0, 0.5, 1.0, 2.0]  # m/s^2 (the reference tree: -1, 0, 1). Chosen on train by the
-                            # fitted objective (below; 4.76 m against 4.89 for [-3, -1.5, -0.5, 0, 0.5, 1.5] and 5.58
-                            # for the former [-1, -0.5, 0, 0.5, 1]): real traffic brakes harder than 1 m/s^2 at junctions
+                            # fitted objective (below): 4.76 m against 4.89 for [-3, -1.5, -0.5, 0, 0.5, 1.5] and 5.58
+                            # for the former [-1, -0.5, 0, 0.5, 1] (records docs/calibration/alternatives/*.json): real
+                            # traffic brakes harder than 1 m/s^2 at junctions
 lane_changes: [-1, 0, 1]    # lane terminals in the adjacent lane on the right (-1), the followed one, on the left (1): at
                             # the lane centres from the batch's lane map (lane widths), none where there is no such lane
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
@@ -44,7 +45,7 @@ a_min: -6.0                 # m/s^2
 a_max: 4.0
 max_yaw_rate: 8.0           # rad/s
 max_lateral_accel: 10.0     # m/s^2, v^2 |curvature| (checked at every sample, u = 0 included): about 1 g, what tyres
-                            # give. Val (3,000 samples) minADE at 6 / 8 / 10 / 12: 1.266 / 1.206 / 1.157 / 1.145 m
+                            # give. Val (3,000 samples, former tree and prior) minADE at 6 / 8 / 10 / 12: 1.266 / 1.206 / 1.157 / 1.145 m
 max_curvature: 0.25         # 1/m, curvature cap (a 4 m turning radius)
 accel_penalty: 0.3          # importance score of a terminal: prior - penalties
 offset_penalty: 0.4
