@@ -79,4 +79,4 @@ def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
     assert best["best_value"] == pytest.approx(value)
     assert float(best["best_params"]["model.fuser.eta"]) == pytest.approx(fuser["eta"], rel=1e-5)
     assert float(best["best_params"]["model.fuser.gamma"]) == pytest.approx(fuser["gamma"], rel=1e-5, abs=1e-7)
-    assert 1.0 <= float(overrides["model.rh.temperature"]) <= 12.0
+    assert 0.1 <= float(overrides["model.rh.temperature"]) <= 3.0

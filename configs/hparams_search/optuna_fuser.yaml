@@ -28,4 +28,4 @@ hydra:
     params:
       model.fuser.eta: interval(0.05, 1.0)
       model.fuser.gamma: interval(0.0, 0.2)
-      model.rh.temperature: interval(1.0, 12.0)
+      model.rh.temperature: interval(0.1, 3.0)   # around the fitted 0.326 (configs/predictor/rh.yaml)
