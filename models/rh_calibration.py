@@ -53,13 +53,17 @@ def _minimise(params: list[Tensor], loss_fn, max_iter: int) -> None:
     opt.step(closure)
 
 
+def branch_ade(positions: Tensor, batch: AgentBatch) -> Tensor:
+    """``[B, K]`` ADE (m) of each branch ``positions [B, K, T, 2]`` over the observed future steps."""
+    mask = batch.fut_mask.to(positions.dtype)
+    err = torch.linalg.vector_norm(positions - torch.nan_to_num(batch.fut[:, None, :, :2]), dim=-1)
+    return (err * mask[:, None]).sum(-1) / mask.sum(-1).clamp_min(1)[:, None]
+
+
 def closest_branch(positions: Tensor, valid: Tensor, batch: AgentBatch) -> tuple[Tensor, Tensor]:
     """Index ``[B]`` of the valid branch (``positions [B, K, T, 2]``) with the smallest ADE to
     the ground truth, and whether the agent has an observed future step ``[B]``."""
-    mask = batch.fut_mask.to(positions.dtype)
-    err = torch.linalg.vector_norm(positions - batch.fut[:, None, :, :2], dim=-1)
-    ade = (err * mask[:, None]).sum(-1) / mask.sum(-1).clamp_min(1)[:, None]
-    ade = torch.where(valid, ade, torch.full_like(ade, math.inf))
+    ade = torch.where(valid, branch_ade(positions, batch), torch.full(valid.shape, math.inf, device=valid.device))
     return ade.argmin(-1), batch.fut_mask.any(-1)
 
 
@@ -101,10 +105,8 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         route, tree, signals = model.plan(batch)
     usable = model.usable_branches(tree)
     target, has_future = closest_branch(tree.positions, usable, batch)
-    mask = batch.fut_mask.to(tree.positions.dtype)
     with torch.no_grad():
-        err = torch.linalg.vector_norm(tree.positions - torch.nan_to_num(batch.fut[:, None, :, :2]), dim=-1)
-        ade = (err * mask[:, None]).sum(-1) / mask.sum(-1).clamp_min(1)[:, None]
+        ade = branch_ade(tree.positions, batch)
         ade = torch.where(usable, ade, torch.zeros_like(ade))
     rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
     bp = model.branch_prior
