@@ -119,6 +119,13 @@ class BranchPrior(nn.Module):
             gap = torch.where(known, ((torch.nan_to_num(limit) - speed) / 5.0).clamp(-2.0, 2.0), torch.zeros_like(speed))
         return torch.stack((accel, gap, (speed < 1.0).to(speed.dtype)), -1)
 
+    def weights(self, ndigits: int | None = None) -> dict:
+        """The weights as plain numbers (the mapping ``__init__`` takes), rounded to ``ndigits``."""
+        r = (lambda x: float(x)) if ndigits is None else (lambda x: round(float(x), ndigits))
+        return {"stage_weights": [[r(x) for x in row] for row in self.stage_weights.detach().tolist()],
+                "accel_interactions": [[r(x) for x in row] for row in self.accel_interactions.detach().tolist()],
+                "bias": r(self.bias.item())}
+
     def score(self, candidate_features: Tensor, leaf_candidates: Tensor, agent: Tensor) -> Tensor:
         """Logit ``[B, K]`` (:func:`prior_logit` with this module's weights)."""
         return prior_logit(candidate_features, leaf_candidates, agent, self.stage_weights, self.accel_interactions,

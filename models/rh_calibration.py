@@ -173,9 +173,7 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         out.update(beta=float(beta), num_samples=int(num_samples))
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
     if prior:
-        out["branch_prior"] = {"stage_weights": [[round(float(x), 5) for x in row] for row in bp.stage_weights.detach()],
-                               "accel_interactions": [[round(float(x), 5) for x in row] for row in bp.accel_interactions.detach()],
-                               "bias": round(float(bp.bias.detach()), 5)}
+        out["branch_prior"] = bp.weights(ndigits=5)
     return out
 
 

@@ -150,6 +150,7 @@ class SplineTree:
         if len(mc) != num_stages or min(mc) < 1:
             raise ValueError(f"max_children must be a positive int or {num_stages} positive ints, got {max_children}")
         self.num_stages, self.max_children = num_stages, tuple(mc)
+        self._feature_cache: dict[tuple[int, str], Tensor] = {}  # candidate_features per (hypotheses, device)
         self.brake_decel = float(brake_decel)
         self.brake_prior, self.dedup_tolerance = float(brake_prior), float(dedup_tolerance)
         self.limits = dict(v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
@@ -196,10 +197,9 @@ class SplineTree:
         ``|heading change|`` (rad) of grid terminals. ``num_hypotheses = 0``: no lane terminals.
         Built once per (hypotheses, device) and cached (the candidates are fixed at construction)."""
         key = (int(num_hypotheses), str(torch.device(device) if device is not None else "cpu"))
-        cache = self.__dict__.setdefault("_feature_cache", {})
-        if key not in cache:
-            cache[key] = self._candidate_features(int(num_hypotheses)).to(device)
-        return cache[key]
+        if key not in self._feature_cache:
+            self._feature_cache[key] = self._candidate_features(int(num_hypotheses)).to(device)
+        return self._feature_cache[key]
 
     def _candidate_features(self, num_hypotheses: int) -> Tensor:
         Cl, G = self.lane_accel.numel(), self.grid_offset.numel()

@@ -50,9 +50,7 @@ def _state(model: RHPredictor) -> dict:
     out = {"temperature": model.zeta.item(), "importance_weight": model.importance_weight.item(),
            "density_sigma": model.density_sigma.item(), "density_sigma_rate": model.density_sigma_rate.item()}
     bp = model.branch_prior
-    out["branch_prior"] = "tree" if bp is None else {
-        "stage_weights": bp.stage_weights.detach().tolist(), "accel_interactions": bp.accel_interactions.detach().tolist(),
-        "bias": bp.bias.item()}
+    out["branch_prior"] = "tree" if bp is None else bp.weights()
     return out
 
 
