@@ -5,6 +5,8 @@ radians; torch tensors on any device).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -17,35 +19,39 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     """Project ``points [B, Q, 2]`` onto polylines ``poly [B, H, R, 3]``.
 
     Nearest vertex by one batched matmul, refined on its two adjacent segments (the first and
-    last segments extend to infinity). Returns, each ``[B, H, Q]``: signed lateral offset (m,
+    last segments extend to infinity; a single segment extends backwards only). Returns, each ``[B, H, Q]``: signed lateral offset (m,
     positive to the left of the driving direction), arc-length index position ``i + t`` (a
     float vertex index), the polyline heading there (rad), and the index of the segment start
     vertex (long).
+
+    The coordinates are kept as separate ``x`` and ``y`` tensors: reductions and gathers over a
+    trailing dimension of 2 are several times slower on CPU than the same arithmetic written out.
     """
     B, H, R, _ = poly.shape
     Q = points.shape[1]
-    xy = poly[..., :2]
-    q = points[:, None]  # [B, 1, Q, 2]
+    px, py = poly[..., 0].contiguous(), poly[..., 1].contiguous()  # [B, H, R]
+    qx, qy = points[..., 0], points[..., 1]  # [B, Q]
     # nearest vertex: |q - r|^2 up to the per-query constant |q|^2 is |r|^2 - 2 q.r, one bmm
-    # of the augmented vectors (-2 q, 1) . (r, |r|^2)
-    qa = torch.cat((-2.0 * points, torch.ones_like(points[..., :1])), -1)  # [B, Q, 3]
-    qa = qa if H == 1 else qa[:, None].expand(B, H, Q, 3).reshape(B * H, Q, 3)
-    ra = torch.cat((xy, (xy * xy).sum(-1, keepdim=True)), -1).reshape(B * H, R, 3)
-    j = torch.bmm(qa, ra.transpose(1, 2)).min(-1).indices.reshape(B, H, Q)
+    # of the augmented vectors (-2 q, 1) . (r, |r|^2) over every polyline's vertices at once
+    qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), -1)  # [B, Q, 3]
+    ra = torch.stack((px, py, px * px + py * py), 1).reshape(B, 3, H * R)  # [B, 3, H R]
+    j = torch.bmm(qa, ra).reshape(B, Q, H, R).min(-1).indices.transpose(1, 2)  # [B, H, Q]
+    qx, qy = qx[:, None], qy[:, None]  # [B, 1, Q]
     best = None
     for start in (j - 1, j):  # the two segments adjacent to the nearest vertex
         a = start.clamp(0, R - 2)
-        pa = xy.gather(2, a[..., None].expand(*a.shape, 2))
-        pb = xy.gather(2, (a + 1)[..., None].expand(*a.shape, 2))
-        seg = pb - pa
-        seg_len2 = (seg * seg).sum(-1).clamp_min(_EPS)
-        rel = q - pa
-        t = (rel * seg).sum(-1) / seg_len2
-        t = torch.where(a == 0, t.clamp(max=1.0), torch.where(a == R - 2, t.clamp(min=0.0), t.clamp(0.0, 1.0)))
-        foot = pa + t[..., None] * seg
-        diff = q - foot
-        dist2 = (diff * diff).sum(-1)
-        lateral = (seg[..., 0] * rel[..., 1] - seg[..., 1] * rel[..., 0]) / seg_len2.sqrt()
+        ax, ay = px.gather(2, a), py.gather(2, a)
+        sx, sy = px.gather(2, a + 1) - ax, py.gather(2, a + 1) - ay
+        seg_len2 = (sx * sx + sy * sy).clamp_min(_EPS)
+        rx, ry = qx - ax, qy - ay
+        t = (rx * sx + ry * sy) / seg_len2
+        # the first segment extends backwards, the last forwards, the others are clamped to [0, 1]
+        # (a polyline of one segment, first and last at once, extends backwards only)
+        first = a == 0
+        t = torch.clamp(t, min=torch.where(first, -math.inf, 0.0), max=torch.where(~first & (a == R - 2), math.inf, 1.0))
+        dx, dy = qx - (ax + t * sx), qy - (ay + t * sy)  # to the foot point (rounded as pa + t seg)
+        dist2 = dx * dx + dy * dy
+        lateral = (sx * ry - sy * rx) / seg_len2.sqrt()
         cand = (dist2, lateral, a.float() + t, a)
         if best is None:
             best = cand

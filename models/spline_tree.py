@@ -118,6 +118,7 @@ class SplineTree:
     """Grows :class:`TrajectoryTree` s (see the module doc for every parameter's meaning)."""
 
     _dedup_blocks = 4  # row blocks of the pairwise distances in :meth:`_duplicates` (speed only)
+    compact_candidates = True  # evaluate only the agents' available candidates (speed only, :meth:`_candidate_selection`)
 
     def __init__(
         self,
@@ -352,7 +353,8 @@ class SplineTree:
         straight lane) each carry their own Boltzmann weight, so a single trajectory gets the mass
         of its multiplicity in the tree.
 
-        ``prior [C]`` (the same for every node, as :meth:`_candidates` gives it) or ``[B, N, C]``.
+        ``prior [C]`` (the same for every node, as :meth:`_candidates` gives it), ``[B, N, C]``,
+        or ``None``: the columns are in rank order (a candidate outranks every later one).
         Computed as: the distance to the nearest (by the larger of the two sample distances)
         feasible sibling that outranks the candidate is within the tolerance. The distances are
         :func:`torch.cdist`'s (squared distances from one matmul of augmented vectors, then the
@@ -365,7 +367,10 @@ class SplineTree:
         samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples (sample 0 is u = 0)
         dev = seg["x"].device
         idx = torch.arange(C, device=dev)
-        if prior.dim() == 1:  # rank order: a candidate outranks every later one
+        ranked = prior is None or prior.dim() == 1  # rank order: a candidate outranks every later one
+        if prior is None:  # the columns are in rank order already
+            order, rank_ok = None, ok.reshape(B * N, C)
+        elif prior.dim() == 1:
             order = torch.sort(prior, descending=True, stable=True).indices
             rank_ok = ok[..., order].reshape(B * N, C)
         else:
@@ -400,7 +405,7 @@ class SplineTree:
                 gap[:, :, r0:].masked_fill_(drop, math.inf)
             return gap.amin(-1)
 
-        if order is not None:  # rows in blocks, each against the columns that outrank some of its rows
+        if ranked:  # rows in blocks, each against the columns that outrank some of its rows
             not_below = idx[None, :] >= idx[:, None]  # [j, i]: i not earlier in rank order
             bounds = [C * r // self._dedup_blocks for r in range(self._dedup_blocks + 1)]
             d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
@@ -439,6 +444,23 @@ class SplineTree:
         return ok
 
     # ------------------------------------------------------------------ growing
+    def _candidate_selection(self, avail: Tensor, prior: Tensor, min_count: int) -> Tensor:
+        """``[B, C']`` the candidate indices each agent's nodes evaluate, in rank order (prior
+        descending, ties: the lower index): with ``compact_candidates`` the agent's available
+        ones first (``avail [B, C]``), padded with unavailable ones to ``C' = max(the most
+        available candidates of any agent, min_count)``; otherwise all ``C``. An unavailable
+        candidate is never a valid child, so the valid leaves are the same either way (tested);
+        only which invalid candidates fill the children of a node with too few valid ones
+        differs."""
+        B, C = avail.shape
+        order = torch.sort(prior, descending=True, stable=True).indices  # [C]
+        if not self.compact_candidates:
+            return order[None].expand(B, C)
+        av = avail[:, order]
+        count = min(C, max(int(av.sum(1).max()), min_count))  # one host sync per tree
+        key = (~av).to(torch.int32) * C + torch.arange(C, device=avail.device, dtype=torch.int32)
+        return order[key.topk(count, -1, largest=False, sorted=True).indices]
+
     def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
         """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps."""
         B = speed.shape[0]
@@ -449,27 +471,36 @@ class SplineTree:
         node_valid = torch.ones(B, 1, dtype=torch.bool, device=dev)
         importance = torch.zeros(B, 1, device=dev)
         stages, kinds, hyps, cands, children = [], [], [], [], []
+        sel = None  # [B, C'] the candidates evaluated per agent (rank order), chosen at the first stage
         for stage, n in enumerate(self.stage_steps(horizon)):
             tau = n * dt
             end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
+            N, C = h.shape[1], prior.numel()
+            k = min(self.max_children[stage], C)
+            if sel is None:  # availability is per agent (its routes and lanes), the same at every node
+                sel = self._candidate_selection(avail[:, 0], prior, max(min(c, C) for c in self.max_children))
+            Cs = sel.shape[1]
+            ixc = sel[:, None].expand(B, N, Cs)
+            end_p = end_p.gather(2, ixc[..., None].expand(B, N, Cs, 2))
+            end_h, end_v, avail = end_h.gather(2, ixc), end_v.gather(2, ixc), avail.gather(2, ixc)
             seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
             ok = avail & self._feasible_segments(seg)
             if self.dedup_tolerance > 0:
-                ok = ok & ~self._duplicates(seg, ok, prior)
-            score = torch.where(ok, prior, prior - 1e3)  # [B, N, C]
-            k = min(self.max_children[stage], score.shape[-1])
-            # deterministic ties (equal priors): the lower candidate index first
-            idx = torch.sort(score, dim=-1, descending=True, stable=True).indices[..., :k]  # [B, N, k]
-            N = p.shape[1]
+                ok = ok & ~self._duplicates(seg, ok, None)  # the columns are in rank order
+            # children: the ok candidates in rank order, then the others in rank order (unique keys:
+            # the tree does not depend on how topk breaks ties)
+            key = (~ok).to(torch.int32) * Cs + torch.arange(Cs, device=dev, dtype=torch.int32)
+            loc = key.topk(k, -1, largest=False, sorted=True).indices  # [B, N, k] columns of sel
+            idx = sel.gather(1, loc.reshape(B, N * k)).reshape(B, N, k)  # candidate indices
 
-            def pick(x: Tensor) -> Tensor:  # [B, N, C, ...] -> [B, N * k, ...]
-                ix = idx.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
+            def pick(x: Tensor) -> Tensor:  # [B, N, C', ...] -> [B, N * k, ...]
+                ix = loc.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
                 return x.gather(2, ix).reshape(B, N * k, *x.shape[3:])
 
-            def pick_t(x: Tensor) -> Tensor:  # time-first [n + 1, B, N, C] -> [B, N * k, n] (u = 0 dropped)
-                return x[1:].gather(3, idx[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
+            def pick_t(x: Tensor) -> Tensor:  # time-first [n + 1, B, N, C'] -> [B, N * k, n] (u = 0 dropped)
+                return x[1:].gather(3, loc[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
 
-            node_valid = (node_valid[..., None] & ok.gather(2, idx)).reshape(B, N * k)
+            node_valid = (node_valid[..., None] & ok.gather(2, loc)).reshape(B, N * k)
             pos = torch.stack((pick_t(seg["x"]), pick_t(seg["y"])), -1)
             heading = torch.atan2(pick_t(seg["sin"]), pick_t(seg["cos"]))
             stages.append((pos, heading, pick_t(seg["speed"]), pick_t(seg["accel"]), pick_t(seg["yaw_rate"])))

@@ -1,11 +1,15 @@
 """Feasibility of the RH spline tree: the start of every segment is checked, a lateral-
-acceleration limit plus a curvature cap, ``v <= v_max`` inclusive, deterministic ties."""
+acceleration limit plus a curvature cap, ``v <= v_max`` inclusive, deterministic ties, and the
+compacted candidates keep every valid leaf."""
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
 
 from models.lane_route import LaneRouter
+from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_CONSTANT, SplineTree
 from mpf_train.data.synthetic import make_synthetic_batch
 
@@ -75,3 +79,56 @@ def test_equal_priors_break_ties_by_candidate_order():
     assert first.tolist() == [expected] * 3
     again = tree_gen.grow(b.current_speed, route, b.horizon, b.dt)
     assert torch.equal(tree.candidate, again.candidate) and torch.equal(tree.positions, again.positions)
+
+
+def _cat(*batches):
+    """One batch of the agents of ``batches`` (same lane and neighbour slot counts)."""
+    first = batches[0]
+    return dataclasses.replace(first, **{name: torch.cat([getattr(b, name) for b in batches])
+                                         for name, _ in first.tensors()})
+
+
+def test_compact_candidates_keep_every_valid_leaf():
+    # agents with different available candidates: a fork (both route hypotheses), a road with
+    # a lane on the left only, an agent without lanes (lane-free) and a standing one (its
+    # children mostly coincide, so the deduplication decides); the compacted tree (each agent's
+    # available candidates only) has the same valid leaves, at the same indices, as the tree
+    # over every candidate, and the RH distribution is the same
+    from tests.test_rh_predictor import _fork_batch
+
+    road = make_synthetic_batch(3, num_lanes=4, speed=torch.tensor([8.0, 0.0, 12.0]), seed=2)
+    free = make_synthetic_batch(1, num_lanes=4, seed=3)
+    free = dataclasses.replace(free, lane_mask=torch.zeros_like(free.lane_mask))
+    b = _cat(_fork_batch(9.0), road, free)
+    model = RHPredictor()
+    route = model.router(b, b.current_speed * 4 + 40)
+    H = route.num_hypotheses
+    assert route.valid[0].all() and not route.valid[1:, 1].any() and route.lane_free[-1]
+    C = model.tree.num_candidates(H)
+    trees, dists = {}, {}
+    try:
+        for compact in (False, True):
+            SplineTree.compact_candidates = compact
+            trees[compact] = model.tree.grow(b.current_speed, route, b.horizon, b.dt)
+            with torch.no_grad():
+                dists[compact] = model.branch_distribution(b)
+        # the evaluated candidates: each agent's available ones first, in rank order
+        B = b.batch_shape[0]
+        _, _, _, avail, prior, _, _ = model.tree._candidates(torch.zeros(B, 1, 2), torch.zeros(B, 1),
+                                                             b.current_speed[:, None], route, 2.0)
+        sel = model.tree._candidate_selection(avail[:, 0], prior, 10)
+        rank = torch.sort(prior, descending=True, stable=True).indices
+        assert sel.shape[1] == int(avail[:, 0].sum(1).max()) < C
+        for i in range(B):
+            mine = [int(c) for c in rank if avail[i, 0, c]]
+            assert sel[i, :len(mine)].tolist() == mine and not avail[i, 0, sel[i, len(mine):]].any()
+    finally:
+        SplineTree.compact_candidates = True
+    full, compact = trees[False], trees[True]
+    v = full.valid
+    assert torch.equal(v, compact.valid) and v.any(-1).all() and not v.all()
+    for name in ("positions", "headings", "speeds", "accelerations", "yaw_rates", "importance", "kinds",
+                 "hypothesis", "candidate"):
+        assert torch.equal(getattr(full, name)[v], getattr(compact, name)[v]), name
+    assert (full.hypothesis[0][v[0]] == 1).any()  # the fork's second route is in the tree
+    assert torch.equal(dists[False].log_probs, dists[True].log_probs)
