@@ -37,21 +37,27 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     ra = torch.stack((px, py, px * px + py * py), 1).reshape(B, 3, H * R)  # [B, 3, H R]
     j = torch.bmm(qa, ra).reshape(B, Q, H, R).min(-1).indices.transpose(1, 2)  # [B, H, Q]
     qx, qy = qx[:, None], qy[:, None]  # [B, 1, Q]
+    # per-segment tables [B, H, R - 1], gathered per query (cheaper than per-query arithmetic)
+    ex, ey = px[..., 1:] - px[..., :-1], py[..., 1:] - py[..., :-1]
+    len2 = (ex * ex + ey * ey).clamp_min(_EPS)
+    length = len2.sqrt()
+    head = poly[..., 2]
+    turn = wrap_angle(head[..., 1:] - head[..., :-1])
+    seg_index = torch.arange(R - 1, device=poly.device)
+    # t's bounds per segment: the first extends backwards, the last forwards, the others [0, 1]
+    # (a polyline of one segment, first and last at once, extends backwards only)
+    t_lo = torch.where(seg_index == 0, -math.inf, 0.0).to(poly.dtype).expand(B, H, R - 1)
+    t_hi = torch.where((seg_index != 0) & (seg_index == R - 2), math.inf, 1.0).to(poly.dtype).expand(B, H, R - 1)
     best = None
     for start in (j - 1, j):  # the two segments adjacent to the nearest vertex
         a = start.clamp(0, R - 2)
         ax, ay = px.gather(2, a), py.gather(2, a)
-        sx, sy = px.gather(2, a + 1) - ax, py.gather(2, a + 1) - ay
-        seg_len2 = (sx * sx + sy * sy).clamp_min(_EPS)
+        sx, sy, l2 = ex.gather(2, a), ey.gather(2, a), len2.gather(2, a)
         rx, ry = qx - ax, qy - ay
-        t = (rx * sx + ry * sy) / seg_len2
-        # the first segment extends backwards, the last forwards, the others are clamped to [0, 1]
-        # (a polyline of one segment, first and last at once, extends backwards only)
-        first = a == 0
-        t = torch.clamp(t, min=torch.where(first, -math.inf, 0.0), max=torch.where(~first & (a == R - 2), math.inf, 1.0))
+        t = torch.clamp((rx * sx + ry * sy) / l2, min=t_lo.gather(2, a), max=t_hi.gather(2, a))
         dx, dy = qx - (ax + t * sx), qy - (ay + t * sy)  # to the foot point (rounded as pa + t seg)
         dist2 = dx * dx + dy * dy
-        lateral = (sx * ry - sy * rx) / seg_len2.sqrt()
+        lateral = (sx * ry - sy * rx) / length.gather(2, a)
         cand = (dist2, lateral, a.float() + t, a)
         if best is None:
             best = cand
@@ -59,9 +65,7 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
             take = cand[0] < best[0]
             best = tuple(torch.where(take, c, b) for c, b in zip(cand, best))
     _, lateral, index, a = best
-    ha = poly[..., 2].gather(2, a)
-    hb = poly[..., 2].gather(2, a + 1)
-    heading = wrap_angle(ha + (index - a).clamp(0, 1) * wrap_angle(hb - ha))
+    heading = wrap_angle(head.gather(2, a) + (index - a).clamp(0, 1) * turn.gather(2, a))
     return lateral, index, heading, a
 
 

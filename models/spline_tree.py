@@ -345,7 +345,8 @@ class SplineTree:
         return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, lateral_accel, yaw_rate,
                            curvature)
 
-    def _duplicates(self, seg: dict[str, Tensor], ok: Tensor, prior: Tensor) -> Tensor:
+    def _duplicates(self, seg: dict[str, Tensor], ok: Tensor, prior: Tensor | None,
+                    needed: int | None = None) -> Tensor:
         """``[B, N, C]``: the candidate's segment coincides (every sample within
         ``dedup_tolerance`` m at its middle and end samples) with a feasible sibling of higher importance (ties: lower index).
         Without this, near-identical branches (e.g. every non-accelerating child of a node that has
@@ -361,7 +362,11 @@ class SplineTree:
         square root), with the root taken after the minimum (it is monotone), and, for a shared
         prior, only over the pairs where one outranks the other: in rank order the needed pairs
         form a strict lower triangle: the rows are taken in ``_dedup_blocks`` blocks, each against the
-        columns up to its last row (``(nb + 1) / (2 nb)`` of the pairs)."""
+        columns up to its last row (``(nb + 1) / (2 nb)`` of the pairs).
+
+        ``needed`` (rank order only): a node that already keeps ``needed`` feasible, unduplicated
+        candidates before a row block skips it (those rows come back as not duplicated: they can
+        no longer be among the node's first ``needed`` children, which is all :meth:`grow` uses)."""
         n, B, N, C = seg["x"].shape
         n -= 1  # sample 0 is the start u = 0
         samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples (sample 0 is u = 0)
@@ -408,8 +413,27 @@ class SplineTree:
         if ranked:  # rows in blocks, each against the columns that outrank some of its rows
             not_below = idx[None, :] >= idx[:, None]  # [j, i]: i not earlier in rank order
             bounds = [C * r // self._dedup_blocks for r in range(self._dedup_blocks + 1)]
-            d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
-                            for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
+            if needed is None:
+                d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+                                for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
+            else:  # a block only for the nodes with fewer than `needed` kept candidates before it
+                d2 = torch.full((B * N, C), math.inf, dtype=seg["x"].dtype, device=dev)
+                full = aug
+                for r0, r1 in zip(bounds[:-1], bounds[1:]):
+                    if r1 <= r0:
+                        continue
+                    active = None
+                    if r0 > 0:
+                        kept = (rank_ok[:, :r0] & ~(d2[:, :r0].clamp_min(0).sqrt() <= self.dedup_tolerance)).sum(-1)
+                        active = (kept < needed).nonzero()[:, 0]
+                        if active.numel() == 0:
+                            break
+                        aug = [(a.index_select(0, active), b.index_select(0, active)) for a, b in full]
+                    block = nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+                    if active is None:
+                        d2[:, r0:r1] = block
+                    else:
+                        d2[active, r0:r1] = block
         else:
             pj, pi = prior[..., :, None], prior[..., None, :]
             outranks = (pi > pj) | ((pi == pj) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
@@ -486,7 +510,7 @@ class SplineTree:
             seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
             ok = avail & self._feasible_segments(seg)
             if self.dedup_tolerance > 0:
-                ok = ok & ~self._duplicates(seg, ok, None)  # the columns are in rank order
+                ok = ok & ~self._duplicates(seg, ok, None, needed=k)  # the columns are in rank order
             # children: the ok candidates in rank order, then the others in rank order (unique keys:
             # the tree does not depend on how topk breaks ties)
             key = (~ok).to(torch.int32) * Cs + torch.arange(Cs, device=dev, dtype=torch.int32)

@@ -67,6 +67,26 @@ def test_blocked_duplicates_match_a_pairwise_loop():
         assert torch.equal(tree._duplicates(seg, ok, prior.expand(B, N, C)), ref)
 
 
+def test_duplicates_skipped_for_nodes_with_enough_children_keep_the_first_children():
+    # with `needed`, a node that already keeps `needed` candidates skips later row blocks: its
+    # first `needed` kept candidates (all the tree uses) are those of the full computation
+    tree = SplineTree()
+    for C, needed, seed in ((23, 3, 0), (58, 10, 1), (40, 6, 3)):
+        seg, ok = _random_segments(B=5, N=6, C=C, seed=seed)
+        full = tree._duplicates(seg, ok, None)
+        assert full.any()
+        for blocks in (1, 3, 4):
+            tree._dedup_blocks = blocks
+            part = tree._duplicates(seg, ok, None, needed=needed)
+            keep_full, keep_part = ok & ~full, ok & ~part
+            rank = torch.arange(C).expand_as(ok)
+            first = lambda keep: torch.where(keep, rank, C + rank).sort(-1).values[..., :needed]
+            assert torch.equal(first(keep_full), first(keep_part)), (C, blocks)
+            if blocks > 1:  # some rows were skipped (reported as not duplicated)
+                assert (full & ~part).any()
+        tree._dedup_blocks = SplineTree._dedup_blocks
+
+
 def test_feasibility_reduced_over_samples_matches_the_per_sample_filter():
     g = torch.Generator().manual_seed(0)
     for limits in ({}, {"v_min": 0.5}, {"a_max": 1.0, "max_curvature": 0.05}):
