@@ -224,7 +224,9 @@ class SplineTree:
     def _candidates(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float):
         """Terminal states of every node: ``p [B, N, 2]``, ``h, v [B, N]`` -> end position
         ``[B, N, C, 2]``, heading, speed ``[B, N, C]``, availability ``[B, N, C]`` (bool),
-        prior ``[C]`` (the same for every node), kind ``[C]``, hypothesis ``[C]``."""
+        prior ``[C]`` (the same for every node), kind ``[C]``, hypothesis ``[C]``. Every candidate
+        of every node: the reference that :meth:`_terminals` (what :meth:`grow` computes, the
+        evaluated candidates only) is tested against."""
         dev = p.device
         B, N = h.shape
         vp = v.clamp_min(0.0)
@@ -289,6 +291,111 @@ class SplineTree:
         hyp.append(torch.full((go.numel(),), -1, device=dev))
         return (torch.cat(ends, 2), torch.cat(heads, 2), torch.cat(speeds, 2), torch.cat(avail, 2),
                 torch.cat(prior), torch.cat(kind), torch.cat(hyp))
+
+    def _candidate_table(self, num_hypotheses: int, device) -> dict[str, Tensor]:
+        """Per candidate ``[C]``, in :meth:`_candidates`' order: ``prior``, ``kind``,
+        ``hyp`` (route hypothesis of lane terminals, -1 otherwise), ``accel`` (m/s^2; 0 for the
+        constant-speed terminal), ``side`` (lane terminals: 0 the lane on the right, 1 on the
+        left, 2 the followed one), ``offset`` (m) and ``turn`` (rad) of grid terminals (0
+        otherwise). Built once per (hypotheses, device)."""
+        key = ("table", int(num_hypotheses), str(torch.device(device)))
+        if key not in self._feature_cache:
+            H, Cl, G = int(num_hypotheses), self.lane_accel.numel(), self.grid_offset.numel()
+            tie = 1e-4 * torch.arange(H, dtype=torch.float32)[:, None]
+            change = self.lane_change.repeat(H)
+            zl, zg = torch.zeros(H * Cl), torch.zeros(G)
+            table = dict(
+                prior=torch.cat((torch.tensor([3.0, self.brake_prior]), (self.lane_prior[None] - tie).reshape(-1),
+                                 self.grid_prior)),
+                kind=torch.cat((torch.tensor([FIXED_CONSTANT, FIXED_BRAKE]), torch.full((H * Cl,), LANE),
+                                torch.full((G,), GRID))),
+                hyp=torch.cat((torch.full((2,), -1), torch.arange(H).repeat_interleave(Cl), torch.full((G,), -1))),
+                accel=torch.cat((torch.tensor([0.0, self.brake_decel]), self.lane_accel.repeat(H), self.grid_accel)),
+                side=torch.cat((torch.full((2,), 2), torch.where(change < 0, 0, torch.where(change > 0, 1, 2)),
+                                torch.full((G,), 2))),
+                change=torch.cat((torch.zeros(2), change.float(), zg)),
+                offset=torch.cat((torch.zeros(2), zl, self.grid_offset)),
+                turn=torch.cat((torch.zeros(2), zl, self.grid_heading)),
+            )
+            self._feature_cache[key] = {k: t.to(device) for k, t in table.items()}
+        return self._feature_cache[key]
+
+    def _availability(self, route: Route | None, batch_size: int, device) -> Tensor:
+        """``[B, C]`` which candidates exist for each agent (the same at every node): the fixed
+        and grid terminals always, a lane terminal where its route hypothesis and its lane (the
+        followed one or an adjacent one) exist."""
+        H = route.num_hypotheses if route is not None else 0
+        table = self._candidate_table(H, device)
+        out = torch.ones(batch_size, table["kind"].numel(), dtype=torch.bool, device=device)
+        if route is not None:
+            Cl = self.lane_accel.numel()
+            lane_ok = self._side_lanes(route, batch_size, device)[1].gather(1, table["side"][2:2 + Cl][None].expand(batch_size, Cl))
+            out[:, 2:2 + H * Cl] = (route.valid[:, :, None] & lane_ok[:, None]).reshape(batch_size, H * Cl)
+        return out
+
+    @staticmethod
+    def _side_lanes(route: Route, batch_size: int, device) -> tuple[Tensor, Tensor]:
+        """Lateral offsets ``[B, 3]`` (m) of the lanes a lane terminal can end in (right, left,
+        the followed one: 0) and whether they exist ``[B, 3]``; without a lane map around, nominal
+        3.5 m lanes on both sides."""
+        if route.side_offset is not None:
+            side = torch.cat((route.side_offset, torch.zeros_like(route.side_offset[:, :1])), 1)
+            ok = torch.cat((route.side_valid, torch.ones_like(route.side_valid[:, :1])), 1)
+            return side, ok
+        side = torch.tensor([-3.5, 3.5, 0.0], device=device).expand(batch_size, 3)
+        return side, torch.ones(batch_size, 3, dtype=torch.bool, device=device)
+
+    def _terminals(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, sel: Tensor):
+        """The terminal states of the candidates ``sel [B, C']`` (indices into :meth:`_candidates`'
+        order) of every node ``p [B, N, 2]``, ``h, v [B, N]``: end ``x, y``, heading, speed and
+        availability, each ``[B, N, C']``. The same values as :meth:`_candidates` gathered at
+        ``sel`` (tested), computed for those candidates only."""
+        dev = p.device
+        B, N = h.shape
+        H = route.num_hypotheses if route is not None else 0
+        table = {k: t[sel][:, None] for k, t in self._candidate_table(H, dev).items()}  # [B, 1, C']
+        vp = v.clamp_min(0.0)[..., None]
+        v3 = v[..., None]
+        c, s = h.cos()[..., None], h.sin()[..., None]
+        const = table["kind"] == FIXED_CONSTANT
+        a_eff = torch.maximum(table["accel"], -vp / tau)
+        dist = torch.where(const, v3 * tau, vp * tau + 0.5 * a_eff * tau**2)  # [B, N, C']
+        speed = torch.where(const, v3, vp + a_eff * tau)
+        # fixed and grid terminals: in the node's body frame
+        go = table["offset"]
+        x = p[..., 0, None] + (c * dist - s * go)
+        y = p[..., 1, None] + (s * dist + c * go)
+        heading = wrap_angle(h[..., None] + table["turn"])
+        heading = torch.where(table["kind"] == GRID, heading, h[..., None].expand_as(heading))
+        avail = self._availability(route, B, dev).gather(1, sel)[:, None].expand(B, N, sel.shape[1])
+        if route is not None:  # lane terminals: along their hypothesis, at the centre of their lane
+            lane = table["kind"] == LANE
+            hyp = table["hyp"].clamp_min(0)  # [B, 1, C']
+            R = route.s.shape[-1]
+            s_node = self._route_position(p, route)  # [B, H, N]
+            s_end = s_node.gather(1, hyp.expand(B, N, -1).transpose(1, 2)).transpose(1, 2) + dist  # [B, N, C']
+            s0 = route.s[..., 0].gather(1, hyp[:, 0])[:, None]  # [B, 1, C']
+            ds = (route.s[..., -1].gather(1, hyp[:, 0])[:, None] - s0).clamp_min(1e-6) / (R - 1)
+            u = (s_end - s0) / ds
+            i0 = u.floor().clamp(0, R - 2).long()
+            w = u - i0
+            flat = (hyp * R + i0).reshape(B, -1)  # [B, N C'] into the [B, H R] route points
+            pts = route.points.reshape(B, H * R, 3)
+            px, py, ph = pts[..., 0], pts[..., 1], pts[..., 2]
+
+            def at(t: Tensor, i: Tensor) -> Tensor:
+                return t.gather(1, i).reshape(B, N, -1)
+
+            x0, y0, h0 = at(px, flat), at(py, flat), at(ph, flat)
+            x1, y1, h1 = at(px, flat + 1), at(py, flat + 1), at(ph, flat + 1)
+            lane_h = wrap_angle(h0 + w.clamp(0, 1) * wrap_angle(h1 - h0))
+            side, _ = self._side_lanes(route, B, dev)
+            lo = side.gather(1, table["side"][:, 0])[:, None]  # [B, 1, C']
+            lane_x = (x0 + w * (x1 - x0)) + lo * -lane_h.sin()
+            lane_y = (y0 + w * (y1 - y0)) + lo * lane_h.cos()
+            x, y = torch.where(lane, lane_x, x), torch.where(lane, lane_y, y)
+            heading = torch.where(lane, lane_h, heading)
+        return x, y, heading, speed, avail
 
     @staticmethod
     def _route_position(p: Tensor, route: Route) -> Tensor:
@@ -496,17 +603,18 @@ class SplineTree:
         importance = torch.zeros(B, 1, device=dev)
         stages, kinds, hyps, cands, children = [], [], [], [], []
         sel = None  # [B, C'] the candidates evaluated per agent (rank order), chosen at the first stage
+        table = self._candidate_table(route.num_hypotheses if route is not None else 0, dev)
+        prior, kind, hyp = table["prior"], table["kind"], table["hyp"]
         for stage, n in enumerate(self.stage_steps(horizon)):
             tau = n * dt
-            end_p, end_h, end_v, avail, prior, kind, hyp = self._candidates(p, h, v, route, tau)
             N, C = h.shape[1], prior.numel()
             k = min(self.max_children[stage], C)
             if sel is None:  # availability is per agent (its routes and lanes), the same at every node
-                sel = self._candidate_selection(avail[:, 0], prior, max(min(c, C) for c in self.max_children))
+                sel = self._candidate_selection(self._availability(route, B, dev), prior,
+                                                max(min(c, C) for c in self.max_children))
             Cs = sel.shape[1]
-            ixc = sel[:, None].expand(B, N, Cs)
-            end_p = end_p.gather(2, ixc[..., None].expand(B, N, Cs, 2))
-            end_h, end_v, avail = end_h.gather(2, ixc), end_v.gather(2, ixc), avail.gather(2, ixc)
+            end_x, end_y, end_h, end_v, avail = self._terminals(p, h, v, route, tau, sel)
+            end_p = torch.stack((end_x, end_y), -1)
             seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
             ok = avail & self._feasible_segments(seg)
             if self.dedup_tolerance > 0:

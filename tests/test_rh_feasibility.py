@@ -132,3 +132,33 @@ def test_compact_candidates_keep_every_valid_leaf():
         assert torch.equal(getattr(full, name)[v], getattr(compact, name)[v]), name
     assert (full.hypothesis[0][v[0]] == 1).any()  # the fork's second route is in the tree
     assert torch.equal(dists[False].log_probs, dists[True].log_probs)
+
+
+def test_terminals_of_the_selected_candidates_match_all_candidates_gathered():
+    # the tree computes only the evaluated candidates' terminal states; they equal the
+    # terminals of every candidate (SplineTree._candidates) gathered at those candidates, with
+    # lane maps (adjacent lanes, both hypotheses at the fork) and without one (nominal lanes)
+    from tests.test_rh_predictor import _fork_batch
+
+    road = make_synthetic_batch(3, num_lanes=4, speed=torch.tensor([8.0, 0.0, 12.0]), seed=2)
+    b = _cat(_fork_batch(9.0), road)
+    model = RHPredictor()
+    route = model.router(b, b.current_speed * 4 + 40)
+    nominal = dataclasses.replace(route, side_offset=None, side_valid=None)
+    g = torch.Generator().manual_seed(0)
+    B, N = b.batch_shape[0], 6
+    p, h = torch.randn(B, N, 2, generator=g) * 5, torch.randn(B, N, generator=g) * 0.3
+    v = torch.rand(B, N, generator=g) * 12 - 1  # standing, reversing and moving nodes
+    tree = model.tree
+    for r in (route, nominal, None):
+        end_p, end_h, end_v, avail, prior, _, _ = tree._candidates(p, h, v, r, 2.0)
+        C = prior.numel()
+        sel = torch.stack([torch.randperm(C, generator=g)[:C - 5] for _ in range(B)])
+        x, y, hh, vv, av = tree._terminals(p, h, v, r, 2.0, sel)
+        ix = sel[:, None].expand(B, N, -1)
+        assert torch.equal(x, end_p[..., 0].gather(2, ix)) and torch.equal(y, end_p[..., 1].gather(2, ix))
+        assert torch.equal(hh, end_h.gather(2, ix)) and torch.equal(vv, end_v.gather(2, ix))
+        assert torch.equal(av, avail.gather(2, ix))
+        assert torch.equal(tree._availability(r, B, p.device), avail[:, 0])
+        if r is not None:
+            assert not avail.all()  # some lanes are missing in this batch
