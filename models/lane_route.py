@@ -174,43 +174,59 @@ def enumerate_paths(
     ``lane_length [B, L]`` (m), ``start_offset [B]`` the agent's arc length on its lane and
     ``reach [B]`` the distance ahead that matters: a fork whose branch point lies beyond
     ``reach`` is not enumerated (slot 0 is followed there). Hypotheses are ordered with the
-    nearest forks first (hypothesis 0 always takes slot 0 everywhere: the paper's lane).
+    nearest forks first (hypothesis 0 always takes slot 0 everywhere: the paper's lane): a
+    path's successor slots ``c_0, c_1, ...`` (earliest fork first) rank it by
+    ``sum_d c_d S^d``, and the ``num_hypotheses`` lowest-ranked legal paths are kept.
+
+    The legal paths are grown depth by depth (a slot is legal where it exists within the reach,
+    slot 0 where a path ended or left the reach), so the work grows with the number of distinct
+    paths, not with the ``S^(depth - 1)`` slot combinations (4^5 = 1,024 per agent on a city map).
 
     Returns ``paths [B, H, depth]`` (long, -1 past a path's end) and ``path_valid [B, H]``.
     """
     B, L, S = lane_succ.shape
     device = start.device
     H = num_hypotheses
-    if H == 1 or S == 1 or depth == 1:
-        choices = torch.zeros(1, max(depth - 1, 0), dtype=torch.long, device=device)
-    else:  # earliest fork varies fastest
-        combos = [c[::-1] for c in itertools.product(range(S), repeat=depth - 1)]
-        choices = torch.tensor(combos, dtype=torch.long, device=device)
-    C = choices.shape[0]
-    current = start[:, None].expand(B, C)
-    alive = valid[:, None].expand(B, C).clone()
-    canonical = alive.clone()  # no redundant slot choice once a path ended or left the reach
-    travelled = (lane_length.gather(1, start[:, None]) - start_offset[:, None]).expand(B, C)
-    steps = [torch.where(alive, current, torch.full_like(current, -1))]
+    width = 1 if (H == 1 or S == 1 or depth == 1) else S  # slots tried per fork
+    slot = torch.arange(width, device=device).view(1, 1, width)
+    current = start[:, None]  # [B, P] the lane each legal path is on
+    alive = valid[:, None].clone()  # the path has not ended
+    canonical = alive.clone()  # every slot choice so far legal
+    travelled = lane_length.gather(1, start[:, None]) - start_offset[:, None]
+    rank = torch.zeros(B, 1, dtype=torch.long, device=device)
+    paths = torch.where(alive, current, torch.full_like(current, -1))[..., None]  # [B, P, d + 1]
     for d in range(depth - 1):
-        slot = choices[:, d][None].expand(B, C)
-        succ = lane_succ.gather(1, current.clamp(min=0)[..., None].expand(B, C, S))  # [B, C, S]
-        nxt = succ.gather(2, slot[..., None])[..., 0]
-        has_any = (succ >= 0).any(-1)
-        within = travelled < reach[:, None]
+        P = current.shape[1]
+        succ = lane_succ.gather(1, current.clamp(min=0)[..., None].expand(B, P, S))  # [B, P, S]
+        nxt = succ[..., :width]
+        has_any = (succ >= 0).any(-1, keepdim=True)
+        within = (travelled < reach[:, None])[..., None]
         # legal: the chosen slot exists (forks only within reach), or the path ends here with slot 0
         legal = torch.where(within, (nxt >= 0) | (~has_any & (slot == 0)), slot == 0)
-        canonical &= torch.where(alive, legal, slot == 0)
-        alive = alive & (nxt >= 0)
-        current = torch.where(alive, nxt, current)
-        travelled = travelled + lane_length.gather(1, current.clamp(min=0))
-        steps.append(torch.where(alive, current, torch.full_like(current, -1)))
-    paths = torch.stack(steps, -1)  # [B, C, depth]
+        child_canonical = canonical[..., None] & torch.where(alive[..., None], legal, slot == 0)
+        child_alive = alive[..., None] & (nxt >= 0)
+        child = torch.where(child_alive, nxt, current[..., None])  # [B, P, width]
+        child_travelled = travelled[..., None] + lane_length.gather(1, child.clamp(min=0).reshape(B, -1)).reshape(B, P, width)
+        child_rank = rank[..., None] + slot * S**d
+        # keep the legal children (at least one column), in (parent, slot) order
+        flat = child_canonical.reshape(B, P * width)
+        keep = max(int(flat.sum(1).max()), 1)
+        pos = torch.arange(P * width, device=device)
+        cols = torch.where(flat, pos, pos + P * width).topk(keep, dim=1, largest=False, sorted=True).indices  # [B, P']
+        parent = cols // width
+
+        def take(x: Tensor) -> Tensor:
+            return x.reshape(B, P * width).gather(1, cols)
+
+        canonical, alive, current = take(child_canonical), take(child_alive), take(child)
+        travelled, rank = take(child_travelled), take(child_rank)
+        step = torch.where(alive, current, torch.full_like(current, -1))
+        paths = torch.cat((paths.gather(1, parent[..., None].expand(B, keep, d + 1)), step[..., None]), -1)
     ok = canonical & valid[:, None]
-    order = torch.arange(C, device=device).expand(B, C)
-    key = torch.where(ok, order, order + C)
-    k = min(H, C)
-    pick = key.topk(k, dim=1, largest=False).indices  # the first H legal combinations
+    P = paths.shape[1]
+    k = min(H, P)
+    key = torch.where(ok, rank, rank + S ** max(depth - 1, 0))
+    pick = key.topk(k, dim=1, largest=False, sorted=True).indices  # the H lowest-ranked legal paths
     out = paths.gather(1, pick[..., None].expand(B, k, depth))
     out_valid = ok.gather(1, pick)
     if k < H:

@@ -411,11 +411,12 @@ class SplineTree:
         ``[n, B, N, C]``: ``x, y`` (m), unit heading vector ``cos, sin``, signed ``speed`` (m/s),
         longitudinal ``accel`` (m/s^2), ``yaw_rate`` (rad/s), ``curvature`` (1/m)."""
         basis = hermite_basis(n, tau, p0.device, include_start=True).reshape(3 * (n + 1), 4)
-        m0 = v0[..., None] * torch.stack((h0.cos(), h0.sin()), -1)  # [B, N, 2]
-        m1 = v1[..., None] * torch.stack((h1.cos(), h1.sin()), -1)  # [B, N, C, 2]
         shape = p1.shape
-        coeffs = torch.stack((p0[:, :, None].expand(shape), tau * m0[:, :, None].expand(shape), p1, tau * m1), 0)
-        coeffs = coeffs.movedim(-1, 1).reshape(4, -1)  # [4, 2 * B N C], coordinate-major
+        c0, s0, c1, s1 = h0.cos(), h0.sin(), h1.cos(), h1.sin()
+        # [4, 2 * B N C] coefficients (p0, tau m0, p1, tau m1), coordinate-major, m = v (cos, sin)
+        coeffs = torch.cat([torch.stack((p0[..., i, None].expand(shape[:-1]), tau * (v0 * ci)[..., None].expand(shape[:-1]),
+                                         p1[..., i], tau * (v1 * cj)), 0).reshape(4, -1)
+                            for i, ci, cj in ((0, c0, c1), (1, s0, s1))], 1)
         out = (basis @ coeffs).reshape(3, n + 1, 2, *shape[:-1])  # [quantity, n + 1, xy, B, N, C]
         x, y = out[0, :, 0], out[0, :, 1]
         vx, vy = out[1, :, 0], out[1, :, 1]

@@ -380,3 +380,62 @@ def test_plot_fig3(tmp_path, model):
     assert len(ax.collections) >= 1 and len(ax.patches) == int(b.neigh_mask[1].sum()) + 1
     path = save_png(fig, tmp_path / "tree.png")
     assert path.stat().st_size > 10_000
+
+
+def _paths_reference(succ, lengths, start, offset, valid, reach, depth, H):
+    """Every slot combination in rank order (earliest fork varying fastest), walked one agent at
+    a time by the legality rules of :func:`enumerate_paths`; the first ``H`` legal ones."""
+    import itertools
+
+    B, L, S = succ.shape
+    width = 1 if (H == 1 or S == 1 or depth == 1) else S
+    out, out_valid = torch.full((B, H, depth), -1), torch.zeros(B, H, dtype=torch.bool)
+    for b in range(B):
+        found = []
+        for combo in (c[::-1] for c in itertools.product(range(width), repeat=depth - 1)):
+            if not valid[b]:
+                break
+            lane, alive, legal_all = int(start[b]), True, True
+            travelled = float(lengths[b, lane] - offset[b])
+            path = [lane]
+            for slot in combo:
+                nexts = succ[b, lane].tolist()
+                nxt = nexts[slot]
+                if alive:
+                    if travelled < float(reach[b]):
+                        legal = nxt >= 0 or (all(x < 0 for x in nexts) and slot == 0)
+                    else:
+                        legal = slot == 0
+                else:
+                    legal = slot == 0
+                legal_all &= legal
+                alive = alive and nxt >= 0
+                if alive:
+                    lane = nxt
+                travelled += float(lengths[b, lane])
+                path.append(lane if alive else -1)
+            if legal_all:
+                found.append(path)
+            if len(found) == H:
+                break
+        for h, path in enumerate(found):
+            out[b, h] = torch.tensor(path)
+            out_valid[b, h] = True
+    return out, out_valid
+
+
+def test_enumerate_paths_matches_a_walk_over_every_slot_combination():
+    g = torch.Generator().manual_seed(0)
+    B, L, S = 40, 12, 3
+    succ = torch.randint(-3, L, (B, L, S), generator=g).clamp(min=-1)  # many missing successors
+    lengths = 5 + 20 * torch.rand(B, L, generator=g)
+    start = torch.randint(0, L, (B,), generator=g)
+    offset = torch.rand(B, generator=g) * 5
+    valid = torch.rand(B, generator=g) > 0.1
+    reach = 10 + 60 * torch.rand(B, generator=g)
+    for depth, H in ((4, 3), (5, 2), (3, 1), (1, 2), (4, 30)):
+        got = enumerate_paths(succ, lengths, start, offset, valid, reach, depth, H)
+        ref = _paths_reference(succ, lengths, start, offset, valid, reach, depth, H)
+        assert torch.equal(got[1], ref[1]) and torch.equal(got[0], ref[0]), (depth, H)
+        if depth > 1 and H > 1:
+            assert got[1][:, 1].any()  # forks were taken
