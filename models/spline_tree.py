@@ -44,6 +44,7 @@ current speed; every branch starts there.
 """
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -119,6 +120,7 @@ class SplineTree:
 
     _dedup_blocks = 4  # row blocks of the pairwise distances in :meth:`_duplicates` (speed only)
     compact_candidates = True  # evaluate only the agents' available candidates (speed only, :meth:`_candidate_selection`)
+    _group_min_agents = 64  # batches from this size are grown in groups of equal candidate counts (:meth:`grow`)
 
     def __init__(
         self,
@@ -345,11 +347,13 @@ class SplineTree:
         side = torch.tensor([-3.5, 3.5, 0.0], device=device).expand(batch_size, 3)
         return side, torch.ones(batch_size, 3, dtype=torch.bool, device=device)
 
-    def _terminals(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, sel: Tensor):
+    def _terminals(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, sel: Tensor,
+                   s_node: Tensor | None = None, available: Tensor | None = None):
         """The terminal states of the candidates ``sel [B, C']`` (indices into :meth:`_candidates`'
         order) of every node ``p [B, N, 2]``, ``h, v [B, N]``: end ``x, y``, heading, speed and
         availability, each ``[B, N, C']``. The same values as :meth:`_candidates` gathered at
-        ``sel`` (tested), computed for those candidates only."""
+        ``sel`` (tested), computed for those candidates only. ``s_node [B, H, N]`` the nodes' arc
+        lengths along the hypotheses and ``available [B, C]`` (:meth:`_availability`) when known."""
         dev = p.device
         B, N = h.shape
         H = route.num_hypotheses if route is not None else 0
@@ -367,12 +371,13 @@ class SplineTree:
         y = p[..., 1, None] + (s * dist + c * go)
         heading = wrap_angle(h[..., None] + table["turn"])
         heading = torch.where(table["kind"] == GRID, heading, h[..., None].expand_as(heading))
-        avail = self._availability(route, B, dev).gather(1, sel)[:, None].expand(B, N, sel.shape[1])
+        available = self._availability(route, B, dev) if available is None else available
+        avail = available.gather(1, sel)[:, None].expand(B, N, sel.shape[1])
         if route is not None:  # lane terminals: along their hypothesis, at the centre of their lane
             lane = table["kind"] == LANE
             hyp = table["hyp"].clamp_min(0)  # [B, 1, C']
             R = route.s.shape[-1]
-            s_node = self._route_position(p, route)  # [B, H, N]
+            s_node = self._route_position(p, route) if s_node is None else s_node  # [B, H, N]
             s_end = s_node.gather(1, hyp.expand(B, N, -1).transpose(1, 2)).transpose(1, 2) + dist  # [B, N, C']
             s0 = route.s[..., 0].gather(1, hyp[:, 0])[:, None]  # [B, 1, C']
             ds = (route.s[..., -1].gather(1, hyp[:, 0])[:, None] - s0).clamp_min(1e-6) / (R - 1)
@@ -410,7 +415,10 @@ class SplineTree:
         candidates ``(p1 [B, N, C, 2], h1, v1 [B, N, C])`` at ``n`` steps. Time-first tensors
         ``[n, B, N, C]``: ``x, y`` (m), unit heading vector ``cos, sin``, signed ``speed`` (m/s),
         longitudinal ``accel`` (m/s^2), ``yaw_rate`` (rad/s), ``curvature`` (1/m)."""
-        basis = hermite_basis(n, tau, p0.device, include_start=True).reshape(3 * (n + 1), 4)
+        key = ("basis", n, float(tau), str(p0.device))
+        if key not in self._feature_cache:
+            self._feature_cache[key] = hermite_basis(n, tau, p0.device, include_start=True).reshape(3 * (n + 1), 4)
+        basis = self._feature_cache[key]
         shape = p1.shape
         c0, s0, c1, s1 = h0.cos(), h0.sin(), h1.cos(), h1.sin()
         # [4, 2 * B N C] coefficients (p0, tau m0, p1, tau m1), coordinate-major, m = v (cos, sin)
@@ -454,7 +462,7 @@ class SplineTree:
                            curvature)
 
     def _duplicates(self, seg: dict[str, Tensor], ok: Tensor, prior: Tensor | None,
-                    needed: int | None = None) -> Tensor:
+                    needed: int | None = None, row_start: int = 0, dup_before: Tensor | None = None) -> Tensor:
         """``[B, N, C]``: the candidate's segment coincides (every sample within
         ``dedup_tolerance`` m at its middle and end samples) with a feasible sibling of higher importance (ties: lower index).
         Without this, near-identical branches (e.g. every non-accelerating child of a node that has
@@ -474,7 +482,9 @@ class SplineTree:
 
         ``needed`` (rank order only): a node that already keeps ``needed`` feasible, unduplicated
         candidates before a row block skips it (those rows come back as not duplicated: they can
-        no longer be among the node's first ``needed`` children, which is all :meth:`grow` uses)."""
+        no longer be among the node's first ``needed`` children, which is all :meth:`grow` uses).
+        ``row_start`` (with ``needed``): the rows before it are known, ``dup_before [B, N,
+        row_start]``, and only the later rows are computed (against every column before them)."""
         n, B, N, C = seg["x"].shape
         n -= 1  # sample 0 is the start u = 0
         samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples (sample 0 is u = 0)
@@ -525,23 +535,28 @@ class SplineTree:
                 d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
                                 for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
             else:  # a block only for the nodes with fewer than `needed` kept candidates before it
-                d2 = torch.full((B * N, C), math.inf, dtype=seg["x"].dtype, device=dev)
+                known = torch.zeros(B * N, C, dtype=torch.bool, device=dev)  # duplicates found so far
+                if row_start:
+                    known[:, :row_start] = dup_before.reshape(B * N, row_start)
                 full = aug
                 for r0, r1 in zip(bounds[:-1], bounds[1:]):
+                    r0 = max(r0, row_start)
                     if r1 <= r0:
                         continue
                     active = None
                     if r0 > 0:
-                        kept = (rank_ok[:, :r0] & ~(d2[:, :r0].clamp_min(0).sqrt() <= self.dedup_tolerance)).sum(-1)
+                        kept = (rank_ok[:, :r0] & ~known[:, :r0]).sum(-1)
                         active = (kept < needed).nonzero()[:, 0]
                         if active.numel() == 0:
                             break
                         aug = [(a.index_select(0, active), b.index_select(0, active)) for a, b in full]
                     block = nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+                    block = block.clamp_min_(0).sqrt_() <= self.dedup_tolerance
                     if active is None:
-                        d2[:, r0:r1] = block
+                        known[:, r0:r1] = block
                     else:
-                        d2[active, r0:r1] = block
+                        known[active, r0:r1] = block
+                return known.reshape(B, N, C)
         else:
             pj, pi = prior[..., :, None], prior[..., None, :]
             outranks = (pi > pj) | ((pi == pj) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
@@ -576,6 +591,81 @@ class SplineTree:
         return ok
 
     # ------------------------------------------------------------------ growing
+    _first_columns = 20  # candidates every node evaluates before the rest are evaluated where needed (:meth:`_stage`)
+
+    def _stage(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, n: int, sel: Tensor, k: int):
+        """One stage of the tree: the nodes ``p [B, N, 2]``, ``h, v [B, N]``, their candidates
+        ``sel [B, C']`` (rank order) and ``k`` children each. Returns ``keep [B, N, C']`` (the
+        candidate is available, feasible and no duplicate; ``False`` where not evaluated),
+        ``loc [B, N, k]`` the children's columns of ``sel`` (the kept ones in rank order, then the
+        others in rank order: unique keys, so the tree does not depend on how ``topk`` breaks
+        ties), the children's end states ``(x, y, heading, speed)`` each ``[B, N k]`` and their
+        segments' samples ``(x, y, sin, cos, speed, accel, yaw_rate)`` each ``[B, N k, n]``.
+
+        Every node first evaluates its ``_first_columns`` best candidates; only the nodes with
+        fewer than ``k`` kept among them evaluate the rest (most nodes find their children among
+        the first few, so this does the same work as all candidates for a fraction of the time:
+        the children, hence the tree, are the same, tested)."""
+        B, N = h.shape
+        Cs = sel.shape[1]
+        dev = p.device
+        C1 = min(Cs, max(k, self._first_columns))
+        s_node = self._route_position(p, route) if route is not None else None  # [B, H, N]
+        available = self._availability(route, B, dev)
+        x1, y1, eh1, ev1, av1 = self._terminals(p, h, v, route, tau, sel[:, :C1], s_node, available)
+        seg1 = self._segments(p, h, v, torch.stack((x1, y1), -1), eh1, ev1, n, tau)
+        ok1 = av1 & self._feasible_segments(seg1)
+        dup1 = self._duplicates(seg1, ok1, None, needed=k) if self.dedup_tolerance > 0 else torch.zeros_like(ok1)
+        keep1 = ok1 & ~dup1
+        rest = (keep1.sum(-1) < k).reshape(-1).nonzero()[:, 0] if C1 < Cs else None  # flat node indices
+        if rest is not None and rest.numel() == 0:
+            rest = None
+        keep = torch.zeros(B * N, Cs, dtype=torch.bool, device=dev)
+        keep[:, :C1] = keep1.reshape(B * N, C1)
+        if rest is not None:  # the remaining candidates of the nodes that need them, as [R, 1] nodes
+            agent = rest // N
+            p2, h2, v2 = p.reshape(B * N, 2)[rest, None], h.reshape(-1)[rest, None], v.reshape(-1)[rest, None]
+            s2 = s_node.permute(0, 2, 1).reshape(B * N, -1)[rest][..., None] if s_node is not None else None
+            x2, y2, eh2, ev2, av2 = self._terminals(p2, h2, v2, _route_rows(route, agent), tau, sel[agent, C1:], s2,
+                                                    available.index_select(0, agent))
+            seg2 = self._segments(p2, h2, v2, torch.stack((x2, y2), -1), eh2, ev2, n, tau)
+            ok2 = av2 & self._feasible_segments(seg2)
+            if self.dedup_tolerance > 0:  # against the node's first candidates too
+                both = {c: torch.cat((seg1[c].reshape(n + 1, B * N, 1, C1)[:, rest], seg2[c]), -1) for c in ("x", "y")}
+                ok_both = torch.cat((ok1.reshape(B * N, 1, C1)[rest], ok2), -1)
+                dup2 = self._duplicates(both, ok_both, None, needed=k, row_start=C1,
+                                        dup_before=dup1.reshape(B * N, 1, C1)[rest])[..., C1:]
+                ok2 = ok2 & ~dup2
+            keep[rest, C1:] = ok2[:, 0]
+        keep = keep.reshape(B, N, Cs)
+        key = (~keep).to(torch.int32) * Cs + torch.arange(Cs, device=dev, dtype=torch.int32)
+        loc = key.topk(k, -1, largest=False, sorted=True).indices  # [B, N, k]
+        # every node's children among its first C1 columns (C1 >= k), except the rest's
+        loc1 = loc.clamp(max=C1 - 1)
+        if rest is not None:
+            loc_rest = loc.reshape(B * N, k)[rest]  # [R, k]
+            second = loc_rest >= C1
+            loc2 = (loc_rest - C1).clamp(0, Cs - C1 - 1)[:, None]  # [R, 1, k]
+
+        def pick(a: Tensor, b: Tensor | None) -> Tensor:  # [B, N, C1], [R, 1, C2] -> [B, N k]
+            out = a.gather(2, loc1).reshape(B * N, k)
+            if rest is not None:
+                out[rest] = torch.where(second, b.gather(2, loc2)[:, 0], out[rest])
+            return out.reshape(B, N * k)
+
+        def pick_t(a: Tensor, b: Tensor | None) -> Tensor:  # [n + 1, B, N, C1], [n + 1, R, 1, C2] -> [B, N k, n]
+            out = a[1:].gather(3, loc1[None].expand(n, B, N, k)).reshape(n, B * N, k)
+            if rest is not None:
+                picked = b[1:].gather(3, loc2[None].expand(n, -1, 1, k))[:, :, 0]  # [n, R, k]
+                out[:, rest] = torch.where(second, picked, out[:, rest])
+            return out.reshape(n, B, N * k).movedim(0, -1)
+
+        second_terms = (x2, y2, eh2, ev2) if rest is not None else (None,) * 4
+        ends = tuple(pick(a, b) for a, b in zip((x1, y1, eh1, ev1), second_terms))
+        names = ("x", "y", "sin", "cos", "speed", "accel", "yaw_rate")
+        samples = tuple(pick_t(seg1[c], seg2[c] if rest is not None else None) for c in names)
+        return keep, loc, ends, samples
+
     def _candidate_selection(self, avail: Tensor, prior: Tensor, min_count: int) -> Tensor:
         """``[B, C']`` the candidate indices each agent's nodes evaluate, in rank order (prior
         descending, ties: the lower index): with ``compact_candidates`` the agent's available
@@ -594,7 +684,23 @@ class SplineTree:
         return order[key.topk(count, -1, largest=False, sorted=True).indices]
 
     def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
-        """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps."""
+        """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps.
+
+        With ``compact_candidates``, agents with different numbers of available candidates (e.g.
+        a second route hypothesis or an adjacent lane, or neither) are grown in separate groups,
+        each evaluating only as many candidates as its agents have (speed only: every agent's
+        tree is the one it gets alone, tested)."""
+        B = speed.shape[0]
+        if self.compact_candidates and B >= self._group_min_agents:
+            count = self._availability(route, B, speed.device).sum(1)
+            values = torch.unique(count)
+            if values.numel() > 1:
+                groups = [(count == c).nonzero()[:, 0] for c in values]
+                trees = [self._grow(speed[g], _route_rows(route, g), horizon, dt) for g in groups]
+                return _merge_trees(trees, groups, B)
+        return self._grow(speed, route, horizon, dt)
+
+    def _grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
         B = speed.shape[0]
         dev = speed.device
         p = torch.zeros(B, 1, 2, device=dev)
@@ -614,35 +720,17 @@ class SplineTree:
                 sel = self._candidate_selection(self._availability(route, B, dev), prior,
                                                 max(min(c, C) for c in self.max_children))
             Cs = sel.shape[1]
-            end_x, end_y, end_h, end_v, avail = self._terminals(p, h, v, route, tau, sel)
-            end_p = torch.stack((end_x, end_y), -1)
-            seg = self._segments(p, h, v, end_p, end_h, end_v, n, tau)
-            ok = avail & self._feasible_segments(seg)
-            if self.dedup_tolerance > 0:
-                ok = ok & ~self._duplicates(seg, ok, None, needed=k)  # the columns are in rank order
-            # children: the ok candidates in rank order, then the others in rank order (unique keys:
-            # the tree does not depend on how topk breaks ties)
-            key = (~ok).to(torch.int32) * Cs + torch.arange(Cs, device=dev, dtype=torch.int32)
-            loc = key.topk(k, -1, largest=False, sorted=True).indices  # [B, N, k] columns of sel
+            keep, loc, ends, samples = self._stage(p, h, v, route, tau, n, sel, k)
             idx = sel.gather(1, loc.reshape(B, N * k)).reshape(B, N, k)  # candidate indices
-
-            def pick(x: Tensor) -> Tensor:  # [B, N, C', ...] -> [B, N * k, ...]
-                ix = loc.reshape(B, N, k, *([1] * (x.dim() - 3))).expand(B, N, k, *x.shape[3:])
-                return x.gather(2, ix).reshape(B, N * k, *x.shape[3:])
-
-            def pick_t(x: Tensor) -> Tensor:  # time-first [n + 1, B, N, C'] -> [B, N * k, n] (u = 0 dropped)
-                return x[1:].gather(3, loc[None].expand(n, B, N, k)).reshape(n, B, N * k).movedim(0, -1)
-
-            node_valid = (node_valid[..., None] & ok.gather(2, loc)).reshape(B, N * k)
-            pos = torch.stack((pick_t(seg["x"]), pick_t(seg["y"])), -1)
-            heading = torch.atan2(pick_t(seg["sin"]), pick_t(seg["cos"]))
-            stages.append((pos, heading, pick_t(seg["speed"]), pick_t(seg["accel"]), pick_t(seg["yaw_rate"])))
+            node_valid = (node_valid[..., None] & keep.gather(2, loc)).reshape(B, N * k)
+            x, y, sin, cos, speed_s, accel, yaw = samples  # [B, N k, n] each
+            stages.append((torch.stack((x, y), -1), torch.atan2(sin, cos), speed_s, accel, yaw))
             importance = (importance[..., None] + prior[idx]).reshape(B, N * k)
             kinds.append(kind[idx].reshape(B, N * k))
             hyps.append(hyp[idx].reshape(B, N * k))
             cands.append(idx.reshape(B, N * k))
             children.append(k)
-            p, h, v = pick(end_p), pick(end_h), pick(end_v)
+            p, h, v = torch.stack(ends[:2], -1), ends[2], ends[3]
 
         K = node_valid.shape[1]
 
@@ -663,6 +751,32 @@ class SplineTree:
             candidate=torch.stack([expand(x, s) for s, x in enumerate(cands)], -1),
             num_children=tuple(children), pieces=pieces,
         )
+
+
+def _route_rows(route: Route | None, rows: Tensor) -> Route | None:
+    """The routes of the agents ``rows`` (every ``[B, ...]`` field indexed)."""
+    if route is None:
+        return None
+    return dataclasses.replace(route, **{f.name: getattr(route, f.name).index_select(0, rows)
+                                         for f in dataclasses.fields(route)
+                                         if isinstance(getattr(route, f.name), Tensor)})
+
+
+def _merge_trees(trees: list[TrajectoryTree], groups: list[Tensor], batch_size: int) -> TrajectoryTree:
+    """One tree of ``batch_size`` agents from the trees of the agent ``groups`` (row indices)."""
+    rows = torch.cat(groups)
+    inverse = torch.empty_like(rows)
+    inverse[rows] = torch.arange(rows.numel(), device=rows.device)
+
+    def cat(xs: list[Tensor]) -> Tensor:
+        return torch.cat(xs).index_select(0, inverse)
+
+    names = ("positions", "headings", "speeds", "accelerations", "yaw_rates", "valid", "importance", "kinds",
+             "hypothesis", "candidate")
+    pieces = [tuple(cat([t.pieces[s][i] for t in trees]) for i in range(3)) + (trees[0].pieces[s][3],)
+              for s in range(len(trees[0].pieces))]
+    return TrajectoryTree(**{n: cat([getattr(t, n) for t in trees]) for n in names},
+                          num_children=trees[0].num_children, pieces=pieces)
 
 
 __all__ = ["SplineTree", "TrajectoryTree", "hermite_basis", "CANDIDATE_FEATURES", "FIXED_CONSTANT", "FIXED_BRAKE", "LANE", "GRID"]

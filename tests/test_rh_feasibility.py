@@ -88,60 +88,82 @@ def _cat(*batches):
                                          for name, _ in first.tensors()})
 
 
-def test_compact_candidates_keep_every_valid_leaf():
-    # agents with different available candidates: a fork (both route hypotheses), a road with
-    # a lane on the left only, an agent without lanes (lane-free) and a standing one (its
-    # children mostly coincide, so the deduplication decides); the compacted tree (each agent's
-    # available candidates only) has the same valid leaves, at the same indices, as the tree
-    # over every candidate, and the RH distribution is the same
+def _mixed_batch():
+    """A fork (both route hypotheses), a road with a lane on the left only (one agent standing:
+    its children mostly coincide, so the deduplication and the later candidates decide) and an
+    agent without lanes (lane-free)."""
     from tests.test_rh_predictor import _fork_batch
 
     road = make_synthetic_batch(3, num_lanes=4, speed=torch.tensor([8.0, 0.0, 12.0]), seed=2)
     free = make_synthetic_batch(1, num_lanes=4, seed=3)
     free = dataclasses.replace(free, lane_mask=torch.zeros_like(free.lane_mask))
-    b = _cat(_fork_batch(9.0), road, free)
+    return _cat(_fork_batch(9.0), road, free)
+
+
+def _grow_with(model, b, route, compact=True, first_columns=None, group_min=None):
+    saved = (SplineTree.compact_candidates, SplineTree._first_columns, SplineTree._group_min_agents)
+    try:
+        SplineTree.compact_candidates = compact
+        SplineTree._first_columns = 10**6 if first_columns is None else first_columns
+        SplineTree._group_min_agents = 10**6 if group_min is None else group_min
+        tree = model.tree.grow(b.current_speed, route, b.horizon, b.dt)
+        with torch.no_grad():
+            dist = model.branch_distribution(b)
+        return tree, dist
+    finally:
+        SplineTree.compact_candidates, SplineTree._first_columns, SplineTree._group_min_agents = saved
+
+
+def test_fast_paths_grow_the_tree_of_every_candidate():
+    # the reference evaluates every candidate of every node at once; the compacted candidates
+    # (each agent's available ones), the agents grown in groups of equal candidate counts, and
+    # the nodes evaluating their first candidates before the rest where needed give the same
+    # valid leaves at the same indices, and the same RH distribution (the first-candidates pass
+    # gives every leaf, invalid ones included, as the compacted tree does)
+    b = _mixed_batch()
     model = RHPredictor()
     route = model.router(b, b.current_speed * 4 + 40)
-    H = route.num_hypotheses
     assert route.valid[0].all() and not route.valid[1:, 1].any() and route.lane_free[-1]
-    C = model.tree.num_candidates(H)
-    trees, dists = {}, {}
-    try:
-        for compact in (False, True):
-            SplineTree.compact_candidates = compact
-            trees[compact] = model.tree.grow(b.current_speed, route, b.horizon, b.dt)
-            with torch.no_grad():
-                dists[compact] = model.branch_distribution(b)
-        # the evaluated candidates: each agent's available ones first, in rank order
-        B = b.batch_shape[0]
-        _, _, _, avail, prior, _, _ = model.tree._candidates(torch.zeros(B, 1, 2), torch.zeros(B, 1),
-                                                             b.current_speed[:, None], route, 2.0)
-        sel = model.tree._candidate_selection(avail[:, 0], prior, 10)
-        rank = torch.sort(prior, descending=True, stable=True).indices
-        assert sel.shape[1] == int(avail[:, 0].sum(1).max()) < C
-        for i in range(B):
-            mine = [int(c) for c in rank if avail[i, 0, c]]
-            assert sel[i, :len(mine)].tolist() == mine and not avail[i, 0, sel[i, len(mine):]].any()
-    finally:
-        SplineTree.compact_candidates = True
-    full, compact = trees[False], trees[True]
-    v = full.valid
-    assert torch.equal(v, compact.valid) and v.any(-1).all() and not v.all()
-    for name in ("positions", "headings", "speeds", "accelerations", "yaw_rates", "importance", "kinds",
-                 "hypothesis", "candidate"):
-        assert torch.equal(getattr(full, name)[v], getattr(compact, name)[v]), name
-    assert (full.hypothesis[0][v[0]] == 1).any()  # the fork's second route is in the tree
-    assert torch.equal(dists[False].log_probs, dists[True].log_probs)
+    ref_tree, ref_dist = _grow_with(model, b, route, compact=False)
+    v = ref_tree.valid
+    assert v.any(-1).all() and not v.all()
+    assert (ref_tree.hypothesis[0][v[0]] == 1).any()  # the fork's second route is in the tree
+    compact_tree, _ = _grow_with(model, b, route)
+    for first, group in ((None, 1), (12, None), (12, 1), (10, 1)):
+        tree, dist = _grow_with(model, b, route, first_columns=first, group_min=group)
+        assert torch.equal(v, tree.valid), (first, group)
+        for name in ("importance", "kinds", "hypothesis", "candidate"):
+            assert torch.equal(getattr(ref_tree, name)[v], getattr(tree, name)[v]), (name, first, group)
+        for name in ("positions", "headings", "speeds", "accelerations", "yaw_rates"):
+            # (matrix products over other sizes may round the last bit differently)
+            torch.testing.assert_close(getattr(ref_tree, name)[v], getattr(tree, name)[v], rtol=0, atol=1e-5)
+        assert torch.equal(ref_dist.valid, dist.valid)
+        torch.testing.assert_close(ref_dist.log_probs, dist.log_probs, rtol=0, atol=1e-5)
+        if group is None:  # without groups: every leaf as in the compacted tree
+            for name in ("valid", "candidate", "kinds"):
+                assert torch.equal(getattr(compact_tree, name), getattr(tree, name)), (name, first)
+
+
+def test_compact_candidates_are_each_agents_available_ones_in_rank_order():
+    b = _mixed_batch()
+    model = RHPredictor()
+    route = model.router(b, b.current_speed * 4 + 40)
+    C, B = model.tree.num_candidates(route.num_hypotheses), b.batch_shape[0]
+    _, _, _, avail, prior, _, _ = model.tree._candidates(torch.zeros(B, 1, 2), torch.zeros(B, 1),
+                                                         b.current_speed[:, None], route, 2.0)
+    sel = model.tree._candidate_selection(avail[:, 0], prior, 10)
+    rank = torch.sort(prior, descending=True, stable=True).indices
+    assert sel.shape[1] == int(avail[:, 0].sum(1).max()) < C
+    for i in range(B):
+        mine = [int(c) for c in rank if avail[i, 0, c]]
+        assert sel[i, :len(mine)].tolist() == mine and not avail[i, 0, sel[i, len(mine):]].any()
 
 
 def test_terminals_of_the_selected_candidates_match_all_candidates_gathered():
     # the tree computes only the evaluated candidates' terminal states; they equal the
     # terminals of every candidate (SplineTree._candidates) gathered at those candidates, with
     # lane maps (adjacent lanes, both hypotheses at the fork) and without one (nominal lanes)
-    from tests.test_rh_predictor import _fork_batch
-
-    road = make_synthetic_batch(3, num_lanes=4, speed=torch.tensor([8.0, 0.0, 12.0]), seed=2)
-    b = _cat(_fork_batch(9.0), road)
+    b = _mixed_batch()
     model = RHPredictor()
     route = model.router(b, b.current_speed * 4 + 40)
     nominal = dataclasses.replace(route, side_offset=None, side_valid=None)
