@@ -48,23 +48,23 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     # (a polyline of one segment, first and last at once, extends backwards only)
     t_lo = torch.where(seg_index == 0, -math.inf, 0.0).to(poly.dtype).expand(B, H, R - 1)
     t_hi = torch.where((seg_index != 0) & (seg_index == R - 2), math.inf, 1.0).to(poly.dtype).expand(B, H, R - 1)
-    best = None
-    for start in (j - 1, j):  # the two segments adjacent to the nearest vertex
-        a = start.clamp(0, R - 2)
-        ax, ay = px.gather(2, a), py.gather(2, a)
-        sx, sy, l2 = ex.gather(2, a), ey.gather(2, a), len2.gather(2, a)
-        rx, ry = qx - ax, qy - ay
-        t = torch.clamp((rx * sx + ry * sy) / l2, min=t_lo.gather(2, a), max=t_hi.gather(2, a))
-        dx, dy = qx - (ax + t * sx), qy - (ay + t * sy)  # to the foot point (rounded as pa + t seg)
-        dist2 = dx * dx + dy * dy
-        lateral = (sx * ry - sy * rx) / length.gather(2, a)
-        cand = (dist2, lateral, a.float() + t, a)
-        if best is None:
-            best = cand
-        else:
-            take = cand[0] < best[0]
-            best = tuple(torch.where(take, c, b) for c, b in zip(cand, best))
-    _, lateral, index, a = best
+    # the two segments adjacent to the nearest vertex, side by side: [B, H, 2, Q]
+    a = torch.cat((j - 1, j), -1).clamp(0, R - 2)  # [B, H, 2 Q]
+
+    def at(table: Tensor) -> Tensor:
+        return table.gather(2, a).reshape(B, H, 2, Q)
+
+    qx, qy = qx[..., None, :], qy[..., None, :]  # [B, 1, 1, Q]
+    ax, ay, sx, sy = at(px), at(py), at(ex), at(ey)
+    rx, ry = qx - ax, qy - ay
+    t = torch.clamp((rx * sx + ry * sy) / at(len2), min=at(t_lo), max=at(t_hi))
+    dx, dy = qx - (ax + t * sx), qy - (ay + t * sy)  # to the foot point (rounded as pa + t seg)
+    dist2 = dx * dx + dy * dy
+    lateral = (sx * ry - sy * rx) / at(length)
+    a = a.reshape(B, H, 2, Q)
+    index = a.float() + t
+    take = dist2[:, :, 1] < dist2[:, :, 0]  # the later segment only when strictly nearer
+    lateral, index, a = (torch.where(take, x[:, :, 1], x[:, :, 0]) for x in (lateral, index, a))
     heading = wrap_angle(head.gather(2, a) + (index - a).clamp(0, 1) * turn.gather(2, a))
     return lateral, index, heading, a
 

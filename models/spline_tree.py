@@ -592,6 +592,7 @@ class SplineTree:
 
     # ------------------------------------------------------------------ growing
     _first_columns = 20  # candidates every node evaluates before the rest are evaluated where needed (:meth:`_stage`)
+    _phase_min_nodes = 512  # stages with fewer nodes evaluate every candidate at once (the second pass costs more)
 
     def _stage(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, n: int, sel: Tensor, k: int):
         """One stage of the tree: the nodes ``p [B, N, 2]``, ``h, v [B, N]``, their candidates
@@ -609,7 +610,7 @@ class SplineTree:
         B, N = h.shape
         Cs = sel.shape[1]
         dev = p.device
-        C1 = min(Cs, max(k, self._first_columns))
+        C1 = min(Cs, max(k, self._first_columns)) if B * N >= self._phase_min_nodes else Cs
         s_node = self._route_position(p, route) if route is not None else None  # [B, H, N]
         available = self._availability(route, B, dev)
         x1, y1, eh1, ev1, av1 = self._terminals(p, h, v, route, tau, sel[:, :C1], s_node, available)
