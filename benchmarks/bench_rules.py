@@ -4,10 +4,17 @@
    ``rules.stl`` (batched) vs ``stlcgpp`` (vmapped over the 25,600 signals) on the same
    per-step predicate signals (those of a real RH-predictor tree), in the same run.
 2. The whole RH predictor (lane choice, tree, rules, Boltzmann, N = 20 samples) on a synthetic
-   batch of B = 256 agents with 16 neighbours each: agents per second.
+   batch of B = 256 agents with 16 neighbours each: agents per second; in the same process, the
+   same predictor with the tree's fast paths off (every candidate of every node evaluated at
+   once, :class:`models.spline_tree.SplineTree`'s ``compact_candidates`` and ``_first_columns``;
+   the same tree, tested) for the ratio;
+3. the same on B = 256 real validation samples of the default data config (SUMO cologne8: 48
+   lanes, forks, adjacent lanes, standing agents; the store is built on first use), the inputs
+   a user's evaluation gives the predictor.
 
-Usage: ``python benchmarks/bench_rules.py [--threads 2] [--repeats 7]``. The last line is one
-JSON object with every figure.
+Usage: ``python benchmarks/bench_rules.py [--threads 2] [--repeats 7] [--no-real]``. The last
+line is one JSON object with every figure (medians of ``--repeats`` runs, the two variants
+timed alternately so that a drifting machine speed affects both alike).
 """
 from __future__ import annotations
 
@@ -54,11 +61,48 @@ def predicate_signals(model: RHPredictor, batch) -> dict[str, torch.Tensor]:
     }
 
 
+def rh_timings(model: RHPredictor, batch, num_samples: int, repeats: int):
+    """``(runs, cpu)`` of ``model.sample`` with the tree's fast paths on and off, timed alternately."""
+    from models.spline_tree import SplineTree
+
+    gen = torch.Generator().manual_seed(0)
+    defaults = (SplineTree.compact_candidates, SplineTree._first_columns)
+    off = (False, 10**9)
+    runs = {True: ([], []), False: ([], [])}
+    try:
+        with torch.no_grad():
+            for on in (True, False):  # warm-up
+                SplineTree.compact_candidates, SplineTree._first_columns = defaults if on else off
+                model.sample(batch, num_samples, generator=gen)
+            for _ in range(repeats):
+                for on in (True, False):
+                    SplineTree.compact_candidates, SplineTree._first_columns = defaults if on else off
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    model.sample(batch, num_samples, generator=gen)
+                    runs[on][0].append(time.perf_counter() - t0)
+                    runs[on][1].append(time.process_time() - c0)
+    finally:
+        SplineTree.compact_candidates, SplineTree._first_columns = defaults
+    return ((runs[True][0], statistics.median(runs[True][1])), (runs[False][0], statistics.median(runs[False][1])))
+
+
+def real_batch(B: int):
+    """``B`` validation samples of the default data config, evenly spaced over the split."""
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_mpf import datamodule
+
+    ds = datamodule().sample_dataset("val")
+    return ds.__getitems__(np.linspace(0, len(ds) - 1, B).astype(int))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -126,24 +170,47 @@ def main() -> None:
     # ------------------------------------------------------------------ 2. the RH predictor
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        model.sample(batch, N, generator=gen)  # warm-up
-        runs, cpu = timings(lambda: model.sample(batch, N, generator=gen), args.repeats)
-        t_pred, t_best = statistics.median(runs), min(runs)
         dist = model.branch_distribution(batch)
+    fast, slow = rh_timings(model, batch, N, args.repeats)
+    t_pred, t_best = statistics.median(fast[0]), min(fast[0])
+    t_slow = statistics.median(slow[0])
     result.update({
         "rh_batch_ms": 1e3 * t_pred,
         "rh_batch_ms_best": 1e3 * t_best,
-        "rh_cpu_ms_per_batch": 1e3 * cpu,
+        "rh_cpu_ms_per_batch": 1e3 * fast[1],
         "rh_agents_per_s": B / t_pred,
         "rh_agents_per_s_best": B / t_best,
+        "rh_agents_per_s_runs": [round(B / t) for t in fast[0]],
         "rh_ms_per_agent": 1e3 * t_pred / B,
+        "rh_every_candidate_agents_per_s": B / t_slow,
+        "rh_speedup_vs_every_candidate": t_slow / t_pred,
         "rh_num_branches": dist.valid.shape[1],
         "rh_valid_fraction": dist.valid.float().mean().item(),
         "rh_num_samples": N,
     })
     print(f"RH predictor, B={B}, K={dist.valid.shape[1]}, N={N}, {M} neighbours, "
           f"{torch.get_num_threads()} threads: median {1e3 * t_pred:.1f} ms per batch = {B / t_pred:.0f} agents/s "
-          f"(best {B / t_best:.0f} agents/s; {1e3 * cpu:.0f} ms CPU per batch)")
+          f"(best {B / t_best:.0f} agents/s; {1e3 * fast[1]:.0f} ms CPU per batch); every candidate evaluated: "
+          f"{B / t_slow:.0f} agents/s -> {t_slow / t_pred:.2f}x")
+
+    # ------------------------------------------------------------------ 3. real validation samples
+    if not args.no_real:
+        real = real_batch(B)
+        with torch.no_grad():
+            dist = model.branch_distribution(real)
+        fast, slow = rh_timings(model, real, N, args.repeats)
+        t_real, t_real_slow = statistics.median(fast[0]), statistics.median(slow[0])
+        result.update({
+            "rh_real_agents_per_s": B / t_real,
+            "rh_real_agents_per_s_runs": [round(B / t) for t in fast[0]],
+            "rh_real_every_candidate_agents_per_s": B / t_real_slow,
+            "rh_real_speedup_vs_every_candidate": t_real_slow / t_real,
+            "rh_real_lanes": real.lanes.shape[1],
+            "rh_real_valid_fraction": dist.valid.float().mean().item(),
+        })
+        print(f"RH predictor on {B} real validation samples ({real.lanes.shape[1]} lanes, {real.neigh_mask.shape[1]} "
+              f"neighbour slots): median {B / t_real:.0f} agents/s; every candidate evaluated: {B / t_real_slow:.0f} "
+              f"agents/s -> {t_real_slow / t_real:.2f}x")
     print(json.dumps(result))
 
 

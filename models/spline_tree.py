@@ -120,7 +120,6 @@ class SplineTree:
 
     _dedup_blocks = 4  # row blocks of the pairwise distances in :meth:`_duplicates` (speed only)
     compact_candidates = True  # evaluate only the agents' available candidates (speed only, :meth:`_candidate_selection`)
-    _group_min_agents = 64  # batches from this size are grown in groups of equal candidate counts (:meth:`grow`)
 
     def __init__(
         self,
@@ -685,23 +684,7 @@ class SplineTree:
         return order[key.topk(count, -1, largest=False, sorted=True).indices]
 
     def grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
-        """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps.
-
-        With ``compact_candidates``, agents with different numbers of available candidates (e.g.
-        a second route hypothesis or an adjacent lane, or neither) are grown in separate groups,
-        each evaluating only as many candidates as its agents have (speed only: every agent's
-        tree is the one it gets alone, tested)."""
-        B = speed.shape[0]
-        if self.compact_candidates and B >= self._group_min_agents:
-            count = self._availability(route, B, speed.device).sum(1)
-            values = torch.unique(count)
-            if values.numel() > 1:
-                groups = [(count == c).nonzero()[:, 0] for c in values]
-                trees = [self._grow(speed[g], _route_rows(route, g), horizon, dt) for g in groups]
-                return _merge_trees(trees, groups, B)
-        return self._grow(speed, route, horizon, dt)
-
-    def _grow(self, speed: Tensor, route: Route | None, horizon: int, dt: float) -> TrajectoryTree:
+        """Tree from the root state (origin, heading 0, ``speed [B]`` m/s) over ``horizon`` steps."""
         B = speed.shape[0]
         dev = speed.device
         p = torch.zeros(B, 1, 2, device=dev)
@@ -761,23 +744,6 @@ def _route_rows(route: Route | None, rows: Tensor) -> Route | None:
     return dataclasses.replace(route, **{f.name: getattr(route, f.name).index_select(0, rows)
                                          for f in dataclasses.fields(route)
                                          if isinstance(getattr(route, f.name), Tensor)})
-
-
-def _merge_trees(trees: list[TrajectoryTree], groups: list[Tensor], batch_size: int) -> TrajectoryTree:
-    """One tree of ``batch_size`` agents from the trees of the agent ``groups`` (row indices)."""
-    rows = torch.cat(groups)
-    inverse = torch.empty_like(rows)
-    inverse[rows] = torch.arange(rows.numel(), device=rows.device)
-
-    def cat(xs: list[Tensor]) -> Tensor:
-        return torch.cat(xs).index_select(0, inverse)
-
-    names = ("positions", "headings", "speeds", "accelerations", "yaw_rates", "valid", "importance", "kinds",
-             "hypothesis", "candidate")
-    pieces = [tuple(cat([t.pieces[s][i] for t in trees]) for i in range(3)) + (trees[0].pieces[s][3],)
-              for s in range(len(trees[0].pieces))]
-    return TrajectoryTree(**{n: cat([getattr(t, n) for t in trees]) for n in names},
-                          num_children=trees[0].num_children, pieces=pieces)
 
 
 __all__ = ["SplineTree", "TrajectoryTree", "hermite_basis", "CANDIDATE_FEATURES", "FIXED_CONSTANT", "FIXED_BRAKE", "LANE", "GRID"]

@@ -100,26 +100,25 @@ def _mixed_batch():
     return _cat(_fork_batch(9.0), road, free)
 
 
-def _grow_with(model, b, route, compact=True, first_columns=None, group_min=None):
-    saved = (SplineTree.compact_candidates, SplineTree._first_columns, SplineTree._group_min_agents)
+def _grow_with(model, b, route, compact=True, first_columns=None):
+    saved = (SplineTree.compact_candidates, SplineTree._first_columns)
     try:
         SplineTree.compact_candidates = compact
         SplineTree._first_columns = 10**6 if first_columns is None else first_columns
-        SplineTree._group_min_agents = 10**6 if group_min is None else group_min
         tree = model.tree.grow(b.current_speed, route, b.horizon, b.dt)
         with torch.no_grad():
             dist = model.branch_distribution(b)
         return tree, dist
     finally:
-        SplineTree.compact_candidates, SplineTree._first_columns, SplineTree._group_min_agents = saved
+        SplineTree.compact_candidates, SplineTree._first_columns = saved
 
 
 def test_fast_paths_grow_the_tree_of_every_candidate():
     # the reference evaluates every candidate of every node at once; the compacted candidates
-    # (each agent's available ones), the agents grown in groups of equal candidate counts, and
-    # the nodes evaluating their first candidates before the rest where needed give the same
-    # valid leaves at the same indices, and the same RH distribution (the first-candidates pass
-    # gives every leaf, invalid ones included, as the compacted tree does)
+    # (each agent's available ones) and the nodes evaluating their first candidates before the
+    # rest where needed give the same valid leaves at the same indices, and the same RH
+    # distribution (the first-candidates pass gives every leaf, invalid ones included, as the
+    # compacted tree does)
     b = _mixed_batch()
     model = RHPredictor()
     route = model.router(b, b.current_speed * 4 + 40)
@@ -128,20 +127,24 @@ def test_fast_paths_grow_the_tree_of_every_candidate():
     v = ref_tree.valid
     assert v.any(-1).all() and not v.all()
     assert (ref_tree.hypothesis[0][v[0]] == 1).any()  # the fork's second route is in the tree
-    compact_tree, _ = _grow_with(model, b, route)
-    for first, group in ((None, 1), (12, None), (12, 1), (10, 1)):
-        tree, dist = _grow_with(model, b, route, first_columns=first, group_min=group)
-        assert torch.equal(v, tree.valid), (first, group)
+    saved = SplineTree._phase_min_nodes
+    SplineTree._phase_min_nodes = 1  # the second pass in this small batch too
+    try:
+        trees = {first: _grow_with(model, b, route, first_columns=first) for first in (None, 20, 12, 10)}
+    finally:
+        SplineTree._phase_min_nodes = saved
+    compact_tree = trees[None][0]
+    for first, (tree, dist) in trees.items():
+        assert torch.equal(v, tree.valid), first
         for name in ("importance", "kinds", "hypothesis", "candidate"):
-            assert torch.equal(getattr(ref_tree, name)[v], getattr(tree, name)[v]), (name, first, group)
+            assert torch.equal(getattr(ref_tree, name)[v], getattr(tree, name)[v]), (name, first)
         for name in ("positions", "headings", "speeds", "accelerations", "yaw_rates"):
             # (matrix products over other sizes may round the last bit differently)
             torch.testing.assert_close(getattr(ref_tree, name)[v], getattr(tree, name)[v], rtol=0, atol=1e-5)
         assert torch.equal(ref_dist.valid, dist.valid)
         torch.testing.assert_close(ref_dist.log_probs, dist.log_probs, rtol=0, atol=1e-5)
-        if group is None:  # without groups: every leaf as in the compacted tree
-            for name in ("valid", "candidate", "kinds"):
-                assert torch.equal(getattr(compact_tree, name), getattr(tree, name)), (name, first)
+        for name in ("valid", "candidate", "kinds"):  # every leaf as in the compacted tree
+            assert torch.equal(getattr(compact_tree, name), getattr(tree, name)), (name, first)
 
 
 def test_compact_candidates_are_each_agents_available_ones_in_rank_order():
