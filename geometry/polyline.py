@@ -69,6 +69,26 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     return lateral, index, heading, a
 
 
+def project_to_valid_polylines(points: Tensor, poly: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`project_to_polyline` of ``points [B, Q, 2]`` onto ``poly [B, H, R, 3]``, the first
+    polyline for every agent and the others only where ``valid [B, H]`` (elsewhere zeros: for
+    callers that mask the invalid ones out, e.g. route hypotheses that do not exist)."""
+    B, H = valid.shape
+    if H == 1 or bool(valid[:, 1:].all()):
+        return project_to_polyline(points, poly)
+    out = [project_to_polyline(points, poly[:, :1])]
+    for h in range(1, H):
+        rows = valid[:, h].nonzero()[:, 0]
+        part = [points.new_zeros(B, 1, points.shape[1]) for _ in range(3)]
+        part.append(torch.zeros_like(part[0], dtype=torch.long))
+        if rows.numel():
+            got = project_to_polyline(points.index_select(0, rows), poly.index_select(0, rows)[:, h:h + 1])
+            for x, g in zip(part, got):
+                x[rows] = g
+        out.append(tuple(part))
+    return tuple(torch.cat([o[i] for o in out], 1) for i in range(4))
+
+
 def lane_lengths(lanes: Tensor) -> Tensor:
     """Segment lengths ``[..., P - 1]`` (m) of polylines ``lanes [..., P, 3]``."""
     return torch.linalg.vector_norm(lanes[..., 1:, :2] - lanes[..., :-1, :2], dim=-1)

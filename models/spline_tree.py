@@ -54,7 +54,7 @@ import torch
 from torch import Tensor
 
 from geometry.frames import wrap_angle
-from geometry.polyline import project_to_polyline
+from geometry.polyline import project_to_valid_polylines
 from models.lane_route import Route
 
 FIXED_CONSTANT, FIXED_BRAKE, LANE, GRID = range(4)  # terminal kinds
@@ -403,8 +403,9 @@ class SplineTree:
 
     @staticmethod
     def _route_position(p: Tensor, route: Route) -> Tensor:
-        """Arc length ``[B, H, N]`` of node positions ``p [B, N, 2]`` along each hypothesis."""
-        _, index, _, _ = project_to_polyline(p, route.points)
+        """Arc length ``[B, H, N]`` of node positions ``p [B, N, 2]`` along each hypothesis (0 m
+        along hypotheses that do not exist: their lane terminals are unavailable)."""
+        _, index, _, _ = project_to_valid_polylines(p, route.points, route.valid)
         R = route.s.shape[-1]
         s0, s1 = route.s[..., :1], route.s[..., -1:]
         return s0 + index * (s1 - s0) / (R - 1)

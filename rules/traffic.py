@@ -36,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from geometry.frames import wrap_angle
-from geometry.polyline import project_to_polyline
+from geometry.polyline import project_to_valid_polylines
 from rules.stl import Always, Formula, GreaterThan, LessThan
 
 FAR = 1e3  # clearance (m) when there is no other agent
@@ -240,7 +240,7 @@ class TrajectorySignals:
         sizes = [xy.shape[1] * xy.shape[2] for xy, _, _, _ in self.pieces]
         points = torch.cat([xy.reshape(B, -1, 2) for xy, _, _, _ in self.pieces], 1)  # [B, Q, 2]
         heading = torch.cat([h.reshape(B, -1) for _, h, _, _ in self.pieces], 1)  # [B, Q]
-        lateral, lane_heading, seg = _project_valid(points, ctx.route_points, valid[:, :H])  # [B, H, Q]
+        lateral, _, lane_heading, seg = project_to_valid_polylines(points, ctx.route_points, valid[:, :H])  # [B, H, Q]
         limit = ctx.route_speed_limit.gather(2, seg)
         error = wrap_angle(heading[:, None] - lane_heading)
         groups = 3 if side else 1
@@ -269,26 +269,6 @@ class TrajectorySignals:
             parts.append(self._assemble([c.reshape(B, xy.shape[1], xy.shape[2])
                                          for c, (xy, _, _, _) in zip(chunks, self.pieces)]))
         return parts[0], parts[1], parts[2]
-
-
-def _project_valid(points: Tensor, poly: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`project_to_polyline` of ``points [B, Q, 2]`` onto ``poly [B, H, R, 3]`` (lateral
-    offset, heading, segment index, each ``[B, H, Q]``), the first polyline for every agent and
-    the others only where ``valid [B, H]`` (elsewhere zeros: the lane choice never takes them)."""
-    B, H = valid.shape
-    if H == 1 or bool(valid[:, 1:].all()):
-        lateral, _, heading, seg = project_to_polyline(points, poly)
-        return lateral, heading, seg
-    out = [project_to_polyline(points, poly[:, :1])]
-    for h in range(1, H):
-        rows = valid[:, h].nonzero()[:, 0]
-        lat = points.new_zeros(B, 1, points.shape[1])
-        head, seg = torch.zeros_like(lat), torch.zeros_like(lat, dtype=torch.long)
-        if rows.numel():
-            part = project_to_polyline(points.index_select(0, rows), poly.index_select(0, rows)[:, h:h + 1])
-            lat[rows], head[rows], seg[rows] = part[0], part[2], part[3]
-        out.append((lat, None, head, seg))
-    return tuple(torch.cat([o[i] for o in out], 1) for i in (0, 2, 3))
 
 
 class Rule(nn.Module):

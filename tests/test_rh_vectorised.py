@@ -217,3 +217,21 @@ def test_polyline_projection_matches_a_brute_force_reference():
                 assert abs(float(lateral[b, h, q]) - best[1]) < 1e-3
                 assert abs(float(index[b, h, q]) - best[2]) < 1e-4 and int(seg[b, h, q]) == best[3]
     assert checked > 0.9 * B * H * Q
+
+
+def test_projection_onto_valid_polylines_only():
+    from geometry.polyline import project_to_valid_polylines
+
+    g = torch.Generator().manual_seed(4)
+    B, H, R, Q = 7, 3, 9, 11
+    pts, poly = torch.randn(B, Q, 2, generator=g) * 10, torch.randn(B, H, R, 3, generator=g) * 10
+    valid = torch.rand(B, H, generator=g) > 0.4
+    valid[:, 0] = False  # the first polyline is projected for every agent all the same
+    valid[0, 1:] = True
+    full = project_to_polyline(pts, poly)
+    part = project_to_valid_polylines(pts, poly, valid)
+    keep = valid.clone()
+    keep[:, 0] = True
+    for f, p in zip(full, part):
+        assert torch.equal(f[keep], p[keep]) and not p[~keep].any()
+    assert (~keep).any()
