@@ -248,8 +248,11 @@ class TrajectorySignals:
             # a running argmin over the (group, hypothesis) lanes, first minimum on ties; the
             # adjacent lanes share their hypothesis' heading and speed limit
             best_cost = best_lat = best_err = best_lim = None
+            any_valid = valid.any(0).tolist()  # lanes valid for no agent are never taken: skipped
             for g in range(groups):
                 for h in range(H):
+                    if best_cost is not None and not any_valid[g * H + h]:
+                        continue
                     lat = lateral[:, h] if g == 0 else lateral[:, h] - d[:, g - 1, None]
                     cost = torch.where(valid[:, g * H + h, None], lat.abs(), torch.full_like(lat, math.inf))
                     if best_cost is None:
