@@ -30,7 +30,7 @@ samples (at ``u = 0`` only the derivatives: the start state is the parent's end 
 ``max_children`` candidates per node by an importance score (a fixed prior per candidate: fixed
 terminals first, then lane terminals, then the grid, each penalised by ``|accel|``,
 ``|offset|`` and ``|heading change|``; infeasible candidates last; equal scores in candidate
-order, by a stable sort, so the tree does not depend on how a ``topk`` breaks ties) become its
+order, by unique keys, so the tree does not depend on how a ``topk`` breaks ties) become its
 children. So ``K = prod(max_children)`` leaves per agent
 with a validity mask (a leaf is valid when every segment on its branch is feasible).
 
@@ -41,6 +41,23 @@ summed prior of each leaf's terminals.
 
 The root is the agent's current state: position (0, 0), heading 0 (the agent frame) and the
 current speed; every branch starts there.
+
+How the tree is computed (speed only; every variant grows the same valid leaves at the same
+indices, tested against evaluating every candidate of every node at once):
+
+- a node's candidates are taken in rank order (the importance order above), and only those the
+  agent has (:meth:`SplineTree._candidate_selection`: a lane terminal needs its route
+  hypothesis and its lane; on the SUMO validation split about 40 of the 70 candidates exist per
+  agent), with the terminal states computed for those only (:meth:`SplineTree._terminals`);
+- every node first evaluates its ``_first_columns`` (20) best candidates and only the nodes with
+  fewer than ``max_children`` kept among them evaluate the rest (:meth:`SplineTree._stage`);
+- the sibling deduplication skips the row blocks of nodes that already keep their children
+  (:meth:`SplineTree._duplicates` with ``needed``).
+
+Invalid leaves (children that fill a node with too few valid candidates) may differ between the
+variants; they carry no probability. Set ``SplineTree.compact_candidates = False`` and
+``SplineTree._first_columns`` above the candidate count for the plain computation
+(``benchmarks/bench_rules.py`` times both).
 """
 from __future__ import annotations
 
