@@ -168,7 +168,6 @@ def main() -> None:
           f"{t_theirs / t_ours:.0f}x; max |diff| {max_diff:.2e}")
 
     # ------------------------------------------------------------------ 2. the RH predictor
-    gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         dist = model.branch_distribution(batch)
     fast, slow = rh_timings(model, batch, N, args.repeats)

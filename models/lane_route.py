@@ -20,7 +20,6 @@ no Python loop over agents, any device.
 """
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 

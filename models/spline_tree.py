@@ -321,7 +321,7 @@ class SplineTree:
             H, Cl, G = int(num_hypotheses), self.lane_accel.numel(), self.grid_offset.numel()
             tie = 1e-4 * torch.arange(H, dtype=torch.float32)[:, None]
             change = self.lane_change.repeat(H)
-            zl, zg = torch.zeros(H * Cl), torch.zeros(G)
+            zl = torch.zeros(H * Cl)
             table = dict(
                 prior=torch.cat((torch.tensor([3.0, self.brake_prior]), (self.lane_prior[None] - tie).reshape(-1),
                                  self.grid_prior)),
@@ -331,7 +331,6 @@ class SplineTree:
                 accel=torch.cat((torch.tensor([0.0, self.brake_decel]), self.lane_accel.repeat(H), self.grid_accel)),
                 side=torch.cat((torch.full((2,), 2), torch.where(change < 0, 0, torch.where(change > 0, 1, 2)),
                                 torch.full((G,), 2))),
-                change=torch.cat((torch.zeros(2), change.float(), zg)),
                 offset=torch.cat((torch.zeros(2), zl, self.grid_offset)),
                 turn=torch.cat((torch.zeros(2), zl, self.grid_heading)),
             )
