@@ -19,10 +19,10 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     """Project ``points [B, Q, 2]`` onto polylines ``poly [B, H, R, 3]``.
 
     Nearest vertex by one batched matmul, refined on its two adjacent segments (the first and
-    last segments extend to infinity; a single segment extends backwards only). Returns, each ``[B, H, Q]``: signed lateral offset (m,
-    positive to the left of the driving direction), arc-length index position ``i + t`` (a
-    float vertex index), the polyline heading there (rad), and the index of the segment start
-    vertex (long).
+    last segments extend to infinity; a single segment extends backwards only). Returns, each
+    ``[B, H, Q]``: signed lateral offset (m, positive to the left of the driving direction),
+    arc-length index position ``i + t`` (a float vertex index), the polyline heading there
+    (rad), and the index of the segment start vertex (long).
 
     The coordinates are kept as separate ``x`` and ``y`` tensors: reductions and gathers over a
     trailing dimension of 2 are several times slower on CPU than the same arithmetic written out.
@@ -36,7 +36,6 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), -1)  # [B, Q, 3]
     ra = torch.stack((px, py, px * px + py * py), 1).reshape(B, 3, H * R)  # [B, 3, H R]
     j = torch.bmm(qa, ra).reshape(B, Q, H, R).min(-1).indices.transpose(1, 2)  # [B, H, Q]
-    qx, qy = qx[:, None], qy[:, None]  # [B, 1, Q]
     # per-segment tables [B, H, R - 1], gathered per query (cheaper than per-query arithmetic)
     ex, ey = px[..., 1:] - px[..., :-1], py[..., 1:] - py[..., :-1]
     len2 = (ex * ex + ey * ey).clamp_min(_EPS)
@@ -54,7 +53,7 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     def at(table: Tensor) -> Tensor:
         return table.gather(2, a).reshape(B, H, 2, Q)
 
-    qx, qy = qx[..., None, :], qy[..., None, :]  # [B, 1, 1, Q]
+    qx, qy = qx[:, None, None], qy[:, None, None]  # [B, 1, 1, Q]
     ax, ay, sx, sy = at(px), at(py), at(ex), at(ey)
     rx, ry = qx - ax, qy - ay
     t = torch.clamp((rx * sx + ry * sy) / at(len2), min=at(t_lo), max=at(t_hi))
