@@ -610,9 +610,11 @@ class SplineTree:
     _first_columns = 20  # candidates every node evaluates before the rest are evaluated where needed (:meth:`_stage`)
     _phase_min_nodes = 512  # stages with fewer nodes evaluate every candidate at once (the second pass costs more)
 
-    def _stage(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, n: int, sel: Tensor, k: int):
+    def _stage(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, n: int, sel: Tensor, k: int,
+               available: Tensor):
         """One stage of the tree: the nodes ``p [B, N, 2]``, ``h, v [B, N]``, their candidates
-        ``sel [B, C']`` (rank order) and ``k`` children each. Returns ``keep [B, N, C']`` (the
+        ``sel [B, C']`` (rank order; ``available [B, C]``, :meth:`_availability`) and ``k`` children
+        each. Returns ``keep [B, N, C']`` (the
         candidate is available, feasible and no duplicate; ``False`` where not evaluated),
         ``loc [B, N, k]`` the children's columns of ``sel`` (the kept ones in rank order, then the
         others in rank order: unique keys, so the tree does not depend on how ``topk`` breaks
@@ -628,7 +630,6 @@ class SplineTree:
         dev = p.device
         C1 = min(Cs, max(k, self._first_columns)) if B * N >= self._phase_min_nodes else Cs
         s_node = self._route_position(p, route) if route is not None else None  # [B, H, N]
-        available = self._availability(route, B, dev)
         x1, y1, eh1, ev1, av1 = self._terminals(p, h, v, route, tau, sel[:, :C1], s_node, available)
         seg1 = self._segments(p, h, v, torch.stack((x1, y1), -1), eh1, ev1, n, tau)
         ok1 = av1 & self._feasible_segments(seg1)
@@ -718,10 +719,9 @@ class SplineTree:
             N, C = h.shape[1], prior.numel()
             k = min(self.max_children[stage], C)
             if sel is None:  # availability is per agent (its routes and lanes), the same at every node
-                sel = self._candidate_selection(self._availability(route, B, dev), prior,
-                                                max(min(c, C) for c in self.max_children))
-            Cs = sel.shape[1]
-            keep, loc, ends, samples = self._stage(p, h, v, route, tau, n, sel, k)
+                available = self._availability(route, B, dev)
+                sel = self._candidate_selection(available, prior, max(min(c, C) for c in self.max_children))
+            keep, loc, ends, samples = self._stage(p, h, v, route, tau, n, sel, k, available)
             idx = sel.gather(1, loc.reshape(B, N * k)).reshape(B, N, k)  # candidate indices
             node_valid = (node_valid[..., None] & keep.gather(2, loc)).reshape(B, N * k)
             x, y, sin, cos, speed_s, accel, yaw = samples  # [B, N k, n] each

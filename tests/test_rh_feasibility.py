@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import torch
 
+from models.batch import AgentBatch
 from models.lane_route import LaneRouter
 from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_CONSTANT, SplineTree
@@ -81,13 +82,6 @@ def test_equal_priors_break_ties_by_candidate_order():
     assert torch.equal(tree.candidate, again.candidate) and torch.equal(tree.positions, again.positions)
 
 
-def _cat(*batches):
-    """One batch of the agents of ``batches`` (same lane and neighbour slot counts)."""
-    first = batches[0]
-    return dataclasses.replace(first, **{name: torch.cat([getattr(b, name) for b in batches])
-                                         for name, _ in first.tensors()})
-
-
 def _mixed_batch():
     """A fork (both route hypotheses), a road with a lane on the left only (one agent standing:
     its children mostly coincide, so the deduplication and the later candidates decide) and an
@@ -97,7 +91,7 @@ def _mixed_batch():
     road = make_synthetic_batch(3, num_lanes=4, speed=torch.tensor([8.0, 0.0, 12.0]), seed=2)
     free = make_synthetic_batch(1, num_lanes=4, seed=3)
     free = dataclasses.replace(free, lane_mask=torch.zeros_like(free.lane_mask))
-    return _cat(_fork_batch(9.0), road, free)
+    return AgentBatch.cat([_fork_batch(9.0), road, free])
 
 
 def _grow_with(model, b, route, compact=True, first_columns=None):
