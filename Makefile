@@ -1,11 +1,13 @@
 # make run   : set up, then the main job on the embedded SUMO data (build the store, print its
 #              statistics, train the learned predictor briefly, evaluate MPF, print Table 1)
 # make test  : set up, then the default test suite (under 10 minutes on 2 cores)
+# make test-other-cpu : the default suite again under an emulated AVX2-only processor with MKL's
+#              compatible code path (other BLAS / oneDNN / ATen kernels: other last bits)
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: setup run test test-slow test-trajdata bench clean
+.PHONY: setup run test test-other-cpu test-slow test-trajdata bench clean
 
 setup: $(VENV)/.installed
 
@@ -20,6 +22,12 @@ run: setup
 
 test: setup
 	$(PY) -m pytest -q
+
+# the processor CI does not have: MKL's compatible branch, oneDNN and ATen limited to AVX2
+OTHER_CPU := MKL_CBWR=COMPATIBLE ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2
+
+test-other-cpu: setup
+	$(OTHER_CPU) $(PY) -m pytest -q
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow

@@ -40,17 +40,102 @@ from models.branch_prior import prior_logit
 from models.rh_predictor import RHPredictor, branch_logits
 
 
-def _minimise(params: list[Tensor], loss_fn, max_iter: int) -> None:
-    """L-BFGS (strong Wolfe line search) on ``loss_fn()`` over the leaf tensors ``params``."""
-    opt = torch.optim.LBFGS(params, max_iter=max_iter, line_search_fn="strong_wolfe")
+#: The valid range of every bounded value a fit moves (in the parameter's own space): the
+#: temperature ``zeta`` and the rule scales in ``[1e-3, 1e3]`` (outside it the softmax or the
+#: squashing saturates in float32: a sharper or flatter distribution is not representable), the
+#: prior share ``lambda`` in ``[1e-4, 1 - 1e-4]``, the density spread in ``[1 mm, 100 m]`` and its
+#: growth in ``[0.1 mm/s, 100 m/s]``. A fit may end on a bound (the objective wants a sharper or
+#: flatter distribution than float32 represents): every fitted value stays finite.
+BOUNDS: dict[str, tuple[float, float]] = {
+    "log_zeta": (math.log(1e-3), math.log(1e3)),
+    "log_scale": (math.log(1e-3), math.log(1e3)),
+    "importance_weight": (1e-4, 1.0 - 1e-4),
+    "log_density_sigma": (math.log(1e-3), math.log(1e2)),
+    "log_density_sigma_rate": (math.log(1e-4), math.log(1e2)),
+}
 
-    def closure():
-        opt.zero_grad()
-        loss = loss_fn()
-        loss.backward()
-        return loss
 
-    opt.step(closure)
+class NonFiniteFitError(RuntimeError):
+    """A calibration whose loss is not finite at its starting point: no finite fit exists there."""
+
+
+class _Bounded:
+    """A value constrained to ``[lo, hi]``, optimised through an unbounded leaf ``u``: the value
+    is ``u`` clamped to the bounds (for ``importance_weight``, which lies in ``(0, 1)``: the
+    sigmoid of its clamped logit). Beyond a bound the value and the loss stop changing (a zero
+    gradient in that coordinate), so L-BFGS can approach a bound at full speed and never leaves
+    the valid range."""
+
+    def __init__(self, value: Tensor, bounds: tuple[float, float], requires_grad: bool, logit: bool = False):
+        self.logit = logit
+        lo, hi = bounds
+        self.lo, self.hi = (math.log(lo / (1 - lo)), math.log(hi / (1 - hi))) if logit else (lo, hi)
+        v = value.detach().clone()
+        v = torch.logit(v.clamp(lo, hi)) if logit else v.clamp(lo, hi)
+        self.u = v.requires_grad_(requires_grad)
+
+    def __call__(self) -> Tensor:
+        v = self.u.clamp(self.lo, self.hi)
+        return torch.sigmoid(v) if self.logit else v
+
+
+class _NonFinite(Exception):
+    pass
+
+
+def _minimise(params: list[Tensor], loss_fn, max_iter: int, max_restarts: int = 5) -> dict[str, int]:
+    """Minimise ``loss_fn()`` over the leaf tensors ``params`` by L-BFGS (strong Wolfe line
+    search), in place, guarded against non-finite steps.
+
+    Every evaluation whose loss or gradient is not finite is rejected: the parameters go back to
+    the best finite point evaluated so far and L-BFGS restarts there (its history cleared, its
+    first step halved), at most ``max_restarts`` times within the ``max_iter`` iterations. The
+    result is the best finite point evaluated (never worse than the start). Raises
+    :class:`NonFiniteFitError` if the loss at the start is not finite. Returns the counts
+    ``{"iterations", "evaluations", "restarts"}`` (a fit's record reports them)."""
+    with torch.no_grad():
+        start = loss_fn()
+    if not bool(torch.isfinite(start)):
+        raise NonFiniteFitError(f"calibration: the loss at the starting point is {float(start)}; no finite fit "
+                                "starts here (check the batch for NaN states and the starting values)")
+    best = {"loss": float(start), "params": [p.detach().clone() for p in params]}
+    counts = {"iterations": 0, "evaluations": 1, "restarts": 0}
+    lr = 1.0
+    while counts["iterations"] < max_iter:
+        opt = torch.optim.LBFGS(params, lr=lr, max_iter=max_iter - counts["iterations"], line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss = loss_fn()
+            counts["evaluations"] += 1
+            if not bool(torch.isfinite(loss)):
+                raise _NonFinite
+            loss.backward()
+            if not all(bool(torch.isfinite(p.grad).all()) for p in params if p.grad is not None):
+                raise _NonFinite
+            value = float(loss.detach())
+            if value < best["loss"]:
+                best["loss"], best["params"] = value, [p.detach().clone() for p in params]
+            return loss
+
+        try:
+            opt.step(closure)
+            counts["iterations"] += max(1, int(opt.state[params[0]].get("n_iter", 1)))
+            break  # converged (or the iterations are spent)
+        except _NonFinite:
+            counts["iterations"] += max(1, int(opt.state[params[0]].get("n_iter", 1)))
+            counts["restarts"] += 1
+            with torch.no_grad():
+                for p, b in zip(params, best["params"]):
+                    p.copy_(b)
+            if counts["restarts"] > max_restarts:
+                break
+            lr *= 0.5
+    with torch.no_grad():
+        for p, b in zip(params, best["params"]):
+            p.copy_(b)
+            p.grad = None
+    return counts
 
 
 def branch_ade(positions: Tensor, batch: AgentBatch) -> Tensor:
@@ -126,16 +211,21 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
             return importance_unit
         return torch.sigmoid(prior_logit(cand_feats, tree.candidate, agent, *prior_params))
 
-    log_zeta = model.log_zeta.detach().clone().requires_grad_(True)
-    # the prior share lambda in [0, 1], fitted through its logit (clamped away from 0 and 1)
-    lam0 = float(model.importance_weight.detach().clamp(1e-4, 1 - 1e-4))
-    logit_w = torch.tensor(math.log(lam0 / (1 - lam0))).requires_grad_(importance)
-    log_scales = [r.log_scale.detach().clone().requires_grad_(scales) for r in model.hierarchy.rules]
-    params = ([log_zeta] + ([logit_w] if importance else []) + (log_scales if scales else [])
+    # the bounded values (BOUNDS) are fitted through unbounded leaves; the others stay as they are
+    zeta_fit = _Bounded(model.log_zeta, BOUNDS["log_zeta"], True)
+    weight_fit = _Bounded(model.importance_weight, BOUNDS["importance_weight"], True, logit=True)
+    scale_fits = [_Bounded(r.log_scale, BOUNDS["log_scale"], True) for r in model.hierarchy.rules]
+    params = ([zeta_fit.u] + ([weight_fit.u] if importance else []) + ([f.u for f in scale_fits] if scales else [])
               + (prior_params if prior else []))
 
     def weight() -> Tensor:
-        return torch.sigmoid(logit_w) if importance else model.importance_weight.detach()
+        return weight_fit() if importance else model.importance_weight.detach()
+
+    def log_scales() -> Tensor:
+        if scales:
+            return torch.stack([f() for f in scale_fits])
+        return torch.stack([r.log_scale.detach() for r in model.hierarchy.rules])
+
     with torch.no_grad():
         raw = torch.stack([r.raw_robustness(signals, model.stl_approx, model.stl_temperature)
                            for r in model.hierarchy.rules], -1)  # [B, K, n]
@@ -143,10 +233,10 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         raw = torch.minimum(raw, sat.to(raw))
 
     def loss() -> Tensor:
-        rho = torch.tanh(torch.stack(log_scales).exp() * raw)
+        rho = torch.tanh(log_scales().exp() * raw)
         reward = model.hierarchy.reward(rho, rule_mask[:, None], smooth=model.smooth_reward)
         logits = branch_logits(model.hierarchy, rho, reward, rule_mask[:, None], importance_of(), usable,
-                               log_zeta.exp(), weight())
+                               zeta_fit().exp(), weight())
         logp = torch.log_softmax(logits, -1)
         if objective == "nll":
             return -logp.gather(1, target[:, None])[:, 0][has_future].mean()
@@ -156,19 +246,19 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
 
     with torch.no_grad():
         before = float(loss())
-    _minimise(params, loss, max_iter)
+    counts = _minimise(params, loss, max_iter)
     with torch.no_grad():
-        model.log_zeta.copy_(log_zeta)
+        model.log_zeta.copy_(zeta_fit())
         model.importance_weight.copy_(weight())
-        for r, ls in zip(model.hierarchy.rules, log_scales):
+        for r, ls in zip(model.hierarchy.rules, log_scales()):
             r.log_scale.copy_(ls)
         if prior:
             bp.stage_weights.copy_(prior_params[0])
             bp.accel_interactions.copy_(prior_params[1])
             bp.bias.copy_(prior_params[2])
         after = float(loss())
-    out = {"temperature": float(log_zeta.detach().exp()), "importance_weight": float(weight().detach()),
-           "objective": objective, "loss_before": before, "loss_after": after}
+    out = {"temperature": float(model.zeta.detach()), "importance_weight": float(weight().detach()),
+           "objective": objective, "loss_before": before, "loss_after": after, **counts}
     if objective == "metrics":
         out.update(beta=float(beta), num_samples=int(num_samples))
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
@@ -189,22 +279,25 @@ def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max
         mask = batch.fut_mask[:, :steps].to(y.dtype)
         d2 = ((dist.trajectories[:, :, :steps, :2] - y[:, None]) ** 2).sum(-1) * mask[:, None]  # [B, K, steps]
         keep = mask.sum(-1) > 0
-    log_sigma = model.log_density_sigma.detach().clone().requires_grad_(True)
-    log_rate = model.log_density_sigma_rate.detach().clone().requires_grad_(steps > 1)
+    sigma_fit = _Bounded(model.log_density_sigma, BOUNDS["log_density_sigma"], True)
+    rate_fit = _Bounded(model.log_density_sigma_rate, BOUNDS["log_density_sigma_rate"], steps > 1)
     k = torch.arange(steps, dtype=y.dtype)
 
+    def log_rate() -> Tensor:
+        return rate_fit() if steps > 1 else model.log_density_sigma_rate.detach()
+
     def mean_log_lik() -> Tensor:
-        sigma = log_sigma.exp() + log_rate.exp() * k * dt  # [steps]
+        sigma = sigma_fit().exp() + log_rate().exp() * k * dt  # [steps]
         var = sigma * sigma
         ll = torch.logsumexp(dist.log_probs - (d2 / (2 * var)).sum(-1), -1) - (mask * torch.log(2 * math.pi * var)).sum(-1)
         return ll[keep].mean()
 
     with torch.no_grad():
         before = float(mean_log_lik())
-    _minimise([log_sigma] + ([log_rate] if steps > 1 else []), lambda: -mean_log_lik(), max_iter)
+    counts = _minimise([sigma_fit.u] + ([rate_fit.u] if steps > 1 else []), lambda: -mean_log_lik(), max_iter)
     with torch.no_grad():
-        model.log_density_sigma.copy_(log_sigma)
-        model.log_density_sigma_rate.copy_(log_rate)
+        model.log_density_sigma.copy_(sigma_fit())
+        model.log_density_sigma_rate.copy_(log_rate())
         after = float(mean_log_lik())
-    return {"density_sigma": float(log_sigma.detach().exp()), "density_sigma_rate": float(log_rate.detach().exp()),
-            "steps": steps, "log_lik_before": before, "log_lik_after": after, "agents": int(keep.sum())}
+    return {"density_sigma": float(model.density_sigma.detach()), "density_sigma_rate": float(model.density_sigma_rate.detach()),
+            "steps": steps, "log_lik_before": before, "log_lik_after": after, "agents": int(keep.sum()), **counts}

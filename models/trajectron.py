@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -70,6 +71,24 @@ RENAMED_MODES = {
 }
 FEEDBACK_MODES = ("mean", "sample")
 AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+_LSTM_AUTOCAST_SUPPORT: dict[tuple[str, torch.dtype], bool] = {}
+
+
+def lstm_autocast_supported(device_type: str, dtype: torch.dtype) -> bool:
+    """Whether ``nn.LSTM`` runs under ``torch.autocast(device_type, dtype)`` on this machine
+    (probed once per process with a tiny LSTM, then cached). On CPUs, autocast sends the LSTM
+    to oneDNN, which has no bf16 LSTM without AVX-512 (AVX2-only processors raise "could not
+    create a primitive descriptor for the LSTM forward propagation primitive")."""
+    key = (device_type, dtype)
+    if key not in _LSTM_AUTOCAST_SUPPORT:
+        probe = nn.LSTM(2, 4, batch_first=True).to(device_type)
+        try:
+            with torch.no_grad(), torch.autocast(device_type=device_type, dtype=dtype):
+                probe(torch.zeros(1, 2, 2, device=device_type))
+            _LSTM_AUTOCAST_SUPPORT[key] = True
+        except RuntimeError:
+            _LSTM_AUTOCAST_SUPPORT[key] = False
+    return _LSTM_AUTOCAST_SUPPORT[key]
 
 
 def sigmoid_anneal(step: float, start: float, final: float, center: float, width: float) -> float:
@@ -174,6 +193,7 @@ class Trajectron(nn.Module):
         if autocast is not None and autocast not in AUTOCAST_DTYPES:
             raise ValueError(f"autocast must be one of {sorted(AUTOCAST_DTYPES)} or None, got {autocast!r}")
         self.autocast = autocast
+        self._lstm_fallback_warned = False
         self.num_latents = K = num_latents
         self.hist_noise_std = hist_noise_std
         self.augment = augment
@@ -228,6 +248,22 @@ class Trajectron(nn.Module):
             return contextlib.nullcontext()
         return torch.autocast(device_type=device.type, dtype=AUTOCAST_DTYPES[self.autocast])
 
+    def _lstm(self, lstm: nn.LSTM, seq: Tensor):
+        """``lstm(seq)``; under ``autocast`` on a device whose autocast LSTM fails
+        (:func:`lstm_autocast_supported`) the LSTM runs in float32 with autocast off (warned
+        once per model), the rest of the model stays in the autocast precision."""
+        if self.autocast is not None and torch.is_autocast_enabled(seq.device.type):
+            if not lstm_autocast_supported(seq.device.type, AUTOCAST_DTYPES[self.autocast]):
+                if not self._lstm_fallback_warned:
+                    warnings.warn(f"Trajectron(autocast={self.autocast!r}): this {seq.device.type} has no "
+                                  f"{self.autocast} LSTM under autocast (oneDNN needs AVX-512 for it); the LSTMs "
+                                  "run in float32, the rest of the model in " + self.autocast, RuntimeWarning,
+                                  stacklevel=3)
+                    self._lstm_fallback_warned = True
+                with torch.autocast(device_type=seq.device.type, enabled=False):
+                    return lstm(seq.float())
+        return lstm(seq)
+
     def encode(self, batch: AgentBatch) -> Tensor:
         """Conditioning ``x [B, x_dim]`` (float32) of a flat batch; with ``autocast`` the
         encoder runs in that precision and its output is cast back to float32."""
@@ -238,7 +274,7 @@ class Trajectron(nn.Module):
         B, S = batch.hist_mask.shape
         hist = self._normalise(batch.hist, batch.hist_mask)
         seq, count = _compact(hist, batch.hist_mask)
-        h_hist = _read_last(self.hist_lstm(seq)[0], count)
+        h_hist = _read_last(self._lstm(self.hist_lstm, seq)[0], count)
         h_hist = F.dropout(h_hist, self.hist_dropout.p, training=self.training and self.augment)
 
         M = batch.neigh_mask.shape[1]
@@ -252,7 +288,7 @@ class Trajectron(nn.Module):
             b_idx = torch.div(rows, M, rounding_mode="floor")
             joint = torch.cat((hist[b_idx], neigh.reshape(B * M, S, STATE_DIM)[rows]), -1)  # [P, S, 16]
             seq, count = _compact(joint, batch.neigh_hist_mask.reshape(B * M, S)[rows])
-            packed = _read_last(self.neigh_lstm(seq)[0], count)  # [P, H]
+            packed = _read_last(self._lstm(self.neigh_lstm, seq)[0], count)  # [P, H]
             h_neigh = packed.new_zeros(B * M, packed.shape[-1]).index_copy(0, rows, packed).reshape(B, M, -1)
         else:
             h_neigh = hist.new_zeros(B, 0, self.neigh_lstm.hidden_size)
@@ -302,7 +338,7 @@ class Trajectron(nn.Module):
         filled = future_xy.gather(1, idx[..., None].expand(-1, -1, 2))
         seen = mask.cummax(-1).values
         filled = torch.where(seen[..., None], filled, torch.zeros((), dtype=filled.dtype, device=filled.device))
-        _, (h, c) = self.fut_lstm(filled / self.fut_scale)
+        _, (h, c) = self._lstm(self.fut_lstm, filled / self.fut_scale)
         enc = torch.cat((h[0], h[1], c[0], c[1]), -1)
         return torch.log_softmax(self._clip_logits(self.q_z(torch.cat((x, enc), -1))), -1)
 

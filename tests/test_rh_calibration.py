@@ -18,7 +18,9 @@ def test_closest_branch_and_calibration_lowers_the_nll():
     err = (dist.trajectories[..., :2] - b.fut[:, None, :, :2]).norm(dim=-1).mean(-1).masked_fill(~dist.valid, 1e9)
     assert torch.equal(target, err.argmin(-1)) and has.all()
     out = calibrate(model, b, importance=True, scales=True, max_iter=30)
-    assert out["loss_after"] < out["loss_before"]
+    # 3.85 -> 2.33 on this batch under every MKL branch (the objective wants the sharpest
+    # distribution: the temperature ends on its lower bound)
+    assert out["loss_after"] < out["loss_before"] - 1.0
     assert torch.isclose(model.zeta, torch.tensor(out["temperature"]), rtol=1e-5)
     assert torch.isclose(model.importance_weight, torch.tensor(out["importance_weight"]))
     # the fitted model's own NLL of the closest branch (in evaluation mode: the exact reward the
@@ -28,6 +30,96 @@ def test_closest_branch_and_calibration_lowers_the_nll():
         dist = model.branch_distribution(b)
     nll = -dist.log_probs.gather(1, target[:, None]).mean()
     assert abs(float(nll) - out["loss_after"]) < 1e-3
+
+
+_CALIBRATE_SCRIPT = """
+import json, torch
+from models.rh_calibration import calibrate
+from models.rh_predictor import RHPredictor
+from mpf_train.data.synthetic import make_synthetic_batch
+model = RHPredictor(temperature=0.05, importance_weight=0.0)
+print(json.dumps(calibrate(model, make_synthetic_batch(16, seed=2), importance=True, scales=True, max_iter=30)))
+"""
+
+
+def test_calibration_is_finite_in_range_and_agrees_under_every_mkl_branch():
+    """The fit above went NaN after ~10 L-BFGS iterations under MKL_CBWR=SSE4_2 / AVX / AVX2 (and
+    on AVX2-only processors): the temperature ran to 0 and the rule scales to inf. Under every
+    MKL code path the fit is finite, inside BOUNDS, and reaches the same loss (to 1 %)."""
+    import json
+    import math
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from models.rh_calibration import BOUNDS
+
+    root = Path(__file__).resolve().parents[1]
+    branches = ["COMPATIBLE", "SSE4_2", "AVX", "AVX2", "AVX512"]
+    procs = {br: subprocess.Popen([sys.executable, "-c", _CALIBRATE_SCRIPT], cwd=root, text=True,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  env={**os.environ, "MKL_CBWR": br, "PYTHONPATH": str(root)})
+             for br in branches}
+    fits = {}
+    for br, proc in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, (br, err[-2000:])
+        fits[br] = json.loads(out.strip().splitlines()[-1])
+    lo_z, hi_z = (math.exp(v) for v in BOUNDS["log_zeta"])
+    lo_s, hi_s = (math.exp(v) for v in BOUNDS["log_scale"])
+    losses = []
+    for br, fit in fits.items():
+        assert all(math.isfinite(v) for v in fit.values() if isinstance(v, float)), (br, fit)
+        assert lo_z * (1 - 1e-5) <= fit["temperature"] <= hi_z * (1 + 1e-5), (br, fit)
+        assert BOUNDS["importance_weight"][0] * (1 - 1e-5) <= fit["importance_weight"] <= BOUNDS["importance_weight"][1]
+        for key in (k for k in fit if k.startswith("scale_")):
+            assert lo_s * (1 - 1e-5) <= fit[key] <= hi_s * (1 + 1e-5), (br, key, fit[key])
+        assert fit["loss_after"] < fit["loss_before"] - 1.0, (br, fit)
+        losses.append(fit["loss_after"])
+    assert max(losses) - min(losses) < 0.01 * min(losses), fits
+
+
+def test_a_non_finite_step_is_rejected_and_the_best_finite_point_kept():
+    """A loss that is NaN beyond x = 5 (its unconstrained minimum at x = 10 lies there): the
+    guarded L-BFGS rejects every non-finite evaluation, restarts from the best finite point and
+    ends finite, below the start, on the finite side; plain L-BFGS ends on NaN or crashes in
+    its line search."""
+    from models.rh_calibration import _minimise
+
+    def loss_of(x):
+        return torch.where(x < 5.0, (x - 10.0) ** 2, torch.full_like(x, float("nan"))).sum()
+
+    x = torch.zeros(1, requires_grad=True)
+    counts = _minimise([x], lambda: loss_of(x), max_iter=50)
+    assert counts["restarts"] >= 1 and counts["iterations"] <= 50
+    assert torch.isfinite(x).all() and float(x.detach()) < 5.0
+    assert float(loss_of(x.detach())) < 100.0 - 50.0  # the start's loss is 100; 4.9.. gives ~26
+    # unguarded, the same problem ends on a NaN point: the guard is what keeps it finite
+    y = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.LBFGS([y], max_iter=50, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = loss_of(y)
+        loss.backward()
+        return loss
+
+    try:
+        opt.step(closure)
+    except IndexError:  # torch's strong-Wolfe zoom, on a NaN bracket
+        return
+    assert not torch.isfinite(loss_of(y.detach()))
+
+
+def test_a_fit_that_starts_non_finite_is_a_clear_error():
+    from models.rh_calibration import NonFiniteFitError, calibrate, fit_density_sigma
+
+    b = make_synthetic_batch(4, seed=0)
+    b.fut[0, :, :2] = float("inf")  # a corrupt ground truth: no finite likelihood anywhere
+    b.fut_mask[0] = True
+    with pytest.raises(NonFiniteFitError, match="loss at the starting point is"):
+        fit_density_sigma(RHPredictor(), b, steps=2)
 
 
 def test_calibration_command_line(tmp_path, capsys):

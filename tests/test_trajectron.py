@@ -283,10 +283,13 @@ def test_samples_follow_the_linearised_position_distribution():
 
 
 def test_loss_falls_when_overfitting_a_few_samples():
+    """200 Adam steps on 8 samples, the learning rate decayed to 0 (cosine): without the decay
+    the last iterate lands on a loss spike or not depending on the processor's last bits."""
     torch.manual_seed(0)
     m = Trajectron(**SMALL, hist_dropout=0.0)
     batch = make_synthetic_batch(8, num_neighbors=2, seed=1)
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 200)
     m.eval()
     with torch.no_grad():
         before = m.loss(batch, 0)
@@ -298,23 +301,18 @@ def test_loss_falls_when_overfitting_a_few_samples():
         out["loss"].backward()
         torch.nn.utils.clip_grad_value_(m.parameters(), 1.0)
         opt.step()
+        sched.step()
     m.eval()
     with torch.no_grad():
         after = m.loss(batch, 0)
         ade_after = (m.sample(batch, 1, mode="most_likely", gmm_mode=True).positions[:, 0] - batch.fut[..., :2]).norm(dim=-1).mean()
-    assert after["loss"] < before["loss"] - 25.0
-    assert after["nll"] < 0.0 < before["nll"]
-    assert ade_after < 0.5 * ade_before
+    # measured under 6 emulated processors: loss 35.1 -> -31.6 .. -35.0, ADE 3.71 -> 0.08 .. 0.11 m
+    assert after["loss"] < before["loss"] - 50.0
+    assert before["nll"] > 20.0 and after["nll"] < -20.0
+    assert ade_after < 0.1 * ade_before
 
 
-def test_bf16_autocast_keeps_float32_outputs_close_to_float32():
-    """autocast=bf16 runs encoder and decoder in bfloat16; samples, densities and the loss stay
-    float32 and close to the float32 model with the same weights and draws (bf16 keeps ~3
-    significant digits: differences of a few cm over 4 s, far from identical)."""
-    torch.manual_seed(0)
-    ref = Trajectron().eval()
-    half = Trajectron(autocast="bf16").eval()
-    half.load_state_dict(ref.state_dict())
+def _bf16_matches_float32(half, ref):
     batch = make_synthetic_batch(32, seed=3)
     a = ref.sample(batch, 20, generator=torch.Generator().manual_seed(1), mode="most_likely", gmm_mode=True)
     b = half.sample(batch, 20, generator=torch.Generator().manual_seed(1), mode="most_likely", gmm_mode=True)
@@ -327,8 +325,55 @@ def test_bf16_autocast_keeps_float32_outputs_close_to_float32():
     half.train()
     half.loss(batch, step=0)["loss"].backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in half.decoder_cell.parameters())
+    half.eval()
+
+
+@pytest.mark.parametrize("lstm_bf16", [True, False], ids=["bf16-lstm", "float32-lstm-fallback"])
+def test_bf16_autocast_keeps_float32_outputs_close_to_float32(monkeypatch, lstm_bf16):
+    """autocast=bf16 runs encoder and decoder in bfloat16; samples, densities and the loss stay
+    float32 and close to the float32 model with the same weights and draws (bf16 keeps ~3
+    significant digits: differences of a few cm over 4 s, far from identical). Where the
+    processor has no bf16 LSTM (oneDNN without AVX-512) the LSTMs run in float32, with a warning;
+    both paths are run on every processor (the bf16 LSTM where this one has it)."""
+    from models import trajectron as tmod
+
+    supported = tmod.lstm_autocast_supported("cpu", torch.bfloat16)
+    if lstm_bf16 and not supported:
+        pytest.skip("this processor has no bf16 LSTM under autocast (the fallback case covers it)")
+    monkeypatch.setitem(tmod._LSTM_AUTOCAST_SUPPORT, ("cpu", torch.bfloat16), lstm_bf16)
+    torch.manual_seed(0)
+    ref = Trajectron().eval()
+    half = Trajectron(autocast="bf16").eval()
+    half.load_state_dict(ref.state_dict())
+    seen = []
+    half.hist_lstm.register_forward_hook(lambda mod, inp, out: seen.append(out[0].dtype))
+    half.decoder_out.register_forward_hook(lambda mod, inp, out: seen.append(out.dtype))
+    if lstm_bf16:
+        _bf16_matches_float32(half, ref)
+    else:
+        with pytest.warns(RuntimeWarning, match="LSTMs run in float32"):
+            _bf16_matches_float32(half, ref)
+    # the LSTM ran in the precision the path claims, the decoder in bf16 either way
+    assert seen[0] == (torch.bfloat16 if lstm_bf16 else torch.float32)
+    assert torch.bfloat16 in seen[1:]
     with pytest.raises(ValueError, match="autocast must be one of"):
         Trajectron(autocast="int8")
+
+
+def test_the_lstm_probe_matches_what_autocast_does_on_this_processor():
+    """The probe says True exactly when an autocast bf16 LSTM runs here (it is what selects the
+    fallback, so a wrong answer either crashes or silently gives up bf16)."""
+    from models import trajectron as tmod
+
+    tmod._LSTM_AUTOCAST_SUPPORT.pop(("cpu", torch.bfloat16), None)
+    lstm = torch.nn.LSTM(8, 16, batch_first=True)
+    try:
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+            lstm(torch.randn(3, 5, 8))
+        runs = True
+    except RuntimeError:
+        runs = False
+    assert tmod.lstm_autocast_supported("cpu", torch.bfloat16) is runs
 
 
 def test_the_hand_written_decoder_gru_equals_nn_grucell():
