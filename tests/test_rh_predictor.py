@@ -15,13 +15,23 @@ from models.lane_route import enumerate_paths
 from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_BRAKE, FIXED_CONSTANT, LANE, SplineTree
 from mpf_train.data.synthetic import arc_points, make_synthetic_batch
+from tests.test_rh_reward_reference import reference_reward
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def model() -> RHPredictor:
-    return RHPredictor()
+@pytest.fixture(scope="module", params=["eval", "train"])
+def model(request) -> RHPredictor:
+    """The predictor in evaluation mode (the exact step in the reward) and in training mode (the
+    smooth step)."""
+    return RHPredictor().train(request.param == "train")
+
+
+def _hand_reward(m: RHPredictor, dist) -> torch.Tensor:
+    """Eq. (1) of ``dist``'s robustness, computed by hand with the step of ``m``'s mode."""
+    assert not m.smooth_reward and m.train_smooth_reward
+    ref = reference_reward(dist.robustness.tolist(), dist.rule_mask.tolist(), smooth=m.training)
+    return torch.tensor(ref, dtype=dist.rewards.dtype)
 
 
 def _distance_to_arc(xy: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
@@ -278,7 +288,7 @@ def test_sample_api_and_boltzmann_frequencies(model):
     from models.branch_prior import FITTED, BranchPrior
     from models.spline_tree import CANDIDATE_FEATURES
 
-    lam = float(model.importance_weight)
+    lam = float(model.importance_weight.detach())
     route = dist.route
     table = model.tree.candidate_features(route.num_hypotheses).tolist()
     x = BranchPrior.agent_features(b, route).tolist()
@@ -291,23 +301,25 @@ def test_sample_api_and_boltzmann_frequencies(model):
                 z += table[c][CANDIDATE_FEATURES.index("accel")] * sum(
                     u * a for u, a in zip(FITTED["accel_interactions"][st], x[i]))
             unit[i, k] = 1.0 / (1.0 + math.exp(-z))
-    energy = (dist.rewards + lam * (2 * unit - 1 - dist.robustness.mean(-1))) / model.zeta
+    rewards = _hand_reward(model, dist)
+    assert torch.allclose(dist.rewards, rewards, atol=2e-5)
+    energy = (rewards + lam * (2 * unit - 1 - dist.robustness.mean(-1))) / model.zeta
     expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)
     # branch_prior="tree": I the tree's hand-set importance normalised to [0, 1]
-    tree_model = RHPredictor(branch_prior="tree")
+    tree_model = RHPredictor(branch_prior="tree").train(model.training)
     with torch.no_grad():
         dt_ = tree_model.branch_distribution(b)
     lo, hi = -0.5, 3.0  # terminal priors: the grid's lowest 1 - 0.3 - 0.4 x 1.5 - 2 x 0.3, the constant's 3
     unit = (dt_.tree.importance - 2 * lo) / (2 * hi - 2 * lo)
-    energy = (dt_.rewards + lam * (2 * unit - 1 - dt_.robustness.mean(-1))) / tree_model.zeta
+    energy = (_hand_reward(tree_model, dt_) + lam * (2 * unit - 1 - dt_.robustness.mean(-1))) / tree_model.zeta
     expected = torch.softmax(energy.masked_fill(~dt_.valid, -math.inf), -1)
     assert torch.allclose(dt_.log_probs.exp(), expected, atol=1e-6)
-    # importance_weight = 0: the paper's softmax(R / zeta)
-    paper = RHPredictor(importance_weight=0.0)
+    # importance_weight = 0: the paper's softmax(R / zeta), R eq. (1) by hand
+    paper = RHPredictor(importance_weight=0.0).train(model.training)
     with torch.no_grad():
         d0 = paper.branch_distribution(b)
-    expected = torch.softmax(d0.rewards.masked_fill(~d0.valid, -math.inf) / paper.zeta, -1)
+    expected = torch.softmax(_hand_reward(paper, d0).masked_fill(~d0.valid, -math.inf) / 0.326, -1)
     assert torch.allclose(d0.log_probs.exp(), expected, atol=1e-6)
     assert (probs[~dist.valid] == 0).all()
 
