@@ -190,7 +190,7 @@ def test_log_prob_and_loss_against_torch_distributions_mixtures():
         torch.testing.assert_close(out["nll"], nll, rtol=1e-5, atol=1e-4)
         kl = (log_q.exp() * (log_q - dist["log_pz"])).sum(-1).mean()
         torch.testing.assert_close(out["kl_raw"], kl)
-        assert out["kl"] >= 0.07
+        torch.testing.assert_close(out["kl"], kl.clamp(min=0.07))  # floored at kl_min (where it acts: tests/test_trajectron_loss.py)
         p = dist["log_pz"].exp()
         mi = Categorical(probs=p.mean(0)).entropy() - Categorical(probs=p).entropy().mean()
         torch.testing.assert_close(out["mi"], mi, rtol=1e-4, atol=1e-4)
@@ -269,17 +269,25 @@ def test_full_mixture_latent_frequencies_follow_prior():
 
 
 def test_samples_follow_the_linearised_position_distribution():
+    """Heading-rate noise of 0.03 rad/s over 5 steps keeps the dynamics close to linear: the
+    sample mean and covariance of 20,000 draws are within 5 standard errors (the standard
+    deviation of each averaged quantity over sqrt(N)) of the linearised Gaussian at every step
+    (measured: at most 2.7)."""
     m = hand_built_model((0.1, 0.5), (math.log(0.03), math.log(0.2)), -0.3)
     batch = make_synthetic_batch(2, horizon=5)
     with torch.no_grad():
         pred = m.sample(batch, 20000, mode="most_likely", generator=torch.Generator().manual_seed(0))
         dist = m.future_distribution(batch)
-    mean, cov = dist["mean"][:, 0], dist["cov"][:, 0]
-    emp_mean = pred.positions.mean(1)
-    d = pred.positions - emp_mean[:, None]
-    emp_cov = torch.einsum("bnti,bntj->btij", d, d) / d.shape[1]
-    torch.testing.assert_close(emp_mean, mean, atol=0.03, rtol=0)
-    torch.testing.assert_close(emp_cov, cov, rtol=0.08, atol=2e-4)
+    mean, cov = dist["mean"][:, 0].double(), dist["cov"][:, 0].double()
+    x = pred.positions.double()
+    n = x.shape[1]
+    emp_mean = x.mean(1)
+    d = x - emp_mean[:, None]
+    prod = d[..., :, None] * d[..., None, :]  # [B, N, T, 2, 2]
+    z_mean = (emp_mean - mean) / (x.std(1) / math.sqrt(n))
+    z_cov = (prod.mean(1) - cov) / (prod.std(1) / math.sqrt(n))
+    assert z_mean.abs().max() < 5.0, z_mean.abs().amax((0, 2))
+    assert z_cov.abs().max() < 5.0, z_cov.abs().amax((0, 2, 3))
 
 
 def test_loss_falls_when_overfitting_a_few_samples():
