@@ -2,8 +2,11 @@
 simulated or cached; unknown keys fail to compose."""
 from __future__ import annotations
 
+import copy
+
 import pytest
 from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
 
 from mpf_train.config_check import check_config
 from tests.test_experiments import TINY_DATA, _cfg
@@ -34,9 +37,24 @@ def test_out_of_range_values_are_named_before_any_work(tmp_path, override, key):
     assert not (tmp_path / "data").exists()  # no store built, nothing simulated
 
 
+EDGES = {"model.fuser.eta": 1.0, "model.fuser.gamma": 0.0, "data.source.dt": 0.3, "model.max_batch": None}
+# just past each edge: eta above 1, gamma below 0, dt 3.01 simulation steps of 0.1 s, max_batch below 1
+PAST_EDGES = {"model.fuser.eta": 1.0 + 1e-9, "model.fuser.gamma": -1e-9, "data.source.dt": 0.301, "model.max_batch": 0}
+
+
 def test_the_defaults_and_edge_values_pass(tmp_path):
-    for extra in ([], ["model.fuser.eta=1.0", "model.fuser.gamma=0.0", "data.source.dt=0.3", "model.max_batch=null"]):
-        check_config(_cfg(tmp_path, ["experiment=pipeline", *extra]))
+    defaults = _cfg(tmp_path, ["experiment=pipeline"])
+    before = OmegaConf.to_yaml(defaults)
+    assert check_config(defaults) is None and OmegaConf.to_yaml(defaults) == before  # checks, changes nothing
+    edges = _cfg(tmp_path, ["experiment=pipeline", *(f"{k}={'null' if v is None else v}" for k, v in EDGES.items())])
+    assert {k: OmegaConf.select(edges, k) for k in EDGES} == EDGES  # the edge values are the ones checked
+    assert OmegaConf.select(edges, "data.source.step_length") == 0.1
+    check_config(edges)
+    for key, value in PAST_EDGES.items():
+        past = copy.deepcopy(edges)
+        OmegaConf.update(past, key, value)
+        with pytest.raises(ValueError, match=rf"config: {key.replace('.', '[.]')} = {value!r} must be"):
+            check_config(past)
 
 
 def test_a_string_where_a_number_belongs_is_named(tmp_path):

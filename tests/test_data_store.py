@@ -149,10 +149,15 @@ def test_episodes_are_contiguous_and_cut(tmp_path, fake_source):
 def test_statistics(tmp_path, fake_source):
     stats = get_or_build(fake_source, tmp_path).stats()
     tr = stats["train"]
-    assert tr["scenes"] == sum(1 for _ in range(1)) * tr["scenes"] and tr["scenes"] > 0
+    # one sample per frame t with min_history_steps = 1 observed frame before it and horizon = 8
+    # after it: agent 0 (frames 0..59) and the parked agent 3 (0..59): t = 1..51; agent 1 (5..54):
+    # t = 6..46; agent 2 (one frame): none
+    assert (StoreParams().min_history_steps, StoreParams().horizon) == (1, 8)
+    assert tr["scenes"] == 51 + 41 + 51
+    # speeds 10, 8 and 0 m/s, one value per sample
+    assert tr["mean_speed"] == pytest.approx((51 * 10.0 + 41 * 8.0 + 51 * 0.0) / 143, rel=1e-5)
     assert tr["lanes"] == 5 and tr["lane_segments"] >= 5
-    assert tr["samples_without_lanes"] > 0  # agent 3 is parked far from every lane
-    assert 0 < tr["mean_speed"] < 10.0
+    assert tr["samples_without_lanes"] == 51  # every sample of agent 3, parked far from every lane
     json.dumps(stats)
 
 

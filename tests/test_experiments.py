@@ -34,6 +34,32 @@ def _cfg(tmp_path, overrides):
     return cfg
 
 
+def _cv_ade(batch) -> float:
+    """Constant velocity's ADE over ``batch`` (flat), computed here from its definition:
+    ``x_k = x_t + v k dt`` from the last history row (position, velocity), over the observed
+    future steps, averaged over the agents with an observed future."""
+    import torch
+
+    cur = torch.nan_to_num(batch.hist[:, -1]).double()
+    steps = torch.arange(1, batch.fut.shape[-2] + 1, dtype=torch.float64) * float(batch.dt)
+    pred = cur[:, None, :2] + cur[:, None, 2:4] * steps[:, None]
+    err = torch.linalg.vector_norm(pred - torch.nan_to_num(batch.fut[..., :2]).double(), dim=-1)
+    mask = batch.fut_mask
+    valid = mask.any(-1)
+    ade = torch.where(mask, err, 0.0).sum(-1)[valid] / mask.sum(-1)[valid]
+    return float(ade.mean())
+
+
+def _datamodule(cfg):
+    """The run's DataModule on its (already built) store."""
+    from hydra.utils import instantiate
+
+    dm = instantiate(cfg.data)
+    dm.prepare_data()
+    dm.setup()
+    return dm
+
+
 def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
     from mpf_train.run import run
 
@@ -65,27 +91,52 @@ def test_last_checkpoint_holds_the_final_weights(tmp_path):
 
 
 def test_train_learned_fast_dev_run(tmp_path):
+    """fast_dev_run=2: two training steps, no checkpoint, and validation over 2 batches of 64,
+    i.e. all 128 limited val samples (constant velocity's ADE there, computed independently)."""
+    import numpy as np
+
     from mpf_train.run import run
 
-    out = run(_cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limit_eval_samples=128"]))
-    assert out["metrics"]["val/minADE"] > 0
+    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limit_eval_samples=128"])
+    out = run(cfg)
+    m = out["metrics"]
+    assert 0 < m["val/minADE"] <= m["val/ADE"] and m["val/minFDE"] <= m["val/FDE"]
+    assert out["last_checkpoint"] == "" and not list((tmp_path / "out").rglob("*.ckpt"))  # fast_dev_run saves nothing
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["global_step"] == 2
+    ds = _datamodule(cfg).sample_dataset("val", 128)
+    assert len(ds) == 128
+    expected = _cv_ade(ds.__getitems__(np.arange(len(ds))))
+    assert m["val_cv/ADE"] == pytest.approx(expected, rel=1e-5)
 
 
 def test_train_then_resume_and_evaluate_agree(tmp_path):
-    """Train a few steps, then resume from last.ckpt: the step counter continues."""
-    from mpf_train.run import run
-
-    base = ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=3", "trainer.val_check_interval=3", "data.limit_eval_samples=64", "logger=none"]
-    first = run(_cfg(tmp_path / "a", base))
-    last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    assert last.is_file()
-    second = run(_cfg(tmp_path / "b", [*base[:-1], "trainer.max_steps=5", f"ckpt_path={last}", "logger=none"]))
-    assert second["metrics"]["val/minADE"] > 0
+    """Train 3 steps, then resume from last.ckpt to step 5: the step counter continues, and the
+    learned predictor's weights and validation metrics equal those of an uninterrupted 5-step
+    run (the resumed run starts from the checkpoint's weights, optimiser state and training
+    order, not from a fresh initialisation)."""
     import torch
 
-    ck = torch.load(tmp_path / "b" / "out" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
-    assert ck["global_step"] == 5
-    assert first["metrics"]["val_cv/ADE"] == pytest.approx(second["metrics"]["val_cv/ADE"], rel=1e-5)
+    from mpf_train.run import run
+
+    base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limit_eval_samples=64", "logger=none"]
+    run(_cfg(tmp_path / "a", [*base, "trainer.max_steps=3"]))
+    last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    assert last.is_file()
+    second = run(_cfg(tmp_path / "b", [*base, "trainer.max_steps=5", f"ckpt_path={last}"]))
+    whole = run(_cfg(tmp_path / "w", [*base, "trainer.max_steps=5"]))
+
+    def weights(folder):
+        ck = torch.load(tmp_path / folder / "out" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+        return ck["global_step"], {k: v for k, v in ck["state_dict"].items() if k.startswith("mpf.predictors.learned.")}
+
+    (step_a, at_3), (step_b, resumed), (step_w, uninterrupted) = weights("a"), weights("b"), weights("w")
+    assert (step_a, step_b, step_w) == (3, 5, 5)
+    assert resumed and resumed.keys() == uninterrupted.keys()
+    worst = max(float((resumed[k].float() - uninterrupted[k].float()).abs().max()) for k in resumed)
+    assert worst <= 1e-6, worst
+    assert any(not torch.equal(resumed[k], at_3[k]) for k in resumed)  # steps 4 and 5 did train
+    for key in ("val/ADE", "val/FDE", "val/minADE", "val/minFDE"):
+        assert second["metrics"][key] == pytest.approx(whole["metrics"][key], rel=1e-5, abs=1e-6), key
 
 
 def test_unknown_task_is_a_clear_error(tmp_path):
@@ -151,11 +202,21 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
 
 
 def test_evaluate_fast_dev_run(tmp_path):
+    """fast_dev_run=1: only the first batch of val episodes (16) is evaluated: its steps are the
+    scenes, and constant velocity's ADE is that of those samples."""
     from mpf_train.run import run
 
-    out = run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
-                              "+trainer.fast_dev_run=1", "logger=none", "evaluation.num_bootstrap=20"]))
-    assert out["results"]["rows"] == ["rh", "cv", "static", "mpf"] and out["results"]["num_scenes"] > 0
+    cfg = _cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
+                          "+trainer.fast_dev_run=1", "logger=none", "evaluation.num_bootstrap=20"])
+    res = run(cfg)["results"]
+    assert res["rows"] == ["rh", "cv", "static", "mpf"]
+    dm = _datamodule(cfg)
+    ds = dm.episode_dataset("val")
+    assert len(ds) > dm.episodes_per_batch == 16  # more than one batch: fast_dev_run stopped after the first
+    first = ds.__getitems__(list(range(16)))
+    samples = first.samples.flatten().index(first.mask.reshape(-1))
+    assert res["num_scenes"] == int(first.lengths.sum()) == len(samples)
+    assert res["table"]["cv"]["ade"]["mean"] == pytest.approx(_cv_ade(samples), rel=1e-5)
 
 
 def test_pipeline_trains_then_evaluates(tmp_path):
@@ -180,18 +241,44 @@ def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
         run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, f"ckpt_path={bad}"]))
 
 
-def test_evaluate_loads_only_the_learned_weights(tmp_path):
-    """A checkpoint initialises the learned predictor only: the RH predictor follows the
-    evaluate config (here a 3-rule hierarchy instead of the 4 rules it was trained beside), and
-    a bad split is an error."""
+def test_evaluate_loads_only_the_learned_weights(tmp_path, monkeypatch):
+    """A checkpoint initialises the learned predictor only: its weights are the checkpoint's,
+    while the RH predictor and the fuser follow the evaluate config (here a 3-rule hierarchy
+    instead of the 4 rules it was trained beside, and eta = 0.7), and a bad split is an error."""
+    import torch
+    from hydra.utils import instantiate
+
+    import mpf_train.run as run_module
     from mpf_train.run import run
 
     common = [*TINY_DATA, "data.limit_eval_samples=64", "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    m = run(_cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}",
-                                  "rules@model.rh.hierarchy=no_speed_limit"]))["metrics"]
-    assert m["test_rh/minADE"] > 0
+    loaded = []
+    real = run_module.load_weights
+    monkeypatch.setattr(run_module, "load_weights", lambda module, *a, **k: loaded.append(module) or real(module, *a, **k))
+    cfg = _cfg(tmp_path / "b", ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}",
+                                "rules@model.rh.hierarchy=no_speed_limit", "model.fuser.eta=0.7"])
+    out = run(cfg)
+    assert len(loaded) == 1
+    module = loaded[0]
+    state = torch.load(last, map_location="cpu", weights_only=True)["state_dict"]
+    learned = module.predictor("learned").state_dict()
+    ckpt_learned = {k[len("mpf.predictors.learned."):]: v for k, v in state.items() if k.startswith("mpf.predictors.learned.")}
+    assert learned.keys() == ckpt_learned.keys()
+    assert all(torch.equal(learned[k], ckpt_learned[k]) for k in learned)
+    torch.manual_seed(123)
+    fresh = instantiate(cfg.model)  # the config's values
+    assert any(not torch.equal(learned[k], v) for k, v in fresh.predictor("learned").state_dict().items())
+    rh = module.predictor("rh")
+    assert rh.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
+    for part, default in ((rh, fresh.predictor("rh")), (module.fuser, fresh.fuser)):
+        got, want = dict(part.named_parameters()), dict(default.named_parameters())
+        assert got.keys() == want.keys() and all(torch.equal(got[k], want[k]) for k in got)
+    assert out["results"]["fuser"]["eta"] == pytest.approx(0.7, abs=1e-6)
+    m = out["metrics"]
+    assert 0 < m["test_rh/minADE"] < m["test_rh/ADE"]
+    assert m["test/minADE"] == pytest.approx(out["results"]["table"]["learned"]["min_ade"]["mean"], rel=1e-5)
     with pytest.raises(ValueError, match="eval_split = 'train' must be 'val' or 'test'"):
         run(_cfg(tmp_path / "c", ["experiment=evaluate", *common, "eval_split=train", f"ckpt_path={last}"]))
 

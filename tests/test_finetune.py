@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 
 import pytest
 import torch
@@ -184,27 +185,44 @@ def test_finetune_experiment_then_compare(tmp_path):
     """train_learned (2 steps) -> finetune_fuser (fast_dev_run and 2 steps with a checkpoint) ->
     evaluate loads the fine-tuned RH / fuser values -> compare_finetune writes the table."""
     from mpf_train.run import run
+    from tests.test_experiments import _cv_ade, _datamodule
 
     common = [*TINY_DATA, "logger=none", "evaluation.num_bootstrap=20"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
                               "trainer.val_check_interval=2"]))
     learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     ft = ["experiment=finetune_fuser", *common, f"model.learned_init={learned}", "data.limit_eval_episodes=6", "data.windows_per_batch=4"]
-    out = run(_cfg(tmp_path / "b", [*ft, "+trainer.fast_dev_run=1"]))
-    assert "val_mpf/minADE" in out["metrics"]
+    cfg = _cfg(tmp_path / "b", [*ft, "+trainer.fast_dev_run=1"])
+    out = run(cfg)
+    m = out["metrics"]
+    assert 0 < m["val_mpf/minADE"] <= m["val_mpf/ADE"]
+    assert out["last_checkpoint"] == "" and not list((tmp_path / "b" / "out").rglob("*.ckpt"))  # fast_dev_run saves nothing
+    assert json.loads((tmp_path / "b" / "out" / "metrics.json").read_text())["global_step"] == 1
+    # validation on the 6 val episodes (one batch): constant velocity's ADE on their steps
+    episodes = _datamodule(cfg).episode_dataset("val", 6)
+    val = episodes.__getitems__(list(range(len(episodes))))
+    assert m["val_cv/ADE"] == pytest.approx(_cv_ade(val.samples.flatten().index(val.mask.reshape(-1))), rel=1e-5)
     out = run(_cfg(tmp_path / "c", [*ft, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
     tuned = tmp_path / "c" / "out" / "checkpoints" / "last.ckpt"
     ck = torch.load(tuned, map_location="cpu", weights_only=True)
     assert ck["global_step"] == 2 and ck["hyper_parameters"]["train_mode"] == "fused"
     assert int(ck["state_dict"]["learned_step_offset"]) == 2  # the learned schedules continue from step 2
-    zeta = float(ck["state_dict"]["mpf.predictors.rh.log_zeta"].exp())
+    start = torch.load(learned, map_location="cpu", weights_only=True)["state_dict"]
+    assert float(start["mpf.predictors.rh.log_zeta"].exp()) == pytest.approx(cfg.model.rh.temperature, rel=1e-6)  # the config's zeta
+    # two Adam steps (Adam moves a parameter by at most ~lr a step) of the scalars' lr, scalar_lr =
+    # 0.01: log zeta left its start, by more than the learned group's lr (3e-4) could have moved it
+    moved = float(ck["state_dict"]["mpf.predictors.rh.log_zeta"] - start["mpf.predictors.rh.log_zeta"])
+    assert 2 * 3e-4 < abs(moved) <= 2 * 0.01 * 1.003, moved
+    raw_eta = float(ck["state_dict"]["mpf.fuser.raw_eta"])
+    tuned_eta = 1.0 / (1.0 + math.exp(-raw_eta))  # eta = sigmoid(raw_eta)
+    assert 0 < abs(tuned_eta - 0.4) < 0.01, tuned_eta  # the config's eta = 0.4, moved by two small steps
     res = run(_cfg(tmp_path / "d", ["experiment=compare_finetune", *common, f"before_ckpt={learned}", f"after_ckpt={tuned}",
                                     "data.limit_eval_episodes=6"]))
     comp = json.loads((tmp_path / "d" / "out" / "comparison.json").read_text())
     assert {"mpf@before", "mpf@after", "learned@after"} <= set(comp["rows"]) and comp["num_aligned"] > 0
     assert comp["num_aligned"] == comp["num_before"] == comp["num_after"]
-    assert res["runs"]["after"]["fuser"]["eta"] != pytest.approx(0.4, abs=1e-9)  # the fine-tuned eta was loaded
-    assert zeta != pytest.approx(4.4, abs=1e-6)
+    assert res["runs"]["before"]["fuser"]["eta"] == pytest.approx(0.4, abs=1e-9)  # a train_learned checkpoint: the config's eta
+    assert res["runs"]["after"]["fuser"]["eta"] == pytest.approx(tuned_eta, abs=1e-9)  # the fine-tuned eta was loaded
 
 
 def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
