@@ -7,7 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-.PHONY: setup run test test-other-cpu test-slow test-trajdata bench clean
+.PHONY: setup run test test-other-cpu test-slow test-trajdata bench mutation clean
 
 setup: $(VENV)/.installed
 
@@ -42,5 +42,11 @@ bench: setup
 	$(PY) benchmarks/bench_mpf.py
 	$(PY) benchmarks/bench_mpf_scaling.py
 
+# mutation testing of fusion, metrics, densities, the rule hierarchy and the learned loss
+# (tests/mutation.py; about an hour on 2 cores; MODULES="fusion metrics" for some of them)
+mutation: setup
+	$(PIP) install -q -c constraints.txt -e '.[mutation]'
+	$(PY) tests/mutation.py $(MODULES)
+
 clean:
-	rm -rf data/store logs
+	rm -rf data/store logs .mutation
