@@ -13,8 +13,7 @@ from hypothesis import strategies as st
 from models.batch import EpisodeBatch, Prediction
 from models.constant_velocity import ConstantVelocity
 from models.density import TrajectoryMixture
-from models.fusion import (MPF, ExactLikelihood, ExpNegADE, ExpNegMinDistance, Fuser, KDELikelihood, compact_episodes,
-                           first_step)
+from models.fusion import MPF, ExactLikelihood, ExpNegADE, ExpNegMinDistance, Fuser, KDELikelihood, compact_episodes
 from geometry.frames import agent_to_world, change_frame, world_to_agent
 from mpf_train.data.datamodule import MPFDataModule
 from mpf_train.data.raw import RawRecording
@@ -253,23 +252,32 @@ def _episodes(B=3, W=6, seed=0) -> EpisodeBatch:
 
 
 def _algorithm_1_beliefs(mpf: MPF, episodes: EpisodeBatch, predictions: dict) -> np.ndarray:
-    """Algorithm 1 for two predictors, one agent and one step at a time, in Python floats."""
+    """Algorithm 1 for two predictors, one agent and one step at a time, in Python floats, with
+    Gamma = exp(-scale x the mean distance of the N first predicted steps (0.5 s) to the next
+    observed position) written out in NumPy."""
     eta, gamma = float(mpf.fuser.eta), float(mpf.fuser.gamma)
     b0 = mpf.fuser.log_prior.exp().tolist()
     metric = mpf.fuser.performance_metric
+    assert type(metric) is ExpNegADE
+    scale = float(metric.scale)
     (n_l, p_l), (n_r, p_r) = predictions.items()
     B, W = episodes.mask.shape
     out = np.full((B, W), np.nan)
     s = episodes.samples
+
+    def one_step_ade(p: Prediction, i: int, w: int, x: np.ndarray) -> float:
+        first = p.positions[i, w, :, 0].double().numpy()  # [N, 2]: the first predicted step
+        return float(np.mean([math.hypot(*(xy - x)) for xy in first]))
+
     for i in range(B):
         b_l, b_r = b0
         for w in range(W):
             if not episodes.mask[i, w]:
                 break
             if w > 0:
-                x_t = change_frame(s.current_state[i, w, :2], s.origin[i, w], s.origin[i, w - 1])
-                lik_l = math.exp(float(metric(first_step(Prediction(p_l.positions[i, w - 1], p_l.headings[i, w - 1])), x_t)))
-                lik_r = math.exp(float(metric(first_step(Prediction(p_r.positions[i, w - 1], p_r.headings[i, w - 1])), x_t)))
+                x_t = change_frame(s.current_state[i, w, :2].double(), s.origin[i, w], s.origin[i, w - 1]).numpy()
+                lik_l = math.exp(-scale * one_step_ade(p_l, i, w - 1, x_t))
+                lik_r = math.exp(-scale * one_step_ade(p_r, i, w - 1, x_t))
                 alpha = (lik_l * b_l) / (lik_r * b_r)
                 new_l = alpha**eta / (1 + alpha**eta)
                 b_l = (1 - gamma) * new_l + gamma * b0[0]
