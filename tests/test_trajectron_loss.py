@@ -276,3 +276,196 @@ def test_mutual_information_term_enters_the_loss_with_mi_weight_and_its_gradient
         assert (zero_out["loss"] - out["loss"]).item() == pytest.approx(weight * mi_ref.item(), rel=1e-4, abs=1e-5)
         for n, q in model.p_z.named_parameters():
             torch.testing.assert_close(q.grad, -weight * ref_grads[n], rtol=1e-3, atol=1e-5, msg=n)
+
+
+# ------------------------------------------------------------------ the reported schedule values
+@pytest.mark.parametrize("step", [0, 300, 460, 2_000])
+def test_loss_reports_the_annealed_kl_weight_and_logit_clip_of_its_step(step):
+    """``loss(batch, step)`` returns ``kl_weight = 100 / (1 + exp(-(step - 400) / 100))`` and
+    ``logit_clip = 0.05 + 4.95 / (1 + exp(-(step - 300) / 60))`` (the Trajectron++ schedules,
+    written out here) under those keys, and leaves the clip in the model's buffer."""
+    model = _model()
+    out = model.loss(make_synthetic_batch(3, num_neighbors=1, seed=4), step)
+    kl_weight = 100.0 / (1.0 + math.exp(-(step - 400) / 100))
+    clip = 0.05 + 4.95 / (1.0 + math.exp(-(step - 300) / 60))
+    assert out["kl_weight"].item() == pytest.approx(kl_weight, rel=1e-6)
+    assert out["logit_clip"].item() == pytest.approx(clip, rel=1e-6)
+    assert model.logit_clip.item() == pytest.approx(clip, rel=1e-6)
+
+
+# ------------------------------------------------------------------ batch shapes and devices
+def test_loss_of_an_episode_shaped_batch_equals_that_of_its_flattening():
+    """A batch with ``batch_shape [2, 3]`` (inside an episode batch) gives the same loss terms
+    as the same 6 samples as a flat batch."""
+    model = _model()
+    flat = make_synthetic_batch(6, num_neighbors=2, seed=5)
+    with torch.no_grad():
+        ref = model.loss(flat, 500)
+        out = model.loss(flat.reshape(2, 3), 500)
+    assert ref.keys() == out.keys()
+    for key in ref:
+        torch.testing.assert_close(out[key], ref[key], msg=key)
+
+
+def test_loss_is_computed_on_the_device_of_its_inputs_not_the_default_device():
+    """With torch's default device set to another device (``meta``, available everywhere; the
+    same situation as ``torch.set_default_device("cuda")`` with a model on the CPU) the loss is
+    still computed on the batch's device, with the same values and gradients."""
+    model = _model()
+    batch = make_synthetic_batch(4, num_neighbors=2, seed=6)
+    batch.fut_mask[1, 5:] = False  # unobserved steps: the masked paths of q(z|x,y) and the NLL
+    batch.fut_mask[2, :2] = False
+    ref, g_ref = _grads(model, batch, 350)
+    with torch.device("meta"):
+        out, g_out = _grads(model, batch, 350)
+    for key in ref:
+        assert out[key].device == torch.device("cpu")
+        torch.testing.assert_close(out[key], ref[key], msg=key)
+    for name in g_ref:
+        torch.testing.assert_close(g_out[name], g_ref[name], msg=name)
+
+
+# ------------------------------------------------------------------ agents without an observed future
+def test_nll_is_the_mean_over_agents_with_an_observed_future():
+    """An agent whose future is not observed at all (NaN, mask False) is left out of the NLL
+    mean (not counted as a zero, no NaN): with agents a, b observed and u not, NLL(a, u) +
+    NLL(u, b) = 2 NLL(a, b) (each of the left pairs has one agent to average over); a batch of
+    unobserved agents only has NLL 0 and a finite loss."""
+    model = _model()
+    full = make_synthetic_batch(3, num_neighbors=2, seed=7)
+    fut, mask = full.fut.clone(), full.fut_mask.clone()
+    fut[2] = float("nan")
+    mask[2] = False
+    full = dataclasses.replace(full, fut=fut, fut_mask=mask)
+    a, b, u = 0, 1, 2
+    with torch.no_grad():
+        nll = {pair: model.loss(full.index(torch.tensor(pair)), LATE)["nll"] for pair in [(a, b), (a, u), (u, b)]}
+        only_u = model.loss(full.index(torch.tensor([u, u])), LATE)
+    assert torch.isfinite(nll[(a, u)]) and torch.isfinite(nll[(u, b)])
+    assert abs(nll[(a, u)] - nll[(u, b)]) > 0.1  # the two observed agents differ
+    torch.testing.assert_close(nll[(a, u)] + nll[(u, b)], 2 * nll[(a, b)], rtol=1e-5, atol=1e-4)
+    assert only_u["nll"].item() == 0.0 and torch.isfinite(only_u["loss"])
+
+
+# ------------------------------------------------------------------ latent logits
+def test_training_logits_are_centred_per_row_then_clipped_at_logit_clip():
+    """In training mode each row of latent logits is made mean-zero (its own mean, not the
+    batch's) and then clipped to ``[-logit_clip, logit_clip]``; hand-computed rows at clip 2.5:
+    ``[7, 1, -1, -3]`` (mean 1) -> ``[2.5, 0, -2, -2.5]`` and ``[10, 10, 10, 14]`` (mean 11) ->
+    ``[-1, -1, -1, 2.5]``. In evaluation mode the rows are centred only."""
+    model = _model()
+    model.logit_clip.fill_(2.5)
+    logits = torch.tensor([[7.0, 1.0, -1.0, -3.0], [10.0, 10.0, 10.0, 14.0]])
+    model.train()
+    torch.testing.assert_close(model._clip_logits(logits), torch.tensor([[2.5, 0.0, -2.0, -2.5], [-1.0, -1.0, -1.0, 2.5]]))
+    model.eval()
+    torch.testing.assert_close(model._clip_logits(logits), torch.tensor([[6.0, 0.0, -2.0, -4.0], [-1.0, -1.0, -1.0, 3.0]]))
+
+
+def test_training_prior_is_the_softmax_of_the_clipped_centred_logits():
+    """p(z|x) in training mode with the prior's logits fixed to ``[8, 4, 0, 0, ...]`` (mean
+    12 / 25) and clip 1: the centred logits are ``8 - 0.48, 4 - 0.48, -0.48, ...``, clipped to
+    ``[1, 1, -0.48, ...]``; the prior is that Categorical (torch.distributions)."""
+    model = _model()
+    p_logits = torch.zeros(K)
+    p_logits[:2] = torch.tensor([8.0, 4.0])
+    _fix_latents(model, p_logits, torch.zeros(K))
+    model.train()
+    model.logit_clip.fill_(1.0)
+    clipped = torch.full((K,), -0.48)
+    clipped[:2] = 1.0
+    x = torch.randn(3, model.x_dim, generator=torch.Generator().manual_seed(8))
+    expected = Categorical(logits=clipped).logits.expand(3, K)
+    torch.testing.assert_close(model.p_z_log_probs(x), expected)
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_prior_treats_leading_dims_as_batch_dims(training):
+    """``p_z_log_probs`` of an ``x [2, 3, x_dim]`` is that of its 6 rows, each normalised over
+    the latent axis, with the logits centred and (in training mode) clipped per row; the logits
+    are scaled up so that the clip acts."""
+    model = _model()
+    with torch.no_grad():
+        model.p_z[-1].weight.mul_(40.0)
+    model.train(training)
+    model.logit_clip.fill_(0.7)
+    x = torch.randn(2, 3, model.x_dim, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        out = model.p_z_log_probs(x)
+        rows = model.p_z_log_probs(x.reshape(6, -1)).reshape(2, 3, K)
+        logits = model.p_z(x)
+    assert (logits - logits.mean(-1, keepdim=True)).abs().max() > 2.0  # the clip at 0.7 acts in training
+    torch.testing.assert_close(out.exp().sum(-1), torch.ones(2, 3))
+    torch.testing.assert_close(out, rows)
+    with torch.no_grad():
+        torch.testing.assert_close(model._clip_logits(logits), model._clip_logits(logits.reshape(6, K)).reshape(2, 3, K))
+
+
+# ------------------------------------------------------------------ q(z|x, y)
+def test_posterior_fills_unobserved_future_steps_with_the_last_observed_position():
+    """``q(z|x, y)`` of a partially observed future equals ``q`` of the fully observed future
+    filled by hand: an unobserved step takes the agent's last observed position before it, or
+    (0, 0) before the first observed one; what the unobserved steps hold does not matter. The
+    agents have different masks (the filling is per agent, along time)."""
+    model = _model()
+    with torch.no_grad():
+        model.q_z.weight.mul_(10.0)
+    B, T = 4, 8
+    g = torch.Generator().manual_seed(10)
+    future = 30.0 * torch.rand(B, T, 2, generator=g)
+    mask = torch.ones(B, T, dtype=torch.bool)
+    mask[1, [3, 4, 5, 7]] = False  # gaps after observed steps
+    mask[2, [0, 1, 5, 6, 7]] = False  # unobserved first steps, then a tail
+    mask[3] = False  # nothing observed
+    garbage = torch.where(mask[..., None], future, torch.full_like(future, 500.0))
+    filled = future.clone()
+    for i in range(B):
+        last = torch.zeros(2)
+        for t in range(T):
+            if mask[i, t]:
+                last = future[i, t]
+            filled[i, t] = last
+    x = torch.randn(B, model.x_dim, generator=g)
+    with torch.no_grad():
+        out = model.q_z_log_probs(x, garbage, mask)
+        ref = model.q_z_log_probs(x, filled, torch.ones(B, T, dtype=torch.bool))
+        unfilled = model.q_z_log_probs(x, garbage, torch.ones(B, T, dtype=torch.bool))
+    torch.testing.assert_close(out, ref)
+    assert (out - unfilled)[1:].abs().amax(-1).min() > 1e-3  # each partly observed agent's filling matters
+
+
+def _lstm_final_state(seq: torch.Tensor, w_ih, w_hh, b_ih, b_hh) -> tuple[torch.Tensor, torch.Tensor]:
+    """Final ``(h, c)`` of one LSTM direction over ``seq [B, T, D]`` (gates i, f, g, o as in
+    the PyTorch documentation), written out step by step."""
+    B, H = seq.shape[0], w_hh.shape[1]
+    h, c = torch.zeros(B, H), torch.zeros(B, H)
+    for t in range(seq.shape[1]):
+        i, f, g, o = (seq[:, t] @ w_ih.T + b_ih + h @ w_hh.T + b_hh).chunk(4, -1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+    return h, c
+
+
+def test_posterior_reads_all_four_final_states_of_the_bidirectional_future_encoder():
+    """``q(z|x, y) = softmax(W [x, h_fwd, h_bwd, c_fwd, c_bwd] + b)`` (in evaluation mode) with
+    the final hidden and cell states of the forward and the backward LSTM over the future
+    positions divided by ``fut_scale`` (20 m); the LSTMs are run here step by step with the
+    weights of ``fut_lstm`` (the backward one over the reversed sequence)."""
+    model = _model()
+    with torch.no_grad():
+        model.q_z.weight.mul_(10.0)
+    B, T = 3, 6
+    g = torch.Generator().manual_seed(11)
+    future = 40.0 * torch.rand(B, T, 2, generator=g) - 10.0
+    x = torch.randn(B, model.x_dim, generator=g)
+    lstm = model.fut_lstm
+    with torch.no_grad():
+        seq = future / 20.0
+        h_f, c_f = _lstm_final_state(seq, lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0)
+        h_b, c_b = _lstm_final_state(seq.flip(1), lstm.weight_ih_l0_reverse, lstm.weight_hh_l0_reverse,
+                                     lstm.bias_ih_l0_reverse, lstm.bias_hh_l0_reverse)
+        logits = torch.cat((x, h_f, h_b, c_f, c_b), -1) @ model.q_z.weight.T + model.q_z.bias
+        expected = Categorical(logits=logits).logits
+        out = model.q_z_log_probs(x, future, torch.ones(B, T, dtype=torch.bool))
+    assert (h_f - h_b).abs().max() > 0.05 and (c_f - c_b).abs().max() > 0.05
+    torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)
