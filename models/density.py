@@ -99,7 +99,7 @@ class TrajectoryMixture:
         """Reshape the leading batch dims (those of ``log_weights[..., 0]``); a tensor that
         only broadcasts over them (size-1 leading dims) gets size-1 dims of the new rank."""
         nb = self.log_weights.dim() - 1
-        new_shape = torch.Size(shape) if -1 not in shape else self.log_weights[..., 0].reshape(*shape).shape
+        new_shape = self.log_weights[..., 0].reshape(*shape).shape  # checks the number of agents, resolves -1
 
         def r(v: Tensor, tail: int) -> Tensor:
             lead = v.shape[: v.dim() - tail]
