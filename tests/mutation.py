@@ -36,7 +36,7 @@ EQUIVALENT = ROOT / "tests" / "mutation_equivalent"  # <key>.txt per module
 #: loss uses (the latent posterior, the annealing, the logit clip).
 MODULES: dict[str, tuple[str, list[str], list[str] | None]] = {
     "fusion": ("models/fusion.py", ["tests/test_fusion.py", "tests/test_fusion_reference.py", "tests/test_properties.py",
-                                    "tests/test_module.py", "tests/test_log_prob.py"], None),
+                                    "tests/test_module.py", "tests/test_log_prob.py", "tests/test_fusion_mutants.py"], None),
     "metrics": ("mpf_train/metrics.py", ["tests/test_metrics.py", "tests/test_metrics_mutants.py", "tests/test_module.py"],
                 None),
     "density": ("models/density.py", ["tests/test_log_prob.py", "tests/test_fusion.py", "tests/test_fusion_reference.py",
