@@ -126,11 +126,11 @@ def run(key: str, max_children: int) -> dict[str, str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("modules", nargs="*", default=list(MODULES), choices=list(MODULES))
+    ap.add_argument("modules", nargs="*", choices=list(MODULES), help="keys of MODULES (default: all)")
     ap.add_argument("--max-children", type=int, default=2)
     args = ap.parse_args(argv)
     rows, surviving = [], []
-    for key in args.modules:
+    for key in args.modules or list(MODULES):
         equiv = equivalent(key)
         status = run(key, args.max_children)
         counts: dict[str, int] = {}
