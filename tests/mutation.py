@@ -126,9 +126,12 @@ def run(key: str, max_children: int) -> dict[str, str]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("modules", nargs="*", choices=list(MODULES), help="keys of MODULES (default: all)")
+    ap.add_argument("modules", nargs="*", help=f"some of {list(MODULES)} (default: all)")
     ap.add_argument("--max-children", type=int, default=2)
     args = ap.parse_args(argv)
+    unknown = [m for m in args.modules if m not in MODULES]
+    if unknown:
+        ap.error(f"unknown module(s) {unknown}; choose from {list(MODULES)}")
     rows, surviving = [], []
     for key in args.modules or list(MODULES):
         equiv = equivalent(key)
