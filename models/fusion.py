@@ -260,8 +260,22 @@ class Fuser(nn.Module):
         return mixed - torch.logsumexp(mixed, -1, keepdim=True)  # exact normalisation (rounding only)
 
     # ------------------------------------------------------------------ belief sampler
-    def sample_counts(self, log_belief: Tensor, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
-        """``N^m`` per predictor ``[*b, M]`` (long, summing to ``num_samples``)."""
+    def draw_uniforms(self, batch_shape: tuple[int, ...], num_samples: int, device: torch.device,
+                      generator: torch.Generator | None = None) -> Tensor | None:
+        """The uniforms ``[*b, N]`` the random sampler thresholds (``None`` for ``rounded``),
+        drawn from ``generator`` (on its device), returned on ``device``."""
+        if self.sampler == "rounded":
+            return None
+        gen_device = generator.device if generator is not None else device
+        return torch.rand((*batch_shape, num_samples), generator=generator, device=gen_device).to(device)
+
+    def sample_counts(self, log_belief: Tensor, num_samples: int, generator: torch.Generator | None = None,
+                      uniforms: Tensor | None = None) -> Tensor:
+        """``N^m`` per predictor ``[*b, M]`` (long, summing to ``num_samples``). The random
+        sampler labels sample ``j`` with the predictor whose belief interval holds ``u_j``
+        (``uniforms [*b, N]``, drawn here from ``generator`` when not given): two beliefs
+        sampled with the same uniforms (common random numbers) differ in their counts only where
+        the beliefs differ."""
         belief = log_belief.exp()
         M, N = belief.shape[-1], num_samples
         if self.sampler == "rounded":
@@ -271,8 +285,12 @@ class Fuser(nn.Module):
             order = torch.argsort(floor - raw, dim=-1, stable=True)  # largest remainder first, ties by index
             rank = torch.argsort(order, dim=-1)
             return (floor + (rank < rest).to(floor.dtype)).long()
-        gen_device = generator.device if generator is not None else belief.device
-        u = torch.rand((*belief.shape[:-1], N), generator=generator, device=gen_device).to(belief.device)
+        if uniforms is None:
+            u = self.draw_uniforms(belief.shape[:-1], N, belief.device, generator)
+        else:
+            if uniforms.shape != (*belief.shape[:-1], N):
+                raise ValueError(f"sample_counts: uniforms must be {(*belief.shape[:-1], N)}, got {tuple(uniforms.shape)}")
+            u = uniforms.to(belief.device)
         cdf = belief.cumsum(-1)
         cdf = torch.cat((cdf[..., :-1], torch.ones_like(cdf[..., -1:])), -1).contiguous()
         label = torch.searchsorted(cdf, u.to(cdf.dtype).contiguous(), right=True).clamp(max=M - 1)
@@ -331,6 +349,9 @@ class MPFOutput:
       from the state observed at this step); ``log_gamma [*b, M]`` the performance metric of
       that update (0 where ``updated`` is false); ``updated [*b]`` the belief was updated here
       (false at an episode's first step, where it is ``b0``).
+    - ``uniforms [*b, N]``: the uniforms the random sampler drew the counts with (``None`` for
+      the rounded sampler): :meth:`Fuser.sample_counts` with them and another belief (the
+      static mixture's ``b0``) gives that belief's counts with common random numbers.
     """
 
     prediction: Prediction
@@ -341,6 +362,7 @@ class MPFOutput:
     counts: Tensor
     source: Tensor
     names: list[str] = field(default_factory=list)
+    uniforms: Tensor | None = None
 
     @property
     def belief(self) -> Tensor:
@@ -496,9 +518,11 @@ class MPF(nn.Module):
             updated = self.fuser.update(state.log_belief, log_gamma)
             log_belief = torch.where(cont[:, None], updated, torch.where(valid[:, None], prior, state.log_belief))
             log_gamma = torch.where(cont[:, None], log_gamma, torch.zeros_like(log_gamma))
-        counts = self.fuser.sample_counts(log_belief, self.num_samples, generator)
+        uniforms = self.fuser.draw_uniforms(log_belief.shape[:-1], self.num_samples, log_belief.device, generator)
+        counts = self.fuser.sample_counts(log_belief, self.num_samples, uniforms=uniforms)
         fused, source = self.fuser.combine(preds, counts)
-        out = MPFOutput(fused, dict(zip(self.names, preds)), log_belief, log_gamma, cont, counts, source, self.names)
+        out = MPFOutput(fused, dict(zip(self.names, preds)), log_belief, log_gamma, cont, counts, source, self.names,
+                        uniforms)
         new_state = FusionState(log_belief, [first_step(p) for p in preds], batch.origin, batch.recording,
                                 batch.agent, batch.t, valid)
         return out, new_state
@@ -541,11 +565,13 @@ class MPF(nn.Module):
         log_gamma = torch.where(cont[..., None], log_gamma_next, torch.zeros_like(log_gamma_next))
         log_gamma = torch.cat((zeros, log_gamma), 1)
         updated = torch.cat((torch.zeros(B, 1, dtype=torch.bool, device=mask.device), cont), 1)
-        counts = self.fuser.sample_counts(log_belief, self.num_samples, generator)
+        uniforms = self.fuser.draw_uniforms(log_belief.shape[:-1], self.num_samples, log_belief.device, generator)
+        counts = self.fuser.sample_counts(log_belief, self.num_samples, uniforms=uniforms)
         fused, source = self.fuser.combine(preds, counts)
         if timings is not None:
             timings["fuser"] = timings.get("fuser", 0.0) + sync_clock(mask.device) - start
-        return MPFOutput(fused, dict(zip(self.names, preds)), log_belief, log_gamma, updated, counts, source, self.names)
+        return MPFOutput(fused, dict(zip(self.names, preds)), log_belief, log_gamma, updated, counts, source, self.names,
+                         uniforms)
 
     def forward(self, episodes: EpisodeBatch, generator: torch.Generator | None = None,
                 timings: dict[str, float] | None = None) -> MPFOutput:

@@ -24,6 +24,17 @@ Summaries over the per-scene values ``x_1..x_n`` of one metric (:func:`summarise
   predictors compared (so MDB depends on which rows are in the table);
 - the difference in MDB of two rows evaluated on the same scenes (MPF against the static
   mixture) with a paired bootstrap interval (:func:`paired_mdb_difference`).
+
+**Clustered intervals.** Scenes are not independent: consecutive scenes of one agent share 7 of
+their 8 future steps, and one agent's errors are alike from scene to scene. With ``clusters``
+(one code per scene naming its independent unit, an agent's track: :func:`cluster_codes` of
+recording and agent) every interval resamples whole clusters: the mean's half-width is ``1.96``
+cluster-robust standard errors (``SE^2 = C / (C - 1) sum_c (S_c - n_c xbar)^2 / n^2`` over the
+``C`` clusters with sums ``S_c`` of ``n_c`` scenes, the sandwich estimator), CVaR's is ``1.96``
+standard errors of the CVaR over resamples of the clusters, and paired differences
+(:func:`clustered_paired_bootstrap`) use the same resampled clusters for every row. Without
+``clusters`` every scene is its own unit (intervals several times too narrow for correlated
+scenes: ``tests/test_metrics.py`` measures the coverage of both).
 """
 from __future__ import annotations
 
@@ -133,12 +144,19 @@ def cvar(values: np.ndarray, alpha: float = 0.1, axis: int = -1) -> np.ndarray:
 
 
 def summarise(values: np.ndarray, alpha: float = 0.1, num_bootstrap: int = 1000, seed: int = 0,
-              chunk: int = 25) -> dict[str, float]:
+              chunk: int = 25, clusters: np.ndarray | None = None) -> dict[str, float]:
     """``mean``, ``mean_ci`` (half-width of the 95 % interval), ``cvar``, ``cvar_ci`` and
-    ``n`` of one metric's per-scene values (NaN values are dropped)."""
+    ``n`` of one metric's per-scene values (NaN values are dropped). With ``clusters`` (a code
+    per scene, see the module doc) the intervals resample whole clusters, and ``clusters``
+    reports their number."""
     x = np.asarray(values, dtype=np.float64)
-    x = x[np.isfinite(x)]
+    finite = np.isfinite(x)
+    x = x[finite]
     n = len(x)
+    if clusters is not None:
+        if len(clusters) != len(finite):
+            raise ValueError(f"summarise: {len(clusters)} cluster codes for {len(finite)} values")
+        return _summarise_clustered(x, np.asarray(clusters)[finite], alpha, num_bootstrap, seed, chunk)
     if n == 0:
         return {"mean": math.nan, "mean_ci": math.nan, "cvar": math.nan, "cvar_ci": math.nan, "n": 0}
     mean_ci = 1.96 * float(x.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
@@ -151,6 +169,79 @@ def summarise(values: np.ndarray, alpha: float = 0.1, num_bootstrap: int = 1000,
             boot.append(cvar(x[idx], alpha))
         cvar_ci = 1.96 * float(np.concatenate(boot).std(ddof=1))
     return {"mean": float(x.mean()), "mean_ci": mean_ci, "cvar": float(cvar(x, alpha)), "cvar_ci": cvar_ci, "n": n}
+
+
+def _summarise_clustered(x: np.ndarray, clusters: np.ndarray, alpha: float, num_bootstrap: int, seed: int,
+                         chunk: int) -> dict[str, float]:
+    n = len(x)
+    if n == 0:
+        return {"mean": math.nan, "mean_ci": math.nan, "cvar": math.nan, "cvar_ci": math.nan, "n": 0, "clusters": 0}
+    codes, C = _dense_codes(clusters)
+    mean_ci = 1.96 * cluster_robust_se(x, codes, C)
+    cvar_ci = math.nan
+    if C > 1 and num_bootstrap > 1:
+        rng = np.random.default_rng(seed)
+        boot = [weighted_cvar(x, cluster_bootstrap_weights(codes, C, min(chunk, num_bootstrap - start), rng), alpha)
+                for start in range(0, num_bootstrap, chunk)]
+        cvar_ci = 1.96 * float(np.concatenate(boot).std(ddof=1))
+    return {"mean": float(x.mean()), "mean_ci": mean_ci, "cvar": float(cvar(x, alpha)), "cvar_ci": cvar_ci, "n": n,
+            "clusters": C}
+
+
+def cluster_codes(*keys: np.ndarray) -> np.ndarray:
+    """Codes ``0..C-1`` ``[n]`` (int64) of the distinct tuples of ``keys`` (integer arrays of
+    one length, e.g. recording and agent): the independent unit a clustered interval resamples."""
+    if not keys:
+        raise ValueError("cluster_codes: give at least one key array")
+    stacked = np.stack([np.asarray(k).astype(np.int64).reshape(-1) for k in keys], -1)
+    if len(stacked) == 0:
+        return np.zeros(0, dtype=np.int64)
+    _, codes = np.unique(stacked, axis=0, return_inverse=True)
+    return codes.reshape(-1).astype(np.int64)
+
+
+def _dense_codes(clusters: np.ndarray) -> tuple[np.ndarray, int]:
+    """``clusters`` renumbered ``0..C-1`` (after scenes were dropped) and ``C``."""
+    uniq, codes = np.unique(np.asarray(clusters).reshape(-1), return_inverse=True)
+    return codes.reshape(-1).astype(np.int64), int(len(uniq))
+
+
+def cluster_bootstrap_weights(codes: np.ndarray, num_clusters: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """``[size, n]`` float64 scene weights of ``size`` resamples of the clusters: each resample
+    draws ``num_clusters`` clusters with replacement; a scene weighs as often as its cluster
+    was drawn (``codes [n]`` in ``0..num_clusters-1``)."""
+    draws = rng.integers(0, num_clusters, size=(size, num_clusters))
+    flat = (np.arange(size)[:, None] * num_clusters + draws).reshape(-1)
+    counts = np.bincount(flat, minlength=size * num_clusters).reshape(size, num_clusters)
+    return counts[:, codes].astype(np.float64)
+
+
+def weighted_cvar(values: np.ndarray, weights: np.ndarray, alpha: float = 0.1) -> np.ndarray:
+    """``CVaR_alpha`` of the upper tail of the distribution that puts mass ``weights[..., i]``
+    on ``values[i]`` (``values [n]``, ``weights [..., n]`` >= 0): with ``k = alpha sum(w)``,
+    ``(1 / k) sum_i x_i min(w_i, max(0, k - W_i))``, ``W_i`` the mass of the values above
+    ``x_i``. Integer weights give :func:`cvar` of the values repeated that often."""
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"weighted_cvar: alpha must be in (0, 1], got {alpha}")
+    x = np.asarray(values, dtype=np.float64)
+    order = np.argsort(-x, kind="stable")
+    xs, ws = x[order], np.asarray(weights, dtype=np.float64)[..., order]
+    k = alpha * ws.sum(-1, keepdims=True)
+    above = np.cumsum(ws, -1) - ws
+    take = np.clip(k - above, 0.0, ws)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (take * xs).sum(-1) / k[..., 0]
+
+
+def cluster_robust_se(values: np.ndarray, codes: np.ndarray, num_clusters: int) -> float:
+    """Standard error of the mean of ``values [n]`` whose scenes form ``num_clusters`` clusters
+    (``codes [n]``): ``sqrt(C / (C - 1) sum_c (S_c - n_c xbar)^2) / n`` (NaN for C < 2)."""
+    x = np.asarray(values, dtype=np.float64)
+    n = len(x)
+    if num_clusters < 2 or n == 0:
+        return math.nan
+    resid = np.bincount(codes, weights=x - x.mean(), minlength=num_clusters)
+    return math.sqrt(num_clusters / (num_clusters - 1) * float((resid * resid).sum())) / n
 
 
 def mdb_columns() -> list[tuple[str, str]]:
@@ -169,12 +260,91 @@ def mean_difference_from_best(table: dict[str, dict[str, dict[str, float]]], row
     return {r: float(v) for r, v in zip(rows, rel.mean(1))}
 
 
+def weighted_stats(values: dict[str, dict[str, np.ndarray]], weights: np.ndarray, alpha: float = 0.1
+                   ) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """``stats[row][metric]["mean" | "cvar"]`` ``[b]`` of the per-scene arrays ``values[row][metric]
+    [n]`` under each row of scene weights ``weights [b, n]`` (a resample: see
+    :func:`cluster_bootstrap_weights`)."""
+    w = np.asarray(weights, dtype=np.float64)
+    total = w.sum(-1)
+    out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for row, metrics in values.items():
+        out[row] = {}
+        for m, x in metrics.items():
+            x = np.asarray(x, dtype=np.float64)
+            out[row][m] = {"mean": (w @ x) / total, "cvar": weighted_cvar(x, w, alpha)}
+    return out
+
+
+def mdb_of(stats: dict[str, dict[str, dict[str, np.ndarray]]], rows: list[str]) -> dict[str, np.ndarray]:
+    """MDB (%) of each of ``rows`` from ``stats[row][metric][stat]`` arrays (any common shape,
+    e.g. one value per resample), the best taken among ``rows`` elementwise."""
+    cols = mdb_columns()
+    v = np.stack([np.stack([np.asarray(stats[r][m][stat], dtype=np.float64) for stat, m in cols]) for r in rows])  # [P, J, ...]
+    best = v.min(0)
+    rel = (v - best) / best * 100.0
+    return {r: rel[i].mean(0) for i, r in enumerate(rows)}
+
+
+def clustered_paired_bootstrap(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray,
+                               statistics: dict[str, "callable"], alpha: float = 0.1, num_bootstrap: int = 1000,
+                               seed: int = 0, chunk: int = 25) -> dict[str, dict[str, float]]:
+    """Paired differences between rows evaluated on the same scenes, with 95 % percentile
+    intervals from resampling whole clusters (``clusters [n]``, one code per scene): every
+    resample draws the same clusters for every row, so an interval reflects the difference, not
+    each row's own spread, and correlated scenes of one cluster move together.
+
+    ``statistics[name](stats)`` maps :func:`weighted_stats`' output (arrays over resamples) to
+    the difference to report (e.g. ``lambda s: s["mpf"]["min_ade"]["mean"] -
+    s["learned"]["min_ade"]["mean"]``). Scenes with a non-finite value in any row or metric are
+    dropped for every row (``scenes`` reports how many are left). Returns per name
+    ``difference`` (on all scenes), ``ci_low``, ``ci_high``, ``fraction_below_zero``,
+    ``num_bootstrap``, ``clusters``, ``scenes``."""
+    arrays = {r: {m: np.asarray(x, dtype=np.float64) for m, x in ms.items()} for r, ms in values.items()}
+    n = len(np.asarray(clusters))
+    keep = np.ones(n, dtype=bool)
+    for ms in arrays.values():
+        for x in ms.values():
+            if len(x) != n:
+                raise ValueError(f"clustered_paired_bootstrap: {len(x)} values for {n} cluster codes")
+            keep &= np.isfinite(x)
+    arrays = {r: {m: x[keep] for m, x in ms.items()} for r, ms in arrays.items()}
+    codes, C = _dense_codes(np.asarray(clusters)[keep])
+    full = weighted_stats(arrays, np.ones((1, int(keep.sum()))), alpha)
+    out = {name: {"difference": float(np.asarray(fn(full))[0])} for name, fn in statistics.items()}
+    boot: dict[str, list[np.ndarray]] = {name: [] for name in statistics}
+    if C > 1 and num_bootstrap > 1:
+        rng = np.random.default_rng(seed)
+        for start in range(0, num_bootstrap, chunk):
+            stats = weighted_stats(arrays, cluster_bootstrap_weights(codes, C, min(chunk, num_bootstrap - start), rng), alpha)
+            for name, fn in statistics.items():
+                boot[name].append(np.asarray(fn(stats), dtype=np.float64))
+    for name in statistics:
+        if boot[name]:
+            b = np.concatenate(boot[name])
+            lo, hi = np.quantile(b, [0.025, 0.975])
+            out[name].update(ci_low=float(lo), ci_high=float(hi), fraction_below_zero=float(np.mean(b < 0)))
+        else:
+            out[name].update(ci_low=math.nan, ci_high=math.nan, fraction_below_zero=math.nan)
+        out[name].update(num_bootstrap=int(num_bootstrap), clusters=C, scenes=int(keep.sum()))
+    return out
+
+
 def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: str, alpha: float = 0.1,
-                          num_bootstrap: int = 200, seed: int = 0) -> dict[str, float]:
+                          num_bootstrap: int = 200, seed: int = 0, clusters: np.ndarray | None = None) -> dict[str, float]:
     """MDB of row ``a`` minus MDB of row ``b`` (the best taken over all rows of ``values``,
     ``values[row][metric]`` per-scene arrays over the same scenes), with a 95 % percentile
     interval from a *paired* bootstrap: every resample draws the same scenes for every row, so
-    the interval reflects the difference between ``a`` and ``b``, not each row's own spread."""
+    the interval reflects the difference between ``a`` and ``b``, not each row's own spread.
+    With ``clusters`` the resamples draw whole clusters (:func:`clustered_paired_bootstrap`)."""
+    if clusters is not None:
+        rows_all = list(values)
+
+        def diff(stats):
+            mdb = mdb_of(stats, rows_all)
+            return mdb[a] - mdb[b]
+
+        return clustered_paired_bootstrap(values, clusters, {"d": diff}, alpha, num_bootstrap, seed)["d"]
     rows = list(values)
     n = len(next(iter(values[rows[0]].values())))
 
@@ -193,4 +363,6 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
 
 
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",
-           "mdb_columns", "paired_mdb_difference", "SCENE_METRICS", "METRIC_LABELS"]
+           "mdb_columns", "paired_mdb_difference", "SCENE_METRICS", "METRIC_LABELS", "cluster_codes",
+           "cluster_bootstrap_weights", "weighted_cvar", "cluster_robust_se", "weighted_stats", "mdb_of",
+           "clustered_paired_bootstrap"]

@@ -403,9 +403,9 @@ class MPFModule(L.LightningModule):
                 timings[name] = timings.get(name, 0.0) + sync_clock(compact.device) - start
         out = self.mpf.fuse_episode(batch, {n: predictions[n] for n in self.fused_names}, generator, timings)
         rows = {n: predictions[n] for n in self.predictor_names}
-        if self.hparams.static_mixture:
+        if self.hparams.static_mixture:  # b0 with MPF's uniforms: common random numbers, so MPF - static is the belief's effect
             prior = self.mpf.fuser.initial_log_belief(batch.mask.shape, batch.mask.device)
-            counts = self.mpf.fuser.sample_counts(prior, self.hparams.num_samples, generator)
+            counts = self.mpf.fuser.sample_counts(prior, self.hparams.num_samples, uniforms=out.uniforms)
             rows[STATIC] = self.mpf.fuser.combine([predictions[n] for n in self.fused_names], counts)[0]
         rows[FUSED] = out.prediction
         self._computed_steps += int(batch.mask.sum())

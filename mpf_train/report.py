@@ -154,14 +154,28 @@ def read_scenes(path: str | Path) -> dict[str, np.ndarray]:
     return {name: table.column(name).to_numpy() for name in table.column_names}
 
 
+def scene_clusters(scenes: dict[str, np.ndarray]) -> np.ndarray | None:
+    """The independent unit of every interval: one code per scene for its agent's track
+    (recording, agent), or ``None`` for a table without those columns."""
+    from mpf_train.metrics import cluster_codes
+
+    if "recording" not in scenes or "agent" not in scenes:
+        return None
+    return cluster_codes(scenes["recording"], scenes["agent"])
+
+
 def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: list[str], alpha: float = 0.1,
                        num_bootstrap: int = 1000, seed: int = 0) -> dict:
     """Table 1 from the per-scene values: per row and metric the mean and ``CVaR_alpha`` with
-    their 95 % half-widths (:func:`mpf_train.metrics.summarise`), MDB over the paper's three
-    rows and over all rows, and the distribution of MPF's belief."""
+    their 95 % half-widths (:func:`mpf_train.metrics.summarise`, resampling whole agent tracks:
+    :func:`scene_clusters`), MDB over the paper's three rows and over all rows, the paired
+    differences behind the paper's claims (:func:`paper_claims`) and the distribution of MPF's
+    belief."""
     from mpf_train.metrics import SCENE_METRICS, mean_difference_from_best, summarise
 
-    table = {row: {m: summarise(scenes[f"{row}/{m}"], alpha, num_bootstrap, seed) for m in SCENE_METRICS} for row in rows}
+    clusters = scene_clusters(scenes)
+    table = {row: {m: summarise(scenes[f"{row}/{m}"], alpha, num_bootstrap, seed, clusters=clusters) for m in SCENE_METRICS}
+             for row in rows}
     paper = [r for r in PAPER_ROWS if r in rows]
     mdb = {"all": mean_difference_from_best(table, rows)}
     if len(paper) == len(PAPER_ROWS):  # the paper's comparison: learned, RH and MPF
@@ -176,16 +190,91 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
                             "min": float(b.min()), "max": float(b.max()),
                             "mean_episode_range": per_episode}
     episodes = int(len(np.unique(scenes["episode"]))) if len(scenes.get("episode", [])) else 0
-    paired = {}
+    paired, claims = {}, []
+    values = {r: {m: np.asarray(scenes[f"{r}/{m}"], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
     if "mpf" in rows and "static" in rows:
         from mpf_train.metrics import paired_mdb_difference
 
-        values = {r: {m: np.asarray(scenes[f"{r}/{m}"], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
         paired["mpf_minus_static_mdb_all"] = paired_mdb_difference(values, "mpf", "static", alpha,
-                                                                  min(num_bootstrap, 200), seed)
-    return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused, "paired": paired,
+                                                                  num_bootstrap, seed, clusters=clusters)
+    if clusters is not None and "mpf" in rows:
+        claim_results = paper_claims(values, clusters, rows, alpha, num_bootstrap, seed)
+        paired.update(claim_results["paired"])
+        claims = claim_results["claims"]
+    unit = (f"{len(np.unique(clusters)):,} agent tracks" if clusters is not None else "scenes")
+    return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused, "paired": paired, "claims": claims,
             "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
-            "cvar_alpha": alpha, "interval": f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)"}
+            "num_clusters": int(len(np.unique(clusters))) if clusters is not None else None,
+            "cvar_alpha": alpha,
+            "interval": (f"95 %: mean +- 1.96 cluster-robust SE; CVaR +- 1.96 bootstrap SE; paired differences: percentile "
+                         f"intervals; {num_bootstrap} resamples of the {unit}" if clusters is not None else
+                         f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)")}
+
+
+def verdict(difference: dict, better: str) -> str:
+    """``holds`` / ``does not hold`` / ``not resolved`` for a claim that the paired difference
+    is below zero (``better="lower"``) or above zero (``"higher"``), by its 95 % interval."""
+    lo, hi = difference["ci_low"], difference["ci_high"]
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "not resolved"
+    if better == "lower":
+        return "holds" if hi < 0 else "does not hold" if lo > 0 else "not resolved"
+    return "holds" if lo > 0 else "does not hold" if hi < 0 else "not resolved"
+
+
+def paper_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray, rows: list[str], alpha: float = 0.1,
+                 num_bootstrap: int = 1000, seed: int = 0) -> dict:
+    """The paired differences behind the paper's claims (Section 4: MPF has the lowest MDB; the
+    RH predictor the best mean ADE / FDE; the learned predictor the best minADE / minFDE) and
+    ours (MPF against the static mixture and against every row), all from one clustered paired
+    bootstrap (:func:`mpf_train.metrics.clustered_paired_bootstrap`: the same resampled agent
+    tracks for every row). The other row of an MDB comparison is the best other row on all the
+    scenes. Returns ``paired`` (name -> difference and interval) and ``claims`` (one per
+    claim: text, the difference it rests on, the verdict)."""
+    from mpf_train.metrics import clustered_paired_bootstrap, mdb_of, mean_difference_from_best, summarise, SCENE_METRICS
+
+    point = {r: {m: {"mean": float(np.nanmean(values[r][m])), "cvar": float(summarise(values[r][m], alpha, 0)["cvar"])}
+                 for m in SCENE_METRICS} for r in rows}
+    stats, specs = {}, []
+    paper = [r for r in PAPER_ROWS if r in rows]
+
+    def mdb_diff(group: list[str], other: str):
+        return lambda s: mdb_of(s, group)["mpf"] - mdb_of(s, group)[other]
+
+    def metric_diff(metric: str, other: str):
+        return lambda s: s["mpf"][metric]["mean"] - s[other][metric]["mean"]
+
+    if len(paper) == len(PAPER_ROWS):
+        mdb_paper = mean_difference_from_best(point, paper)
+        best_paper = min((r for r in paper if r != "mpf"), key=lambda r: mdb_paper[r])
+        stats[f"mpf_minus_{best_paper}_mdb_paper"] = mdb_diff(paper, best_paper)
+        specs.append((f"MPF has the lowest MDB of the paper's three rows (MPF minus {ROW_LABELS[best_paper]}, the best "
+                      "other)", f"mpf_minus_{best_paper}_mdb_paper", "lower", "points"))
+    others = [r for r in rows if r != "mpf"]
+    if others:
+        mdb_all = mean_difference_from_best(point, rows)
+        best_all = min(others, key=lambda r: mdb_all[r])
+        stats[f"mpf_minus_{best_all}_mdb_all"] = mdb_diff(rows, best_all)
+        specs.append((f"MPF has the lowest MDB of all rows (MPF minus {ROW_LABELS.get(best_all, best_all)}, the best other)",
+                      f"mpf_minus_{best_all}_mdb_all", "lower", "points"))
+    if "rh" in rows:
+        for m in ("ade", "fde"):
+            stats[f"mpf_minus_rh_{m}"] = metric_diff(m, "rh")
+            specs.append((f"the RH predictor has a lower mean {m.upper()} than MPF", f"mpf_minus_rh_{m}", "higher", "m"))
+    if "learned" in rows:
+        for m in ("min_ade", "min_fde"):
+            stats[f"mpf_minus_learned_{m}"] = metric_diff(m, "learned")
+            label = {"min_ade": "minADE", "min_fde": "minFDE"}[m]
+            specs.append((f"the learned predictor has a lower mean {label} than MPF", f"mpf_minus_learned_{m}", "higher", "m"))
+    if "static" in rows:
+        stats["mpf_minus_static_mdb_all_claim"] = mdb_diff(rows, "static")
+        specs.append(("MPF has a lower MDB (all rows) than the static mixture: the belief update helps",
+                      "mpf_minus_static_mdb_all_claim", "lower", "points"))
+    paired = clustered_paired_bootstrap(values, clusters, stats, alpha, num_bootstrap, seed)
+    claims = [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
+              for text, key, better, unit in specs]
+    paired.pop("mpf_minus_static_mdb_all_claim", None)
+    return {"paired": paired, "claims": claims}
 
 
 def _per_episode_range(episode: np.ndarray, value: np.ndarray) -> float:
@@ -245,17 +334,37 @@ def results_markdown(results: dict, title: str) -> str:
     out = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(c) + " |" for c in lines]
     out += ["", f"{results['num_scenes']:,} prediction scenes, {results['num_episodes']:,} episodes; intervals: {results['interval']}."]
-    for key, p in results.get("paired", {}).items():
+    p = results.get("paired", {}).get("mpf_minus_static_mdb_all")
+    if p:
         out.append(paired_sentence(p) + ".")
+    lines = claim_lines(results)
+    if lines:
+        out += ["", "Claims, each by the 95 % interval of its paired difference:", ""] + [f"- {line}" for line in lines]
+        out.append("")
     for name, b in results["belief"].items():
         out.append(f"MPF belief in {ROW_LABELS.get(name, name)}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
                    f"mean range within an episode {b['mean_episode_range']:.3f}.")
     return "\n".join(out) + "\n"
 
 
+def _resampled(p: dict) -> str:
+    unit = f"the {p['clusters']:,} agent tracks" if "clusters" in p else "the scenes"
+    return f"{p['num_bootstrap']} resamples of {unit}"
+
+
 def paired_sentence(p: dict) -> str:
     return (f"MDB (all rows) of MPF minus the static mixture: {p['difference']:+.3f} points, 95 % paired-bootstrap interval "
-            f"[{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] ({p['num_bootstrap']} resamples of the scenes)")
+            f"[{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] ({_resampled(p)})")
+
+
+def claim_lines(results: dict) -> list[str]:
+    """One line per claim of :func:`paper_claims`: the claim, its verdict, the paired difference."""
+    out = []
+    for c in results.get("claims", []):
+        digits = 3 if c["unit"] == "m" else 2
+        out.append(f"{c['claim']}: {c['verdict']} ({c['difference']:+.{digits}f} {c['unit']}, "
+                   f"[{c['ci_low']:+.{digits}f}, {c['ci_high']:+.{digits}f}])")
+    return out
 
 
 def results_csv(results: dict) -> str:
@@ -315,13 +424,19 @@ def compare_results(before: dict[str, np.ndarray], after: dict[str, np.ndarray],
                 names.append(f"{row}@{tag}")
     res = evaluation_results(merged, names, [], alpha, num_bootstrap, seed)
     values = {r: {m: merged[f"{r}/{m}"].astype(np.float64) for m in SCENE_METRICS} for r in names}
+    clusters = scene_clusters(merged)
     if "mpf@before" in names and "mpf@after" in names:
+        from mpf_train.metrics import _dense_codes, cluster_robust_se
+
         res["paired"] = {"mpf_after_minus_before_mdb": paired_mdb_difference(values, "mpf@after", "mpf@before", alpha,
-                                                                             min(num_bootstrap, 200), seed)}
+                                                                             num_bootstrap, seed, clusters=clusters)}
         diffs = {}
+        codes, C = _dense_codes(clusters)
         for m in ("min_ade", "min_fde", "ade", "fde"):
             d = values["mpf@after"][m] - values["mpf@before"][m]
-            diffs[m] = {"mean": float(d.mean()), "ci": 1.96 * float(d.std(ddof=1)) / max(len(d), 2) ** 0.5}
+            keep = np.isfinite(d)
+            kc, kC = _dense_codes(codes[keep])
+            diffs[m] = {"mean": float(d[keep].mean()), "ci": 1.96 * cluster_robust_se(d[keep], kc, kC)}
         res["paired_metric_differences"] = diffs
     res["num_aligned"] = int(len(ia))
     res["num_before"], res["num_after"] = int(len(before["t"])), int(len(after["t"]))
@@ -338,7 +453,7 @@ def comparison_markdown(res: dict, title: str) -> str:
     p = res.get("paired", {}).get("mpf_after_minus_before_mdb")
     if p:
         out.append(f"MDB of MPF after minus before (over the rows above): {p['difference']:+.3f} points, 95 % paired-bootstrap "
-                   f"interval [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}].")
+                   f"interval [{p['ci_low']:+.3f}, {p['ci_high']:+.3f}] ({_resampled(p)}).")
     for m, d in res.get("paired_metric_differences", {}).items():
-        out.append(f"MPF mean {m} after minus before: {d['mean']:+.4f} m +- {d['ci']:.4f} (paired, 95 %).")
+        out.append(f"MPF mean {m} after minus before: {d['mean']:+.4f} m +- {d['ci']:.4f} (paired, 95 %, clustered by agent track).")
     return "\n".join(out) + "\n"

@@ -173,7 +173,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     and the runtime breakdown to the run folder. The learned predictor's weights come from
     ``ckpt_path`` (or ``model``, already trained, in the pipeline)."""
     from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
-    from mpf_train.report import (ROW_LABELS, evaluation_results, paired_sentence, results_csv, results_markdown, results_table_rich,
+    from mpf_train.report import (ROW_LABELS, claim_lines, evaluation_results, paired_sentence, results_csv, results_markdown, results_table_rich,
                                   runtime_table, write_parquet_atomic)
 
     dm = dm if dm is not None else instantiate(cfg.data)
@@ -249,8 +249,10 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
 
     console = _console()
     console.print(results_table_rich(results, title))
-    for p in results.get("paired", {}).values():
-        console.print(paired_sentence(p))
+    if "mpf_minus_static_mdb_all" in results.get("paired", {}):
+        console.print(paired_sentence(results["paired"]["mpf_minus_static_mdb_all"]))
+    for line in claim_lines(results):
+        console.print(line)
     for name, b in results["belief"].items():
         console.print(f"MPF belief in {name}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
                       f"mean range within an episode {b['mean_episode_range']:.3f}")

@@ -364,6 +364,25 @@ def test_static_mixture_draws_its_own_counts_from_b0(tmp_path, consistent_episod
     assert mpf_bad[later].mean() < 0.5 and bad[later].mean() > 5
 
 
+def test_static_mixture_uses_mpfs_uniforms_so_it_differs_only_where_the_belief_moved(tmp_path, consistent_episodes):
+    """Common random numbers: the static row thresholds MPF's own uniforms at b0. Where MPF's
+    belief is b0 (every episode's first step) the two rows are the same samples; where the belief
+    has moved to the good predictor, every scene of MPF holds at most as many samples of the bad
+    one as the static row (independent draws break this in many scenes)."""
+    module = _good_and_bad_module("random")
+    trainer(tmp_path).test(module, DataLoader(consistent_episodes, batch_size=None))
+    table = module.scene_table
+    static = (np.asarray(table["static/ade"], dtype=np.float64) - GOOD) * 8 / (BAD - GOOD)
+    mpf = (np.asarray(table["mpf/ade"], dtype=np.float64) - GOOD) * 8 / (BAD - GOOD)
+    first = table["step"] == 0
+    assert first.sum() > 3
+    np.testing.assert_allclose(mpf[first], static[first], atol=1e-4)
+    moved = np.asarray(table["belief/learned"]) >= 0.25
+    assert (~first & moved).sum() > 20
+    assert (mpf[moved] <= static[moved] + 1e-3).all()
+    assert (mpf[~first] < static[~first] - 0.5).mean() > 0.5  # and the belief's effect is visible
+
+
 # ---------------------------------------------------------------------- the fused fine-tuning loss
 def _fused_module(**kw) -> MPFModule:
     from models.fusion import ExpNegADE, Fuser

@@ -1,0 +1,221 @@
+"""Intervals that resample whole agent tracks, paired claims and common random numbers."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from mpf_train.metrics import (SCENE_METRICS, cluster_bootstrap_weights, cluster_codes, cluster_robust_se,
+                               clustered_paired_bootstrap, cvar, mdb_of, mean_difference_from_best, summarise,
+                               weighted_cvar, weighted_stats)
+
+
+def _ar1(rng: np.random.Generator, clusters: int, length: int, rho: float) -> np.ndarray:
+    """``clusters`` independent stationary AR(1) series (N(0, 1) marginals) of ``length``
+    steps, concatenated: the scenes of one agent are correlated, agents are independent."""
+    e = rng.normal(size=(clusters, length))
+    x = np.empty((clusters, length))
+    x[:, 0] = e[:, 0]
+    for t in range(1, length):
+        x[:, t] = rho * x[:, t - 1] + math.sqrt(1 - rho * rho) * e[:, t]
+    return x.reshape(-1)
+
+
+def test_clustered_intervals_cover_the_true_value_and_scene_level_ones_do_not():
+    """Agents' scenes with AR(1) errors (rho = 0.9, 30 scenes per agent, 60 agents): the 95 %
+    interval of the mean that resamples agents covers the true mean (0) in about 95 % of 400
+    repeats; the one that treats scenes as independent in well under 60 %. The same for CVaR_0.1
+    (true value phi(z_0.9) / 0.1 of the N(0, 1) marginal) over 150 repeats: the clustered
+    bootstrap covers ~90 % (the empirical CVaR is biased low on small samples), the scene-level one
+    ~45 %. Measured: mean 0.95 / 0.43, CVaR 0.90 / 0.47."""
+    from scipy.stats import norm
+
+    rho, C, m = 0.9, 60, 30
+    codes = np.repeat(np.arange(C), m)
+    rng = np.random.default_rng(1)
+    hits_c = hits_s = 0
+    for _ in range(400):
+        x = _ar1(rng, C, m, rho)
+        c, s = summarise(x, num_bootstrap=0, clusters=codes), summarise(x, num_bootstrap=0)
+        hits_c += abs(c["mean"]) <= c["mean_ci"]
+        hits_s += abs(s["mean"]) <= s["mean_ci"]
+    assert 0.92 <= hits_c / 400 <= 0.98, hits_c
+    assert hits_s / 400 < 0.6, hits_s
+    true_cvar = norm.pdf(norm.ppf(0.9)) / 0.1
+    hits_c = hits_s = 0
+    for r in range(150):
+        x = _ar1(rng, C, m, rho)
+        c, s = summarise(x, num_bootstrap=100, seed=r, clusters=codes), summarise(x, num_bootstrap=100, seed=r)
+        hits_c += abs(c["cvar"] - true_cvar) <= c["cvar_ci"]
+        hits_s += abs(s["cvar"] - true_cvar) <= s["cvar_ci"]
+    assert hits_c / 150 >= 0.84, hits_c
+    assert hits_s / 150 < 0.6, hits_s
+
+
+def test_cluster_robust_se_of_equal_clusters_is_the_se_of_the_cluster_means():
+    """With clusters of equal size the sandwich standard error of the mean equals the ordinary
+    standard error of the C cluster means (an independent formula); with one scene per cluster
+    it is the scene-level one."""
+    rng = np.random.default_rng(0)
+    C, m = 17, 6
+    x = rng.normal(size=(C, m)) + rng.normal(size=(C, 1))
+    codes = np.repeat(np.arange(C), m)
+    means = x.mean(1)
+    assert cluster_robust_se(x.reshape(-1), codes, C) == pytest.approx(means.std(ddof=1) / math.sqrt(C), rel=1e-12)
+    y = rng.normal(size=50)
+    single = summarise(y, num_bootstrap=0, clusters=np.arange(50))
+    assert single["mean_ci"] == pytest.approx(1.96 * y.std(ddof=1) / math.sqrt(50), rel=1e-12)
+    assert single["clusters"] == 50 and math.isnan(cluster_robust_se(y[:3], np.zeros(3, dtype=np.int64), 1))
+
+
+def test_cluster_codes_name_each_recording_and_agent_once():
+    rec = np.array([0, 0, 1, 1, 0, 2])
+    agent = np.array([5, 5, 5, 7, 6, 5])
+    codes = cluster_codes(rec, agent)
+    assert len(np.unique(codes)) == 5
+    assert codes[0] == codes[1] and len({codes[1], codes[2], codes[3], codes[4], codes[5]}) == 5
+    with pytest.raises(ValueError, match="at least one key"):
+        cluster_codes()
+
+
+def test_weighted_cvar_of_integer_weights_is_the_cvar_of_the_repeated_values():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=57)
+    w = rng.integers(0, 4, size=(6, 57))
+    for alpha in (0.1, 0.25, 1.0):
+        ref = [cvar(np.repeat(x, wi), alpha) for wi in w]
+        np.testing.assert_allclose(weighted_cvar(x, w, alpha), ref, rtol=1e-12)
+    with pytest.raises(ValueError, match="alpha must be in"):
+        weighted_cvar(x, w, 0.0)
+
+
+def test_cluster_bootstrap_weights_count_each_drawn_cluster():
+    """Each resample draws C clusters with replacement: a scene's weight is how often its
+    cluster was drawn, the weights of a cluster's scenes are equal, and the draws are the
+    generator's integers (reproduced here by hand)."""
+    codes = np.array([0, 0, 1, 2, 2, 2])
+    w = cluster_bootstrap_weights(codes, 3, 4, np.random.default_rng(7))
+    draws = np.random.default_rng(7).integers(0, 3, size=(4, 3))
+    for b in range(4):
+        counts = np.bincount(draws[b], minlength=3)
+        np.testing.assert_array_equal(w[b], counts[codes])
+    assert (w.reshape(4, -1)[:, [0, 2, 3]].sum(1) == 3).all()  # one scene per cluster: C draws in all
+
+
+def _values(rng, C=40, m=10):
+    codes = np.repeat(np.arange(C), m)
+    base = {met: np.abs(rng.normal(1.0, 0.3, size=C * m)) + 0.1 for met in SCENE_METRICS}
+    return codes, base
+
+
+def test_clustered_paired_bootstrap_equals_an_explicit_loop_over_resampled_agents():
+    """The paired MDB difference and a paired mean difference against a loop that draws the
+    clusters with the same generator, gathers their scenes (repeats included) and computes
+    MDB with the unweighted functions."""
+    rng = np.random.default_rng(0)
+    codes, base = _values(rng)
+    values = {"a": base, "b": {k: v * 1.05 + 0.02 * rng.normal(size=v.shape) for k, v in base.items()},
+              "c": {k: v * 1.2 for k, v in base.items()}}
+    rows = list(values)
+    stats = {"mdb": lambda s: mdb_of(s, rows)["a"] - mdb_of(s, rows)["b"],
+             "ade": lambda s: s["a"]["ade"]["mean"] - s["b"]["ade"]["mean"]}
+    out = clustered_paired_bootstrap(values, codes, stats, num_bootstrap=30, seed=5, chunk=7)
+    C = 40
+    draw_rng = np.random.default_rng(5)
+    ref_mdb, ref_ade = [], []
+    for start in range(0, 30, 7):
+        draws = draw_rng.integers(0, C, size=(min(7, 30 - start), C))
+        for d in draws:
+            idx = np.concatenate([np.flatnonzero(codes == c) for c in d])
+            table = {r: {k: {"mean": values[r][k][idx].mean(), "cvar": cvar(values[r][k][idx], 0.1)} for k in SCENE_METRICS}
+                     for r in rows}
+            mdb = mean_difference_from_best(table, rows)
+            ref_mdb.append(mdb["a"] - mdb["b"])
+            ref_ade.append(table["a"]["ade"]["mean"] - table["b"]["ade"]["mean"])
+    for key, ref in (("mdb", ref_mdb), ("ade", ref_ade)):
+        lo, hi = np.quantile(ref, [0.025, 0.975])
+        assert out[key]["ci_low"] == pytest.approx(lo, rel=1e-9) and out[key]["ci_high"] == pytest.approx(hi, rel=1e-9)
+        assert out[key]["fraction_below_zero"] == pytest.approx(np.mean(np.array(ref) < 0))
+        assert out[key]["clusters"] == C and out[key]["scenes"] == 400
+    table = {r: {k: {"mean": values[r][k].mean(), "cvar": cvar(values[r][k], 0.1)} for k in SCENE_METRICS} for r in rows}
+    mdb = mean_difference_from_best(table, rows)
+    assert out["mdb"]["difference"] == pytest.approx(mdb["a"] - mdb["b"], rel=1e-9)
+
+
+def test_paired_bootstrap_drops_a_scene_for_every_row_when_one_row_is_not_finite():
+    rng = np.random.default_rng(1)
+    codes, base = _values(rng, C=10, m=5)
+    other = {k: v.copy() for k, v in base.items()}
+    other["fde"][3] = np.nan
+    values = {"a": base, "b": other}
+    out = clustered_paired_bootstrap(values, codes, {"d": lambda s: s["a"]["ade"]["mean"] - s["b"]["ade"]["mean"]},
+                                     num_bootstrap=10)
+    assert out["d"]["scenes"] == 49 and out["d"]["difference"] == 0.0
+    with pytest.raises(ValueError, match="values for"):
+        clustered_paired_bootstrap(values, codes[:-1], {"d": lambda s: 0.0}, num_bootstrap=2)
+
+
+def test_weighted_stats_under_unit_weights_are_the_plain_mean_and_cvar():
+    rng = np.random.default_rng(2)
+    _, base = _values(rng, C=5, m=7)
+    stats = weighted_stats({"a": base}, np.ones((1, 35)))
+    for k in SCENE_METRICS:
+        assert stats["a"][k]["mean"][0] == pytest.approx(base[k].mean(), rel=1e-12)
+        assert stats["a"][k]["cvar"][0] == pytest.approx(cvar(base[k], 0.1), rel=1e-12)
+
+
+def test_claims_hold_fail_or_stay_unresolved_by_their_interval():
+    """Synthetic rows where MPF is clearly best on MDB and worse than RH on mean ADE, and the
+    learned row ties MPF on minADE: the verdicts are holds / holds / not resolved, as the
+    intervals say."""
+    from mpf_train.report import paper_claims, verdict
+
+    rng = np.random.default_rng(4)
+    C, m = 80, 10
+    codes = np.repeat(np.arange(C), m)
+    agent = np.repeat(rng.normal(size=C), m)  # agents differ: correlated scenes
+    noise = lambda: 0.05 * rng.normal(size=C * m)  # noqa: E731
+
+    def row(ade, fde, min_ade, min_fde):
+        return {"ade": ade + 0.2 * agent + noise(), "fde": fde + 0.4 * agent + noise(),
+                "min_ade": min_ade + 0.1 * agent + noise(), "min_fde": min_fde + 0.2 * agent + noise()}
+
+    values = {"learned": row(3.0, 6.0, 1.0, 2.0), "rh": row(2.0, 4.0, 1.5, 3.0), "mpf": row(2.2, 4.3, 1.0, 2.0),
+              "static": row(2.5, 5.0, 1.1, 2.2)}
+    for r in values:  # positive errors
+        values[r] = {k: np.abs(v) + 0.5 for k, v in values[r].items()}
+    res = paper_claims(values, codes, list(values), num_bootstrap=200)
+    verdicts = {c["name"]: c["verdict"] for c in res["claims"]}
+    assert verdicts["mpf_minus_rh_mdb_paper"] == "holds"
+    assert verdicts["mpf_minus_rh_ade"] == "holds" and verdicts["mpf_minus_rh_fde"] == "holds"
+    assert verdicts["mpf_minus_learned_min_ade"] == "not resolved"
+    assert verdicts["mpf_minus_static_mdb_all_claim"] == "holds"
+    assert "mpf_minus_static_mdb_all_claim" not in res["paired"] and "mpf_minus_rh_ade" in res["paired"]
+    assert verdict({"ci_low": 0.1, "ci_high": 0.3}, "lower") == "does not hold"
+    assert verdict({"ci_low": -0.3, "ci_high": -0.1}, "higher") == "does not hold"
+    assert verdict({"ci_low": float("nan"), "ci_high": 1.0}, "lower") == "not resolved"
+
+
+def test_common_random_numbers_change_counts_only_where_the_beliefs_differ():
+    """Two beliefs sampled with the same uniforms: predictor 0's count differs by the number of
+    uniforms between the two beliefs' first cdf entries (counted by hand), and equal beliefs give
+    equal counts; the uniforms come from the generator, as the sampler would draw them."""
+    from models.fusion import Fuser
+
+    fuser = Fuser(sampler="random")
+    g = torch.Generator().manual_seed(0)
+    u = fuser.draw_uniforms((5,), 20, torch.device("cpu"), g)
+    assert torch.equal(u, torch.rand((5, 20), generator=torch.Generator().manual_seed(0)))
+    a = torch.tensor([[0.5, 0.5], [0.9, 0.1], [0.2, 0.8], [0.5, 0.5], [0.05, 0.95]]).log()
+    b = torch.full((5, 2), 0.5).log()
+    ca, cb = fuser.sample_counts(a, 20, uniforms=u), fuser.sample_counts(b, 20, uniforms=u)
+    expected = [int(((u[i] >= min(0.5, float(a[i, 0].exp()))) & (u[i] < max(0.5, float(a[i, 0].exp())))).sum())
+                for i in range(5)]
+    assert ((ca[:, 0] - cb[:, 0]).abs().tolist()) == expected
+    assert torch.equal(ca[0], cb[0]) and torch.equal(ca[3], cb[3])
+    assert fuser.draw_uniforms((5,), 20, torch.device("cpu")) is not None
+    assert Fuser(sampler="rounded").draw_uniforms((5,), 20, torch.device("cpu")) is None
+    with pytest.raises(ValueError, match="uniforms must be"):
+        fuser.sample_counts(a, 20, uniforms=u[:, :10])
