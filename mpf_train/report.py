@@ -333,7 +333,10 @@ def results_markdown(results: dict, title: str) -> str:
     header, lines = _table_rows(results)
     out = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(c) + " |" for c in lines]
-    out += ["", f"{results['num_scenes']:,} prediction scenes, {results['num_episodes']:,} episodes; intervals: {results['interval']}."]
+    episodes = {"track": "evaluation episodes (each an agent's whole track: the belief restarts only where a track starts)",
+                "piece": f"evaluation episodes (the store's pieces of at most {results.get('max_episode_len', '?')} steps: "
+                         "the belief restarts at each)"}.get(results.get("eval_episodes"), "episodes")
+    out += ["", f"{results['num_scenes']:,} prediction scenes, {results['num_episodes']:,} {episodes}; intervals: {results['interval']}."]
     p = results.get("paired", {}).get("mpf_minus_static_mdb_all")
     if p:
         out.append(paired_sentence(p) + ".")
@@ -343,7 +346,7 @@ def results_markdown(results: dict, title: str) -> str:
         out.append("")
     for name, b in results["belief"].items():
         out.append(f"MPF belief in {ROW_LABELS.get(name, name)}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
-                   f"mean range within an episode {b['mean_episode_range']:.3f}.")
+                   f"mean range within an evaluation episode {b['mean_episode_range']:.3f}.")
     return "\n".join(out) + "\n"
 
 

@@ -214,6 +214,8 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
                                  num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
     results["split"] = split
+    results["eval_episodes"] = getattr(dm, "eval_episodes", "piece")
+    results["max_episode_len"] = int(dm.store_params.max_episode_len) if hasattr(dm, "store_params") else None
     results["ckpt_path"] = cfg.get("ckpt_path")
     results["num_samples"] = int(model.hparams.num_samples)
     results["fallbacks"] = model.fallbacks  # per planner: agents seen, lane-free, no feasible branch, off the map
@@ -255,7 +257,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
         console.print(line)
     for name, b in results["belief"].items():
         console.print(f"MPF belief in {name}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
-                      f"mean range within an episode {b['mean_episode_range']:.3f}")
+                      f"mean range within an evaluation episode {b['mean_episode_range']:.3f}")
     if model.runtime:
         console.print(runtime_table(model.runtime, model.fused_names))
     console.print(f"results: {out / 'results.json'}  table: {out / 'table1.md'}  scenes: {out / 'scenes.parquet'}")

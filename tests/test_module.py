@@ -375,7 +375,7 @@ def test_static_mixture_uses_mpfs_uniforms_so_it_differs_only_where_the_belief_m
     static = (np.asarray(table["static/ade"], dtype=np.float64) - GOOD) * 8 / (BAD - GOOD)
     mpf = (np.asarray(table["mpf/ade"], dtype=np.float64) - GOOD) * 8 / (BAD - GOOD)
     first = table["step"] == 0
-    assert first.sum() > 3
+    assert first.sum() >= 3
     np.testing.assert_allclose(mpf[first], static[first], atol=1e-4)
     moved = np.asarray(table["belief/learned"]) >= 0.25
     assert (~first & moved).sum() > 20

@@ -54,3 +54,4 @@ limit_eval_episodes: null     # evaluate (MPF over episodes): n episodes evenly 
 train_windows: null           # finetune_fuser: train on windows of this many steps of the training episodes
 windows_per_batch: 32
 episode_validation: false     # validate on episodes (MPF) instead of sample batches
+eval_episodes: track          # evaluate: MPF over each agent's whole track (the belief restarts where a track starts); piece: the store's episodes (cut at store.max_episode_len)

@@ -134,6 +134,24 @@ def global_batch_index(local_index: int, rank: int = 0, world_size: int = 1) -> 
     return int(local_index) * int(world_size) + int(rank)
 
 
+def track_rows(samples: np.ndarray, episodes: np.ndarray) -> np.ndarray:
+    """``[R, 2]`` ``(first sample, length)`` of the agents' continuous tracks: the store's
+    episodes (``[E, 2]``, cut at ``max_episode_len``) joined wherever the next one continues the
+    previous (the same recording and agent, the next time step). ``samples [S, 3]`` are the
+    split's ``(recording, agent, t)``."""
+    ep = np.asarray(episodes, dtype=np.int64)
+    if len(ep) == 0:
+        return ep.reshape(0, 2)
+    s = np.asarray(samples, dtype=np.int64)
+    first, last = s[ep[:, 0]], s[ep[:, 0] + ep[:, 1] - 1]
+    cont = np.zeros(len(ep), dtype=bool)
+    cont[1:] = ((ep[1:, 0] == ep[:-1, 0] + ep[:-1, 1]) & (first[1:, 0] == last[:-1, 0]) & (first[1:, 1] == last[:-1, 1])
+                & (first[1:, 2] == last[:-1, 2] + 1))
+    track = np.cumsum(~cont) - 1
+    starts = np.flatnonzero(~cont)
+    return np.stack((ep[starts, 0], np.bincount(track, weights=ep[:, 1]).astype(np.int64)), -1)
+
+
 class EpisodeDataset(Dataset):
     """Episodes of one split (optionally a subset ``ids`` of the split's episode ids), each a
     run of consecutive samples of one agent; every sample of the split is in exactly one.
@@ -159,8 +177,11 @@ class EpisodeDataset(Dataset):
         W = int(length.max())
         step = np.arange(W)
         mask = step[None] < length[:, None]
-        ids = start[:, None] + np.minimum(step[None], length[:, None] - 1)  # pad repeats the last sample
-        samples = self.assembler.assemble(ids.ravel()).reshape(len(ep), W)
+        # the valid samples are assembled once; a padded step repeats its episode's last sample
+        offset = np.concatenate(([0], np.cumsum(length)[:-1]))
+        compact = self.assembler.assemble((start[:, None] + step[None])[mask])
+        pos = offset[:, None] + np.minimum(step[None], length[:, None] - 1)
+        samples = compact.index(torch.from_numpy(pos))
         return EpisodeBatch(samples=samples, mask=torch.from_numpy(mask), episode=torch.from_numpy(ep))
 
     def __getitem__(self, index: int) -> EpisodeBatch:
@@ -186,6 +207,10 @@ class MPFDataModule(L.LightningDataModule):
             training episodes (``windows_per_batch`` each, shuffled) instead of sample batches
             (fine-tuning through the fuser); ``None``: sample batches.
         episode_validation: validate on episode batches (MPF) instead of sample batches.
+        eval_episodes: what MPF rolls over in evaluation: ``"track"`` (default) each agent's
+            continuous track, so the belief restarts only where a track starts (the paper);
+            ``"piece"`` the store's episodes, cut at ``store.max_episode_len`` steps (the belief
+            restarts at ``b0`` at every cut). Fine-tuning windows are cut from the pieces either way.
         data_dir, path: where a real dataset / a user's files live; only read by the source
             config (``${data.data_dir}``), accepted here so the data configs stay flat.
     """
@@ -212,6 +237,7 @@ class MPFDataModule(L.LightningDataModule):
         train_windows: int | None = None,
         windows_per_batch: int = 32,
         episode_validation: bool = False,
+        eval_episodes: str = "track",
         data_dir: str | None = None,
         path: str | None = None,
     ) -> None:
@@ -234,6 +260,9 @@ class MPFDataModule(L.LightningDataModule):
         self.train_windows = train_windows
         self.windows_per_batch = windows_per_batch
         self.episode_validation = episode_validation
+        if eval_episodes not in ("track", "piece"):
+            raise ValueError(f"data.eval_episodes must be 'track' or 'piece', got {eval_episodes!r}")
+        self.eval_episodes = eval_episodes
         self.episode_test: str | None = None
         self.store: Store | None = None
         self._verified = False
@@ -311,10 +340,13 @@ class MPFDataModule(L.LightningDataModule):
         return SampleDataset(split, self.sample_params, ids)
 
     def episode_dataset(self, which: str, limit: int | None = None) -> EpisodeDataset:
+        """The split's evaluation episodes (``eval_episodes``: whole tracks or the store's
+        pieces); ``limit`` takes that many, evenly spread."""
         split = self.split(which)
-        n = split.num_episodes
+        rows = track_rows(split["samples"], split["episodes"]) if self.eval_episodes == "track" else None
+        n = split.num_episodes if rows is None else len(rows)
         ids = None if limit is None or limit >= n else np.linspace(0, n - 1, num=limit).astype(np.int64)
-        return EpisodeDataset(split, self.sample_params, ids)
+        return EpisodeDataset(split, self.sample_params, ids, rows=rows)
 
     def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
         """Training (``shuffle``): :class:`EpochSampler` (a seeded order per epoch, each process
