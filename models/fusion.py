@@ -535,10 +535,12 @@ class MPF(nn.Module):
 
     # ------------------------------------------------------------------ whole episodes
     def fuse_episode(self, episodes: EpisodeBatch, predictions: Mapping[str, Prediction],
-                     generator: torch.Generator | None = None, timings: dict[str, float] | None = None) -> MPFOutput:
+                     generator: torch.Generator | None = None, timings: dict[str, float] | None = None,
+                     uniforms: Tensor | None = None) -> MPFOutput:
         """Beliefs and fused samples over ``episodes`` ``[B, W]`` from every predictor's
         samples ``predictions`` (batch shape ``[B, W]``): the same beliefs as :meth:`fuse_step`
-        called for ``w = 0 .. W-1`` with ``valid = episodes.mask[:, w]``."""
+        called for ``w = 0 .. W-1`` with ``valid = episodes.mask[:, w]``. ``uniforms [B, W, N]``:
+        the random sampler's uniforms (default: drawn from ``generator``)."""
         start = sync_clock(episodes.mask.device) if timings is not None else 0.0
         s = episodes.samples
         mask = episodes.mask
@@ -565,7 +567,8 @@ class MPF(nn.Module):
         log_gamma = torch.where(cont[..., None], log_gamma_next, torch.zeros_like(log_gamma_next))
         log_gamma = torch.cat((zeros, log_gamma), 1)
         updated = torch.cat((torch.zeros(B, 1, dtype=torch.bool, device=mask.device), cont), 1)
-        uniforms = self.fuser.draw_uniforms(log_belief.shape[:-1], self.num_samples, log_belief.device, generator)
+        if uniforms is None:
+            uniforms = self.fuser.draw_uniforms(log_belief.shape[:-1], self.num_samples, log_belief.device, generator)
         counts = self.fuser.sample_counts(log_belief, self.num_samples, uniforms=uniforms)
         fused, source = self.fuser.combine(preds, counts)
         if timings is not None:

@@ -394,7 +394,8 @@ class MPFModule(L.LightningModule):
             raise ValueError("episode evaluation needs MPF: configure at least two predictors in model.fused")
         generator = self._generator(batch_idx)
         timings = self._timings
-        predictions = self.mpf.predict_episodes(batch, generator, timings)
+        recording = self.cache_chunks is not None  # the fused predictors' one-step densities too (prediction_cache)
+        predictions = self.mpf.predict_episodes(batch, generator, timings, density_steps=1 if recording else None)
         if len(self.others):
             compact, index = compact_episodes(batch)
             for name in self.others:
@@ -409,6 +410,12 @@ class MPFModule(L.LightningModule):
             rows[STATIC] = self.mpf.fuser.combine([predictions[n] for n in self.fused_names], counts)[0]
         rows[FUSED] = out.prediction
         self._computed_steps += int(batch.mask.sum())
+        if recording:
+            from mpf_train.prediction_cache import batch_arrays
+
+            self.cache_chunks.append((self._global_batch(batch_idx),
+                                      batch_arrays(batch, {n: predictions[n] for n in self.predictor_names},
+                                                   self.fused_names, out.uniforms)))
 
         samples, mask = batch.samples, batch.mask
         flat_samples = samples.flatten()
@@ -518,6 +525,10 @@ class MPFModule(L.LightningModule):
         self._finish_evaluation()
         self._log_figures("test")
 
+    #: set to a list by ``mpf_train.run`` to record a prediction cache during ``test``
+    #: (``mpf_train.prediction_cache``): ``(global batch index, arrays)`` per episode batch
+    cache_chunks: list | None = None
+
     def _gather_evaluation(self) -> None:
         """Across processes: every process gets every process's per-scene chunks (in global
         batch order, as one process would have made them), the summed timings and step count."""
@@ -525,15 +536,17 @@ class MPFModule(L.LightningModule):
         if trainer is None or trainer.world_size <= 1 or not torch.distributed.is_available() \
                 or not torch.distributed.is_initialized():
             return
-        local = (self._scene_chunks, self._timings, self._computed_steps)
+        local = (self._scene_chunks, self._timings, self._computed_steps, self.cache_chunks)
         gathered: list = [None] * torch.distributed.get_world_size()
         torch.distributed.all_gather_object(gathered, local)  # plain NumPy arrays, dicts and ints
-        self._scene_chunks = sorted((c for chunks, _, _ in gathered for c in chunks), key=lambda c: c[0])
+        self._scene_chunks = sorted((c for chunks, _, _, _ in gathered for c in chunks), key=lambda c: c[0])
+        if self.cache_chunks is not None:
+            self.cache_chunks = sorted((c for *_, chunks in gathered for c in chunks), key=lambda c: c[0])
         self._timings = {}
-        for _, timings, _ in gathered:
+        for _, timings, _, _ in gathered:
             for k, v in timings.items():
                 self._timings[k] = self._timings.get(k, 0.0) + v
-        self._computed_steps = sum(n for _, _, n in gathered)
+        self._computed_steps = sum(n for _, _, n, _ in gathered)
 
     def _finish_evaluation(self) -> None:
         """The per-scene table and the runtime of the epoch's episode evaluation (across

@@ -1,0 +1,260 @@
+"""The predictors' samples over a split, written once, read by every fuser setting.
+
+The fuser is 0.5 % of an evaluation's work: the predictors are the rest. One pass of
+``experiment=evaluate`` with ``evaluation.prediction_cache`` set records, for every sample of
+every evaluation episode (the padding excluded), in episode order:
+
+- each predictor's ``N`` samples (``positions [S, N, T, 2]`` m, ``headings [S, N, T]`` rad) and,
+  for the fused predictors, the density over the first step (what the exact-likelihood metric
+  scores: ``log_weights [S, C]``, ``means [S, C, 1, 2]``, ``covs [S, C', 1, 2, 2]``);
+- the uniforms the random belief sampler thresholds ``[S, N]`` (drawn after the predictors with
+  the batch's generator, so they do not depend on the fuser's settings);
+- what the belief update and the metrics read: ``origin [S, 3]`` (world pose of the agent
+  frame), ``current_state [S, 2]``, ``fut [S, T, 2]``, ``fut_mask [S, T]``, and the identity
+  ``recording, agent, t, episode, step [S]``.
+
+:func:`evaluate_from_cache` then runs the fuser (the belief scan, the sampler, the static
+mixture, every row's per-scene errors) on those arrays and returns the per-scene table that
+rolling MPF over the episodes gives (the same numbers: ``tests/test_prediction_cache.py``), in
+seconds. A cache is a folder of ``.npy`` files and ``meta.json`` (what it was made from: the
+store, the split, the checkpoint, the predictors' configuration, the seed, N), published by one
+rename once complete. A sweep of predictor parameters (the RH temperature) needs new samples:
+:func:`cache_key` covers the predictors' configuration, so such a sweep builds a cache per job.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.batch import Prediction
+from models.density import TrajectoryMixture
+from mpf_train.metrics import SCENE_METRICS, displacement_errors
+
+CACHE_VERSION = 1
+IDENTITY = ("recording", "agent", "t", "episode", "step")
+
+
+class CorruptCacheError(RuntimeError):
+    """A prediction cache whose files are missing or disagree with its ``meta.json``."""
+
+
+@dataclass
+class PredictionCache:
+    """The arrays of the module doc, by name: ``arrays["pred/<name>/positions"]`` etc."""
+
+    arrays: dict[str, np.ndarray]
+    meta: dict
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.meta["predictors"])
+
+    @property
+    def fused(self) -> list[str]:
+        return list(self.meta["fused"])
+
+    def __len__(self) -> int:
+        return int(len(self.arrays["episode"]))
+
+
+# ---------------------------------------------------------------------- recording (MPFModule)
+def batch_arrays(batch, predictions: dict[str, Prediction], fused: list[str], uniforms: torch.Tensor | None
+                 ) -> dict[str, np.ndarray]:
+    """The cache's arrays for the valid steps of one ``EpisodeBatch`` ``[B, W]`` and every
+    predictor's samples for it (``predictions``, batch shape ``[B, W]``; the fused ones with
+    their one-step density)."""
+    mask = batch.mask
+    B, W = mask.shape
+    s = batch.samples
+    out = {
+        "recording": s.recording[mask], "agent": s.agent[mask], "t": s.t[mask],
+        "episode": batch.episode[:, None].expand(B, W)[mask],
+        "step": torch.arange(W, device=mask.device).expand(B, W)[mask],
+        "origin": s.origin[mask], "current_state": s.current_state[..., :2][mask],
+        "fut": s.fut[..., :2][mask], "fut_mask": s.fut_mask[mask],
+    }
+    for name, p in predictions.items():
+        out[f"pred/{name}/positions"] = p.positions[mask]
+        out[f"pred/{name}/headings"] = p.headings[mask]
+        if name in fused:
+            if p.density is None:
+                raise ValueError(f"prediction cache: the fused predictor {name!r} came without its one-step density")
+            d = p.density.first_steps(1)
+            covs = d.covs.expand(B, W, *d.covs.shape[-4:]) if d.covs.dim() > 4 else d.covs.expand(B, W, *d.covs.shape)
+            out[f"density/{name}/log_weights"] = d.log_weights[mask]
+            out[f"density/{name}/means"] = d.means[mask]
+            out[f"density/{name}/covs"] = covs[mask]
+    if uniforms is not None:
+        out["uniforms"] = uniforms[mask]
+    return {k: v.detach().cpu().numpy() for k, v in out.items()}
+
+
+def concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+# ---------------------------------------------------------------------- files
+def cache_key(parts: dict) -> str:
+    """A short hash of what the samples depend on (JSON of ``parts``)."""
+    text = json.dumps({"version": CACHE_VERSION, **parts}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def save(cache: PredictionCache, path: str | Path) -> Path:
+    """Write ``cache`` as a folder at ``path``: every array, then ``meta.json`` (shapes and
+    dtypes), into a temporary folder renamed into place (a half-written cache is never read)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    files = {}
+    for name, value in cache.arrays.items():
+        fname = name.replace("/", "__") + ".npy"
+        np.save(tmp / fname, np.ascontiguousarray(value), allow_pickle=False)
+        files[name] = {"file": fname, "shape": list(value.shape), "dtype": str(value.dtype)}
+    meta = {**cache.meta, "files": files, "cache_version": CACHE_VERSION}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+    for f in tmp.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+    if path.exists():  # another process published the same cache first
+        shutil.rmtree(tmp)
+        return path
+    os.replace(tmp, path)
+    return path
+
+
+def load(path: str | Path) -> PredictionCache:
+    """Open a cache folder (arrays memory-mapped); :class:`CorruptCacheError` naming the file
+    when one is missing or its shape or dtype disagrees with ``meta.json``."""
+    path = Path(path)
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CorruptCacheError(f"prediction cache {path}: meta.json unreadable ({err})") from err
+    if meta.get("cache_version") != CACHE_VERSION:
+        raise CorruptCacheError(f"prediction cache {path}: version {meta.get('cache_version')}, expected {CACHE_VERSION}")
+    arrays = {}
+    for name, spec in meta["files"].items():
+        f = path / spec["file"]
+        try:
+            a = np.load(f, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as err:
+            raise CorruptCacheError(f"prediction cache {path}: {spec['file']} unreadable ({err})") from err
+        if list(a.shape) != spec["shape"] or str(a.dtype) != spec["dtype"]:
+            raise CorruptCacheError(f"prediction cache {path}: {spec['file']} is {a.dtype}{list(a.shape)}, "
+                                    f"meta.json says {spec['dtype']}{spec['shape']}")
+        arrays[name] = a
+    return PredictionCache(arrays, {k: v for k, v in meta.items() if k != "files"})
+
+
+# ---------------------------------------------------------------------- evaluation
+@dataclass
+class _Steps:
+    """What :meth:`models.fusion.MPF.fuse_episode` reads of the samples ``[R, W]``."""
+
+    current_state: torch.Tensor
+    origin: torch.Tensor
+    t: torch.Tensor
+    agent: torch.Tensor
+    recording: torch.Tensor
+
+
+@dataclass
+class _Episodes:
+    samples: _Steps
+    mask: torch.Tensor
+
+
+@dataclass
+class _Future:
+    fut: torch.Tensor
+    fut_mask: torch.Tensor
+
+
+def _layout(episode: np.ndarray, step: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """``index [R, W]`` into the cache's rows (a padded step repeats its episode's last row)
+    and ``mask [R, W]``, for rows sorted by (episode, step) with steps ``0..len-1``."""
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    lengths = np.diff(np.r_[starts, len(episode)])
+    if (step != np.arange(len(step)) - np.repeat(starts, lengths)).any():
+        raise CorruptCacheError("prediction cache: rows are not whole episodes in step order")
+    W = int(lengths.max())
+    w = np.arange(W)
+    mask = w[None] < lengths[:, None]
+    index = starts[:, None] + np.minimum(w[None], lengths[:, None] - 1)
+    return torch.from_numpy(index), torch.from_numpy(mask)
+
+
+def _prediction(cache: PredictionCache, name: str, index: torch.Tensor, with_density: bool) -> Prediction:
+    a = cache.arrays
+    pos = torch.from_numpy(np.asarray(a[f"pred/{name}/positions"]))[index]
+    head = torch.from_numpy(np.asarray(a[f"pred/{name}/headings"]))[index]
+    density = None
+    if with_density:
+        density = TrajectoryMixture(torch.from_numpy(np.asarray(a[f"density/{name}/log_weights"]))[index],
+                                    torch.from_numpy(np.asarray(a[f"density/{name}/means"]))[index],
+                                    torch.from_numpy(np.asarray(a[f"density/{name}/covs"]))[index])
+    return Prediction(pos, head, None, density)
+
+
+def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True) -> dict[str, np.ndarray]:
+    """The per-scene table (the columns ``MPFModule.scene_table`` has: identity, every row's
+    ADE / FDE / minADE / minFDE, MPF's belief and counts, ``updated``) of the fuser of ``mpf``
+    (an :class:`models.fusion.MPF` over the cache's fused predictors, in their order) on the
+    cached samples."""
+    if list(mpf.names) != cache.fused:
+        raise ValueError(f"evaluate_from_cache: MPF fuses {list(mpf.names)}, the cache holds samples fused as {cache.fused}")
+    if int(mpf.num_samples) != int(cache.meta["num_samples"]):
+        raise ValueError(f"evaluate_from_cache: N = {mpf.num_samples}, the cache holds N = {cache.meta['num_samples']}")
+    if mpf.fuser.sampler == "random" and "uniforms" not in cache.arrays:
+        raise ValueError("evaluate_from_cache: the random sampler needs the uniforms; this cache was made with the rounded one")
+    a = cache.arrays
+    episode, step = np.asarray(a["episode"]), np.asarray(a["step"])
+    index, mask = _layout(episode, step)
+    ids = {k: torch.from_numpy(np.asarray(a[k]))[index] for k in ("t", "agent", "recording")}
+    steps = _Steps(torch.from_numpy(np.asarray(a["current_state"]))[index], torch.from_numpy(np.asarray(a["origin"]))[index],
+                   ids["t"], ids["agent"], ids["recording"])
+    needs_density = bool(mpf.fuser.performance_metric.needs_density)
+    predictions = {n: _prediction(cache, n, index, needs_density and n in cache.fused) for n in cache.fused}
+    uniforms = torch.from_numpy(np.asarray(a["uniforms"]))[index] if "uniforms" in a else None
+    with torch.no_grad():
+        out = mpf.fuse_episode(_Episodes(steps, mask), predictions, uniforms=uniforms)
+        rows: dict[str, Prediction] = {}
+        if static_mixture:
+            prior = mpf.fuser.initial_log_belief(mask.shape, mask.device)
+            counts = mpf.fuser.sample_counts(prior, mpf.num_samples, uniforms=uniforms)
+            rows["static"] = mpf.fuser.combine([predictions[n] for n in cache.fused], counts)[0]
+        rows["mpf"] = out.prediction
+    flat = mask.reshape(-1)
+    fut = torch.from_numpy(np.asarray(a["fut"]))
+    fut_mask = torch.from_numpy(np.asarray(a["fut_mask"]))
+    valid = fut_mask.any(-1).numpy()
+    table = {k: np.asarray(a[k])[valid] for k in IDENTITY}
+    truth = _Future(fut, fut_mask)
+    for name in cache.names:
+        errors = displacement_errors(Prediction(torch.from_numpy(np.asarray(a[f"pred/{name}/positions"])),
+                                                torch.from_numpy(np.asarray(a[f"pred/{name}/headings"]))), truth)
+        for key in SCENE_METRICS:
+            table[f"{name}/{key}"] = errors[key].numpy()[valid]
+    for row, prediction in rows.items():
+        p = prediction.reshape(-1)
+        errors = displacement_errors(Prediction(p.positions[flat], p.headings[flat]), truth)
+        for key in SCENE_METRICS:
+            table[f"{row}/{key}"] = errors[key].numpy()[valid]
+    belief = out.belief.reshape(-1, len(cache.fused))[flat].numpy()[valid]
+    counts = out.counts.reshape(-1, len(cache.fused))[flat].numpy()[valid]
+    for m, name in enumerate(cache.fused):
+        table[f"belief/{name}"] = belief[:, m]
+        table[f"count/{name}"] = counts[:, m]
+    table["updated"] = out.updated.reshape(-1)[flat].numpy()[valid]
+    return table

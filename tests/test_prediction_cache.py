@@ -1,0 +1,118 @@
+"""The prediction cache: one pass of the predictors, every fuser setting evaluated from it."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from models.constant_velocity import ConstantVelocity
+from models.fusion import MPF, ExactLikelihood, ExpNegADE, Fuser
+from models.rh_predictor import RHPredictor
+from models.trajectron import Trajectron
+from mpf_train import prediction_cache as pc
+from mpf_train.module import MPFModule
+from tests.test_module import SMALL, trainer
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    from mpf_train.data.datamodule import MPFDataModule
+    from tests.conftest import FakeSource
+
+    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 7},
+                       episodes_per_batch=2)
+    dm.prepare_data()
+    return list(dm.episode_dataloader("val"))
+
+
+def _module(fuser: Fuser) -> MPFModule:
+    torch.manual_seed(0)
+    return MPFModule(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
+                     fused=["learned", "rh"], num_samples=6)
+
+
+FUSERS = {
+    "paper": lambda: Fuser(ExpNegADE(1.0), eta=0.1, gamma=0.02),
+    "likelihood_update": lambda: Fuser(ExpNegADE(4.0), eta=0.7, gamma=0.05, update="likelihood"),
+    "exact_likelihood": lambda: Fuser(ExactLikelihood(), eta=0.4, gamma=0.02, update="likelihood"),
+    "rounded": lambda: Fuser(ExpNegADE(2.0), eta=1.0, gamma=0.0, sampler="rounded"),
+}
+
+
+def _full_run(tmp_path, episodes, fuser: Fuser, record: bool = False):
+    module = _module(fuser)
+    if record:
+        module.cache_chunks = []
+    trainer(tmp_path).test(module, DataLoader(episodes, batch_size=None))
+    return module
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory, episodes):
+    """The pass made with the paper's fuser (any fuser gives the same samples and uniforms)."""
+    module = _full_run(tmp_path_factory.mktemp("pass"), episodes, FUSERS["paper"](), record=True)
+    arrays = pc.concat([c for _, c in sorted(module.cache_chunks, key=lambda c: c[0])])
+    meta = {"predictors": module.predictor_names, "fused": module.fused_names, "num_samples": 6}
+    return pc.PredictionCache(arrays, meta), module.scene_table
+
+
+@pytest.mark.parametrize("name", list(FUSERS))
+def test_every_fuser_setting_from_the_cache_equals_its_full_evaluation(tmp_path, episodes, cache, name):
+    """The per-scene table of a fuser setting evaluated from the cache equals the table of
+    rolling MPF with that setting over the episodes (the predictors run again), column by
+    column: the samples and the sampler's uniforms of the pass do not depend on the fuser."""
+    cached, _ = cache
+    full = _full_run(tmp_path, episodes, FUSERS[name]()).scene_table
+    module = _module(FUSERS[name]())
+    table = pc.evaluate_from_cache(cached, module.mpf, static_mixture=True)
+    assert set(table) == set(full)
+    for key in full:
+        np.testing.assert_allclose(np.asarray(table[key], dtype=np.float64), np.asarray(full[key], dtype=np.float64),
+                                   rtol=1e-6, atol=1e-6, err_msg=key)
+    if name != "rounded":
+        assert not np.allclose(table["belief/learned"], 0.5, atol=1e-4)
+
+
+def test_recording_a_cache_does_not_change_the_evaluation(tmp_path, episodes, cache):
+    _, recorded = cache
+    plain = _full_run(tmp_path, episodes, FUSERS["paper"]()).scene_table
+    for key in plain:
+        np.testing.assert_array_equal(np.asarray(recorded[key]), np.asarray(plain[key]), err_msg=key)
+
+
+def test_the_cache_round_trips_and_a_corrupt_one_is_named(tmp_path, cache):
+    cached, _ = cache
+    path = pc.save(cached, tmp_path / "c")
+    again = pc.load(path)
+    assert again.meta["fused"] == ["learned", "rh"] and len(again) == len(cached)
+    for k, v in cached.arrays.items():
+        np.testing.assert_array_equal(np.asarray(again.arrays[k]), v, err_msg=k)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no temporary folder left
+    meta = json.loads((path / "meta.json").read_text())
+    name = meta["files"]["uniforms"]["file"]
+    np.save(path / name, np.zeros((3, 2), dtype=np.float32))
+    with pytest.raises(pc.CorruptCacheError, match=name):
+        pc.load(path)
+    (path / "meta.json").write_text("{")
+    with pytest.raises(pc.CorruptCacheError, match="meta.json unreadable"):
+        pc.load(path)
+
+
+def test_a_cache_is_used_only_with_its_predictors_and_n(cache):
+    cached, _ = cache
+    other = MPF({"rh": RHPredictor(), "learned": Trajectron(**SMALL)}, Fuser(), num_samples=6)
+    with pytest.raises(ValueError, match="fuses"):
+        pc.evaluate_from_cache(cached, other)
+    fewer = MPF({"learned": Trajectron(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
+    with pytest.raises(ValueError, match="N = 5"):
+        pc.evaluate_from_cache(cached, fewer)
+
+
+def test_cache_keys_change_with_what_the_samples_depend_on():
+    base = {"store": "s1", "split": "val", "predictors": {"rh": {"temperature": 0.3}}, "seed": 42}
+    assert pc.cache_key(base) == pc.cache_key(dict(base))
+    assert pc.cache_key(base) != pc.cache_key({**base, "predictors": {"rh": {"temperature": 0.4}}})
+    assert pc.cache_key(base) != pc.cache_key({**base, "split": "test"})
