@@ -33,4 +33,5 @@ load_scope: auto
 optimized_metric: null
 evaluation:
   cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
-  num_bootstrap: 1000   # resamples of the scenes for the CVaR intervals
+  num_bootstrap: 1000   # resamples of the agent tracks for the CVaR and paired intervals
+  prediction_cache: null  # a folder: evaluate reads the predictors' samples from there (one pass makes them; mpf_train/prediction_cache.py)

@@ -166,6 +166,99 @@ def _check_eval_split(dm, split: str) -> None:
                          f"{dm.store.split_names}); choose another eval_split or add the split to the data config")
 
 
+def _test_episodes(trainer, model, dm, split: str) -> None:
+    dm.episode_test = split  # the DataModule serves this split's episodes, sharded across processes
+    try:
+        trainer.test(model, datamodule=dm, verbose=False)
+    finally:
+        dm.episode_test = None
+
+
+def _source_hash(*packages: str) -> str:
+    """sha256 of the source files of ``packages`` (what the predictors' samples depend on)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pkg in packages:
+        for f in sorted((root / pkg).rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _weights_hash(model) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in model.predictor_names:
+        for key, value in sorted(model.predictor(name).state_dict().items()):
+            h.update(f"{name}.{key}".encode())
+            h.update(value.detach().cpu().reshape(-1).contiguous().view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+def prediction_cache_parts(cfg: DictConfig, dm, model, split: str) -> dict:
+    """What a prediction cache's samples depend on (its key): the store, the split and how it is
+    cut into episodes and batches, the predictors' weights and configuration (everything of
+    ``model`` but the fuser), the evaluation seed, N, and the predictors' source code."""
+    model_cfg = OmegaConf.to_container(cfg.model, resolve=True) if "model" in cfg else {}
+    model_cfg.pop("fuser", None)
+    model_cfg.pop("static_mixture", None)
+    return {"store": dm.store.path.name, "split": split, "eval_episodes": getattr(dm, "eval_episodes", "piece"),
+            "limit_eval_episodes": dm.limit_eval_episodes, "episodes_per_batch": dm.episodes_per_batch,
+            "sample": vars(dm.sample_params) if hasattr(dm.sample_params, "__dict__") else str(dm.sample_params),
+            "weights": _weights_hash(model), "model": model_cfg, "eval_seed": model.hparams.eval_seed,
+            "num_samples": int(model.hparams.num_samples), "code": _source_hash("models", "rules", "geometry")}
+
+
+def _evaluate_with_cache(cfg: DictConfig, dm, model, trainer, split: str, root: Path) -> tuple[dict, dict]:
+    """The per-scene table from the prediction cache of these predictors on ``split``
+    (:mod:`mpf_train.prediction_cache`), made by one evaluation pass if it does not exist yet
+    (under a lock: concurrent jobs wait for it, then read it)."""
+    import fcntl
+
+    from mpf_train import prediction_cache as pc
+
+    if model.mpf is None:
+        raise ValueError("evaluation.prediction_cache needs MPF (at least two predictors in model.fused)")
+    dm.setup()
+    key = pc.cache_key(prediction_cache_parts(cfg, dm, model, split))
+    path = root / f"{split}-{key}"
+    root.mkdir(parents=True, exist_ok=True)
+    console = _console()
+    with open(root / f".{split}-{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cache = None
+        if path.exists():
+            try:
+                cache = pc.load(path)
+            except pc.CorruptCacheError as err:
+                log.warning("%s: rebuilding it", err)
+                import shutil
+
+                shutil.rmtree(path)
+        if cache is None:
+            console.print(f"prediction cache {path}: not there, the predictors run once over the {split} split "
+                          "(every fuser setting of these predictors reads it afterwards)")
+            model.cache_chunks = []
+            try:
+                _test_episodes(trainer, model, dm, split)
+                arrays = pc.concat([c for _, c in sorted(model.cache_chunks, key=lambda c: c[0])])
+            finally:
+                model.cache_chunks = None
+            meta = {"predictors": list(model.predictor_names), "fused": list(model.fused_names),
+                    "num_samples": int(model.hparams.num_samples), "split": split, "store": dm.store.path.name,
+                    "ckpt_path": cfg.get("ckpt_path"), "runtime": model.runtime, "fallbacks": model.fallbacks}
+            pc.save(pc.PredictionCache(arrays, meta), path)
+            return model.scene_table, {"path": str(path), "hit": False}
+    console.print(f"prediction cache {path}: the predictors' samples of an earlier pass (only the fuser runs; a change "
+                  "of the predictors, their weights or the data makes a new cache)")
+    model.runtime = dict(cache.meta.get("runtime", {}))
+    model.fallbacks = dict(cache.meta.get("fallbacks", {}))
+    return pc.evaluate_from_cache(cache, model.mpf, bool(model.hparams.static_mixture)), {"path": str(path), "hit": True}
+
+
 def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     """Roll MPF over every episode of ``eval_split`` and evaluate the learned, RH and
     constant-velocity predictors, the static mixture and MPF on the same samples; write Table 1
@@ -200,20 +293,26 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                          f"(start method {getattr(trainer.strategy, '_start_method', '?')}): the per-scene values would stay "
                          "in the spawned processes. Use strategy=ddp (trainer=ddp or trainer=ddp_cpu)")
     _check_eval_split(dm, split)
-    dm.episode_test = split  # the DataModule serves this split's episodes, sharded across processes
-    try:
-        trainer.test(model, datamodule=dm, verbose=False)
-    finally:
-        dm.episode_test = None
-    if not trainer.is_global_zero:  # rank 0 holds every scene (gathered) and writes the run's files
-        return {"results": None, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
-    scenes = model.scene_table
+    ev = cfg.get("evaluation") or {}
+    cache_root = ev.get("prediction_cache")
+    cache_info = None
+    if cache_root:
+        if trainer.world_size > 1:
+            raise ValueError("evaluation.prediction_cache needs one process (the cache is one pass of one process): "
+                             "drop trainer=ddp* for sweeps")
+        scenes, cache_info = _evaluate_with_cache(cfg, dm, model, trainer, split, Path(str(cache_root)))
+    else:
+        _test_episodes(trainer, model, dm, split)
+        if not trainer.is_global_zero:  # rank 0 holds every scene (gathered) and writes the run's files
+            return {"results": None, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
+        scenes = model.scene_table
     if not scenes:
         raise ValueError(f"evaluation on the {split!r} split saw no scene with an observed future")
-    ev = cfg.get("evaluation") or {}
     results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
                                  num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
     results["split"] = split
+    if cache_info is not None:
+        results["prediction_cache"] = cache_info
     results["eval_episodes"] = getattr(dm, "eval_episodes", "piece")
     results["max_episode_len"] = int(dm.store_params.max_episode_len) if hasattr(dm, "store_params") else None
     results["ckpt_path"] = cfg.get("ckpt_path")

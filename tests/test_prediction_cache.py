@@ -116,3 +116,25 @@ def test_cache_keys_change_with_what_the_samples_depend_on():
     assert pc.cache_key(base) == pc.cache_key(dict(base))
     assert pc.cache_key(base) != pc.cache_key({**base, "predictors": {"rh": {"temperature": 0.4}}})
     assert pc.cache_key(base) != pc.cache_key({**base, "split": "test"})
+
+
+def test_evaluate_with_the_cache_gives_the_tables_of_full_runs(tmp_path):
+    """experiment=evaluate with evaluation.prediction_cache: the first run writes the cache (the
+    predictors run), a second run with other fuser settings only reads it; each run's Table 1
+    (every row, MDB, the paired differences) equals that of a run without the cache."""
+    from mpf_train.run import run
+    from tests.test_experiments import TINY_DATA, _cfg
+
+    common = ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", "eval_split=val", *TINY_DATA,
+              "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=20"]
+    cache_dir = f"evaluation.prediction_cache={tmp_path / 'pc'}"
+    settings = [["model.fuser.eta=0.1"], ["model.fuser.eta=0.7", "model.fuser.update=likelihood",
+                                          "model.fuser.performance_metric.scale=4.0"]]
+    cached = [run(_cfg(tmp_path / f"c{i}", [*common, cache_dir, *s]))["results"] for i, s in enumerate(settings)]
+    full = [run(_cfg(tmp_path / f"f{i}", [*common, *s]))["results"] for i, s in enumerate(settings)]
+    assert [c["prediction_cache"]["hit"] for c in cached] == [False, True]
+    assert len(list((tmp_path / "pc").iterdir())) == 2  # one cache (and its lock file)
+    for c, f in zip(cached, full):
+        assert c["table"] == f["table"] and c["mdb"] == f["mdb"]
+        assert c["paired"] == f["paired"] and c["fuser"] == f["fuser"]
+    assert cached[0]["mdb"] != cached[1]["mdb"]  # the settings differ in their result

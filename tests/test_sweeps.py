@@ -57,9 +57,10 @@ def test_optimized_value_walks_the_result_and_names_missing_keys():
 
 
 def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
-    """Two TPE trials over eta, gamma and the RH temperature, each a job of submitit's local
-    executor (the SLURM launcher's stand-in): the sweeper's best value is the smallest MDB
-    among the trials' results.json, with the parameters of that trial."""
+    """Two TPE trials over eta, gamma, the update form and the scale of Gamma, each a job of
+    submitit's local executor (the SLURM launcher's stand-in): the sweeper's best value is the
+    smallest MDB among the trials' results.json, with the parameters of that trial; the first
+    trial writes the prediction cache, the second reads it."""
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, str(ROOT / "train.py"), "experiment=evaluate", "hparams_search=optuna_fuser",
            "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10", "hydra.sweeper.n_trials=2",
@@ -73,10 +74,13 @@ def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
     for job in sorted(p for p in sweep.iterdir() if p.name.isdigit()):
         res = json.loads((job / "results.json").read_text())
         overrides = dict(o.split("=", 1) for o in yaml.safe_load((job / ".hydra" / "overrides.yaml").read_text()) if "=" in o)
-        trials[job.name] = (res["mdb"]["all"]["mpf"], res["fuser"], overrides)
+        trials[job.name] = (res["mdb"]["all"]["mpf"], res["fuser"], overrides, res["prediction_cache"])
     assert len(trials) == 2
-    value, fuser, overrides = min(trials.values(), key=lambda t: t[0])
+    caches = [t[3] for _, t in sorted(trials.items(), key=lambda kv: int(kv[0]))]
+    assert [c["hit"] for c in caches] == [False, True] and caches[0]["path"] == caches[1]["path"]
+    value, fuser, overrides, _ = min(trials.values(), key=lambda t: t[0])
     assert best["best_value"] == pytest.approx(value)
     assert float(best["best_params"]["model.fuser.eta"]) == pytest.approx(fuser["eta"], rel=1e-5)
     assert float(best["best_params"]["model.fuser.gamma"]) == pytest.approx(fuser["gamma"], rel=1e-5, abs=1e-7)
-    assert 0.1 <= float(overrides["model.rh.temperature"]) <= 3.0
+    assert overrides["model.fuser.update"] in ("paper", "likelihood") and fuser["update"] == overrides["model.fuser.update"]
+    assert 0.5 <= float(overrides["model.fuser.performance_metric.scale"]) <= 8.0

@@ -6,7 +6,8 @@
 #   python -m mpf_train.sweep logs/evaluate/multiruns/<time>        # the MDB table
 # Narrow it on the command line (a swept key given there replaces the one here), e.g.
 # model.fuser.update=paper model.fuser.performance_metric.scale=1.0 (the paper's 4 runs).
-# One process per job: do not combine with trainer=ddp.
+# The predictors run once: the first job writes their samples to evaluation.prediction_cache and
+# every other job only runs the fuser on them (seconds). One process per job: no trainer=ddp.
 hydra:
   mode: MULTIRUN
   sweeper:
@@ -16,3 +17,5 @@ hydra:
       model.fuser.performance_metric.scale: 1.0,4.0
 
 eval_split: val
+evaluation:
+  prediction_cache: ${paths.data_dir}/prediction_cache

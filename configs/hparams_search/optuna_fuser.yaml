@@ -1,8 +1,11 @@
 # @package _global_
 # Bayesian optimisation (Optuna's TPE, hydra-optuna-sweeper: `pip install -e '.[sweep]'`) of the
-# fuser's eta and gamma and the RH predictor's Boltzmann temperature, each trial an
-# experiment=evaluate on the validation split, minimising MPF's MDB over the paper's three rows
-# (optimized_metric: a dotted path into the run's results):
+# fuser's eta, gamma, update form and the scale of Gamma, each trial an experiment=evaluate on the
+# validation split, minimising MPF's MDB over the paper's three rows (optimized_metric: a dotted
+# path into the run's results). The predictors run once (evaluation.prediction_cache: the first
+# trial writes their samples, the others run only the fuser). Searching a predictor parameter
+# reruns the predictors in every trial (each value has its own cache), e.g. the RH temperature:
+#   'hydra.sweeper.params.model.rh.temperature=interval(0.1, 3.0)'  (around the fitted 0.326)
 #   python train.py experiment=evaluate hparams_search=optuna_fuser ckpt_path=<last.ckpt>
 # Add hydra/launcher=slurm to run the trials as cluster jobs (n_jobs at a time). The best
 # trial is in <sweep dir>/optimization_results.yaml; `python -m mpf_train.sweep <sweep dir>`
@@ -12,6 +15,8 @@ defaults:
 
 optimized_metric: results.mdb.paper.mpf
 eval_split: val
+evaluation:
+  prediction_cache: ${paths.data_dir}/prediction_cache
 
 hydra:
   mode: MULTIRUN
@@ -28,4 +33,5 @@ hydra:
     params:
       model.fuser.eta: interval(0.05, 1.0)
       model.fuser.gamma: interval(0.0, 0.2)
-      model.rh.temperature: interval(0.1, 3.0)   # around the fitted 0.326 (configs/predictor/rh.yaml)
+      model.fuser.update: choice(paper, likelihood)
+      model.fuser.performance_metric.scale: interval(0.5, 8.0)
