@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
 import warnings
 from pathlib import Path
@@ -363,14 +364,113 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     return {"results": results, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 
 
+def _fuser_settings(cfg: DictConfig) -> list[dict]:
+    """Every combination of ``fuser_selection.grid`` (update, eta, gamma, scale)."""
+    import itertools
+
+    grid = cfg.fuser_selection.grid
+    keys = ("update", "eta", "gamma", "scale")
+    return [dict(zip(keys, values)) for values in itertools.product(*(list(grid[k]) for k in keys))]
+
+
+def _fuser_of(cfg: DictConfig, model, setting: dict):
+    """A fuser of ``cfg.model.fuser`` with ``setting``'s update form, eta, gamma and scale of
+    Gamma, sized for ``model``'s fused predictors."""
+    factory = instantiate(cfg.model.fuser, update=setting["update"], eta=float(setting["eta"]),
+                          gamma=float(setting["gamma"]))
+    fuser = factory(num_predictors=len(model.fused_names))
+    with torch.no_grad():
+        fuser.performance_metric.log_scale.fill_(math.log(float(setting["scale"])))
+    return fuser
+
+
+def select_fuser(cfg: DictConfig, model, dm, cache_root: Path) -> dict:
+    """The fuser setting of ``fuser_selection.grid`` with the lowest MPF MDB over all rows on
+    ``fuser_selection.split`` (validation), evaluated from one prediction cache of that split:
+    returns the chosen ``setting`` and every setting's MDB (``table``)."""
+    from mpf_train import prediction_cache as pc
+    from mpf_train.metrics import SCENE_METRICS, cvar, mean_difference_from_best
+    from mpf_train.report import PAPER_ROWS
+
+    split = str(cfg.fuser_selection.split)
+    _check_eval_split(dm, split)
+    trainer = _trainer(cfg, logger=False, callbacks=[c for c in _instantiate_list(cfg.get("callbacks"))
+                                                     if isinstance(c, L.pytorch.callbacks.ProgressBar)],
+                       enable_checkpointing=False)
+    _evaluate_with_cache(cfg, dm, model, trainer, split, cache_root)  # makes the cache if needed
+    key = pc.cache_key(prediction_cache_parts(cfg, dm, model, split))
+    cache = pc.load(cache_root / f"{split}-{key}")
+    original = model.mpf.fuser
+    table = []
+    try:
+        for setting in _fuser_settings(cfg):
+            model.mpf.fuser = _fuser_of(cfg, model, setting)
+            scenes = pc.evaluate_from_cache(cache, model.mpf, bool(model.hparams.static_mixture))
+            point = {r: {m: {"mean": float(np.nanmean(scenes[f"{r}/{m}"])),
+                             "cvar": float(cvar(np.asarray(scenes[f"{r}/{m}"])[np.isfinite(scenes[f"{r}/{m}"])],
+                                                float(cfg.evaluation.cvar_alpha)))}
+                         for m in SCENE_METRICS} for r in model.rows}
+            mdb_all = mean_difference_from_best(point, model.rows)
+            paper = [r for r in PAPER_ROWS if r in model.rows]
+            mdb_paper = mean_difference_from_best(point, paper) if len(paper) == len(PAPER_ROWS) else {}
+            table.append({**setting, "mdb_all": mdb_all["mpf"], "mdb_paper": mdb_paper.get("mpf"),
+                          "static_mdb_all": mdb_all.get("static")})
+    finally:
+        model.mpf.fuser = original
+    best = min(table, key=lambda row: row["mdb_all"])
+    return {"split": split, "criterion": "MPF's MDB over all rows (the static mixture and constant velocity included)",
+            "setting": {k: best[k] for k in ("update", "eta", "gamma", "scale")}, "table": table, "cache": str(cache.meta.get("split"))}
+
+
+def _selection_table(selection: dict, paper_setting: dict, top: int = 6) -> Table:
+    table = Table(title=f"Fuser chosen on the {selection['split']} split by {selection['criterion']} "
+                        f"({len(selection['table'])} settings; the best {top} and the paper's)")
+    for col in ("update", "eta", "gamma", "scale", "MDB all (%)", "MDB paper 3 (%)"):
+        table.add_column(col, justify="right")
+    rows = sorted(selection["table"], key=lambda r: r["mdb_all"])
+    shown = rows[:top] + [r for r in rows[top:] if all(r[k] == paper_setting[k] for k in paper_setting)]
+    for r in shown:
+        table.add_row(str(r["update"]), f"{r['eta']:g}", f"{r['gamma']:g}", f"{r['scale']:g}", f"{r['mdb_all']:.2f}",
+                      "-" if r["mdb_paper"] is None else f"{r['mdb_paper']:.2f}")
+    return table
+
+
 def pipeline(cfg: DictConfig) -> dict:
-    """The README's main job: build the data, train the learned predictor (short budget),
-    then evaluate MPF with the trained weights and print Table 1."""
+    """The README's main job: build the data, train the learned predictor, choose the fuser's
+    settings on the validation split from one pass of the predictors (``fuser_selection``),
+    then evaluate the test split once, from one pass too: Table 1 with the paper's fuser
+    settings (the run folder) and with the chosen ones (``chosen/``)."""
     trained = train_learned(cfg, return_model=True)
+    model, dm = trained.pop("model"), trained.pop("datamodule")
     with open_dict(cfg):
         cfg.ckpt_path = trained["last_checkpoint"] or None  # for the record: the weights evaluated are in memory
-    ev = evaluate(cfg, model=trained.pop("model"), dm=trained.pop("datamodule"))
-    return {**trained, "results": ev["results"], "metrics": {**trained["metrics"], **ev["metrics"]}}
+    selection = None
+    if cfg.get("fuser_selection") and model.mpf is not None:
+        out = _output_dir(cfg)
+        cache_root = Path(str(cfg.evaluation.get("prediction_cache") or out / "prediction_cache"))
+        with open_dict(cfg):
+            cfg.evaluation.prediction_cache = str(cache_root)
+        selection = select_fuser(cfg, model, dm, cache_root)
+        write_json_atomic(selection, out / "fuser_selection.json")
+        f = model.mpf.fuser
+        paper_setting = {"update": f.update_form, "eta": round(float(f.eta), 6), "gamma": round(float(f.gamma), 6),
+                         "scale": round(float(f.performance_metric.scale), 6)}
+        _console().print(_selection_table(selection, paper_setting))
+    ev = evaluate(cfg, model=model, dm=dm)
+    result = {**trained, "results": ev["results"], "metrics": {**trained["metrics"], **ev["metrics"]}}
+    if selection is not None:
+        chosen_cfg = cfg.copy()
+        with open_dict(chosen_cfg):
+            chosen_cfg.paths.output_dir = str(Path(cfg.paths.output_dir) / "chosen")
+        original = model.mpf.fuser
+        model.mpf.fuser = _fuser_of(cfg, model, selection["setting"])
+        try:
+            _console().print(f"the fuser chosen on {selection['split']}: {selection['setting']}")
+            chosen = evaluate(chosen_cfg, model=model, dm=dm)
+        finally:
+            model.mpf.fuser = original
+        result.update(results_chosen=chosen["results"], selection=selection)
+    return result
 
 
 def compare_finetune(cfg: DictConfig) -> dict:

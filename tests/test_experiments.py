@@ -224,10 +224,24 @@ def test_pipeline_trains_then_evaluates(tmp_path):
 
     out = run(_cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2",
                               "data.limit_eval_samples=64", "data.limit_eval_episodes=12", "eval_split=val", "logger=none",
-                              "evaluation.num_bootstrap=20"]))
+                              "evaluation.num_bootstrap=20", "fuser_selection.grid.eta=[0.1,1.0]",
+                              "fuser_selection.grid.gamma=[0.02]", "fuser_selection.grid.scale=[1.0,4.0]"]))
     assert out["metrics"]["val/minADE"] > 0
     assert out["results"]["ckpt_path"].endswith("last.ckpt") and out["results"]["num_episodes"] == 12
-    assert (tmp_path / "out" / "table1.md").is_file()
+    assert (tmp_path / "out" / "table1.md").is_file() and (tmp_path / "out" / "chosen" / "table1.md").is_file()
+    # the fuser chosen on val: the lowest MPF MDB of the 8 settings; evaluated again on the same
+    # split (the same prediction cache) it gives the MDB the selection saw
+    sel = out["selection"]
+    assert len(sel["table"]) == 8 and sel["split"] == "val"
+    best = min(sel["table"], key=lambda r: r["mdb_all"])
+    assert sel["setting"] == {k: best[k] for k in ("update", "eta", "gamma", "scale")}
+    chosen = out["results_chosen"]
+    assert chosen["fuser"]["update"] == best["update"] and chosen["fuser"]["eta"] == pytest.approx(best["eta"], rel=1e-5)
+    assert chosen["fuser"]["metric_scale"] == pytest.approx(best["scale"], rel=1e-6)
+    assert chosen["mdb"]["all"]["mpf"] == pytest.approx(best["mdb_all"], rel=1e-6)
+    assert chosen["prediction_cache"]["hit"] and out["results"]["prediction_cache"]["hit"]
+    paper = next(r for r in sel["table"] if r["update"] == "paper" and r["eta"] == 0.1 and r["scale"] == 1.0)
+    assert out["results"]["mdb"]["all"]["mpf"] == pytest.approx(paper["mdb_all"], rel=1e-6)
 
 
 def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
