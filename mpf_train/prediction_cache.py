@@ -147,7 +147,7 @@ def load(path: str | Path) -> PredictionCache:
     for name, spec in meta["files"].items():
         f = path / spec["file"]
         try:
-            a = np.load(f, mmap_mode="r", allow_pickle=False)
+            a = np.load(f, allow_pickle=False)  # read whole: tensors made from it stay writable
         except (OSError, ValueError) as err:
             raise CorruptCacheError(f"prediction cache {path}: {spec['file']} unreadable ({err})") from err
         if list(a.shape) != spec["shape"] or str(a.dtype) != spec["dtype"]:

@@ -79,8 +79,12 @@ def test_every_fuser_setting_from_the_cache_equals_its_full_evaluation(tmp_path,
 def test_recording_a_cache_does_not_change_the_evaluation(tmp_path, episodes, cache):
     _, recorded = cache
     plain = _full_run(tmp_path, episodes, FUSERS["paper"]()).scene_table
+    # equal up to the last bits: under MKL_CBWR=COMPATIBLE a matrix product's rounding depends on
+    # the process's allocation history (the recording pass allocates more), measured 4.8e-7 here;
+    # a recording that consumed the generator or changed a sample would move whole metres
     for key in plain:
-        np.testing.assert_array_equal(np.asarray(recorded[key]), np.asarray(plain[key]), err_msg=key)
+        np.testing.assert_allclose(np.asarray(recorded[key], dtype=np.float64), np.asarray(plain[key], dtype=np.float64),
+                                   rtol=1e-6, atol=1e-6, err_msg=key)
 
 
 def test_the_cache_round_trips_and_a_corrupt_one_is_named(tmp_path, cache):
