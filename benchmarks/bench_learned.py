@@ -19,10 +19,17 @@ training loop (the DataModule on the prepared store, the LightningModule, the Li
 no validation, logging or checkpoints), timed per optimiser step by a callback after
 ``--e2e-warmup`` steps; needs the store (``python train.py experiment=prepare_data``).
 
+Against a baseline (``--baseline <git revision>``, e.g. the commit before a speed change): the
+end-to-end loop of that revision (extracted with ``git archive`` into a temporary folder, run on
+the same store) and of this tree, each in its own process, alternated ``--rounds`` times (ABAB:
+both see the same machine phases), with the median of each side and their ratio; with
+``--e2e-only`` nothing else runs.
+
 Each figure is the median of ``--repeats`` (>= 7 by default) timed runs after one warm-up. The
 last line printed is one JSON object with every figure.
 
     python benchmarks/bench_learned.py [--threads 2] [--repeats 7] [--e2e-steps 30]
+    python benchmarks/bench_learned.py --e2e-only --baseline a3e766a --rounds 3
 """
 from __future__ import annotations
 
@@ -120,6 +127,42 @@ def end_to_end(steps: int, warmup: int, data: str, feedback: str | None) -> dict
     }
 
 
+def _e2e_in_process(root: Path, steps: int, warmup: int, data: str, feedback: str | None, threads: int) -> dict:
+    """:func:`end_to_end` of the code under ``root`` (this tree or a baseline's), in a fresh process."""
+    import os
+    import subprocess
+
+    code = ("import sys, json, torch; sys.path.insert(0, sys.argv[1] + '/benchmarks'); sys.path.insert(0, sys.argv[1]); "
+            "torch.set_num_threads(int(sys.argv[6])); from bench_learned import end_to_end; "
+            "print('E2E ' + json.dumps(end_to_end(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], None if sys.argv[5] == '-' else sys.argv[5])))")
+    env = {**os.environ, "MPF_ROOT": os.environ.get("MPF_ROOT", str(ROOT))}  # the store of this tree's data folder
+    out = subprocess.run([sys.executable, "-c", code, str(root), str(steps), str(warmup), data, feedback or "-", str(threads)],
+                         capture_output=True, text=True, env=env, cwd=str(root))
+    line = next((ln for ln in out.stdout.splitlines() if ln.startswith("E2E ")), None)
+    if out.returncode != 0 or line is None:
+        raise RuntimeError(f"end-to-end run under {root} failed:\n{out.stderr[-3000:]}")
+    return json.loads(line[4:])
+
+
+def baseline_comparison(rev: str, rounds: int, steps: int, warmup: int, data: str, feedback: str | None, threads: int) -> dict:
+    """Samples/s of the real training loop of revision ``rev`` and of this tree, alternated."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="bench_baseline_") as tmp:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        sides: dict[str, list[float]] = {"baseline": [], "current": []}
+        for r in range(rounds):
+            for side, root in (("baseline", Path(tmp)), ("current", ROOT)):
+                got = _e2e_in_process(root, steps, warmup, data, feedback, threads)["e2e_train_samples_per_s"]
+                sides[side].append(got)
+                print(f"round {r + 1}/{rounds} {side:<8}: {got:8.1f} samples/s (median step)")
+    base, cur = statistics.median(sides["baseline"]), statistics.median(sides["current"])
+    return {"baseline_rev": rev, "baseline_e2e_samples_per_s": base, "current_e2e_samples_per_s": cur,
+            "e2e_speedup_vs_baseline": round(cur / base, 3), "baseline_rounds": sides["baseline"], "current_rounds": sides["current"]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -131,10 +174,23 @@ def main() -> None:
     parser.add_argument("--feedback", choices=("mean", "sample"), default=None, help="default: the predictor config's")
     parser.add_argument("--e2e-steps", type=int, default=30, help="timed steps of the real training loop (0: skip)")
     parser.add_argument("--e2e-warmup", type=int, default=5)
+    parser.add_argument("--baseline", default=None, help="git revision whose end-to-end loop is timed alternately with this tree's")
+    parser.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
+    parser.add_argument("--e2e-only", action="store_true", help="only the end-to-end figures (and the baseline's)")
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     torch.set_num_threads(args.threads)
+    if args.e2e_only:
+        results = {"torch_threads": args.threads, "data_config": args.data}
+        if args.baseline:
+            results.update(baseline_comparison(args.baseline, args.rounds, args.e2e_steps, args.e2e_warmup, args.data, args.feedback, args.threads))
+            print(f"end to end: this tree {results['current_e2e_samples_per_s']:.1f} samples/s, {args.baseline} "
+                  f"{results['baseline_e2e_samples_per_s']:.1f}: {results['e2e_speedup_vs_baseline']:.3f}x")
+        else:
+            results.update(end_to_end(args.e2e_steps, args.e2e_warmup, args.data, args.feedback))
+        print(json.dumps(results))
+        return
     torch.manual_seed(0)
     sizes = data_sizes(args.data)
     B = args.batch_size or sizes["batch_size"]
@@ -196,6 +252,8 @@ def main() -> None:
     infer = [v for k, v in results.items() if k.startswith("infer_")]
     results["infer_min_agents_per_s"] = min(infer)
 
+    if args.baseline:
+        results.update(baseline_comparison(args.baseline, args.rounds, args.e2e_steps, args.e2e_warmup, args.data, args.feedback, args.threads))
     if args.e2e_steps > 0:
         e2e = end_to_end(args.e2e_steps, args.e2e_warmup, args.data, args.feedback)
         results.update(e2e)

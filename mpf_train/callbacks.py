@@ -6,9 +6,26 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mpf_train.atomic import atomic_path
+
+
+class StepsProgressBar(TQDMProgressBar):
+    """Lightning's TQDM bar with an epoch total of the batches that will run in that epoch:
+    with ``max_steps`` set, ``min(batches per epoch, (max_steps - steps done) x
+    accumulate_grad_batches)``. Lightning's own bar only counts the steps when ``max_epochs ==
+    -1``, so a 400-step run in an epoch of 1,078 batches showed ``400/1078`` when it ended."""
+
+    @property
+    def total_train_batches(self) -> int | float:
+        total = super().total_train_batches
+        max_steps = self.trainer.max_steps
+        if max_steps is not None and max_steps > 0 and total != float("inf"):
+            left = (max_steps - self.trainer.global_step) * self.trainer.accumulate_grad_batches
+            total = min(total, max(left, 0))
+        return total
 
 
 class LastCheckpoint(L.Callback):

@@ -333,6 +333,9 @@ class MPFModule(L.LightningModule):
         if self.scheduler_factory is None:
             return optimizer
         scheduler = self.scheduler_factory(optimizer=optimizer)
+        if isinstance(scheduler, torch.optim.lr_scheduler.CosineAnnealingLR) and scheduler.T_max <= 0:
+            raise ValueError(f"scheduler=cosine decays over T_max = trainer.max_steps optimiser steps, got {scheduler.T_max}: "
+                             "set trainer.max_steps (or use scheduler@model.scheduler=exponential)")
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None):

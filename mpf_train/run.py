@@ -321,10 +321,10 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     results["fallbacks"] = model.fallbacks  # per planner: agents seen, lane-free, no feasible branch, off the map
     if model.fuser is not None:
         f = model.fuser
-        results["fuser"] = {"eta": float(f.eta), "gamma": float(f.gamma), "update": f.update_form, "sampler": f.sampler,
+        results["fuser"] = {"eta": float(f.eta.detach()), "gamma": float(f.gamma.detach()), "update": f.update_form, "sampler": f.sampler,
                             "performance_metric": type(f.performance_metric).__name__,
-                            "metric_scale": float(f.performance_metric.scale),
-                            "prior": [float(v) for v in f.log_prior.exp()]}
+                            "metric_scale": float(f.performance_metric.scale.detach()),
+                            "prior": [float(v) for v in f.log_prior.detach().exp()]}
 
     out = _output_dir(cfg)
     write_parquet_atomic(scenes, out / "scenes.parquet")
@@ -440,7 +440,11 @@ def pipeline(cfg: DictConfig) -> dict:
     settings on the validation split from one pass of the predictors (``fuser_selection``),
     then evaluate the test split once, from one pass too: Table 1 with the paper's fuser
     settings (the run folder) and with the chosen ones (``chosen/``)."""
+    import time
+
+    clock = {"start": time.perf_counter()}
     trained = train_learned(cfg, return_model=True)
+    clock["trained"] = time.perf_counter()
     model, dm = trained.pop("model"), trained.pop("datamodule")
     with open_dict(cfg):
         cfg.ckpt_path = trained["last_checkpoint"] or None  # for the record: the weights evaluated are in memory
@@ -453,10 +457,12 @@ def pipeline(cfg: DictConfig) -> dict:
         selection = select_fuser(cfg, model, dm, cache_root)
         write_json_atomic(selection, out / "fuser_selection.json")
         f = model.mpf.fuser
-        paper_setting = {"update": f.update_form, "eta": round(float(f.eta), 6), "gamma": round(float(f.gamma), 6),
-                         "scale": round(float(f.performance_metric.scale), 6)}
+        paper_setting = {"update": f.update_form, "eta": round(float(f.eta.detach()), 6), "gamma": round(float(f.gamma.detach()), 6),
+                         "scale": round(float(f.performance_metric.scale.detach()), 6)}
         _console().print(_selection_table(selection, paper_setting))
+    clock["selected"] = time.perf_counter()
     ev = evaluate(cfg, model=model, dm=dm)
+    clock["evaluated"] = time.perf_counter()
     result = {**trained, "results": ev["results"], "metrics": {**trained["metrics"], **ev["metrics"]}}
     if selection is not None:
         chosen_cfg = cfg.copy()
@@ -470,6 +476,15 @@ def pipeline(cfg: DictConfig) -> dict:
         finally:
             model.mpf.fuser = original
         result.update(results_chosen=chosen["results"], selection=selection)
+    clock["done"] = time.perf_counter()
+    stages = [("data and training", "start", "trained"), ("fuser selection (val pass + grid)", "trained", "selected"),
+              ("test split, paper settings (test pass)", "selected", "evaluated"), ("test split, chosen settings", "evaluated", "done")]
+    timing = {name: round(clock[b] - clock[a], 1) for name, a, b in stages if a in clock and b in clock}
+    timing["total"] = round(clock["done"] - clock["start"], 1)
+    if _is_global_zero():
+        write_json_atomic(timing, _output_dir(cfg) / "pipeline_timing.json")
+        _console().print("main job, seconds per stage (set-up not included): " + ", ".join(f"{k} {v:.0f}" for k, v in timing.items()))
+    result["timing"] = timing
     return result
 
 

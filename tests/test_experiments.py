@@ -113,12 +113,14 @@ def test_train_then_resume_and_evaluate_agree(tmp_path):
     """Train 3 steps, then resume from last.ckpt to step 5: the step counter continues, and the
     learned predictor's weights and validation metrics equal those of an uninterrupted 5-step
     run (the resumed run starts from the checkpoint's weights, optimiser state and training
-    order, not from a fresh initialisation)."""
+    order, not from a fresh initialisation). The cosine schedule spans the final 5 steps in all
+    three (``model.scheduler.T_max=5``: extending a cosine run means saying where it ends)."""
     import torch
 
     from mpf_train.run import run
 
-    base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limit_eval_samples=64", "logger=none"]
+    base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limit_eval_samples=64", "logger=none",
+            "model.scheduler.T_max=5"]
     run(_cfg(tmp_path / "a", [*base, "trainer.max_steps=3"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     assert last.is_file()

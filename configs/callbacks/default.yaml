@@ -11,7 +11,7 @@ last_checkpoint:
   _target_: mpf_train.callbacks.LastCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
 progress_bar:
-  _target_: lightning.pytorch.callbacks.TQDMProgressBar
+  _target_: mpf_train.callbacks.StepsProgressBar   # TQDM; the epoch's total counts max_steps
   refresh_rate: 20
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor

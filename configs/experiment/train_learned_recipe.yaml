@@ -1,20 +1,23 @@
 # @package _global_
-# The accuracy recipe of the learned predictor. The main job (experiment=train_learned) stops at
-# 400 steps, the centre of the default KL annealing (kl_center_step 400, width 100: weight 50 of
-# 100). The recipe anneals earlier and trains past it: KL weight centred at step 250 (width 50:
-# 99.9 % of its final value from step ~600) and the logit clip at step 200 (width 40: final by
-# ~480), then trains at the final weights to 3,000 steps (about 3 epochs, 22 min on 2 cores;
-# 7.5 times the main job): val minADE flattens at 0.70-0.74 m from step ~2,000 (README).
+# The accuracy recipe of the learned predictor, as measured for the README's validation curve
+# (before the main job's schedule): Adam at 1e-3 with the per-step exponential decay, the KL
+# weight centred at step 250 (width 50: 99.9 % of its final value from step ~600) and the logit
+# clip at step 200 (width 40: final by ~480), then 3,000 steps at the final weights (about 3
+# epochs, 22 min on 2 cores): val minADE flattens at 0.70-0.74 m from step ~2,000 (README). The
+# main job (experiment=train_learned) reaches 0.81 m in 800 steps with lr 3e-3 and a cosine.
 # Validation every 250 steps gives the curve (val/minADE, val/ADE, ... in TensorBoard and
 # metrics.json); the best checkpoint is chosen by val/minADE, last.ckpt holds the final weights.
 #   python train.py experiment=train_learned_recipe logger=tensorboard
 defaults:
   - train_learned
+  - override /scheduler@model.scheduler: exponential
 
 task: train_learned
 tags: [learned, recipe]
 
 model:
+  optimizer:
+    lr: 0.001
   learned:
     kl_center_step: 250
     kl_width_steps: 50

@@ -12,6 +12,7 @@ defaults:
   - /predictor@rh: rh
   - /predictor@cv: constant_velocity
   - /fuser@fuser: paper
+  - /scheduler@scheduler: exponential   # or cosine (experiment=train_learned uses it)
   - _self_
 
 _target_: mpf_train.module.MPFModule
@@ -41,7 +42,3 @@ optimizer:
   _partial_: true
   lr: 0.001
 
-scheduler:
-  _target_: torch.optim.lr_scheduler.ExponentialLR
-  _partial_: true
-  gamma: 0.9999
