@@ -181,7 +181,8 @@ def _summarise_clustered(x: np.ndarray, clusters: np.ndarray, alpha: float, num_
     cvar_ci = math.nan
     if C > 1 and num_bootstrap > 1:
         rng = np.random.default_rng(seed)
-        boot = [weighted_cvar(x, cluster_bootstrap_weights(codes, C, min(chunk, num_bootstrap - start), rng), alpha)
+        resampler = ClusterResampler(x, codes, C)
+        boot = [resampler.stats(cluster_bootstrap_counts(C, min(chunk, num_bootstrap - start), rng), alpha)[1]
                 for start in range(0, num_bootstrap, chunk)]
         cvar_ci = 1.96 * float(np.concatenate(boot).std(ddof=1))
     return {"mean": float(x.mean()), "mean_ci": mean_ci, "cvar": float(cvar(x, alpha)), "cvar_ci": cvar_ci, "n": n,
@@ -206,14 +207,59 @@ def _dense_codes(clusters: np.ndarray) -> tuple[np.ndarray, int]:
     return codes.reshape(-1).astype(np.int64), int(len(uniq))
 
 
+def cluster_bootstrap_counts(num_clusters: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """``[size, num_clusters]`` float64: how often each cluster is drawn in each of ``size``
+    resamples (each draws ``num_clusters`` clusters with replacement)."""
+    draws = rng.integers(0, num_clusters, size=(size, num_clusters))
+    flat = (np.arange(size)[:, None] * num_clusters + draws).reshape(-1)
+    return np.bincount(flat, minlength=size * num_clusters).reshape(size, num_clusters).astype(np.float64)
+
+
 def cluster_bootstrap_weights(codes: np.ndarray, num_clusters: int, size: int, rng: np.random.Generator) -> np.ndarray:
     """``[size, n]`` float64 scene weights of ``size`` resamples of the clusters: each resample
     draws ``num_clusters`` clusters with replacement; a scene weighs as often as its cluster
-    was drawn (``codes [n]`` in ``0..num_clusters-1``)."""
-    draws = rng.integers(0, num_clusters, size=(size, num_clusters))
-    flat = (np.arange(size)[:, None] * num_clusters + draws).reshape(-1)
-    counts = np.bincount(flat, minlength=size * num_clusters).reshape(size, num_clusters)
-    return counts[:, codes].astype(np.float64)
+    was drawn (``codes [n]`` in ``0..num_clusters-1``; the same draws as
+    :func:`cluster_bootstrap_counts` from the same ``rng``)."""
+    return cluster_bootstrap_counts(num_clusters, size, rng)[:, codes]
+
+
+class ClusterResampler:
+    """One metric's per-scene values ``x [n]`` (finite) with their cluster ``codes [n]`` (``0..C-1``),
+    prepared for many cluster resamples given as counts ``[b, C]``
+    (:func:`cluster_bootstrap_counts`): the mean is ``counts @ cluster sums / counts @ cluster
+    sizes``, and CVaR is :func:`weighted_cvar` of the scene weights ``counts[:, codes]`` computed
+    on the values sorted once, over the top of the order that holds the tail of every resample
+    (``1.5 alpha n`` values, doubled until it does), without the ``[b, n]`` weights. The same
+    values as :func:`weighted_stats` of those weights to rounding (tests/test_intervals.py)."""
+
+    def __init__(self, x: np.ndarray, codes: np.ndarray, num_clusters: int):
+        x = np.asarray(x, dtype=np.float64)
+        codes = np.asarray(codes, dtype=np.int64)
+        self.order = np.argsort(-x, kind="stable")
+        self.xs, self.cs = x[self.order], codes[self.order]
+        self.sums = np.bincount(codes, weights=x, minlength=num_clusters)
+        self.sizes = np.bincount(codes, minlength=num_clusters).astype(np.float64)
+
+    def stats(self, counts: np.ndarray, alpha: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean [b], cvar [b])`` under the resamples ``counts [b, C]``."""
+        total = counts @ self.sizes
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = (counts @ self.sums) / total
+        k = alpha * total
+        n = len(self.xs)
+        whole = counts.astype(np.int64)  # counts are whole numbers: integer cumsums are exact (and faster)
+        if not np.array_equal(whole, counts):
+            raise ValueError("ClusterResampler.stats: counts must be whole numbers (cluster_bootstrap_counts)")
+        m = min(n, 64 + int(math.ceil(1.5 * alpha * n)))
+        while True:
+            w = whole[:, self.cs[:m]]
+            cum = np.cumsum(w, -1)
+            if m == n or bool((cum[:, -1] >= k).all()):
+                break
+            m = min(n, 2 * m)
+        take = np.clip(k[:, None] - (cum - w), 0.0, w)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return mean, (take * self.xs[:m]).sum(-1) / k
 
 
 def weighted_cvar(values: np.ndarray, weights: np.ndarray, alpha: float = 0.1) -> np.ndarray:
@@ -315,8 +361,11 @@ def clustered_paired_bootstrap(values: dict[str, dict[str, np.ndarray]], cluster
     boot: dict[str, list[np.ndarray]] = {name: [] for name in statistics}
     if C > 1 and num_bootstrap > 1:
         rng = np.random.default_rng(seed)
+        resamplers = {r: {m: ClusterResampler(x, codes, C) for m, x in ms.items()} for r, ms in arrays.items()}
         for start in range(0, num_bootstrap, chunk):
-            stats = weighted_stats(arrays, cluster_bootstrap_weights(codes, C, min(chunk, num_bootstrap - start), rng), alpha)
+            counts = cluster_bootstrap_counts(C, min(chunk, num_bootstrap - start), rng)
+            stats = {r: {m: dict(zip(("mean", "cvar"), rs.stats(counts, alpha))) for m, rs in ms.items()}
+                     for r, ms in resamplers.items()}
             for name, fn in statistics.items():
                 boot[name].append(np.asarray(fn(stats), dtype=np.float64))
     for name in statistics:
@@ -365,4 +414,4 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",
            "mdb_columns", "paired_mdb_difference", "SCENE_METRICS", "METRIC_LABELS", "cluster_codes",
            "cluster_bootstrap_weights", "weighted_cvar", "cluster_robust_se", "weighted_stats", "mdb_of",
-           "clustered_paired_bootstrap"]
+           "clustered_paired_bootstrap", "cluster_bootstrap_counts", "ClusterResampler"]

@@ -27,7 +27,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +51,9 @@ class PredictionCache:
 
     arrays: dict[str, np.ndarray]
     meta: dict
+    #: what :func:`evaluate_from_cache` computes that no fuser setting changes (the layout, the
+    #: predictors' own rows, the static mixture's for one sampler and prior), kept for the next call
+    memo: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def names(self) -> list[str]:
@@ -218,39 +221,46 @@ def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True
         raise ValueError(f"evaluate_from_cache: N = {mpf.num_samples}, the cache holds N = {cache.meta['num_samples']}")
     if mpf.fuser.sampler == "random" and "uniforms" not in cache.arrays:
         raise ValueError("evaluate_from_cache: the random sampler needs the uniforms; this cache was made with the rounded one")
-    a = cache.arrays
-    episode, step = np.asarray(a["episode"]), np.asarray(a["step"])
-    index, mask = _layout(episode, step)
-    ids = {k: torch.from_numpy(np.asarray(a[k]))[index] for k in ("t", "agent", "recording")}
-    steps = _Steps(torch.from_numpy(np.asarray(a["current_state"]))[index], torch.from_numpy(np.asarray(a["origin"]))[index],
-                   ids["t"], ids["agent"], ids["recording"])
+    a, memo = cache.arrays, cache.memo
+    if "layout" not in memo:
+        index, mask = _layout(np.asarray(a["episode"]), np.asarray(a["step"]))
+        ids = {k: torch.from_numpy(np.asarray(a[k]))[index] for k in ("t", "agent", "recording")}
+        steps = _Steps(torch.from_numpy(np.asarray(a["current_state"]))[index], torch.from_numpy(np.asarray(a["origin"]))[index],
+                       ids["t"], ids["agent"], ids["recording"])
+        uniforms = torch.from_numpy(np.asarray(a["uniforms"]))[index] if "uniforms" in a else None
+        fut_mask = torch.from_numpy(np.asarray(a["fut_mask"]))
+        memo["layout"] = (index, mask, steps, uniforms, _Future(torch.from_numpy(np.asarray(a["fut"])), fut_mask),
+                          fut_mask.any(-1).numpy())
+    index, mask, steps, uniforms, truth, valid = memo["layout"]
     needs_density = bool(mpf.fuser.performance_metric.needs_density)
-    predictions = {n: _prediction(cache, n, index, needs_density and n in cache.fused) for n in cache.fused}
-    uniforms = torch.from_numpy(np.asarray(a["uniforms"]))[index] if "uniforms" in a else None
+    if ("predictions", needs_density) not in memo:
+        memo[("predictions", needs_density)] = {n: _prediction(cache, n, index, needs_density and n in cache.fused) for n in cache.fused}
+    predictions = memo[("predictions", needs_density)]
+    flat = mask.reshape(-1)
+
+    def columns(row: str, prediction: Prediction) -> dict[str, np.ndarray]:
+        errors = displacement_errors(prediction, truth)
+        return {f"{row}/{key}": errors[key].numpy()[valid] for key in SCENE_METRICS}
+
+    if "predictor_rows" not in memo:  # every predictor's own row: no fuser setting changes it
+        memo["predictor_rows"] = {}
+        for name in cache.names:
+            memo["predictor_rows"].update(columns(name, Prediction(torch.from_numpy(np.asarray(a[f"pred/{name}/positions"])),
+                                                                   torch.from_numpy(np.asarray(a[f"pred/{name}/headings"])))))
+    table = {k: np.asarray(a[k])[valid] for k in IDENTITY}
+    table.update(memo["predictor_rows"])
     with torch.no_grad():
         out = mpf.fuse_episode(_Episodes(steps, mask), predictions, uniforms=uniforms)
-        rows: dict[str, Prediction] = {}
-        if static_mixture:
-            prior = mpf.fuser.initial_log_belief(mask.shape, mask.device)
-            counts = mpf.fuser.sample_counts(prior, mpf.num_samples, uniforms=uniforms)
-            rows["static"] = mpf.fuser.combine([predictions[n] for n in cache.fused], counts)[0]
-        rows["mpf"] = out.prediction
-    flat = mask.reshape(-1)
-    fut = torch.from_numpy(np.asarray(a["fut"]))
-    fut_mask = torch.from_numpy(np.asarray(a["fut_mask"]))
-    valid = fut_mask.any(-1).numpy()
-    table = {k: np.asarray(a[k])[valid] for k in IDENTITY}
-    truth = _Future(fut, fut_mask)
-    for name in cache.names:
-        errors = displacement_errors(Prediction(torch.from_numpy(np.asarray(a[f"pred/{name}/positions"])),
-                                                torch.from_numpy(np.asarray(a[f"pred/{name}/headings"]))), truth)
-        for key in SCENE_METRICS:
-            table[f"{name}/{key}"] = errors[key].numpy()[valid]
-    for row, prediction in rows.items():
-        p = prediction.reshape(-1)
-        errors = displacement_errors(Prediction(p.positions[flat], p.headings[flat]), truth)
-        for key in SCENE_METRICS:
-            table[f"{row}/{key}"] = errors[key].numpy()[valid]
+        if static_mixture:  # the belief held at b0: depends on the sampler and b0 only
+            prior_key = ("static", mpf.fuser.sampler, tuple(float(v) for v in mpf.fuser.log_prior.detach().reshape(-1)))
+            if prior_key not in memo:
+                prior = mpf.fuser.initial_log_belief(mask.shape, mask.device)
+                counts = mpf.fuser.sample_counts(prior, mpf.num_samples, uniforms=uniforms)
+                p = mpf.fuser.combine([predictions[n] for n in cache.fused], counts)[0].reshape(-1)
+                memo[prior_key] = columns("static", Prediction(p.positions[flat], p.headings[flat]))
+            table.update(memo[prior_key])
+        p = out.prediction.reshape(-1)
+        table.update(columns("mpf", Prediction(p.positions[flat], p.headings[flat])))
     belief = out.belief.reshape(-1, len(cache.fused))[flat].numpy()[valid]
     counts = out.counts.reshape(-1, len(cache.fused))[flat].numpy()[valid]
     for m, name in enumerate(cache.fused):

@@ -219,3 +219,30 @@ def test_common_random_numbers_change_counts_only_where_the_beliefs_differ():
     assert Fuser(sampler="rounded").draw_uniforms((5,), 20, torch.device("cpu")) is None
     with pytest.raises(ValueError, match="uniforms must be"):
         fuser.sample_counts(a, 20, uniforms=u[:, :10])
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.5, 1.0])
+def test_the_cluster_resampler_equals_weighted_stats_of_the_scene_weights(alpha):
+    """ClusterResampler (values sorted once, only the top of the order, no [b, n] weights) gives
+    the weighted mean and weighted_cvar of the explicit scene weights of the same resamples:
+    ties, clusters of very different sizes, resamples that drop the clusters of the largest
+    values (so the tail reaches deep into the order and the window must widen)."""
+    from mpf_train.metrics import ClusterResampler, cluster_bootstrap_counts
+
+    rng = np.random.default_rng(3)
+    sizes = np.r_[1, 2, 400, rng.integers(1, 40, size=30)]
+    codes = np.repeat(np.arange(len(sizes)), sizes)
+    x = np.round(rng.gamma(2.0, 1.0, size=len(codes)), 1)  # rounded: many ties
+    x[codes == 2] += 50.0  # one big cluster holds the largest values
+    C = len(sizes)
+    counts = cluster_bootstrap_counts(C, 40, np.random.default_rng(5))
+    counts[0, 2] = 0.0  # a resample without the big cluster
+    counts[1] = 0.0
+    counts[1, 2] = 1.0  # a resample of the big cluster alone
+    weights = counts[:, codes]
+    mean, cvar_ = ClusterResampler(x, codes, C).stats(counts, alpha)
+    ref = weighted_stats({"r": {"m": x}}, weights, alpha)["r"]["m"]
+    np.testing.assert_allclose(mean, ref["mean"], rtol=1e-12)
+    np.testing.assert_allclose(cvar_, ref["cvar"], rtol=1e-12)
+    again = cluster_bootstrap_weights(codes, C, 40, np.random.default_rng(5))
+    np.testing.assert_array_equal(again[2:], weights[2:])  # the same draws from the same generator
