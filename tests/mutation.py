@@ -37,8 +37,8 @@ EQUIVALENT = ROOT / "tests" / "mutation_equivalent"  # <key>.txt per module
 MODULES: dict[str, tuple[str, list[str], list[str] | None]] = {
     "fusion": ("models/fusion.py", ["tests/test_fusion.py", "tests/test_fusion_reference.py", "tests/test_properties.py",
                                     "tests/test_module.py", "tests/test_log_prob.py", "tests/test_fusion_mutants.py"], None),
-    "metrics": ("mpf_train/metrics.py", ["tests/test_metrics.py", "tests/test_metrics_mutants.py", "tests/test_module.py"],
-                None),
+    "metrics": ("mpf_train/metrics.py", ["tests/test_metrics.py", "tests/test_metrics_mutants.py", "tests/test_module.py",
+                                         "tests/test_intervals.py"], None),
     "density": ("models/density.py", ["tests/test_log_prob.py", "tests/test_fusion.py", "tests/test_fusion_reference.py",
                                       "tests/test_trajectron.py", "tests/test_constant_velocity.py",
                                       "tests/test_density_mutants.py"], None),

@@ -76,8 +76,22 @@ def test_cluster_codes_name_each_recording_and_agent_once():
     codes = cluster_codes(rec, agent)
     assert len(np.unique(codes)) == 5
     assert codes[0] == codes[1] and len({codes[1], codes[2], codes[3], codes[4], codes[5]}) == 5
-    with pytest.raises(ValueError, match="at least one key"):
+    with pytest.raises(ValueError, match=r"^cluster_codes: give at least one key array$"):
         cluster_codes()
+
+
+def test_cluster_codes_of_one_scene_of_none_and_of_two_dimensional_keys():
+    """Codes are int64 ``[n]`` for any key shape (keys are flattened first), one scene is one
+    cluster, no scene gives an empty int64 array."""
+    one = cluster_codes(np.array([3]), np.array([9]))
+    assert one.tolist() == [0] and one.dtype == np.int64
+    none = cluster_codes(np.zeros(0, dtype=np.int32))
+    assert none.shape == (0,) and none.dtype == np.int64
+    rec = np.array([[0, 0, 1], [1, 2, 2]], dtype=np.int32)
+    agent = np.array([[4, 4, 4], [5, 5, 6]], dtype=np.int32)
+    codes = cluster_codes(rec, agent)
+    assert codes.shape == (6,) and codes.dtype == np.int64
+    assert codes.tolist() == [0, 0, 1, 2, 3, 4]  # (0,4) (0,4) (1,4) (1,5) (2,5) (2,6), in sorted key order
 
 
 def test_weighted_cvar_of_integer_weights_is_the_cvar_of_the_repeated_values():
@@ -246,3 +260,171 @@ def test_the_cluster_resampler_equals_weighted_stats_of_the_scene_weights(alpha)
     np.testing.assert_allclose(cvar_, ref["cvar"], rtol=1e-12)
     again = cluster_bootstrap_weights(codes, C, 40, np.random.default_rng(5))
     np.testing.assert_array_equal(again[2:], weights[2:])  # the same draws from the same generator
+
+
+def test_mdb_of_against_the_definition():
+    """MDB (%) of each row: the mean over the 8 (statistic, metric) columns of the row's excess
+    over the best row of that column, in percent of the best (by hand for two rows)."""
+    stats = {r: {m: {"mean": np.array([1.0 + i]), "cvar": np.array([2.0 * (1.0 + i)])} for m in SCENE_METRICS}
+             for i, r in enumerate(["a", "b"])}
+    stats["b"]["ade"]["mean"] = np.array([0.5])  # b is best in one column
+    out = mdb_of(stats, ["a", "b"])
+    # a: one column 100 % above b (1.0 vs 0.5), 7 columns at the best: 100 / 8
+    # b: 7 columns 100 % above a, one at the best: 700 / 8
+    np.testing.assert_allclose(out["a"], [100.0 / 8])
+    np.testing.assert_allclose(out["b"], [700.0 / 8])
+
+
+def _two_rows(C: int, m: int = 4):
+    rng = np.random.default_rng(11)
+    codes, base = _values(rng, C=C, m=m)
+    return codes, {"a": base, "b": {k: v * 1.1 for k, v in base.items()}}
+
+
+def test_clustered_paired_bootstrap_defaults_alpha_and_degenerate_resamples():
+    """The defaults (1,000 resamples, seed 0) are what an explicit call with them gives; alpha
+    reaches the point estimate (CVaR at alpha = 0.5 by hand); one cluster or a single resample
+    gives no interval (NaN), two clusters and two resamples do."""
+    codes, values = _two_rows(C=12)
+    d = {"cvar": lambda s: s["b"]["ade"]["cvar"] - s["a"]["ade"]["cvar"]}
+    default = clustered_paired_bootstrap(values, codes, d)["cvar"]
+    explicit = clustered_paired_bootstrap(values, codes, d, alpha=0.1, num_bootstrap=1000, seed=0)["cvar"]
+    assert default == explicit and default["num_bootstrap"] == 1000
+    half = clustered_paired_bootstrap(values, codes, d, alpha=0.5, num_bootstrap=2)["cvar"]
+    ref = cvar(values["b"]["ade"], 0.5) - cvar(values["a"]["ade"], 0.5)
+    assert half["difference"] == pytest.approx(ref, rel=1e-12)
+    assert ref != pytest.approx(cvar(values["b"]["ade"], 0.1) - cvar(values["a"]["ade"], 0.1), rel=1e-3)
+    one_codes, one_values = _two_rows(C=1, m=8)
+    lone = clustered_paired_bootstrap(one_values, one_codes, d, num_bootstrap=20)["cvar"]
+    assert math.isnan(lone["ci_low"]) and math.isnan(lone["ci_high"]) and lone["clusters"] == 1
+    two_codes, two_values = _two_rows(C=2, m=8)
+    pair = clustered_paired_bootstrap(two_values, two_codes, d, num_bootstrap=20)["cvar"]
+    assert np.isfinite([pair["ci_low"], pair["ci_high"]]).all()
+    single = clustered_paired_bootstrap(values, codes, d, num_bootstrap=1)["cvar"]
+    assert math.isnan(single["ci_low"]) and math.isnan(single["fraction_below_zero"])
+    twice = clustered_paired_bootstrap(values, codes, d, num_bootstrap=2)["cvar"]
+    assert np.isfinite([twice["ci_low"], twice["ci_high"]]).all()
+
+
+def test_weighted_cvar_default_alpha_range_leading_dims_unsigned_values_and_zero_mass():
+    """The default alpha is 0.1; alpha above 1 is refused; weights with two leading dims
+    ``[a, b, n]`` give each row's CVaR (the sums run over the last axis); unsigned values are
+    ordered as numbers (not by their wrapped negation); a row of zero weights is NaN without
+    a warning."""
+    import warnings
+
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=30)
+    w = rng.integers(0, 3, size=(2, 3, 30)).astype(np.float64)
+    assert weighted_cvar(x, w[0, :1]) == pytest.approx(cvar(np.repeat(x, w[0, 0].astype(int)), 0.1), rel=1e-12)
+    with pytest.raises(ValueError, match="alpha must be in"):
+        weighted_cvar(x, w, 1.5)
+    got = weighted_cvar(x, w, 0.25)
+    assert got.shape == (2, 3)
+    for a in range(2):
+        for b in range(3):
+            assert got[a, b] == pytest.approx(cvar(np.repeat(x, w[a, b].astype(int)), 0.25), rel=1e-12)
+    u = np.array([3, 250, 7, 0, 128], dtype=np.uint8)
+    assert weighted_cvar(u, np.ones(5), 0.2) == pytest.approx(250.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        zero = weighted_cvar(x, np.zeros((1, 30)), 0.1)
+    assert np.isnan(zero).all()
+
+
+def test_weighted_stats_of_weights_with_two_leading_dims():
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=20)
+    w = rng.integers(0, 3, size=(2, 4, 20)).astype(np.float64)
+    stats = weighted_stats({"r": {"m": x}}, w, 0.3)["r"]["m"]
+    assert stats["mean"].shape == (2, 4)
+    for a in range(2):
+        for b in range(4):
+            rep = np.repeat(x, w[a, b].astype(int))
+            assert stats["mean"][a, b] == pytest.approx(rep.mean(), rel=1e-12)
+            assert stats["cvar"][a, b] == pytest.approx(cvar(rep, 0.3), rel=1e-12)
+
+
+def test_paired_mdb_difference_with_clusters_uses_its_seed():
+    """The clustered paired MDB difference is the clustered paired bootstrap of that difference
+    with the same seed, and reproducible."""
+    from mpf_train.metrics import paired_mdb_difference
+
+    codes, values = _two_rows(C=15)
+    rows = list(values)
+    a = paired_mdb_difference(values, "b", "a", num_bootstrap=40, seed=3, clusters=codes)
+    again = paired_mdb_difference(values, "b", "a", num_bootstrap=40, seed=3, clusters=codes)
+    ref = clustered_paired_bootstrap(values, codes, {"d": lambda s: mdb_of(s, rows)["b"] - mdb_of(s, rows)["a"]},
+                                     num_bootstrap=40, seed=3)["d"]
+    assert a == again == ref
+    other = paired_mdb_difference(values, "b", "a", num_bootstrap=40, seed=4, clusters=codes)
+    assert other["ci_low"] != a["ci_low"]
+
+
+def test_clustered_summary_against_an_explicit_loop_over_resampled_agents():
+    """summarise(..., clusters=): the mean's half-width is 1.96 cluster-robust SEs, CVaR's
+    1.96 sample SDs (ddof 1) of the CVaRs of exactly ``num_bootstrap`` resamples drawn in chunks
+    from ``default_rng(seed)`` (a loop gathering the drawn agents' scenes here; 37 resamples in
+    chunks of 10), at the given alpha; ``n`` and ``clusters`` reported; the same again for the
+    same seed, not for another."""
+    rng = np.random.default_rng(4)
+    C, m = 9, 6
+    codes = np.repeat(np.arange(C), m)
+    x = rng.gamma(2.0, 1.0, size=C * m)
+    out = summarise(x, alpha=0.3, num_bootstrap=37, seed=6, chunk=10, clusters=codes)
+    draw = np.random.default_rng(6)
+    boot = []
+    for start in range(0, 37, 10):
+        for d in draw.integers(0, C, size=(min(10, 37 - start), C)):
+            boot.append(cvar(np.concatenate([x[codes == c] for c in d]), 0.3))
+    assert len(boot) == 37
+    assert out["cvar_ci"] == pytest.approx(1.96 * np.std(boot, ddof=1), rel=1e-9)
+    assert out["cvar"] == pytest.approx(cvar(x, 0.3), rel=1e-12) and out["mean"] == pytest.approx(x.mean(), rel=1e-12)
+    assert out["mean_ci"] == pytest.approx(1.96 * cluster_robust_se(x, codes, C), rel=1e-12)
+    assert out["n"] == C * m and out["clusters"] == C
+    assert summarise(x, alpha=0.3, num_bootstrap=37, seed=6, chunk=10, clusters=codes) == out
+    assert summarise(x, alpha=0.3, num_bootstrap=37, seed=7, chunk=10, clusters=codes)["cvar_ci"] != out["cvar_ci"]
+
+
+def test_clustered_summary_of_no_scene_one_cluster_and_one_resample():
+    empty = summarise(np.zeros(0), clusters=np.zeros(0, dtype=np.int64))
+    assert set(empty) == {"mean", "mean_ci", "cvar", "cvar_ci", "n", "clusters"}
+    assert empty["n"] == 0 and empty["clusters"] == 0
+    assert all(math.isnan(empty[k]) for k in ("mean", "mean_ci", "cvar", "cvar_ci"))
+    x = np.arange(12, dtype=np.float64)
+    lone = summarise(x, num_bootstrap=50, clusters=np.zeros(12, dtype=np.int64))
+    assert math.isnan(lone["cvar_ci"]) and math.isnan(lone["mean_ci"]) and lone["clusters"] == 1
+    two = summarise(x, num_bootstrap=50, clusters=np.repeat([0, 1], 6))
+    assert np.isfinite([two["cvar_ci"], two["mean_ci"]]).all()
+    codes = np.repeat(np.arange(4), 3)
+    single = summarise(x, num_bootstrap=1, clusters=codes)
+    assert math.isnan(single["cvar_ci"]) and isinstance(single["cvar_ci"], float)
+    assert np.isfinite(summarise(x, num_bootstrap=2, clusters=codes)["cvar_ci"])
+
+
+def test_cluster_robust_se_of_two_clusters_and_dense_codes_of_any_shape():
+    from mpf_train.metrics import _dense_codes
+
+    x = np.array([1.0, 2.0, 4.0, 7.0])
+    se = cluster_robust_se(x, np.array([0, 0, 1, 1]), 2)
+    # cluster residual sums: (1 + 2) - 2 * 3.5 = -4 and (4 + 7) - 7 = 4; sqrt(2 / 1 * 32) / 4
+    assert se == pytest.approx(math.sqrt(2.0 * 32.0) / 4.0, rel=1e-12)
+    codes, C = _dense_codes(np.array([[7, 3], [3, 9]]))
+    assert codes.shape == (4,) and codes.tolist() == [1, 0, 0, 2] and C == 3
+
+
+def test_the_cluster_resampler_with_empty_clusters_unsigned_values_and_fractional_counts():
+    """Codes need not be dense (a cluster without scenes weighs nothing), unsigned values are
+    ordered as numbers, and counts that are not whole numbers are refused by name."""
+    from mpf_train.metrics import ClusterResampler
+
+    x = np.array([5, 200, 9, 1], dtype=np.uint8)
+    codes = np.array([0, 0, 2, 2])  # cluster 1 and 3 hold no scene
+    counts = np.array([[1.0, 3.0, 1.0, 2.0], [2.0, 0.0, 0.0, 1.0]])
+    mean, cv = ClusterResampler(x, codes, 4).stats(counts, 0.25)
+    ref = weighted_stats({"r": {"m": x.astype(np.float64)}}, counts[:, codes], 0.25)["r"]["m"]
+    np.testing.assert_allclose(mean, ref["mean"], rtol=1e-12)
+    np.testing.assert_allclose(cv, ref["cvar"], rtol=1e-12)
+    assert cv[1] == pytest.approx(200.0)
+    with pytest.raises(ValueError, match=r"^ClusterResampler\.stats: counts must be whole numbers \(cluster_bootstrap_counts\)$"):
+        ClusterResampler(x, codes, 4).stats(counts * 0.5, 0.25)
