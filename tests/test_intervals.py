@@ -428,3 +428,37 @@ def test_the_cluster_resampler_with_empty_clusters_unsigned_values_and_fractiona
     assert cv[1] == pytest.approx(200.0)
     with pytest.raises(ValueError, match=r"^ClusterResampler\.stats: counts must be whole numbers \(cluster_bootstrap_counts\)$"):
         ClusterResampler(x, codes, 4).stats(counts * 0.5, 0.25)
+
+
+def test_clustered_summary_of_one_scene_and_mismatched_codes():
+    one = summarise(np.array([2.5]), clusters=np.array([4]))
+    assert one["mean"] == 2.5 and one["cvar"] == 2.5 and one["n"] == 1 and one["clusters"] == 1
+    with pytest.raises(ValueError, match=r"^summarise: 2 cluster codes for 3 values$"):
+        summarise(np.ones(3), clusters=np.array([0, 1]))
+
+
+def test_fraction_below_zero_counts_strictly_negative_differences():
+    """A difference that is exactly 0 in every resample is never below zero; a small positive
+    one (between 0 and 1) neither."""
+    codes, values = _two_rows(C=8)
+    same = clustered_paired_bootstrap(values, codes, {"z": lambda s: s["a"]["ade"]["mean"] - s["a"]["ade"]["mean"]},
+                                      num_bootstrap=20)["z"]
+    assert same["difference"] == 0.0 and same["fraction_below_zero"] == 0.0
+    small = clustered_paired_bootstrap(values, codes, {"p": lambda s: s["b"]["ade"]["mean"] - s["a"]["ade"]["mean"]},
+                                       num_bootstrap=20)["p"]
+    assert 0.0 < small["ci_low"] and small["ci_high"] < 1.0 and small["fraction_below_zero"] == 0.0
+
+
+def test_a_resample_of_empty_clusters_only_is_nan_without_a_warning():
+    import warnings
+
+    from mpf_train.metrics import ClusterResampler
+
+    x = np.array([1.0, 3.0, 2.0])
+    codes = np.array([0, 0, 2])  # cluster 1 holds no scene
+    counts = np.array([[0.0, 3.0, 0.0], [1.0, 0.0, 1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mean, cv = ClusterResampler(x, codes, 3).stats(counts, 0.5)
+    assert np.isnan(mean[0]) and np.isnan(cv[0])
+    assert mean[1] == pytest.approx(2.0) and cv[1] == pytest.approx((3.0 + 0.5 * 2.0) / 1.5)  # mass 1.5 of {3, 2, 1}: 3 and half of 2
