@@ -397,7 +397,11 @@ def test_clustered_summary_of_no_scene_one_cluster_and_one_resample():
     two = summarise(x, num_bootstrap=50, clusters=np.repeat([0, 1], 6))
     assert np.isfinite([two["cvar_ci"], two["mean_ci"]]).all()
     codes = np.repeat(np.arange(4), 3)
-    single = summarise(x, num_bootstrap=1, clusters=codes)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no standard deviation of a single resample is taken
+        single = summarise(x, num_bootstrap=1, clusters=codes)
     assert math.isnan(single["cvar_ci"]) and isinstance(single["cvar_ci"], float)
     assert np.isfinite(summarise(x, num_bootstrap=2, clusters=codes)["cvar_ci"])
 
@@ -418,7 +422,7 @@ def test_the_cluster_resampler_with_empty_clusters_unsigned_values_and_fractiona
     ordered as numbers, and counts that are not whole numbers are refused by name."""
     from mpf_train.metrics import ClusterResampler
 
-    x = np.array([5, 200, 9, 1], dtype=np.uint8)
+    x = np.array([5, 200, 0, 1], dtype=np.uint8)  # -x would wrap 0 to the top
     codes = np.array([0, 0, 2, 2])  # cluster 1 and 3 hold no scene
     counts = np.array([[1.0, 3.0, 1.0, 2.0], [2.0, 0.0, 0.0, 1.0]])
     mean, cv = ClusterResampler(x, codes, 4).stats(counts, 0.25)
