@@ -23,15 +23,17 @@ from mpf_train.report import ROW_LABELS, results_markdown
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
-#: (label, getter) of the figures whose spread over training seeds is reported
+#: (label, getter, depends on the fuser) of the figures whose spread over training seeds is
+#: reported (a predictor's own row is the same under either fuser setting: shown once)
 SPREAD_FIGURES = [
-    ("MPF mean ADE (m)", lambda r: r["table"]["mpf"]["ade"]["mean"]),
-    ("MPF mean minADE (m)", lambda r: r["table"]["mpf"]["min_ade"]["mean"]),
-    ("learned mean minADE (m)", lambda r: r["table"]["learned"]["min_ade"]["mean"]),
-    ("RH mean minADE (m)", lambda r: r["table"]["rh"]["min_ade"]["mean"]),
-    ("MDB paper 3, MPF (%)", lambda r: r["mdb"]["paper"]["mpf"]),
-    ("MDB all rows, MPF (%)", lambda r: r["mdb"]["all"]["mpf"]),
-    ("MDB all rows, static (%)", lambda r: r["mdb"]["all"]["static"]),
+    ("learned mean ADE (m)", lambda r: r["table"]["learned"]["ade"]["mean"], False),
+    ("learned mean minADE (m)", lambda r: r["table"]["learned"]["min_ade"]["mean"], False),
+    ("RH mean minADE (m)", lambda r: r["table"]["rh"]["min_ade"]["mean"], False),
+    ("MPF mean ADE (m)", lambda r: r["table"]["mpf"]["ade"]["mean"], True),
+    ("MPF mean minADE (m)", lambda r: r["table"]["mpf"]["min_ade"]["mean"], True),
+    ("MDB paper 3, MPF (%)", lambda r: r["mdb"]["paper"]["mpf"], True),
+    ("MDB all rows, MPF (%)", lambda r: r["mdb"]["all"]["mpf"], True),
+    ("MPF minus static, MDB all rows (points)", lambda r: r["paired"]["mpf_minus_static_mdb_all"]["difference"], True),
 ]
 
 
@@ -65,14 +67,14 @@ def spread_markdown(runs: list[dict]) -> str:
              "predictor and chooses its own fuser on val):", ""]
     header = ["Figure", "Settings"] + [f"seed {r['seed']}" for r in runs] + ["mean ± sd", "range"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for label, get in SPREAD_FIGURES:
-        for which in ("paper", "chosen"):
+    for label, get, fused in SPREAD_FIGURES:
+        for which in ("paper", "chosen") if fused else ("paper",):
             got = [get(r[which]) for r in runs if which in r]
             if len(got) != len(runs):
                 continue
             s = spread(got)
-            lines.append("| " + " | ".join([label, which] + [f"{g:.3f}" for g in got]
-                                           + [f"{s['mean']:.3f} ± {s['std']:.3f}", f"{s['min']:.3f}-{s['max']:.3f}"]) + " |")
+            lines.append("| " + " | ".join([label, which if fused else "-"] + [f"{g:.3f}" for g in got]
+                                           + [f"{s['mean']:.3f} ± {s['std']:.3f}", f"{s['min']:.3f} to {s['max']:.3f}"]) + " |")
     chosen = [r.get("selection", {}).get("setting") for r in runs]
     if all(chosen):
         lines += ["", "Chosen on val: " + "; ".join(f"seed {r['seed']}: {_setting(c)}" for r, c in zip(runs, chosen)) + "."]

@@ -19,6 +19,7 @@ def _results(mpf_ade: float, mdb_mpf: float) -> dict:
     table = {r: {m: dict(stat) for m in ("ade", "fde", "min_ade", "min_fde")} for r in rows}
     table["mpf"]["ade"]["mean"] = mpf_ade
     return {"rows": rows, "table": table, "num_scenes": 10, "num_episodes": 2, "interval": "test", "belief": {}, "cvar_alpha": 0.1,
+            "paired": {"mpf_minus_static_mdb_all": {"difference": -0.5, "ci_low": -0.7, "ci_high": -0.2, "num_bootstrap": 10}},
             "mdb": {"paper": {"learned": 3.0, "rh": 2.0, "mpf": mdb_mpf}, "all": {r: 4.0 for r in rows} | {"mpf": mdb_mpf + 1}}}
 
 
@@ -45,7 +46,7 @@ def test_spread_of_the_seed_runs_against_numpy(tmp_path):
     assert (s["min"], s["max"]) == (2.1, 2.4)
     text = rr.spread_markdown(runs)
     line = next(row for row in text.splitlines() if row.startswith("| MPF mean ADE (m) | paper"))
-    assert "2.100 | 2.400 | 2.200" in line and f"{np.mean(ades):.3f} ± {np.std(ades, ddof=1):.3f}" in line and "2.100-2.400" in line
+    assert "2.100 | 2.400 | 2.200" in line and f"{np.mean(ades):.3f} ± {np.std(ades, ddof=1):.3f}" in line and "2.100 to 2.400" in line
     chosen = next(row for row in text.splitlines() if row.startswith("| MPF mean ADE (m) | chosen"))
     assert "2.000 | 2.300 | 2.100" in chosen
 
