@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_train.atomic import write_text_atomic
-from mpf_train.report import ROW_LABELS, results_markdown
+from mpf_train.report import results_markdown
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 
@@ -153,7 +153,7 @@ def _seed_of(run: Path) -> int:
     return int(OmegaConf.load(cfg).seed)
 
 
+__all__ = ["results_block", "replace_block", "spread", "spread_markdown", "load_run"]
+
 if __name__ == "__main__":
     main()
-
-__all__ = ["results_block", "replace_block", "spread", "spread_markdown", "load_run", "ROW_LABELS"]
