@@ -35,3 +35,4 @@ evaluation:
   cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
   num_bootstrap: 1000   # resamples of the agent tracks for the CVaR and paired intervals
   prediction_cache: null  # a folder: evaluate reads the predictors' samples from there (one pass makes them; mpf_train/prediction_cache.py)
+  figures: true         # evaluate: write the figures (violins, learned-vs-RH scatter, beliefs, scene plots); sweeps turn them off

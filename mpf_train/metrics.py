@@ -332,6 +332,43 @@ def mdb_of(stats: dict[str, dict[str, dict[str, np.ndarray]]], rows: list[str]) 
     return {r: rel[i].mean(0) for i, r in enumerate(rows)}
 
 
+def clustered_bootstrap_draws(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray,
+                              statistics: dict[str, "callable"], alpha: float = 0.1, num_bootstrap: int = 1000,
+                              seed: int = 0, chunk: int = 25) -> dict:
+    """The resampled values behind :func:`clustered_paired_bootstrap`: ``statistics[name](stats)``
+    on all scenes (``point[name]``, a float) and under each of ``num_bootstrap`` resamples of
+    whole clusters (``draws[name]``, ``[num_bootstrap]``; empty when there are fewer than two
+    clusters or resamples), every resample drawing the same clusters for every row (counts from
+    :func:`cluster_bootstrap_counts` in chunks of ``chunk`` from ``default_rng(seed)``). Scenes
+    with a non-finite value in any row or metric are dropped for every row; ``clusters`` and
+    ``scenes`` say how many are left. One pass gives every statistic of a table the same
+    resamples (:func:`mpf_train.report.evaluation_results`)."""
+    arrays = {r: {m: np.asarray(x, dtype=np.float64) for m, x in ms.items()} for r, ms in values.items()}
+    n = len(np.asarray(clusters))
+    keep = np.ones(n, dtype=bool)
+    for ms in arrays.values():
+        for x in ms.values():
+            if len(x) != n:
+                raise ValueError(f"clustered_paired_bootstrap: {len(x)} values for {n} cluster codes")
+            keep &= np.isfinite(x)
+    arrays = {r: {m: x[keep] for m, x in ms.items()} for r, ms in arrays.items()}
+    codes, C = _dense_codes(np.asarray(clusters)[keep])
+    full = weighted_stats(arrays, np.ones((1, int(keep.sum()))), alpha)
+    point = {name: float(np.asarray(fn(full))[0]) for name, fn in statistics.items()}
+    boot: dict[str, list[np.ndarray]] = {name: [] for name in statistics}
+    if C > 1 and num_bootstrap > 1:
+        rng = np.random.default_rng(seed)
+        resamplers = {r: {m: ClusterResampler(x, codes, C) for m, x in ms.items()} for r, ms in arrays.items()}
+        for start in range(0, num_bootstrap, chunk):
+            counts = cluster_bootstrap_counts(C, min(chunk, num_bootstrap - start), rng)
+            stats = {r: {m: dict(zip(("mean", "cvar"), rs.stats(counts, alpha))) for m, rs in ms.items()}
+                     for r, ms in resamplers.items()}
+            for name, fn in statistics.items():
+                boot[name].append(np.asarray(fn(stats), dtype=np.float64))
+    draws = {name: np.concatenate(b) if b else np.zeros(0) for name, b in boot.items()}
+    return {"point": point, "draws": draws, "clusters": C, "scenes": int(keep.sum())}
+
+
 def clustered_paired_bootstrap(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray,
                                statistics: dict[str, "callable"], alpha: float = 0.1, num_bootstrap: int = 1000,
                                seed: int = 0, chunk: int = 25) -> dict[str, dict[str, float]]:
@@ -345,37 +382,24 @@ def clustered_paired_bootstrap(values: dict[str, dict[str, np.ndarray]], cluster
     s["learned"]["min_ade"]["mean"]``). Scenes with a non-finite value in any row or metric are
     dropped for every row (``scenes`` reports how many are left). Returns per name
     ``difference`` (on all scenes), ``ci_low``, ``ci_high``, ``fraction_below_zero``,
-    ``num_bootstrap``, ``clusters``, ``scenes``."""
-    arrays = {r: {m: np.asarray(x, dtype=np.float64) for m, x in ms.items()} for r, ms in values.items()}
-    n = len(np.asarray(clusters))
-    keep = np.ones(n, dtype=bool)
-    for ms in arrays.values():
-        for x in ms.values():
-            if len(x) != n:
-                raise ValueError(f"clustered_paired_bootstrap: {len(x)} values for {n} cluster codes")
-            keep &= np.isfinite(x)
-    arrays = {r: {m: x[keep] for m, x in ms.items()} for r, ms in arrays.items()}
-    codes, C = _dense_codes(np.asarray(clusters)[keep])
-    full = weighted_stats(arrays, np.ones((1, int(keep.sum()))), alpha)
-    out = {name: {"difference": float(np.asarray(fn(full))[0])} for name, fn in statistics.items()}
-    boot: dict[str, list[np.ndarray]] = {name: [] for name in statistics}
-    if C > 1 and num_bootstrap > 1:
-        rng = np.random.default_rng(seed)
-        resamplers = {r: {m: ClusterResampler(x, codes, C) for m, x in ms.items()} for r, ms in arrays.items()}
-        for start in range(0, num_bootstrap, chunk):
-            counts = cluster_bootstrap_counts(C, min(chunk, num_bootstrap - start), rng)
-            stats = {r: {m: dict(zip(("mean", "cvar"), rs.stats(counts, alpha))) for m, rs in ms.items()}
-                     for r, ms in resamplers.items()}
-            for name, fn in statistics.items():
-                boot[name].append(np.asarray(fn(stats), dtype=np.float64))
-    for name in statistics:
-        if boot[name]:
-            b = np.concatenate(boot[name])
-            lo, hi = np.quantile(b, [0.025, 0.975])
-            out[name].update(ci_low=float(lo), ci_high=float(hi), fraction_below_zero=float(np.mean(b < 0)))
-        else:
-            out[name].update(ci_low=math.nan, ci_high=math.nan, fraction_below_zero=math.nan)
-        out[name].update(num_bootstrap=int(num_bootstrap), clusters=C, scenes=int(keep.sum()))
+    ``num_bootstrap``, ``clusters``, ``scenes`` (:func:`paired_interval` of
+    :func:`clustered_bootstrap_draws`)."""
+    res = clustered_bootstrap_draws(values, clusters, statistics, alpha, num_bootstrap, seed, chunk)
+    return {name: paired_interval(res, name, num_bootstrap) for name in statistics}
+
+
+def paired_interval(draws: dict, name: str, num_bootstrap: int) -> dict[str, float]:
+    """``difference``, the 95 % percentile interval ``ci_low`` / ``ci_high``,
+    ``fraction_below_zero``, ``num_bootstrap``, ``clusters`` and ``scenes`` of statistic
+    ``name`` of :func:`clustered_bootstrap_draws`' output (NaN interval without resamples)."""
+    out = {"difference": draws["point"][name]}
+    b = draws["draws"][name]
+    if len(b):
+        lo, hi = np.quantile(b, [0.025, 0.975])
+        out.update(ci_low=float(lo), ci_high=float(hi), fraction_below_zero=float(np.mean(b < 0)))
+    else:
+        out.update(ci_low=math.nan, ci_high=math.nan, fraction_below_zero=math.nan)
+    out.update(num_bootstrap=int(num_bootstrap), clusters=draws["clusters"], scenes=draws["scenes"])
     return out
 
 
@@ -414,4 +438,5 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",
            "mdb_columns", "paired_mdb_difference", "SCENE_METRICS", "METRIC_LABELS", "cluster_codes",
            "cluster_bootstrap_weights", "weighted_cvar", "cluster_robust_se", "weighted_stats", "mdb_of",
-           "clustered_paired_bootstrap", "cluster_bootstrap_counts", "ClusterResampler"]
+           "clustered_paired_bootstrap", "cluster_bootstrap_counts", "ClusterResampler", "clustered_bootstrap_draws",
+           "paired_interval"]

@@ -55,7 +55,7 @@ def plot_predictions(batch: AgentBatch, prediction: Prediction, source=None, sou
 
 
 def plot_violins(scenes: dict[str, np.ndarray], rows: list[str], labels: dict[str, str] | None = None,
-                 max_points: int = 20000, seed: int = 0) -> Figure:
+                 max_points: int = 5000, seed: int = 0) -> Figure:
     """Violin plots of the four per-scene metrics (m) of every predictor in ``rows``
     (``scenes["<row>/<metric>"]``); at most ``max_points`` scenes (a seeded subset) per violin."""
     labels = labels or {}

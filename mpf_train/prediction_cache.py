@@ -160,6 +160,34 @@ def load(path: str | Path) -> PredictionCache:
     return PredictionCache(arrays, {k: v for k, v in meta.items() if k != "files"})
 
 
+_OPEN: dict = {}  # the cache opened last in this process: {"key": (path, fingerprint), "cache": PredictionCache}
+
+
+def _fingerprint(path: Path) -> tuple:
+    st = (path / "meta.json").stat()
+    return (st.st_ino, st.st_mtime_ns, st.st_size)
+
+
+def open_cached(path: str | Path) -> PredictionCache:
+    """:func:`load`, keeping the cache opened last in this process (with its :attr:`PredictionCache.memo`)
+    for the next call on the same folder: the jobs of a multirun run in one process, so the
+    second and later jobs of a sweep neither read the arrays again nor recompute what no fuser
+    setting changes. A published cache folder is never written again (a rebuild removes and
+    republishes it: another ``meta.json``), so the folder and its ``meta.json``'s inode, time and
+    size identify the arrays; one cache is kept (the last one), so memory stays one cache's."""
+    path = Path(path).resolve()
+    key = (str(path), _fingerprint(path))
+    if _OPEN.get("key") != key:
+        _OPEN.clear()  # free the previous cache before reading the next one
+        _OPEN.update(key=key, cache=load(path))
+    return _OPEN["cache"]
+
+
+def forget_open() -> None:
+    """Drop the cache :func:`open_cached` keeps."""
+    _OPEN.clear()
+
+
 # ---------------------------------------------------------------------- evaluation
 @dataclass
 class _Steps:

@@ -1,6 +1,7 @@
 """Tables and figures: the dataset statistics (like the paper's Table 2) and a scene plot."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -170,12 +171,34 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
     their 95 % half-widths (:func:`mpf_train.metrics.summarise`, resampling whole agent tracks:
     :func:`scene_clusters`), MDB over the paper's three rows and over all rows, the paired
     differences behind the paper's claims (:func:`paper_claims`) and the distribution of MPF's
-    belief."""
+    belief.
+
+    With agent tracks and every value finite, the CVaR intervals, MPF minus the static mixture
+    and the claims come from one clustered bootstrap (:func:`table_and_claims`): the same
+    resamples, so the same numbers, as one :func:`~mpf_train.metrics.summarise` per cell plus
+    :func:`~mpf_train.metrics.paired_mdb_difference` plus :func:`paper_claims`, at a third of
+    the cost (tests/test_intervals.py); otherwise those run one by one, each dropping its own
+    non-finite scenes."""
     from mpf_train.metrics import SCENE_METRICS, mean_difference_from_best, summarise
 
     clusters = scene_clusters(scenes)
-    table = {row: {m: summarise(scenes[f"{row}/{m}"], alpha, num_bootstrap, seed, clusters=clusters) for m in SCENE_METRICS}
-             for row in rows}
+    values = {r: {m: np.asarray(scenes[f"{r}/{m}"], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
+    all_finite = all(bool(np.isfinite(x).all()) for ms in values.values() for x in ms.values())
+    paired, claims = {}, []
+    if clusters is not None and all_finite:
+        table, paired, claims = table_and_claims(values, clusters, rows, alpha, num_bootstrap, seed)
+    else:
+        table = {row: {m: summarise(values[row][m], alpha, num_bootstrap, seed, clusters=clusters) for m in SCENE_METRICS}
+                 for row in rows}
+        if "mpf" in rows and "static" in rows:
+            from mpf_train.metrics import paired_mdb_difference
+
+            paired["mpf_minus_static_mdb_all"] = paired_mdb_difference(values, "mpf", "static", alpha,
+                                                                      num_bootstrap, seed, clusters=clusters)
+        if clusters is not None and "mpf" in rows:
+            claim_results = paper_claims(values, clusters, rows, alpha, num_bootstrap, seed)
+            paired.update(claim_results["paired"])
+            claims = claim_results["claims"]
     paper = [r for r in PAPER_ROWS if r in rows]
     mdb = {"all": mean_difference_from_best(table, rows)}
     if len(paper) == len(PAPER_ROWS):  # the paper's comparison: learned, RH and MPF
@@ -190,17 +213,6 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
                             "min": float(b.min()), "max": float(b.max()),
                             "mean_episode_range": per_episode}
     episodes = int(len(np.unique(scenes["episode"]))) if len(scenes.get("episode", [])) else 0
-    paired, claims = {}, []
-    values = {r: {m: np.asarray(scenes[f"{r}/{m}"], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
-    if "mpf" in rows and "static" in rows:
-        from mpf_train.metrics import paired_mdb_difference
-
-        paired["mpf_minus_static_mdb_all"] = paired_mdb_difference(values, "mpf", "static", alpha,
-                                                                  num_bootstrap, seed, clusters=clusters)
-    if clusters is not None and "mpf" in rows:
-        claim_results = paper_claims(values, clusters, rows, alpha, num_bootstrap, seed)
-        paired.update(claim_results["paired"])
-        claims = claim_results["claims"]
     unit = (f"{len(np.unique(clusters)):,} agent tracks" if clusters is not None else "scenes")
     return {"table": table, "mdb": mdb, "belief": belief, "rows": rows, "fused": fused, "paired": paired, "claims": claims,
             "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
@@ -209,6 +221,34 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
             "interval": (f"95 %: mean +- 1.96 cluster-robust SE; CVaR +- 1.96 bootstrap SE; paired differences: percentile "
                          f"intervals; {num_bootstrap} resamples of the {unit}" if clusters is not None else
                          f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)")}
+
+
+def table_and_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray, rows: list[str],
+                     alpha: float = 0.1, num_bootstrap: int = 1000, seed: int = 0) -> tuple[dict, dict, list]:
+    """``(table, paired, claims)`` of :func:`evaluation_results` from one clustered bootstrap
+    (:func:`mpf_train.metrics.clustered_bootstrap_draws`) for per-scene ``values`` that are all
+    finite: each cell is :func:`~mpf_train.metrics.summarise` without resamples (mean, its
+    cluster-robust interval, CVaR) with ``cvar_ci`` = 1.96 x the standard deviation of the
+    cell's CVaR over the shared resamples; ``paired`` and ``claims`` as :func:`paper_claims`,
+    ``paired["mpf_minus_static_mdb_all"]`` as :func:`~mpf_train.metrics.paired_mdb_difference`.
+    With every value finite, ``summarise`` and the paired bootstraps draw these same resamples
+    (one ``default_rng(seed)``, the same clusters), so the numbers are theirs."""
+    from mpf_train.metrics import SCENE_METRICS, clustered_bootstrap_draws, paired_interval, summarise
+
+    table = {r: {m: summarise(values[r][m], alpha, 0, seed, clusters=clusters) for m in SCENE_METRICS} for r in rows}
+    stats, specs = claim_statistics(table, rows) if "mpf" in rows else ({}, [])
+    if "mpf" in rows and "static" in rows:
+        stats.setdefault("mpf_minus_static_mdb_all", _mdb_diff(rows, "mpf", "static"))
+    cells = {f"cvar/{r}/{m}": (lambda s, r=r, m=m: s[r][m]["cvar"]) for r in rows for m in SCENE_METRICS}
+    draws = clustered_bootstrap_draws(values, clusters, {**stats, **cells}, alpha, num_bootstrap, seed)
+    for r in rows:
+        for m in SCENE_METRICS:
+            b = draws["draws"][f"cvar/{r}/{m}"]
+            table[r][m]["cvar_ci"] = 1.96 * float(b.std(ddof=1)) if len(b) > 1 else math.nan
+    paired = {name: paired_interval(draws, name, num_bootstrap) for name in stats}
+    claims = [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
+              for text, key, better, unit in specs]
+    return table, paired, claims
 
 
 def verdict(difference: dict, better: str) -> str:
@@ -222,39 +262,41 @@ def verdict(difference: dict, better: str) -> str:
     return "holds" if lo > 0 else "does not hold" if hi < 0 else "not resolved"
 
 
-def paper_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray, rows: list[str], alpha: float = 0.1,
-                 num_bootstrap: int = 1000, seed: int = 0) -> dict:
-    """The paired differences behind the paper's claims (Section 4: MPF has the lowest MDB; the
-    RH predictor the best mean ADE / FDE; the learned predictor the best minADE / minFDE) and
-    ours (MPF against the static mixture and against every row), all from one clustered paired
-    bootstrap (:func:`mpf_train.metrics.clustered_paired_bootstrap`: the same resampled agent
-    tracks for every row). The other row of an MDB comparison is the best other row on all the
-    scenes. Returns ``paired`` (name -> difference and interval) and ``claims`` (one per
-    claim: text, the difference it rests on, the verdict)."""
-    from mpf_train.metrics import clustered_paired_bootstrap, mdb_of, mean_difference_from_best, summarise, SCENE_METRICS
+def _mdb_diff(group: list[str], a: str, b: str):
+    """MDB over ``group`` of row ``a`` minus row ``b``, as a statistic of resampled stats."""
+    from mpf_train.metrics import mdb_of
 
-    point = {r: {m: {"mean": float(np.nanmean(values[r][m])), "cvar": float(summarise(values[r][m], alpha, 0)["cvar"])}
-                 for m in SCENE_METRICS} for r in rows}
+    def diff(s):
+        mdb = mdb_of(s, group)
+        return mdb[a] - mdb[b]
+
+    return diff
+
+
+def claim_statistics(table: dict, rows: list[str]) -> tuple[dict, list]:
+    """The statistics behind the paper's claims (name -> function of resampled stats, for
+    :func:`mpf_train.metrics.clustered_bootstrap_draws`) and the claims
+    ``(text, name, better, unit)``, given the point ``table[row][metric]["mean" | "cvar"]`` (which
+    picks the best other row of each MDB comparison)."""
+    from mpf_train.metrics import mean_difference_from_best
+
     stats, specs = {}, []
     paper = [r for r in PAPER_ROWS if r in rows]
-
-    def mdb_diff(group: list[str], other: str):
-        return lambda s: mdb_of(s, group)["mpf"] - mdb_of(s, group)[other]
 
     def metric_diff(metric: str, other: str):
         return lambda s: s["mpf"][metric]["mean"] - s[other][metric]["mean"]
 
     if len(paper) == len(PAPER_ROWS):
-        mdb_paper = mean_difference_from_best(point, paper)
+        mdb_paper = mean_difference_from_best(table, paper)
         best_paper = min((r for r in paper if r != "mpf"), key=lambda r: mdb_paper[r])
-        stats[f"mpf_minus_{best_paper}_mdb_paper"] = mdb_diff(paper, best_paper)
+        stats[f"mpf_minus_{best_paper}_mdb_paper"] = _mdb_diff(paper, "mpf", best_paper)
         specs.append((f"MPF has the lowest MDB of the paper's three rows (MPF minus {ROW_LABELS[best_paper]}, the best "
                       "other)", f"mpf_minus_{best_paper}_mdb_paper", "lower", "points"))
     others = [r for r in rows if r != "mpf"]
     if others:
-        mdb_all = mean_difference_from_best(point, rows)
+        mdb_all = mean_difference_from_best(table, rows)
         best_all = min(others, key=lambda r: mdb_all[r])
-        stats[f"mpf_minus_{best_all}_mdb_all"] = mdb_diff(rows, best_all)
+        stats[f"mpf_minus_{best_all}_mdb_all"] = _mdb_diff(rows, "mpf", best_all)
         specs.append((f"MPF has the lowest MDB of all rows (MPF minus {ROW_LABELS.get(best_all, best_all)}, the best other)",
                       f"mpf_minus_{best_all}_mdb_all", "lower", "points"))
     if "rh" in rows:
@@ -266,14 +308,30 @@ def paper_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray,
             stats[f"mpf_minus_learned_{m}"] = metric_diff(m, "learned")
             label = {"min_ade": "minADE", "min_fde": "minFDE"}[m]
             specs.append((f"the learned predictor has a lower mean {label} than MPF", f"mpf_minus_learned_{m}", "higher", "m"))
-    if "static" in rows:
-        stats["mpf_minus_static_mdb_all_claim"] = mdb_diff(rows, "static")
+    if "static" in rows:  # the best other row of all when that is the static mixture: the same statistic
+        stats["mpf_minus_static_mdb_all"] = _mdb_diff(rows, "mpf", "static")
         specs.append(("MPF has a lower MDB (all rows) than the static mixture: the belief update helps",
-                      "mpf_minus_static_mdb_all_claim", "lower", "points"))
+                      "mpf_minus_static_mdb_all", "lower", "points"))
+    return stats, specs
+
+
+def paper_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray, rows: list[str], alpha: float = 0.1,
+                 num_bootstrap: int = 1000, seed: int = 0) -> dict:
+    """The paired differences behind the paper's claims (Section 4: MPF has the lowest MDB; the
+    RH predictor the best mean ADE / FDE; the learned predictor the best minADE / minFDE) and
+    ours (MPF against the static mixture and against every row), all from one clustered paired
+    bootstrap (:func:`mpf_train.metrics.clustered_paired_bootstrap`: the same resampled agent
+    tracks for every row). The other row of an MDB comparison is the best other row on all the
+    scenes. Returns ``paired`` (name -> difference and interval) and ``claims`` (one per
+    claim: text, the difference it rests on, the verdict)."""
+    from mpf_train.metrics import clustered_paired_bootstrap, summarise, SCENE_METRICS
+
+    point = {r: {m: {"mean": float(np.nanmean(values[r][m])), "cvar": float(summarise(values[r][m], alpha, 0)["cvar"])}
+                 for m in SCENE_METRICS} for r in rows}
+    stats, specs = claim_statistics(point, rows)
     paired = clustered_paired_bootstrap(values, clusters, stats, alpha, num_bootstrap, seed)
     claims = [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
               for text, key, better, unit in specs]
-    paired.pop("mpf_minus_static_mdb_all_claim", None)
     return {"paired": paired, "claims": claims}
 
 

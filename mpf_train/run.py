@@ -233,11 +233,12 @@ def _evaluate_with_cache(cfg: DictConfig, dm, model, trainer, split: str, root: 
         cache = None
         if path.exists():
             try:
-                cache = pc.load(path)
+                cache = pc.open_cached(path)
             except pc.CorruptCacheError as err:
                 log.warning("%s: rebuilding it", err)
                 import shutil
 
+                pc.forget_open()
                 shutil.rmtree(path)
         if cache is None:
             console.print(f"prediction cache {path}: not there, the predictors run once over the {split} split "
@@ -331,13 +332,15 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     title = f"Table 1: {split} split, N = {results['num_samples']}, {results['num_scenes']:,} scenes"
     write_text_atomic(results_markdown(results, title), out / "table1.md")
     write_text_atomic(results_csv(results), out / "table1.csv")
-    figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
-    figures["test/violins"] = plot_violins(scenes, model.rows, ROW_LABELS)
-    if {"learned", "rh"} <= set(model.predictor_names):
-        figures["test/ade_learned_vs_rh"] = plot_ade_scatter(
-            scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
-    if model.fused_names:
-        figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
+    figures = {}
+    if bool(ev.get("figures", True)):  # a sweep's jobs leave them out (hparams_search=eta_sweep, optuna_fuser)
+        figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
+        figures["test/violins"] = plot_violins(scenes, model.rows, ROW_LABELS)
+        if {"learned", "rh"} <= set(model.predictor_names):
+            figures["test/ade_learned_vs_rh"] = plot_ade_scatter(
+                scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
+        if model.fused_names:
+            figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
     for tag, fig in figures.items():
         save_figure(fig, out / f"{tag.replace('/', '_')}.png")
     for lg in loggers:
@@ -399,7 +402,7 @@ def select_fuser(cfg: DictConfig, model, dm, cache_root: Path) -> dict:
                        enable_checkpointing=False)
     _evaluate_with_cache(cfg, dm, model, trainer, split, cache_root)  # makes the cache if needed
     key = pc.cache_key(prediction_cache_parts(cfg, dm, model, split))
-    cache = pc.load(cache_root / f"{split}-{key}")
+    cache = pc.open_cached(cache_root / f"{split}-{key}")
     original = model.mpf.fuser
     table = []
     try:

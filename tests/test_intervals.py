@@ -205,11 +205,67 @@ def test_claims_hold_fail_or_stay_unresolved_by_their_interval():
     assert verdicts["mpf_minus_rh_mdb_paper"] == "holds"
     assert verdicts["mpf_minus_rh_ade"] == "holds" and verdicts["mpf_minus_rh_fde"] == "holds"
     assert verdicts["mpf_minus_learned_min_ade"] == "not resolved"
-    assert verdicts["mpf_minus_static_mdb_all_claim"] == "holds"
-    assert "mpf_minus_static_mdb_all_claim" not in res["paired"] and "mpf_minus_rh_ade" in res["paired"]
+    assert verdicts["mpf_minus_static_mdb_all"] == "holds"
+    assert {"mpf_minus_static_mdb_all", "mpf_minus_rh_ade"} <= set(res["paired"])
     assert verdict({"ci_low": 0.1, "ci_high": 0.3}, "lower") == "does not hold"
     assert verdict({"ci_low": -0.3, "ci_high": -0.1}, "higher") == "does not hold"
     assert verdict({"ci_low": float("nan"), "ci_high": 1.0}, "lower") == "not resolved"
+
+
+def _correlated_scenes(seed: int, nan_at: int | None = None) -> tuple[dict, list[str]]:
+    """Per-scene values of five rows over 60 agent tracks (two recordings), as a scene table."""
+    rng = np.random.default_rng(seed)
+    C, m = 60, 9
+    agent = np.repeat(rng.normal(size=C), m)
+    scenes = {"recording": np.repeat(np.arange(C) % 2, m), "agent": np.repeat(np.arange(C) // 2, m),
+              "episode": np.repeat(np.arange(C), m), "t": np.tile(np.arange(m), C), "step": np.tile(np.arange(m), C)}
+    rows = ["learned", "rh", "cv", "static", "mpf"]
+    for i, r in enumerate(rows):
+        for j, k in enumerate(("ade", "fde", "min_ade", "min_fde")):
+            scenes[f"{r}/{k}"] = np.abs(1.0 + 0.3 * i - 0.2 * j + 0.5 * agent + 0.3 * rng.normal(size=C * m)) + 0.1
+    if nan_at is not None:
+        scenes["rh/fde"][nan_at] = np.nan
+    return scenes, rows
+
+
+def test_one_shared_bootstrap_gives_the_numbers_of_each_interval_computed_alone():
+    """Table 1's cells, MPF minus static and the claims from one clustered bootstrap
+    (evaluation_results' fast path) equal each computed alone: summarise per cell,
+    paired_mdb_difference, paper_claims (the same resamples: a different seed, chunking or
+    cluster order in the shared pass would move them)."""
+    from mpf_train.metrics import paired_mdb_difference
+    from mpf_train.report import evaluation_results, paper_claims, scene_clusters
+
+    scenes, rows = _correlated_scenes(3)
+    res = evaluation_results(scenes, rows, [], num_bootstrap=120, seed=7)
+    clusters = scene_clusters(scenes)
+    values = {r: {k: scenes[f"{r}/{k}"] for k in ("ade", "fde", "min_ade", "min_fde")} for r in rows}
+    for r in rows:
+        for k in values[r]:
+            alone = summarise(values[r][k], 0.1, 120, 7, clusters=clusters)
+            assert res["table"][r][k] == pytest.approx(alone, rel=1e-12, abs=1e-15), (r, k)
+    alone = paired_mdb_difference(values, "mpf", "static", 0.1, 120, 7, clusters=clusters)
+    assert res["paired"]["mpf_minus_static_mdb_all"] == pytest.approx(alone, rel=1e-12)
+    claims = paper_claims(values, clusters, rows, 0.1, 120, 7)
+    assert [c["name"] for c in res["claims"]] == [c["name"] for c in claims["claims"]]
+    for a, b in zip(res["claims"], claims["claims"]):
+        keys = ("difference", "ci_low", "ci_high", "fraction_below_zero")
+        assert {k: a[k] for k in keys} == pytest.approx({k: b[k] for k in keys}, rel=1e-12)
+        assert a["verdict"] == b["verdict"]
+    assert res["table"]["mpf"]["ade"]["cvar_ci"] > 0
+
+
+def test_a_non_finite_scene_keeps_each_cell_on_its_own_finite_scenes():
+    """With one NaN, each cell drops only its own scene (summarise), not the NaN's scene of
+    every row (the shared pass would): the other rows' cells equal summarise on all scenes."""
+    from mpf_train.report import evaluation_results, scene_clusters
+
+    scenes, rows = _correlated_scenes(5, nan_at=17)
+    res = evaluation_results(scenes, rows, [], num_bootstrap=60, seed=2)
+    clusters = scene_clusters(scenes)
+    assert res["table"]["rh"]["fde"]["n"] == len(scenes["episode"]) - 1
+    assert res["table"]["mpf"]["ade"]["n"] == len(scenes["episode"])
+    assert res["table"]["mpf"]["ade"] == pytest.approx(summarise(scenes["mpf/ade"], 0.1, 60, 2, clusters=clusters), rel=1e-12)
 
 
 def test_common_random_numbers_change_counts_only_where_the_beliefs_differ():

@@ -105,6 +105,36 @@ def test_the_cache_round_trips_and_a_corrupt_one_is_named(tmp_path, cache):
         pc.load(path)
 
 
+def test_a_kept_cache_gives_the_tables_of_a_fresh_read_and_a_rebuilt_one_is_read_again(tmp_path, cache):
+    """open_cached keeps the last cache of the process for the next job of a sweep: settings A,
+    B, then A again on the kept cache (its memo filled by A and B) give fresh reads' tables; a
+    cache rebuilt in the same folder (another meta.json) is read again, another folder too."""
+    cached, _ = cache
+    path = pc.save(cached, tmp_path / "c")
+    pc.forget_open()
+    kept = pc.open_cached(path)
+    assert pc.open_cached(path) is kept and pc.open_cached(str(tmp_path / "." / "c")) is kept
+    tables = {}
+    for name in ("paper", "exact_likelihood", "paper"):
+        tables.setdefault(name, []).append(pc.evaluate_from_cache(kept, _module(FUSERS[name]()).mpf, static_mixture=True))
+    fresh = pc.evaluate_from_cache(pc.load(path), _module(FUSERS["paper"]()).mpf, static_mixture=True)
+    other = pc.evaluate_from_cache(pc.load(path), _module(FUSERS["exact_likelihood"]()).mpf, static_mixture=True)
+    for key in fresh:
+        for table in tables["paper"]:
+            np.testing.assert_array_equal(table[key], fresh[key], err_msg=key)
+        np.testing.assert_array_equal(tables["exact_likelihood"][0][key], other[key], err_msg=key)
+    import shutil
+    import time
+
+    shutil.rmtree(path)
+    time.sleep(0.01)
+    pc.save(cached, path)
+    assert pc.open_cached(path) is not kept
+    second = pc.save(cached, tmp_path / "d")
+    assert pc.open_cached(second) is not pc.open_cached(path)
+    pc.forget_open()
+
+
 def test_a_cache_is_used_only_with_its_predictors_and_n(cache):
     cached, _ = cache
     other = MPF({"rh": RHPredictor(), "learned": Trajectron(**SMALL)}, Fuser(), num_samples=6)
@@ -134,11 +164,16 @@ def test_evaluate_with_the_cache_gives_the_tables_of_full_runs(tmp_path):
     cache_dir = f"evaluation.prediction_cache={tmp_path / 'pc'}"
     settings = [["model.fuser.eta=0.1"], ["model.fuser.eta=0.7", "model.fuser.update=likelihood",
                                           "model.fuser.performance_metric.scale=4.0"]]
-    cached = [run(_cfg(tmp_path / f"c{i}", [*common, cache_dir, *s]))["results"] for i, s in enumerate(settings)]
-    full = [run(_cfg(tmp_path / f"f{i}", [*common, *s]))["results"] for i, s in enumerate(settings)]
-    assert [c["prediction_cache"]["hit"] for c in cached] == [False, True]
+    # the third run repeats the first setting on the cache the second kept in this process (a sweep's jobs)
+    # (and leaves the figures out, as the sweeps' configs do)
+    cached = [run(_cfg(tmp_path / f"c{i}", [*common, cache_dir, *s]))["results"]
+              for i, s in enumerate(settings + [[*settings[0], "evaluation.figures=false"]])]
+    full = [run(_cfg(tmp_path / f"f{i}", [*common, *s]))["results"] for i, s in enumerate(settings)] + [None]
+    full[2] = full[0]
+    assert [c["prediction_cache"]["hit"] for c in cached] == [False, True, True]
     assert len(list((tmp_path / "pc").iterdir())) == 2  # one cache (and its lock file)
     for c, f in zip(cached, full):
         assert c["table"] == f["table"] and c["mdb"] == f["mdb"]
         assert c["paired"] == f["paired"] and c["fuser"] == f["fuser"]
     assert cached[0]["mdb"] != cached[1]["mdb"]  # the settings differ in their result
+    assert (tmp_path / "c0" / "out" / "test_violins.png").is_file() and not list((tmp_path / "c2" / "out").glob("*.png"))

@@ -19,3 +19,4 @@ hydra:
 eval_split: val
 evaluation:
   prediction_cache: ${paths.data_dir}/prediction_cache
+  figures: false  # a job's figures cost more than its fuser; evaluate the chosen setting alone for them

@@ -17,6 +17,7 @@ optimized_metric: results.mdb.paper.mpf
 eval_split: val
 evaluation:
   prediction_cache: ${paths.data_dir}/prediction_cache
+  figures: false  # a job's figures cost more than its fuser; evaluate the chosen setting alone for them
 
 hydra:
   mode: MULTIRUN
