@@ -79,6 +79,119 @@ def test_corrupt_cache_is_rebuilt(tmp_path, fake_source, damage):
     assert Store.open(rebuilt.path).split("train").num_samples == store.split("train").num_samples
 
 
+def _snapshot(folder):
+    return {str(f.relative_to(folder)): f.read_bytes() for f in sorted(folder.rglob("*")) if f.is_file()}
+
+
+@pytest.mark.parametrize("fault", ["chmod", "open_eacces", "open_eio", "np_load_emfile", "manifest_eacces"])
+def test_a_store_that_cannot_be_read_is_an_error_naming_the_file_and_is_kept(tmp_path, fake_source, monkeypatch, fault):
+    """Only proven corruption rebuilds a store: no permission, too many open files or an I/O
+    error while reading one of its files is a StoreReadError (an OSError) naming the file and
+    the cause, and the store (maybe hours of work) is left as it was; once the cause is gone it
+    opens without a rebuild."""
+    import builtins
+    import errno
+    import os
+
+    from mpf_train.data.store import StoreReadError
+
+    store = get_or_build(fake_source, tmp_path)
+    before = _snapshot(store.path)
+    target = store.path / ("manifest.json" if fault == "manifest_eacces" else "train/track.npy")
+    code = {"open_eio": errno.EIO, "np_load_emfile": errno.EMFILE}.get(fault, errno.EACCES)
+    if fault == "chmod":
+        target.chmod(0)
+        if os.access(target, os.R_OK):  # root reads it anyway: the monkeypatched faults stand in
+            target.chmod(0o644)
+            pytest.skip("chmod 000 does not stop this user (root) reading the file")
+    elif fault == "np_load_emfile":
+        real_load = np.load
+        monkeypatch.setattr(np, "load", lambda f, *a, **k: (_ for _ in ()).throw(OSError(errno.EMFILE, os.strerror(errno.EMFILE)))
+                            if str(f) == str(target) else real_load(f, *a, **k))
+    else:
+        real_open = builtins.open
+
+        def failing_open(file, mode="r", *args, **kwargs):
+            if str(file) == str(target) and "r" in mode:
+                raise OSError(code, os.strerror(code), str(file))
+            return real_open(file, mode, *args, **kwargs)
+
+        monkeypatch.setattr(builtins, "open", failing_open)
+    try:
+        with pytest.raises(StoreReadError) as info:
+            Store.open(store.path)
+        with pytest.raises(OSError) as via_build:
+            get_or_build(fake_source, tmp_path)
+    finally:
+        monkeypatch.undo()
+        target.chmod(0o644)
+    for exc in (info.value, via_build.value):
+        assert isinstance(exc, StoreReadError) and not isinstance(exc, CorruptStoreError)
+        assert exc.errno == code and str(target) in str(exc) and os.strerror(code) in str(exc)
+    assert fake_source.builds == 1  # not rebuilt
+    assert _snapshot(store.path) == before  # every file still there, unchanged
+    assert get_or_build(fake_source, tmp_path).path == store.path and fake_source.builds == 1
+
+
+_FD_LIMIT_CHILD = """
+import errno, json, os, resource, sys
+from tests.conftest import FakeSource
+from mpf_train.data.store import CorruptStoreError, StoreReadError, get_or_build
+source = FakeSource()
+get_or_build(source, sys.argv[1])  # the store exists: opened, not built (and every import done)
+assert source.builds == 0
+top = max(int(fd) for fd in os.listdir("/proc/self/fd"))
+soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+resource.setrlimit(resource.RLIMIT_NOFILE, (top + 64, hard))
+outcomes = []
+for free in range(1, 9):
+    held = []
+    try:
+        while True:
+            held.append(os.open(os.devnull, os.O_RDONLY))
+    except OSError as exc:
+        assert exc.errno == errno.EMFILE, exc
+    for fd in held[:free]:
+        os.close(fd)
+    try:
+        get_or_build(source, sys.argv[1])
+        outcome = {"free": free, "error": None}
+    except Exception as exc:
+        outcome = {"free": free, "error": type(exc).__name__, "errno": getattr(exc, "errno", None), "message": str(exc)}
+    finally:
+        for fd in held[free:]:
+            os.close(fd)
+    outcome["builds"] = source.builds
+    outcomes.append(outcome)
+print(json.dumps(outcomes))
+"""
+
+
+def test_too_many_open_files_is_an_error_and_the_store_is_kept(tmp_path):
+    """A real EMFILE (``RLIMIT_NOFILE`` lowered in a child process, the descriptor table filled
+    but for 1-8 free slots): opening the store either succeeds or raises StoreReadError naming
+    a store file and EMFILE; it never counts as corruption, nothing is rebuilt or removed."""
+    import errno
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    source = FakeSource()  # tests.conftest's class, as in the child (its module is part of the store key)
+    store = get_or_build(source, tmp_path)
+    before = _snapshot(store.path)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", _FD_LIMIT_CHILD, str(tmp_path)], cwd=root, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    outcomes = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert all(o["builds"] == 0 for o in outcomes), outcomes  # never rebuilt
+    errors = [o for o in outcomes if o["error"] is not None]
+    assert all(o["error"] == "StoreReadError" and o["errno"] == errno.EMFILE for o in errors), errors
+    assert any(str(store.path) in o["message"] for o in errors), errors  # a file inside the store named
+    assert outcomes[-1]["error"] is None  # with enough descriptors it opens: the limit was the only cause
+    assert _snapshot(store.path) == before
+
+
 def test_stale_temporary_folders_are_removed(tmp_path, fake_source):
     from mpf_train.data.store import code_hash, store_path
 

@@ -59,7 +59,20 @@ SPAN_FIRST, SPAN_LEN, SPAN_ROW = range(3)
 
 
 class CorruptStoreError(RuntimeError):
-    """A store on disk is partial or corrupt (the message names the file)."""
+    """A store on disk is partial or corrupt (the message names the file): proven by its content
+    (a malformed manifest, a checksum, shape or dtype mismatch, a missing file, another store
+    version). Only this error makes :func:`get_or_build` rebuild a store."""
+
+
+class StoreReadError(OSError):
+    """A store file could not be read for a reason that says nothing about its content (no
+    permission, too many open files, an I/O error): the store is left as it is, never rebuilt."""
+
+
+def _read_error(fpath: Path, exc: OSError) -> StoreReadError:
+    err = StoreReadError(exc.errno, f"could not read the store file {fpath} ({type(exc).__name__}: {exc.strerror or exc}); "
+                                    "the store is left as it is (this is not a sign of corruption: fix the cause and rerun)")
+    return err
 
 
 @dataclass
@@ -446,17 +459,37 @@ ARRAY_NAMES = (
 
 
 def _check_file(fpath: Path, meta: dict, verify: bool) -> None:
-    if not fpath.is_file():
+    """:class:`CorruptStoreError` when the content proves ``fpath`` corrupt or missing,
+    :class:`StoreReadError` when the system cannot read it (an ``OSError`` with an errno other
+    than "no such file": EACCES, EMFILE, EIO, ...)."""
+    try:
+        present = fpath.is_file()
+    except OSError as exc:  # e.g. no permission to search its folder
+        raise _read_error(fpath, exc) from exc
+    if not present:
         raise CorruptStoreError(f"{fpath} is missing")
     if "shape" in meta:
         try:
             arr = np.load(fpath, mmap_mode="r")
-        except Exception as exc:
+        except FileNotFoundError as exc:
+            raise CorruptStoreError(f"{fpath} is missing") from exc
+        except OSError as exc:
+            if exc.errno is not None:  # the system failed, not the content
+                raise _read_error(fpath, exc) from exc
+            raise CorruptStoreError(f"{fpath} is unreadable: {exc}") from exc
+        except Exception as exc:  # numpy's format errors (bad header, truncated data, a pickle)
             raise CorruptStoreError(f"{fpath} is unreadable: {exc}") from exc
         if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
             raise CorruptStoreError(f"{fpath}: shape/dtype {arr.shape}/{arr.dtype} != manifest {meta['shape']}/{meta['dtype']}")
-    if verify and _crc32(fpath) != meta["crc32"]:
-        raise CorruptStoreError(f"{fpath}: checksum mismatch (corrupt file)")
+    if verify:
+        try:
+            crc = _crc32(fpath)
+        except FileNotFoundError as exc:
+            raise CorruptStoreError(f"{fpath} is missing") from exc
+        except OSError as exc:
+            raise _read_error(fpath, exc) from exc
+        if crc != meta["crc32"]:
+            raise CorruptStoreError(f"{fpath}: checksum mismatch (corrupt file)")
 
 
 class Store:
@@ -482,7 +515,10 @@ class Store:
 
     @classmethod
     def open(cls, path: Path, verify: bool = True) -> "Store":
-        """Open and check a store; raise :class:`CorruptStoreError` naming what is wrong."""
+        """Open and check a store; raise :class:`CorruptStoreError` naming what is wrong when
+        its content proves it partial or corrupt, :class:`StoreReadError` (an ``OSError``)
+        naming the file and the cause when a file cannot be read for another reason (no
+        permission, too many open files, an I/O error), which says nothing about the store."""
         path = Path(path)
         mpath = path / "manifest.json"
         try:
@@ -492,6 +528,8 @@ class Store:
             raise CorruptStoreError(f"{mpath} is missing (partial store)") from exc
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CorruptStoreError(f"{mpath} is unreadable: {exc}") from exc
+        except OSError as exc:
+            raise _read_error(mpath, exc) from exc
         try:
             if manifest.get("version") != STORE_VERSION:
                 raise CorruptStoreError(f"{mpath}: store version {manifest.get('version')} != {STORE_VERSION}")
@@ -507,8 +545,8 @@ class Store:
                 info["stats"]["scenes"]
         except CorruptStoreError:
             raise
-        except (KeyError, TypeError, AttributeError, ValueError, OSError) as exc:
-            raise CorruptStoreError(f"{mpath} is malformed or its files are unreadable ({type(exc).__name__}: {exc})") from exc
+        except (KeyError, TypeError, AttributeError, ValueError) as exc:  # not OSError: see _check_file
+            raise CorruptStoreError(f"{mpath} is malformed ({type(exc).__name__}: {exc})") from exc
         return cls(path, manifest)
 
 
@@ -521,7 +559,9 @@ def get_or_build(source: Source, root: str | Path, params: StoreParams | None = 
 
     Opening an existing store takes a shared lock (processes, e.g. DDP ranks, open it at the
     same time); building takes the exclusive lock (one builder; the others wait, then open
-    it). ``verify`` checks every file's CRC32 (the data module does so once per node)."""
+    it). ``verify`` checks every file's CRC32 (the data module does so once per node). Only a
+    :class:`CorruptStoreError` (proven corruption) rebuilds a store; a :class:`StoreReadError`
+    (permission, too many open files, I/O) propagates and the store is kept."""
     params = params or StoreParams()
     description = source.describe()
     name = name or str(getattr(source, "name", description.get("source", "data")))
