@@ -7,7 +7,9 @@ then the folder is ``fsync`` ed so the rename itself survives a power loss. A re
 sees the previous complete file or the new complete file, never a part; a failure (a full disk,
 a killed process) leaves the previous file untouched, removes the temporary one (a SIGKILL can
 leave a hidden ``.<name>.tmp-*`` file that nothing reads) and raises an ``OSError`` naming the
-target.
+target. A failure of the folder's ``fsync`` after the rename is an ``OSError`` saying that the
+new file is in place but its rename may not be durable. What :func:`fsync_path` skips (and
+says so) is in its docstring.
 """
 from __future__ import annotations
 
@@ -15,17 +17,36 @@ import contextlib
 import errno
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Iterator
 
 
 def fsync_path(path: str | Path) -> None:
-    """``fsync`` a file or a folder (folders: where the platform allows opening them)."""
-    flags = os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if Path(path).is_dir() else 0)
+    """``fsync`` a file or a folder.
+
+    - A file that cannot be opened (or whose ``fsync`` fails) is an ``OSError`` naming it:
+      skipping it would publish a file that may not be on the disk.
+    - A folder is opened with ``O_DIRECTORY``. On a platform that has no ``O_DIRECTORY`` (it
+      cannot open folders, e.g. Windows) the folder is skipped silently; where the platform can
+      but this folder cannot be opened (e.g. no read permission) a ``RuntimeWarning`` names the
+      folder and the cause and the call returns: the files in it are written, only the
+      durability of the last rename in it is not assured.
+    - An ``fsync`` refused with ``EINVAL`` / ``EBADF`` (folders on some file systems) is skipped.
+    """
+    path = Path(path)
+    is_dir = path.is_dir()
+    if is_dir and not hasattr(os, "O_DIRECTORY"):  # the platform cannot open folders
+        return
+    flags = os.O_RDONLY | (os.O_DIRECTORY if is_dir else 0)
     try:
         fd = os.open(path, flags)
-    except OSError:  # e.g. folders on platforms that cannot open them
-        return
+    except OSError as exc:
+        if is_dir:
+            warnings.warn(f"could not open the folder {path} to fsync it ({exc.strerror or exc}): a rename in it may not "
+                          "survive a power loss", RuntimeWarning, stacklevel=2)
+            return
+        raise OSError(exc.errno, f"could not open {path} to fsync it ({exc.strerror or exc})") from exc
     try:
         os.fsync(fd)
     except OSError as exc:
@@ -48,16 +69,25 @@ def fsync_tree(root: str | Path) -> None:
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path to write ``path``'s new content to; on success publish it (fsync,
-    rename, fsync the folder), on any failure remove it and keep the previous ``path``."""
+    rename, fsync the folder); on a failure before the rename remove it and keep the previous
+    ``path``; a failure of the folder's fsync after it says that the new file is in place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    replaced = False
     try:
         yield tmp
         fsync_path(tmp)
         os.replace(tmp, path)
+        replaced = True
         fsync_path(path.parent)
     except BaseException as exc:
+        if replaced:  # the new file is the target now: only the folder's fsync failed
+            if isinstance(exc, OSError):
+                raise OSError(exc.errno, f"{path} is written and in place (the new file), but the fsync of its folder "
+                                         f"{path.parent} failed ({exc.strerror or exc}): its rename may not survive a "
+                                         "power loss") from exc
+            raise
         with contextlib.suppress(OSError):
             tmp.unlink()
         if isinstance(exc, OSError) and str(path) not in str(exc):

@@ -54,6 +54,92 @@ def test_files_are_fsynced_before_the_rename_that_publishes_them(tmp_path, monke
     assert ".table1.tmp-" in events[0][1] and events[1][1] == str(target) and events[2][1] == str(tmp_path)
 
 
+def _fails_for(predicate, real, code=errno.EACCES):
+    def call(path, *args, **kwargs):
+        if predicate(str(path)):
+            raise OSError(code, os.strerror(code), str(path))
+        return real(path, *args, **kwargs)
+    return call
+
+
+def test_a_file_that_cannot_be_opened_for_fsync_is_an_error_and_publishes_nothing(tmp_path, monkeypatch):
+    """fsync_path never skips a file silently: a file it cannot open is an OSError naming it,
+    and atomic_path then keeps the previous file (the new one was never fsynced)."""
+    target = tmp_path / "results.json"
+    write_json_atomic({"v": 1}, target)
+    monkeypatch.setattr(atomic.os, "open", _fails_for(lambda p: ".results.tmp-" in p, os.open))
+    with pytest.raises(OSError, match=r"could not open .*\.results\.tmp-.* to fsync it") as direct:
+        tmp = tmp_path / f".results.tmp-{os.getpid()}.json"
+        tmp.write_text("x")
+        atomic.fsync_path(tmp)
+    assert direct.value.errno == errno.EACCES
+    tmp.unlink()
+    with pytest.raises(OSError, match=f"could not write {target}.*the previous file, if any, is unchanged") as info:
+        write_json_atomic({"v": 2}, target)
+    assert info.value.errno == errno.EACCES
+    assert json.loads(target.read_text()) == {"v": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_a_folder_that_cannot_be_opened_for_fsync_warns_where_folders_open(tmp_path, monkeypatch):
+    """A folder os.open refuses: a RuntimeWarning naming it where the platform opens folders
+    (O_DIRECTORY); silence only where it cannot (no O_DIRECTORY, e.g. Windows). The file is
+    written either way."""
+    import warnings
+
+    monkeypatch.setattr(atomic.os, "open", _fails_for(lambda p: p == str(tmp_path), os.open))
+    with pytest.warns(RuntimeWarning, match=rf"could not open the folder {re.escape(str(tmp_path))} to fsync it"):
+        atomic.write_text_atomic("a", tmp_path / "a.txt")
+    assert (tmp_path / "a.txt").read_text() == "a"
+    monkeypatch.delattr(atomic.os, "O_DIRECTORY")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        atomic.write_text_atomic("b", tmp_path / "a.txt")
+    assert (tmp_path / "a.txt").read_text() == "b"
+
+
+def test_a_folder_fsync_failing_after_the_rename_says_the_new_file_is_in_place(tmp_path, monkeypatch):
+    """The rename has happened when the folder's fsync fails: the error says that the new file
+    is in place and its rename may not be durable (not that the previous file is unchanged)."""
+    target = tmp_path / "results.json"
+    write_json_atomic({"v": 1}, target)
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if os.path.isdir(os.readlink(f"/proc/self/fd/{fd}")):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    with pytest.raises(OSError) as info:
+        write_json_atomic({"v": 2}, target)
+    message = str(info.value)
+    assert info.value.errno == errno.EIO
+    assert f"{target} is written and in place" in message and "may not survive a power loss" in message
+    assert "unchanged" not in message
+    assert json.loads(target.read_text()) == {"v": 2}  # what the message says
+    assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_a_store_whose_folder_fsync_fails_after_the_rename_says_it_is_published(tmp_path, monkeypatch):
+    import mpf_train.data.store as store_mod
+
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        if os.readlink(f"/proc/self/fd/{fd}") == str(tmp_path):  # the folder the store is renamed into
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    with pytest.raises(OSError, match="the store .*fake.* is written and published, but the fsync of its folder failed") as info:
+        store_mod.get_or_build(FakeSource(), tmp_path)
+    assert "nothing was published" not in str(info.value)
+    monkeypatch.setattr(atomic.os, "fsync", real_fsync)
+    source = FakeSource()
+    assert store_mod.get_or_build(source, tmp_path).split("train").num_samples > 0 and source.builds == 0  # it is there
+
+
 def test_store_build_on_a_full_disk_is_a_clear_error_and_publishes_nothing(tmp_path, monkeypatch):
     import mpf_train.data.store as store_mod
 

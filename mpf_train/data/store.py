@@ -365,6 +365,7 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.parent / f".{final.name}.tmp-{os.getpid()}-{time.time_ns()}"
     tmp.mkdir()
+    published = False
     try:
         manifest = {"version": STORE_VERSION, "code": code_hash(), "source": description, "params": asdict(params), "splits": {}}
         from tqdm.auto import tqdm
@@ -396,8 +397,12 @@ def _write_store(final: Path, description: dict, params: StoreParams, splits: di
         if final.exists():  # a corrupt leftover (get_or_build holds the lock): replace it
             shutil.rmtree(final)
         os.rename(tmp, final)
+        published = True
         fsync_path(final.parent)
     except OSError as exc:
+        if published:
+            raise OSError(exc.errno, f"the store {final} is written and published, but the fsync of its folder failed "
+                                     f"({exc.strerror or exc}): its rename may not survive a power loss") from exc
         raise OSError(exc.errno, f"could not write the store {final} ({exc.strerror or exc}); nothing was published "
                                  "(its temporary folder is removed; other stores are untouched)") from exc
     finally:
