@@ -18,9 +18,12 @@ Belief update (:meth:`Fuser.update`, all in log space), two forms:
 
 then ``b = (1 - gamma) b' + gamma b0``. With ``gamma > 0`` every entry stays ``>= gamma b0_m``.
 Edge cases, by construction (no NaN, never off the simplex): ``Gamma = 0`` for one predictor
-gives it ``b' = 0``; ``Gamma = 0`` for all (or a NaN ``Gamma``) carries no information and
-keeps ``b' = b``; ``Gamma = inf`` for some gives them ``b'`` in proportion to ``b`` (paper form:
-``b^eta``) and the others 0.
+gives it ``b' = 0``; ``Gamma = 0`` for all is the limit of equal ``Gamma -> 0``, the same as
+any equal ``Gamma`` (paper form: ``b' ~ b^eta``, which pulls the belief towards uniform for
+``eta < 1``; likelihood form: ``b' = b``); a NaN ``Gamma`` carries no information and keeps
+``b' = b`` (the other predictors' evidence of that step is discarded: :attr:`MPFOutput.nan_gamma`
+marks such steps, counted in ``results.json`` as ``fuser_nan_gamma_steps``); ``Gamma = inf``
+for some gives them ``b'`` in proportion to ``b`` (paper form: ``b^eta``) and the others 0.
 
 Frames: the predictions made at ``t`` are in the agent frame at ``t``; the state observed at
 ``t + 1`` arrives in the frame at ``t + 1`` and is moved exactly into the frame at ``t``
@@ -244,8 +247,10 @@ class Fuser(nn.Module):
         pos_inf = g == math.inf
         g = torch.where(pos_inf.any(-1, keepdim=True), torch.where(pos_inf, torch.zeros_like(g), neg_inf), g)
         top = g.amax(-1, keepdim=True)
-        no_info = no_info | (top == -math.inf)
-        g = g - torch.where(no_info, torch.zeros_like(top), top)  # a common shift changes nothing
+        # Gamma = 0 for every predictor: the limit of equal Gamma -> 0, i.e. equal Gamma (any
+        # common value is shifted away), so log Gamma 0 for all; a common shift changes nothing
+        all_zero = top == -math.inf
+        g = torch.where(all_zero, torch.zeros_like(g), g - torch.where(all_zero | no_info, torch.zeros_like(top), top))
         eta = self.eta.to(g.dtype)
         log_b = log_belief.to(g.dtype)
         s = eta * (g + log_b) if self.update_form == "paper" else eta * g + log_b
@@ -367,6 +372,12 @@ class MPFOutput:
     @property
     def belief(self) -> Tensor:
         return self.log_belief.exp()
+
+    @property
+    def nan_gamma(self) -> Tensor:
+        """``[*b]``: the belief was updated here with a NaN ``Gamma`` for some predictor, so the
+        update kept the belief and discarded the other predictors' evidence of that step."""
+        return torch.isnan(self.log_gamma).any(-1) & self.updated
 
 
 def first_step(prediction: Prediction) -> Prediction:

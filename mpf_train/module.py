@@ -446,6 +446,7 @@ class MPFModule(L.LightningModule):
             chunk[f"belief/{name}"] = belief[:, m]
             chunk[f"count/{name}"] = counts[:, m]
         chunk["updated"] = out.updated.reshape(-1)[valid]
+        chunk["nan_gamma"] = out.nan_gamma.reshape(-1)[valid]  # updates that kept the belief for a NaN Gamma
         self._scene_chunks.append((self._global_batch(batch_idx), {k: v.detach().cpu().numpy() for k, v in chunk.items()}))
         return rows, out.source
 

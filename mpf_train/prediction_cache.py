@@ -212,9 +212,9 @@ def _prediction(cache: PredictionCache, name: str, index: torch.Tensor, with_den
 
 def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True) -> dict[str, np.ndarray]:
     """The per-scene table (the columns ``MPFModule.scene_table`` has: identity, every row's
-    ADE / FDE / minADE / minFDE, MPF's belief and counts, ``updated``) of the fuser of ``mpf``
-    (an :class:`models.fusion.MPF` over the cache's fused predictors, in their order) on the
-    cached samples."""
+    ADE / FDE / minADE / minFDE, MPF's belief and counts, ``updated``, ``nan_gamma``) of the
+    fuser of ``mpf`` (an :class:`models.fusion.MPF` over the cache's fused predictors, in their
+    order) on the cached samples."""
     if list(mpf.names) != cache.fused:
         raise ValueError(f"evaluate_from_cache: MPF fuses {list(mpf.names)}, the cache holds samples fused as {cache.fused}")
     if int(mpf.num_samples) != int(cache.meta["num_samples"]):
@@ -267,4 +267,5 @@ def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True
         table[f"belief/{name}"] = belief[:, m]
         table[f"count/{name}"] = counts[:, m]
     table["updated"] = out.updated.reshape(-1)[flat].numpy()[valid]
+    table["nan_gamma"] = out.nan_gamma.reshape(-1)[flat].numpy()[valid]
     return table

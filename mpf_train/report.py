@@ -206,6 +206,8 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
             "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
             "num_clusters": int(len(np.unique(clusters))) if clusters is not None else None,
             "cvar_alpha": alpha,
+            # scenes whose belief update met a NaN Gamma (kept the belief: the other predictors' evidence discarded)
+            "fuser_nan_gamma_steps": int(np.count_nonzero(scenes["nan_gamma"])) if "nan_gamma" in scenes else None,
             "interval": (f"95 %: mean +- 1.96 cluster-robust SE; CVaR +- 1.96 bootstrap SE; paired differences: percentile "
                          f"intervals; {num_bootstrap} resamples of the {unit}" if clusters is not None else
                          f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)")}

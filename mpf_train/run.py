@@ -312,6 +312,10 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
                                  num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
     results["split"] = split
+    if results.get("fuser_nan_gamma_steps"):
+        log.warning("%d evaluated scenes had a NaN performance metric Gamma at their belief update: the belief was kept "
+                    "and the other predictors' evidence of that step discarded (results.json: fuser_nan_gamma_steps)",
+                    results["fuser_nan_gamma_steps"])
     if cache_info is not None:
         results["prediction_cache"] = cache_info
     results["eval_episodes"] = getattr(dm, "eval_episodes", "piece")

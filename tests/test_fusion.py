@@ -55,7 +55,7 @@ def test_update_edge_cases_keep_or_move_the_belief_sensibly():
     fuser = Fuser(eta=1.0, gamma=0.0, num_predictors=3)
     lb = torch.tensor([0.5, 0.3, 0.2]).log()[None]
     inf = math.inf
-    # no information: every Gamma 0, or a NaN Gamma
+    # at eta = 1 every Gamma 0 (equal Gamma) keeps the belief; a NaN Gamma keeps it at any eta
     for g in ([-inf, -inf, -inf], [0.0, float("nan"), -1.0]):
         torch.testing.assert_close(fuser.update(lb, torch.tensor([g])), lb)
     # one predictor with Gamma = 0 loses all weight; Gamma = inf for two: they share by belief
@@ -66,6 +66,46 @@ def test_update_edge_cases_keep_or_move_the_belief_sensibly():
     # huge errors: no underflow to 0 / 0
     out = fuser.update(lb, torch.tensor([[-1e6, -1e6 - 1.0, -2e6]])).exp()[0]
     assert torch.isfinite(out).all() and out[0] > out[1] > out[2] - 1e-12
+
+
+@pytest.mark.parametrize("form", ["paper", "likelihood"])
+@pytest.mark.parametrize("mix", [0.0, 0.02])
+@pytest.mark.parametrize("eta", [0.4, 0.7])
+def test_gamma_zero_for_every_predictor_is_the_limit_of_equal_gamma(eta, mix, form):
+    """Gamma = 0 for all predictors gives the limit of equal Gamma -> 0: the same belief as
+    equal Gamma = 1e-300 and equal Gamma = e^-700 (and e^-1), in float64 and float32. In the
+    paper form at eta < 1 that belief is b^eta normalised (pulled towards uniform), not b."""
+    fuser = Fuser(num_predictors=3, prior=[0.2, 0.3, 0.5], eta=eta, gamma=mix, update=form)
+    lb = torch.tensor([[0.7, 0.2, 0.1], [0.05, 0.15, 0.8]], dtype=torch.float64).log()
+    zero = fuser.update(lb, torch.full((2, 3), -math.inf, dtype=torch.float64)).detach()
+    for tiny in (math.log(1e-300), -700.0, -1.0):
+        equal = fuser.update(lb, torch.full((2, 3), tiny, dtype=torch.float64)).detach()
+        torch.testing.assert_close(zero, equal, rtol=0, atol=1e-12)
+    zero32 = fuser.update(lb.float(), torch.full((2, 3), -math.inf)).detach()
+    torch.testing.assert_close(zero32, fuser.update(lb.float(), torch.full((2, 3), -700.0)).detach(), rtol=0, atol=1e-6)
+    e = fuser.eta.item()
+    post = lb.exp() ** (e if form == "paper" else 1.0)
+    post = post / post.sum(-1, keepdim=True)
+    b0 = fuser.log_prior.double().exp()
+    expected = (1 - mix) * post + mix * b0
+    torch.testing.assert_close(zero.exp(), expected / expected.sum(-1, keepdim=True), rtol=0, atol=1e-9)
+    if form == "paper":
+        assert (zero.exp()[:, 0] - zero.exp()[:, 2]).abs().max() < (lb.exp()[:, 0] - lb.exp()[:, 2]).abs().max() - 0.05
+
+
+def test_nan_gamma_steps_are_marked_in_the_output():
+    """MPFOutput.nan_gamma marks the updates that kept the belief because some Gamma was NaN
+    (the other predictors' evidence discarded), and only where the belief was updated."""
+    from models.fusion import MPFOutput
+
+    inf, nan = math.inf, math.nan
+    log_gamma = torch.tensor([[[0.0, 0.0], [nan, -1.0], [-2.0, -1.0], [nan, nan]],
+                              [[0.0, 0.0], [-1.0, inf], [-1.0, nan], [-inf, -inf]]])
+    updated = torch.tensor([[False, True, True, True], [False, True, True, True]])
+    out = MPFOutput(None, {}, torch.zeros(2, 4, 2), log_gamma, updated, None, None)
+    assert out.nan_gamma.tolist() == [[False, True, False, True], [False, False, True, False]]
+    out.updated = torch.zeros_like(updated)
+    assert not out.nan_gamma.any()
 
 
 @settings(max_examples=300, deadline=None)

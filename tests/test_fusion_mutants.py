@@ -474,13 +474,15 @@ def test_gamma_zero_turns_the_mixing_off_and_is_not_learnable():
 
 # ---------------------------------------------------------------------- belief update
 def _update_reference(belief, log_gamma, eta, gamma, b0, form):
-    """One belief update of one agent, with the edge cases of the module doc: a NaN or no
-    finite-or-infinite information (every Gamma 0) keeps b' = b; Gamma = inf for some gives
-    them b' ~ b^eta (paper) or b (likelihood form) and the others 0; else Algorithm 1; then the
-    mixing with b0, normalised."""
+    """One belief update of one agent, with the edge cases of the module doc: a NaN keeps
+    b' = b; every Gamma 0 is the limit of equal Gamma -> 0 (equal Gamma: log Gamma 0 for all);
+    Gamma = inf for some gives them b' ~ b^eta (paper) or b (likelihood form) and the others 0;
+    else Algorithm 1; then the mixing with b0, normalised."""
     lg = np.asarray(log_gamma, dtype=float)
     log_b = np.log(belief)
-    if np.isnan(lg).any() or (lg == -np.inf).all():
+    if (lg == -np.inf).all():
+        lg = np.zeros_like(lg)
+    if np.isnan(lg).any():
         post = belief
     else:
         if np.isposinf(lg).any():

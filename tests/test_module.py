@@ -348,6 +348,46 @@ def test_static_mixture_uses_b0_and_mpf_the_moving_belief(tmp_path, consistent_e
     assert results["table"]["static"]["ade"]["mean"] == pytest.approx(3.125, abs=1e-4)
 
 
+class _NaNEveryFifthStep(_Offset):
+    """The good predictor, but its first predicted step is NaN at every t divisible by 5."""
+
+    def sample(self, batch, num_samples, generator=None, density_steps=0, **_):
+        out = super().sample(batch, num_samples, generator, density_steps)
+        pos = out.positions.clone()
+        pos[..., 0, :] = torch.where((batch.t % 5 == 0)[..., None, None], torch.nan, pos[..., 0, :])
+        return Prediction(pos, out.headings)
+
+
+def test_updates_with_a_nan_gamma_are_counted_in_the_results(tmp_path, consistent_episodes):
+    """A NaN Gamma keeps the belief (the other predictor's evidence of that step discarded):
+    the scene table marks each such update (``nan_gamma``: the prediction made at t - 1, t - 1
+    divisible by 5, scored at t) and evaluation_results counts them as
+    ``fuser_nan_gamma_steps``; there the belief is the previous one mixed with b0."""
+    from models.fusion import ExpNegADE, Fuser
+    from mpf_train.report import evaluation_results
+
+    fuser = Fuser(ExpNegADE(1.0), prior=[0.25, 0.75], eta=1.0, gamma=0.02, sampler="rounded")
+    module = MPFModule(learned=_NaNEveryFifthStep([0.0, GOOD]), rh=_Offset([-BAD, 0.0]), fuser=fuser,
+                       fused=["learned", "rh"], num_samples=8)
+    trainer(tmp_path).test(module, DataLoader(consistent_episodes, batch_size=None))
+    table = module.scene_table
+    expected = table["updated"] & ((table["t"] - 1) % 5 == 0)
+    assert 0 < expected.sum() < table["updated"].sum()
+    np.testing.assert_array_equal(table["nan_gamma"], expected)
+    results = evaluation_results(table, module.rows, module.fused_names, num_bootstrap=10)
+    assert results["fuser_nan_gamma_steps"] == int(expected.sum())
+    # where the update met a NaN the belief is the previous one mixed with b0 (no evidence used)
+    order = np.lexsort((table["step"], table["episode"]))
+    b = np.asarray(table["belief/learned"], dtype=np.float64)[order]
+    nan_at = np.asarray(table["nan_gamma"])[order]
+    same_episode = np.asarray(table["episode"])[order][1:] == np.asarray(table["episode"])[order][:-1]
+    kept = nan_at[1:] & same_episode
+    assert kept.any()
+    np.testing.assert_allclose(b[1:][kept], 0.98 * b[:-1][kept] + 0.02 * 0.25, atol=1e-5)
+    assert evaluation_results({k: v for k, v in table.items() if k != "nan_gamma"}, module.rows, module.fused_names,
+                              num_bootstrap=10)["fuser_nan_gamma_steps"] is None  # not known: not claimed 0
+
+
 def test_static_mixture_draws_its_own_counts_from_b0(tmp_path, consistent_episodes):
     """Random belief sampler: the static mixture's N = 8 samples hold Binomial(8, 0.75) of the
     bad predictor in every scene, MPF's almost none once its belief has moved."""
