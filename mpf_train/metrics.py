@@ -385,7 +385,9 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
     ``values[row][metric]`` per-scene arrays over the same scenes), with a 95 % percentile
     interval from a *paired* bootstrap: every resample draws the same scenes for every row, so
     the interval reflects the difference between ``a`` and ``b``, not each row's own spread.
-    With ``clusters`` the resamples draw whole clusters (:func:`clustered_paired_bootstrap`)."""
+    With ``clusters`` the resamples draw whole clusters (:func:`clustered_paired_bootstrap`).
+    Either way every row is evaluated on the same scenes: a scene with a non-finite value in
+    any row or metric is dropped for every row (``scenes`` reports how many are left)."""
     if clusters is not None:
         rows_all = list(values)
 
@@ -395,10 +397,22 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
 
         return clustered_paired_bootstrap(values, clusters, {"d": diff}, alpha, num_bootstrap, seed)["d"]
     rows = list(values)
-    n = len(next(iter(values[rows[0]].values())))
+    arrays = {r: {m: np.asarray(values[r][m], dtype=np.float64) for m in SCENE_METRICS} for r in rows}
+    n_all = len(arrays[rows[0]][SCENE_METRICS[0]])
+    keep = np.ones(n_all, dtype=bool)
+    for r in rows:
+        for m in SCENE_METRICS:
+            if len(arrays[r][m]) != n_all:
+                raise ValueError(f"paired_mdb_difference: {len(arrays[r][m])} values of {r}/{m} for {n_all} scenes")
+            keep &= np.isfinite(arrays[r][m])
+    arrays = {r: {m: x[keep] for m, x in ms.items()} for r, ms in arrays.items()}
+    n = int(keep.sum())
+    if n == 0:
+        return {"difference": math.nan, "ci_low": math.nan, "ci_high": math.nan, "num_bootstrap": int(num_bootstrap),
+                "fraction_below_zero": math.nan, "scenes": 0}
 
     def mdb_diff(idx) -> float:
-        table = {r: {m: {"mean": float(values[r][m][idx].mean()), "cvar": float(cvar(values[r][m][idx], alpha))}
+        table = {r: {m: {"mean": float(arrays[r][m][idx].mean()), "cvar": float(cvar(arrays[r][m][idx], alpha))}
                      for m in SCENE_METRICS} for r in rows}
         mdb = mean_difference_from_best(table, rows)
         return mdb[a] - mdb[b]
@@ -408,7 +422,7 @@ def paired_mdb_difference(values: dict[str, dict[str, np.ndarray]], a: str, b: s
     boot = np.array([mdb_diff(rng.integers(0, n, size=n)) for _ in range(num_bootstrap)]) if num_bootstrap > 1 else np.array([np.nan])
     lo, hi = np.nanquantile(boot, [0.025, 0.975]) if num_bootstrap > 1 else (np.nan, np.nan)
     return {"difference": float(full), "ci_low": float(lo), "ci_high": float(hi), "num_bootstrap": int(num_bootstrap),
-            "fraction_below_zero": float(np.mean(boot < 0)) if num_bootstrap > 1 else float("nan")}
+            "fraction_below_zero": float(np.mean(boot < 0)) if num_bootstrap > 1 else float("nan"), "scenes": n}
 
 
 __all__ = ["ADE", "FDE", "MinADE", "MinFDE", "displacement_errors", "cvar", "summarise", "mean_difference_from_best",

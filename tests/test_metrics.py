@@ -133,3 +133,68 @@ def test_paired_mdb_difference():
     # a is 1 % better than d on every scene: MDB(a) = 0, MDB(d) = 1 % on every resample
     assert better["difference"] == pytest.approx(-1.0) and better["ci_high"] == pytest.approx(-1.0)
     assert paired_mdb_difference(values, "c", "a", num_bootstrap=50)["ci_low"] == pytest.approx(30.0)
+
+
+def _brute_force_mdb_difference(values, a, b, alpha):
+    """MDB(a) - MDB(b) by loops: the scenes finite in every row and metric, each row's mean and
+    CVaR_alpha (the worst floor(alpha n) scenes plus the boundary one's fractional weight) per
+    metric, the best among the rows per column."""
+    from mpf_train.metrics import SCENE_METRICS
+
+    rows = list(values)
+    n = len(values[rows[0]]["ade"])
+    kept = [i for i in range(n) if all(math.isfinite(values[r][m][i]) for r in rows for m in SCENE_METRICS)]
+    cols = {}
+    for r in rows:
+        cols[r] = []
+        for stat in ("mean", "cvar"):
+            for m in SCENE_METRICS:
+                x = [float(values[r][m][i]) for i in kept]
+                if stat == "mean":
+                    cols[r].append(sum(x) / len(x))
+                else:
+                    worst = sorted(x, reverse=True)
+                    k = alpha * len(x)
+                    whole = int(math.floor(k + 1e-9))
+                    total = sum(worst[:whole]) + ((k - whole) * worst[whole] if whole < len(worst) else 0.0)
+                    cols[r].append(total / k)
+    best = [min(cols[r][j] for r in rows) for j in range(8)]
+    mdb = {r: sum((cols[r][j] - best[j]) / best[j] * 100 for j in range(8)) / 8 for r in rows}
+    return mdb[a] - mdb[b], len(kept)
+
+
+@pytest.mark.parametrize("with_clusters", [False, True])
+def test_paired_mdb_difference_drops_a_non_finite_scene_from_every_row(with_clusters):
+    """A scene that is NaN or inf in any row or metric is dropped for every row (as the
+    clustered path does): the difference equals a brute-force loop over the scenes finite
+    everywhere, and the whole result (interval included) equals that of the data without
+    those scenes."""
+    from mpf_train.metrics import SCENE_METRICS, paired_mdb_difference
+
+    rng = np.random.default_rng(21)
+    n = 120
+    values = {r: {m: rng.gamma(2.0, size=n) * scale for m in SCENE_METRICS} for r, scale in (("a", 1.0), ("b", 1.1), ("c", 1.3))}
+    values["a"]["ade"][[3, 50]] = np.nan  # non-finite in a only
+    values["b"]["min_fde"][[7, 50, 90]] = [np.inf, np.nan, -np.inf]  # in b only (50 in both)
+    values["c"]["fde"][11] = np.nan  # in a third row
+    bad = {3, 7, 11, 50, 90}
+    clusters = np.arange(n) // 3 if with_clusters else None
+    out = paired_mdb_difference(values, "a", "b", alpha=0.1, num_bootstrap=30, seed=2, clusters=clusters)
+    expected, kept = _brute_force_mdb_difference(values, "a", "b", 0.1)
+    assert kept == n - len(bad)
+    assert math.isfinite(out["difference"]) and out["difference"] == pytest.approx(expected, rel=1e-9, abs=1e-9)
+    assert out["scenes"] == kept
+    good = np.array([i not in bad for i in range(n)])
+    clean = {r: {m: x[good] for m, x in ms.items()} for r, ms in values.items()}
+    same = paired_mdb_difference(clean, "a", "b", alpha=0.1, num_bootstrap=30, seed=2,
+                                 clusters=None if clusters is None else clusters[good])
+    assert out == same
+    assert np.isfinite([out["ci_low"], out["ci_high"]]).all() and out["ci_low"] <= out["difference"] <= out["ci_high"]
+
+
+def test_paired_mdb_difference_with_no_finite_scene_is_nan():
+    from mpf_train.metrics import SCENE_METRICS, paired_mdb_difference
+
+    values = {r: {m: np.array([1.0, np.nan]) if r == "a" else np.array([np.nan, 2.0]) for m in SCENE_METRICS} for r in "ab"}
+    out = paired_mdb_difference(values, "a", "b", num_bootstrap=10)
+    assert out["scenes"] == 0 and math.isnan(out["difference"]) and math.isnan(out["ci_low"])

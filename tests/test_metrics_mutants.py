@@ -504,4 +504,5 @@ def test_paired_mdb_difference_without_resamples_has_no_interval():
     two = paired_mdb_difference(values, "a", "c", num_bootstrap=2)
     assert np.isfinite(two["ci_low"]) and np.isfinite(two["ci_high"]) and two["ci_low"] <= two["ci_high"]
     assert two["fraction_below_zero"] in (0.0, 0.5, 1.0)
-    assert set(two) == {"difference", "ci_low", "ci_high", "num_bootstrap", "fraction_below_zero"}
+    assert set(two) == {"difference", "ci_low", "ci_high", "num_bootstrap", "fraction_below_zero", "scenes"}
+    assert two["scenes"] == 20
