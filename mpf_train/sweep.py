@@ -7,12 +7,15 @@ swept values, MPF's MDB over the paper's three rows and over all rows, the stati
 over all rows, MPF's minus the static mixture's with the upper end of its paired 95 % interval,
 MPF's mean minADE and ADE, the belief's 5-95 % range) and writes ``sweep.md`` and
 ``sweep.csv`` into the multirun folder. Jobs without ``results.json`` (failed or unfinished)
-are listed as missing, never silently dropped.
+are listed as missing, never silently dropped. Rows without a value in the sorted column (NaN:
+``mdb_paper`` needs a learned predictor) come last; when no row has one the table is sorted by
+``mdb_all`` (else minADE, ADE, the job) and says so.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import yaml
@@ -75,15 +78,48 @@ def _short(row: dict, swept: list[str]) -> dict:
     return out
 
 
+SORT_FALLBACKS = ("mdb_all", "mpf_min_ade", "mpf_ade", "job")  # in this order when the chosen column has no value
+
+
+def _missing(value) -> bool:
+    return value is None or value == "" or (isinstance(value, float) and math.isnan(value))
+
+
+def _sort_key(value):
+    """Missing / NaN last; numbers (also numeric strings, e.g. swept values) before other
+    strings, never compared with them."""
+    if _missing(value):
+        return (1, 0, 0.0)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return (0, 1, str(value))
+    return (1, 0, 0.0) if math.isnan(number) else (0, 0, number)
+
+
+def sort_rows(rows: list[dict], column: str) -> tuple[list[dict], str, str | None]:
+    """``rows`` sorted ascending by ``column``, rows without a value (missing or NaN) last in
+    their job order. When no row has a value there (e.g. ``mdb_paper`` without a learned
+    predictor) the first of :data:`SORT_FALLBACKS` that some row has is used instead. Returns
+    ``(rows, the column used, a note saying so or None)``."""
+    used, note = column, None
+    if all(_missing(r.get(column)) for r in rows):
+        used = next(c for c in SORT_FALLBACKS if any(not _missing(r.get(c)) for r in rows))
+        note = (f"sorted by {used}: {column} has no value in any job"
+                + (" (it needs the learned, RH and MPF rows)" if column == "mdb_paper" else ""))
+    return sorted(rows, key=lambda r: _sort_key(r.get(used))), used, note
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("folder", help="a hydra multirun folder of experiment=evaluate")
-    ap.add_argument("--sort", default="mdb_paper", help="column to sort by (ascending)")
+    ap.add_argument("--sort", default="mdb_paper", help="column to sort by (ascending; jobs without a value last; "
+                                                        "a column no job has falls back to mdb_all)")
     args = ap.parse_args(argv)
     rows, missing = collect(args.folder)
     if not rows:
         raise SystemExit(f"no finished job (results.json) in {args.folder}; missing: {missing}")
-    rows.sort(key=lambda r: r.get(args.sort, 0.0))
+    rows, _, note = sort_rows(rows, args.sort)
     rows = [_short(r, _swept(rows)) for r in rows]
     keys = list(rows[0].keys())
     table = Table(title=f"Sweep {args.folder} ({rows[0]['split']} split)")
@@ -94,9 +130,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         table.add_row(*[fmt(r.get(k, "")) for k in keys])
     console = Console(width=160)
     console.print(table)
+    if note:
+        console.print(note)
     if missing:
         console.print(f"[red]jobs without results.json: {', '.join(missing)}[/red]")
     md = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)] + ["| " + " | ".join(fmt(r.get(k, "")) for k in keys) + " |" for r in rows]
+    if note:
+        md.append(f"\n{note[0].upper()}{note[1:]}.")
     if missing:
         md.append(f"\nMissing (no results.json): {', '.join(missing)}")
     write_text_atomic("\n".join(md) + "\n", Path(args.folder) / "sweep.md")

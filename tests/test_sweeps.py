@@ -84,3 +84,59 @@ def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
     assert float(best["best_params"]["model.fuser.gamma"]) == pytest.approx(fuser["gamma"], rel=1e-5, abs=1e-7)
     assert overrides["model.fuser.update"] in ("paper", "likelihood") and fuser["update"] == overrides["model.fuser.update"]
     assert 0.5 <= float(overrides["model.fuser.performance_metric.scale"]) <= 8.0
+
+
+def _fake_multirun(folder: Path, paper: list, mdb_all: list) -> Path:
+    """A multirun folder of finished evaluate jobs (``results.json`` with MPF's MDB over the
+    paper's rows, NaN / None: absent, and over all rows) and one unfinished job."""
+    nan = float("nan")
+    for i, (p, a) in enumerate(zip(paper, mdb_all)):
+        job = folder / str(i)
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"model.fuser.eta={0.1 * (i + 1):.1f}"]))
+        mdb = {"all": {"mpf": a, "static": a + 1.0}}
+        if p is not None:
+            mdb["paper"] = {"mpf": p}
+        (job / "results.json").write_text(json.dumps({"mdb": mdb, "table": {"mpf": {"ade": {"mean": nan}}}, "split": "val"}))
+    unfinished = folder / str(len(paper))
+    (unfinished / ".hydra").mkdir(parents=True)
+    (unfinished / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["model.fuser.eta=0.9"]))
+    return folder
+
+
+def test_sweep_sorts_jobs_without_a_value_last(tmp_path, capsys):
+    """mdb_paper NaN (or absent) for some jobs: the others ascending first, then these in job
+    order; the unfinished job is listed as missing."""
+    from mpf_train.sweep import main
+
+    nan = float("nan")
+    folder = _fake_multirun(tmp_path / "m", [nan, 3.0, 1.0, None, 2.0, nan], [5.0, 4.0, 3.0, 2.0, 1.0, 0.5])
+    rows = main([str(folder)])
+    assert [r["job"] for r in rows] == ["2", "4", "1", "0", "3", "5"]
+    out = capsys.readouterr().out
+    assert "jobs without results.json: 6" in out and "sorted by" not in out
+    lines = (folder / "sweep.csv").read_text().splitlines()
+    assert [line.split(",")[0] for line in lines[1:]] == ["2", "4", "1", "0", "3", "5"]
+
+
+def test_sweep_falls_back_to_mdb_all_when_no_job_has_mdb_paper(tmp_path, capsys):
+    """Without a learned predictor mdb_paper is NaN for every job: the table is sorted by
+    mdb_all and says so (terminal and sweep.md); a column no job has falls back the same way."""
+    from mpf_train.sweep import main
+
+    nan = float("nan")
+    folder = _fake_multirun(tmp_path / "m", [nan, None, nan, nan], [2.0, 0.5, 3.0, 1.0])
+    rows = main([str(folder)])
+    assert [r["job"] for r in rows] == ["1", "3", "0", "2"]
+    assert "sorted by mdb_all: mdb_paper has no value in any job" in capsys.readouterr().out.replace("\n", " ")
+    assert "Sorted by mdb_all: mdb_paper has no value in any job" in (folder / "sweep.md").read_text()
+    assert [r["job"] for r in main([str(folder), "--sort", "mdb_all"])] == ["1", "3", "0", "2"]
+    assert "sorted by" not in capsys.readouterr().out
+    from mpf_train.sweep import sort_rows
+
+    sorted_rows, used, note = sort_rows([{"job": "0", "x": 2.0}, {"job": "1", "x": 1.0}], "no_such_column")
+    assert used == "job"  # no mdb_all, minADE or ADE either
+    assert [r["job"] for r in sorted_rows] == ["0", "1"] and "no_such_column has no value" in note
+    # swept values are strings: sorted as numbers, never compared with text
+    sorted_rows, used, _ = sort_rows([{"job": "0", "eta": "1.0"}, {"job": "1", "eta": "0.4"}, {"job": "2", "eta": "nan"}], "eta")
+    assert used == "eta" and [r["job"] for r in sorted_rows] == ["1", "0", "2"]
