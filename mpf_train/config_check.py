@@ -35,6 +35,7 @@ CHECKS: list[tuple[str, Callable[[Any], bool], str]] = [
     ("data.eval_batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
     ("data.episodes_per_batch", lambda v: _int(v) and v >= 1, "an integer >= 1"),
     ("data.num_workers", lambda v: _int(v) and v >= 0, "an integer >= 0"),
+    ("data.train_windows", lambda v: v is None or (_int(v) and v >= 0), "an integer >= 0 or null (0 / null: sample batches)"),
     ("data.source.dt", lambda v: _number(v) and v > 0, "a number > 0 (s)"),
     ("evaluation.cvar_alpha", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
     ("evaluation.num_bootstrap", lambda v: _int(v) and v >= 1, "an integer >= 1"),
@@ -42,10 +43,14 @@ CHECKS: list[tuple[str, Callable[[Any], bool], str]] = [
 ]
 
 
+TRAINING_TASKS = ("train_learned", "finetune_fuser", "pipeline")  # the tasks that fit the module (when train is true)
+
+
 def check_config(cfg: DictConfig) -> None:
     """Raise ``ValueError`` naming the first key whose value is out of range (see ``CHECKS``),
-    and when the data's time step ``data.source.dt`` is not a whole multiple of the simulation
-    step ``data.source.step_length``."""
+    when the data's time step ``data.source.dt`` is not a whole multiple of the simulation
+    step ``data.source.step_length``, and when a task that trains with
+    ``model.train_mode=fused`` has no episode windows (``data.train_windows`` < 1 or null)."""
     for key, ok, what in CHECKS:
         value = OmegaConf.select(cfg, key, default=_MISSING)
         if value is _MISSING:
@@ -62,6 +67,12 @@ def check_config(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key, default=None)
         if value not in (None, "", "???") and not Path(str(value)).is_file():
             raise ValueError(f"config: {key} = {value!r} is not a file")
+    trains = cfg.get("task") in TRAINING_TASKS and cfg.get("train", True)
+    windows = OmegaConf.select(cfg, "data.train_windows", default=None)
+    if trains and OmegaConf.select(cfg, "model.train_mode", default=None) == "fused" and not (_int(windows) and windows >= 1):
+        raise ValueError(f"config: data.train_windows = {windows!r} must be an integer >= 1 with model.train_mode=fused: "
+                         "the fused loss trains on episode windows of that many steps (0 / null trains on sample batches, "
+                         "which it cannot use); experiment=finetune_fuser sets 8")
     split = OmegaConf.select(cfg, "eval_split")
     if cfg.get("task") in ("evaluate", "pipeline", "compare_finetune") and split not in ("val", "test"):
         raise ValueError(f"config: eval_split = {split!r} must be 'val' or 'test'")

@@ -107,3 +107,29 @@ def test_the_pipeline_checks_its_evaluation_split_before_training(tmp_path):
     with pytest.raises(ValueError, match="eval_split='test': the store .* has no 'test' split"):
         run(cfg)
     assert not (tmp_path / "out" / "checkpoints").exists()  # no training step ran
+
+
+@pytest.mark.parametrize("windows", ["0", "null", "-1"])
+def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_path, windows):
+    """train_mode=fused trains on episode windows: data.train_windows 0 / null (sample batches,
+    a TypeError at the first step after the data was built) or negative is named at start-up."""
+    from mpf_train.run import run
+
+    cfg = _cfg(tmp_path, ["experiment=finetune_fuser", *TINY_DATA, "logger=none", "model.learned_init=null",
+                          f"data.train_windows={windows}"])
+    with pytest.raises(ValueError, match=r"config: data[.]train_windows = (0|None|-1) must be an integer"):
+        run(cfg)
+    assert not (tmp_path / "data").exists()  # no store built, nothing simulated
+
+
+def test_train_windows_are_checked_only_where_the_fused_mode_trains(tmp_path):
+    fused = _cfg(tmp_path, ["experiment=finetune_fuser", "model.learned_init=null"])
+    check_config(fused)  # its own 8 windows
+    OmegaConf.update(fused, "data.train_windows", 1)
+    check_config(fused)
+    for override in ("data.train_windows=0", "data.train_windows=null"):
+        check_config(_cfg(tmp_path, ["experiment=train_learned", override]))  # sample batches: what train_learned uses
+        check_config(_cfg(tmp_path, ["experiment=evaluate", "model.train_mode=fused", override]))  # nothing trains
+        check_config(_cfg(tmp_path, ["experiment=finetune_fuser", "model.learned_init=null", "train=false", override]))
+    with pytest.raises(ValueError, match="config: data.train_windows = -1 must be an integer >= 0 or null"):
+        check_config(_cfg(tmp_path, ["experiment=train_learned", "data.train_windows=-1"]))
