@@ -15,7 +15,6 @@ defaults:
 # what run() does: prepare_data | train_learned | finetune_fuser | evaluate | pipeline
 task: train_learned
 task_name: ${task}
-tags: []
 seed: 42
 train: true
 test: false

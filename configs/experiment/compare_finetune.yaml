@@ -7,7 +7,6 @@
 # and the fuser from after_ckpt. Writes before/ and after/ (as experiment=evaluate) and
 # comparison.md / comparison.json; choose on eval_split=val, the test split once at the end.
 task: compare_finetune
-tags: [compare]
 eval_split: val
 before_ckpt: ???
 after_ckpt: ???

@@ -7,6 +7,5 @@
 # Without a learned predictor (no checkpoint): model.learned=null model.fused=[rh,cv].
 # Choose fuser settings on eval_split=val; the test split is for the final table.
 task: evaluate
-tags: [eval]
 eval_split: test
 ckpt_path: null

@@ -11,7 +11,6 @@
 # fine-tuned checkpoint loads every predictor and the fuser), or both side by side with
 # experiment=compare_finetune.
 task: finetune_fuser
-tags: [finetune]
 
 model:
   train_mode: fused

@@ -7,7 +7,6 @@ defaults:
   - _self_
 
 task: pipeline
-tags: [pipeline]
 eval_split: test
 
 # The fuser's settings chosen on the validation split only, from one pass of the predictors over

@@ -2,4 +2,3 @@
 # Build (or reuse) the dataset store, print its statistics (like the paper's Table 2),
 # write them as JSON and save scene plots to the run's output folder.
 task: prepare_data
-tags: [data]

@@ -9,7 +9,6 @@ defaults:
   - override /scheduler@model.scheduler: cosine
 
 task: train_learned
-tags: [learned]
 
 model:
   optimizer:

@@ -13,7 +13,6 @@ defaults:
   - override /scheduler@model.scheduler: exponential
 
 task: train_learned
-tags: [learned, recipe]
 
 model:
   optimizer:
