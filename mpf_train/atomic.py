@@ -106,4 +106,50 @@ def write_json_atomic(obj, path: str | Path) -> Path:
     return write_text_atomic(json.dumps(obj, indent=2, default=float), path)
 
 
-__all__ = ["atomic_path", "fsync_path", "fsync_tree", "write_json_atomic", "write_text_atomic"]
+STAGING_PREFIX = ".staging-"
+
+
+@contextlib.contextmanager
+def publish_set(folder: str | Path, last: str = "results.json") -> Iterator[Path]:
+    """Publish a set of files into ``folder`` together: yield a hidden staging folder inside it
+    (``.staging-<pid>``) to write every file of the set to; on success remove ``folder/last``,
+    move every staged file into ``folder`` (``os.replace``), ``last`` after all the others,
+    ``fsync`` the folder and remove the staging folder. ``last``'s presence therefore means the
+    whole set beside it is from one run: a failure or a kill while the set is written leaves
+    ``folder`` as it was (the previous set, ``last`` included; the hidden staging folder, which
+    nothing reads, is removed at the next publish), and a kill while the files are moved leaves
+    no ``last`` (an incomplete set, seen as such). Files of ``folder`` that the set does not
+    hold are never touched, but those of the set published before (listed in the hidden
+    ``.<last>.set``) that this one lacks are removed: the folder holds one set."""
+    import shutil
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob(f"{STAGING_PREFIX}*"):  # leftovers of killed runs
+        shutil.rmtree(old, ignore_errors=True)
+    stage = folder / f"{STAGING_PREFIX}{os.getpid()}"
+    stage.mkdir()
+    try:
+        yield stage
+        names = sorted(p.name for p in stage.iterdir() if not p.name.startswith("."))
+        if any((stage / n).is_dir() for n in names):
+            raise ValueError(f"publish_set: only files can be published, {stage} holds a folder")
+        manifest = folder / f".{last}.set"  # the files of the set published last, one per line
+        previous = set(manifest.read_text().split("\n")) - {""} if manifest.is_file() else set()
+        (stage / manifest.name).write_text("\n".join(names) + "\n")
+        fsync_tree(stage)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(folder / last)
+        fsync_path(folder)
+        for name in sorted(previous - set(names)):  # the previous set's files this one lacks (figures not made)
+            if "/" not in name and name != manifest.name:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(folder / name)
+        for name in [n for n in names if n != last] + [manifest.name] + ([last] if last in names else []):
+            os.replace(stage / name, folder / name)
+        fsync_path(folder)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+__all__ = ["atomic_path", "fsync_path", "fsync_tree", "publish_set", "write_json_atomic", "write_text_atomic"]

@@ -17,7 +17,7 @@ from rich.table import Table
 
 from mpf_train.callbacks import LastCheckpoint
 from mpf_train.module import load_weights
-from mpf_train.atomic import write_json_atomic, write_text_atomic
+from mpf_train.atomic import publish_set, write_json_atomic, write_text_atomic
 from mpf_train.report import plot_scene, print_stats, save_figure
 
 log = logging.getLogger(__name__)
@@ -332,10 +332,7 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                             "prior": [float(v) for v in f.log_prior.detach().exp()]}
 
     out = _output_dir(cfg)
-    write_parquet_atomic(scenes, out / "scenes.parquet")
     title = f"Table 1: {split} split, N = {results['num_samples']}, {results['num_scenes']:,} scenes"
-    write_text_atomic(results_markdown(results, title), out / "table1.md")
-    write_text_atomic(results_csv(results), out / "table1.csv")
     figures = {}
     if bool(ev.get("figures", True)):  # a sweep's jobs leave them out (hparams_search=eta_sweep, optuna_fuser)
         figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
@@ -345,16 +342,22 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                 scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
         if model.fused_names:
             figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
-    for tag, fig in figures.items():
-        save_figure(fig, out / f"{tag.replace('/', '_')}.png")
+    # one set: written into a staging folder, then moved in with results.json last (publish_set), so
+    # results.json is never beside the tables of another run, even in a reused run folder
+    with publish_set(out, last="results.json") as stage:
+        write_parquet_atomic(scenes, stage / "scenes.parquet")
+        write_text_atomic(results_markdown(results, title), stage / "table1.md")
+        write_text_atomic(results_csv(results), stage / "table1.csv")
+        for tag, fig in figures.items():
+            save_figure(fig, stage / f"{tag.replace('/', '_')}.png")
+        write_json_atomic({"runtime": model.runtime, "device": str(model.device), "torch_threads": torch.get_num_threads()},
+                          stage / "runtime.json")  # timings vary run to run: kept out of results.json
+        write_json_atomic(results, stage / "results.json")
     for lg in loggers:
         if isinstance(lg, L.pytorch.loggers.TensorBoardLogger):
             for tag, fig in figures.items():
                 lg.experiment.add_figure(tag, fig, global_step=0, close=False)
             lg.experiment.flush()
-    write_json_atomic({"runtime": model.runtime, "device": str(model.device), "torch_threads": torch.get_num_threads()},
-                      out / "runtime.json")  # timings vary run to run: kept out of results.json
-    write_json_atomic(results, out / "results.json")  # last: its presence means the run completed
 
     console = _console()
     console.print(results_table_rich(results, title))

@@ -298,3 +298,88 @@ def test_checkpoints_are_never_unpickled(tmp_path):
         AtomicCheckpointIO().load_checkpoint(path)
     with pytest.raises(ValueError, match="refusing to unpickle"):
         AtomicCheckpointIO().load_checkpoint(path, weights_only=False)
+
+
+def test_a_set_is_published_with_results_last_and_replaces_the_previous_set(tmp_path, monkeypatch):
+    """publish_set moves every staged file in, results.json after all the others; the previous
+    set's files that the new set lacks (figures of a run that made none) are removed, files
+    that were never part of a set (a checkpoint folder, a log) are kept, no staging is left."""
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "train.log").write_text("log")
+    with atomic.publish_set(run) as stage:
+        for name in ("results.json", "table1.md", "fig.png"):
+            (stage / name).write_text(f"first {name}")
+    assert (run / "fig.png").read_text() == "first fig.png"
+    moved = []
+    real_replace = os.replace
+    monkeypatch.setattr(atomic.os, "replace", lambda a, b: (moved.append(Path(b).name), real_replace(a, b)))
+    with atomic.publish_set(run) as stage:
+        for name in ("table1.md", "results.json", "scenes.parquet"):
+            (stage / name).write_text(f"second {name}")
+    assert moved[-1] == "results.json" and set(moved) == {"table1.md", "scenes.parquet", "results.json", ".results.json.set"}
+    assert not (run / "fig.png").exists()  # the first set's figure: not beside the second set's results
+    assert (run / "results.json").read_text() == "second results.json" and (run / "train.log").read_text() == "log"
+    assert (run / "checkpoints").is_dir()
+    assert not [p for p in run.iterdir() if p.name.startswith(atomic.STAGING_PREFIX)]
+
+
+def test_a_failure_while_a_set_is_written_keeps_the_previous_set_and_one_while_it_moves_shows_no_results(
+        tmp_path, monkeypatch):
+    """An error after the new tables are written (the figures failing): the folder still holds
+    the previous complete set; an error while the files are moved in: no results.json beside
+    the files already moved (the set is incomplete, and seen as such)."""
+    run = tmp_path / "run"
+    with atomic.publish_set(run) as stage:
+        (stage / "results.json").write_text("first")
+        (stage / "table1.md").write_text("first table")
+    with pytest.raises(RuntimeError, match="figure"):
+        with atomic.publish_set(run) as stage:
+            (stage / "table1.md").write_text("second table")
+            raise RuntimeError("the figure failed")
+    assert (run / "results.json").read_text() == "first" and (run / "table1.md").read_text() == "first table"
+    real_replace, calls = os.replace, []
+
+    def failing_replace(a, b):
+        calls.append(b)
+        if len(calls) == 2:
+            raise OSError(errno.EIO, "I/O error")
+        return real_replace(a, b)
+
+    monkeypatch.setattr(atomic.os, "replace", failing_replace)
+    with pytest.raises(OSError):
+        with atomic.publish_set(run) as stage:
+            (stage / "results.json").write_text("third")
+            (stage / "scenes.parquet").write_text("third scenes")
+            (stage / "table1.md").write_text("third table")
+    assert not (run / "results.json").exists()
+    assert not [p for p in run.iterdir() if p.name.startswith(atomic.STAGING_PREFIX)]
+
+
+@pytest.mark.slow
+def test_an_evaluation_killed_after_its_tables_keeps_the_previous_results_of_a_reused_folder(tmp_path):
+    """A run folder reused by a second evaluation (fixed hydra.run.dir) that is SIGKILLed while
+    its figures are saved (its tables and per-scene values already written): the folder holds
+    the first run's results.json and tables, byte for byte."""
+    _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])
+    common = ["experiment=evaluate", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
+              "data.episodes_per_batch=2", "data.limit_eval_episodes=4", "evaluation.num_bootstrap=20"]
+    _train_py(tmp_path, "eval", [*common, "model.fuser.eta=0.1"])
+    run = tmp_path / "eval"
+    first = {n: (run / n).read_bytes() for n in ("results.json", "table1.md", "table1.csv", "scenes.parquet")}
+    env = {k: v for k, v in os.environ.items() if k not in ("LOCAL_RANK", "RANK", "WORLD_SIZE")}
+    argv = [str(ROOT / "train.py"), *TINY, *common, "model.fuser.eta=0.9", f"paths.root_dir={tmp_path}",
+            f"hydra.run.dir={run}"]
+    script = ("import os, runpy, signal, sys\n"
+              "import mpf_train.run as r\n"
+              "def killed(fig, path, *a, **k):\n"
+              "    assert (path.parent / 'table1.md').is_file()  # the tables are written: die now\n"
+              "    os.kill(os.getpid(), signal.SIGKILL)\n"
+              "r.save_figure = killed\n"
+              f"sys.argv = {argv!r}\n"
+              f"sys.path.insert(0, {str(ROOT)!r})\n"
+              f"runpy.run_path({str(ROOT / 'train.py')!r}, run_name='__main__')\n")
+    proc = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == -signal.SIGKILL, proc.stdout[-2000:] + proc.stderr[-3000:]
+    for name, data in first.items():
+        assert (run / name).read_bytes() == data, name
