@@ -25,7 +25,8 @@ num_scene_plots: 2
 # evaluate / pipeline: the split evaluated, and the statistics of Table 1
 eval_split: test
 # evaluate: which weights ckpt_path initialises: auto (a fine-tuned checkpoint: every predictor and
-# the fuser; a train_learned one: the learned predictor) | learned | all
+# the fuser; a train_learned one: the learned predictor) | learned | all. With all, a setting given on the
+# command line (model.fuser.eta=..., a sweep's values) keeps its value; the others take the checkpoint's
 load_scope: auto
 # a hyper-parameter sweeper's objective (hparams_search=optuna_fuser): a dotted path into what the
 # task returns, e.g. results.mdb.paper.mpf or metrics.val/minADE; null: the task returns its dict

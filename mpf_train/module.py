@@ -343,9 +343,23 @@ class MPFModule(L.LightningModule):
             gradient_clip_val, gradient_clip_algorithm = self.hparams.grad_clip_value, "value"
         self.clip_gradients(optimizer, gradient_clip_val=gradient_clip_val, gradient_clip_algorithm=gradient_clip_algorithm)
 
+    def components(self) -> dict:
+        """What a checkpoint's weights mean: each predictor's class, the fused ones, and the
+        fuser's class, performance metric class, update form and sampler (``checkpoint
+        ["mpf_components"]``; :func:`load_weights` checks it)."""
+        def name(obj) -> str:
+            return f"{type(obj).__module__}.{type(obj).__qualname__}"
+
+        out = {"predictors": {n: name(self.predictor(n)) for n in self.predictor_names}, "fused": list(self.fused_names)}
+        if self.fuser is not None:
+            out["fuser"] = {"class": name(self.fuser), "performance_metric": name(self.fuser.performance_metric),
+                            "update": self.fuser.update_form, "sampler": self.fuser.sampler}
+        return out
+
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """The global torch RNG state (history noise, dropout), so that a run resumed from this
-        checkpoint draws what the uninterrupted run would have drawn."""
+        checkpoint draws what the uninterrupted run would have drawn; and :meth:`components`."""
+        checkpoint["mpf_components"] = self.components()
         checkpoint["rng_state"] = {"torch": torch.get_rng_state()}
         if torch.cuda.is_available() and self.device.type == "cuda":
             checkpoint["rng_state"]["cuda"] = torch.cuda.get_rng_state(self.device)
@@ -600,13 +614,87 @@ LEARNED_PREFIXES = ("mpf.predictors.learned.", "others.learned.", "net.")  # MPF
 LOAD_SCOPES = ("auto", "learned", "all")
 
 
-def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto") -> dict:
+#: the settings of ``model.`` a scope-"all" checkpoint replaces (its fine-tuned values), by config key,
+#: with the state entries (under ``mpf.`` or ``others.``) that hold them and how to print them
+CHECKPOINT_SETTINGS = {
+    "fuser.eta": ("fuser.raw_eta", lambda v: float(torch.sigmoid(v))),
+    "fuser.gamma": ("fuser.raw_gamma", None),
+    "fuser.performance_metric.scale": ("fuser.performance_metric.log_scale", lambda v: float(v.exp())),
+    "fuser.prior": ("fuser.log_prior", lambda v: [round(float(x), 4) for x in v.exp()]),
+    "rh.temperature": ("rh.log_zeta", lambda v: float(v.exp())),
+    "rh.importance_weight": ("rh.importance_weight", float),
+    "rh.density_sigma": ("rh.log_density_sigma", lambda v: float(v.exp())),
+    "rh.density_sigma_rate": ("rh.log_density_sigma_rate", lambda v: float(v.exp())),
+    "rh.hierarchy": ("rh.hierarchy.", None),  # every rule's scale
+    "rh.branch_prior": ("rh.branch_prior.", None),
+}
+
+
+def _state_keys(state: Mapping, entry: str) -> list[str]:
+    """The state keys of a :data:`CHECKPOINT_SETTINGS` entry (``fuser.*`` under ``mpf.``; a
+    predictor's under ``mpf.predictors.`` or ``others.``); an entry ending in ``.`` is a prefix."""
+    head, _, rest = entry.partition(".")
+    bases = ["mpf.fuser."] if head == "fuser" else [f"mpf.predictors.{head}.", f"others.{head}."]
+    out = []
+    for base in bases:
+        full = base + rest
+        out += [k for k in state if (k.startswith(full) if entry.endswith(".") else k == full)]
+    return out
+
+
+def explicit_model_keys(overrides) -> set[str]:
+    """The keys under ``model.`` that command-line ``overrides`` (hydra's ``overrides.task``, a
+    sweep's values included) set: ``model.fuser.eta=0.7`` -> ``fuser.eta``; a group choice
+    ``fuser@model.fuser=likelihood`` -> ``fuser``."""
+    keys = set()
+    for o in overrides or []:
+        key = str(o).split("=", 1)[0].lstrip("+~")
+        target = key.split("@", 1)[1] if "@" in key else key
+        if target.startswith("model."):
+            keys.add(target[len("model."):])
+    return keys
+
+
+def _check_components(path: Path, recorded: dict | None, module: "MPFModule") -> list[str]:
+    """Errors where the checkpoint's weights mean something else in ``module`` (another class of
+    predictor or performance metric); returns notes where only a setting differs (update
+    form, sampler): those come from the config."""
+    if not recorded:
+        return ["the checkpoint records no component classes (an older checkpoint): not checked"]
+    mine = module.components()
+    for name, cls in recorded.get("predictors", {}).items():
+        if name in mine["predictors"] and mine["predictors"][name] != cls:
+            raise ValueError(f"checkpoint {path}: its {name} predictor is {cls}, the config's {mine['predictors'][name]}: "
+                             "its weights do not apply (load_scope=learned loads the learned predictor only)")
+    theirs, ours = recorded.get("fuser"), mine.get("fuser")
+    notes = []
+    if theirs and ours:
+        for key in ("class", "performance_metric"):
+            if theirs[key] != ours[key]:
+                raise ValueError(f"checkpoint {path}: its fuser's {key.replace('_', ' ')} is {theirs[key]}, the config's "
+                                 f"{ours[key]}: the fine-tuned parameters of one do not apply to the other (choose the "
+                                 "checkpoint's, or load_scope=learned to keep the config's fuser)")
+        for key in ("update", "sampler"):
+            if theirs[key] != ours[key]:
+                notes.append(f"fuser {key}: {ours[key]} (config), the checkpoint was fine-tuned with {theirs[key]}")
+    return notes
+
+
+def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto", keep: set[str] | frozenset = frozenset()) -> dict:
     """Initialise ``module`` from a checkpoint's weights (not its trainer state: that is
     resuming), read with ``weights_only=True``. ``scope="learned"``: the learned predictor
     only (the RH predictor and the fuser keep the config's values); ``"all"``: every
     predictor and the fuser (a fine-tuned checkpoint); ``"auto"``: ``"all"`` for a checkpoint of
-    the fused mode, else ``"learned"``. Returns ``{"global_step", "scope", "train_mode"}``.
-    Errors name the file: missing, unreadable, or not fitting the model."""
+    the fused mode, else ``"learned"``.
+
+    With ``"all"`` the checkpoint's recorded components (:meth:`MPFModule.components`) must
+    match the module's (another predictor or performance-metric class is an error naming
+    both); the settings of :data:`CHECKPOINT_SETTINGS` whose config key is in ``keep`` (set on
+    the command line: :func:`explicit_model_keys`) keep the config's value, the others take the
+    checkpoint's. Returns ``{"global_step", "scope", "train_mode", "sources", "notes"}``:
+    ``sources[key]`` = ``{"value", "from": "checkpoint" | "command line" | "config"}`` for
+    each setting the module has. Errors name the file: missing, unreadable, or not fitting the
+    model."""
     path = Path(ckpt_path)
     if scope not in LOAD_SCOPES:
         raise ValueError(f"load scope must be one of {LOAD_SCOPES}, got {scope!r}")
@@ -617,13 +705,32 @@ def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto") -> di
     train_mode = (ckpt.get("hyper_parameters") or {}).get("train_mode", "learned")
     if scope == "auto":
         scope = "all" if train_mode == "fused" else "learned"
-    info = {"global_step": int(ckpt.get("global_step") or 0), "scope": scope, "train_mode": train_mode}
+    info = {"global_step": int(ckpt.get("global_step") or 0), "scope": scope, "train_mode": train_mode,
+            "sources": {}, "notes": []}
     if scope == "all":
+        info["notes"] = _check_components(path, ckpt.get("mpf_components"), module)
+        current = module.state_dict()
+        kept = {key for key in CHECKPOINT_SETTINGS if any(key == e or key.startswith(e + ".") or e.startswith(key + ".")
+                                                          for e in keep)}
+        config_values = {k: current[k].clone() for key in kept for k in _state_keys(current, CHECKPOINT_SETTINGS[key][0])}
         try:
             module.load_state_dict({k: v for k, v in state.items() if k.startswith(("mpf.", "others."))} | {
-                k: v for k, v in module.state_dict().items() if not k.startswith(("mpf.", "others."))}, strict=True)
+                k: v for k, v in current.items() if not k.startswith(("mpf.", "others."))}, strict=True)
         except RuntimeError as exc:
             raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
+        if config_values:
+            with torch.no_grad():
+                after = module.state_dict()
+                for k, v in config_values.items():
+                    after[k].copy_(v)
+        after = module.state_dict()
+        for key, (entry, show) in CHECKPOINT_SETTINGS.items():
+            keys = _state_keys(after, entry)
+            if keys:
+                value = show(after[keys[0]]) if show is not None and len(keys) == 1 else None
+                if key == "fuser.gamma":
+                    value = float(module.fuser.gamma) if module.fuser is not None else None
+                info["sources"][key] = {"value": value, "from": "command line" if key in kept else "checkpoint"}
         return info
     prefix = next((p for p in LEARNED_PREFIXES if any(k.startswith(p) for k in state)), None)
     if prefix is None:
@@ -650,4 +757,4 @@ def _slice(prediction: Prediction, n: int) -> Prediction:
     return Prediction(prediction.positions[:n], prediction.headings[:n], lw)
 
 
-__all__ = ["MPFModule", "PREDICTOR_NAMES", "STATIC", "FUSED", "load_weights"]
+__all__ = ["MPFModule", "PREDICTOR_NAMES", "STATIC", "FUSED", "load_weights", "explicit_model_keys", "CHECKPOINT_SETTINGS"]

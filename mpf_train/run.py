@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.table import Table
 
 from mpf_train.callbacks import LastCheckpoint
-from mpf_train.module import load_weights
+from mpf_train.module import explicit_model_keys, load_weights
 from mpf_train.atomic import publish_set, write_json_atomic, write_text_atomic
 from mpf_train.report import plot_scene, print_stats, save_figure
 
@@ -159,6 +159,29 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     return result
 
 
+def _task_overrides(cfg: DictConfig) -> list[str]:
+    """The command line's overrides of this job (a sweep's values included)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return list(HydraConfig.get().overrides.task)
+    except (ValueError, AttributeError):  # no hydra run: the composed config's record, if any
+        return list(OmegaConf.select(cfg, "hydra.overrides.task", default=None) or [])
+
+
+def _print_sources(info: dict) -> None:
+    """Which fine-tuned settings came from the checkpoint and which from the command line."""
+    if not info["sources"] and not info["notes"]:
+        return
+    parts = [f"{key} {v['value'] if not isinstance(v['value'], float) else format(v['value'], '.4g')} ({v['from']})"
+             for key, v in info["sources"].items() if v["value"] is not None]
+    parts += [f"{key} ({v['from']})" for key, v in info["sources"].items() if v["value"] is None]
+    console = _console()
+    console.print("settings of the fine-tuned checkpoint: " + ", ".join(parts))
+    for note in info["notes"]:
+        console.print(f"note: {note}")
+
+
 def _check_eval_split(dm, split: str) -> None:
     dm.setup()
     name = dm.split_names.get(split, split)
@@ -272,11 +295,14 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                                   runtime_table, write_parquet_atomic)
 
     dm = dm if dm is not None else instantiate(cfg.data)
+    load_info = None
     if model is None:
         model = instantiate(cfg.model)
         if cfg.get("ckpt_path"):
-            info = load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"))
-            log.info("evaluating %s (weights: %s, step %d)", cfg.ckpt_path, info["scope"], info["global_step"])
+            load_info = load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"),
+                                     keep=explicit_model_keys(_task_overrides(cfg)))
+            log.info("evaluating %s (weights: %s, step %d)", cfg.ckpt_path, load_info["scope"], load_info["global_step"])
+            _print_sources(load_info)
         elif "learned" in model.predictor_names:
             raise ValueError(
                 "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
@@ -322,6 +348,8 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     results["eval_episodes"] = getattr(dm, "eval_episodes", "piece")
     results["max_episode_len"] = int(dm.store_params.max_episode_len) if hasattr(dm, "store_params") else None
     results["ckpt_path"] = cfg.get("ckpt_path")
+    if load_info is not None and load_info["sources"]:
+        results["settings_source"] = load_info["sources"]  # where each fine-tuned setting came from
     results["num_samples"] = int(model.hparams.num_samples)
     results["fallbacks"] = model.fallbacks  # per planner: agents seen, lane-free, no feasible branch, off the map
     if model.fuser is not None:
