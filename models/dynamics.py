@@ -159,13 +159,36 @@ def linearised_position_covariance(jac: Tensor, control_scale_tril: Tensor) -> T
     return _covariance_from_columns(jac[..., 0], jac[..., 1], control_scale_tril)
 
 
-def unicycle_position_gaussian(state0: Tensor, control_mean: Tensor, control_scale_tril: Tensor, dt: float) -> tuple[Tensor, Tensor]:
+def _joint_covariance_from_columns(jw: Tensor, ja: Tensor, control_scale_tril: Tensor) -> Tensor:
+    """``A A^T [..., 2T, 2T]`` with ``A = J L`` the Jacobian of the positions with respect to
+    the standard-normal control noise, time-major (row ``2k + d``: coordinate ``d`` of the
+    position after step ``k``; column ``2s + c``: noise ``c`` of step ``s``)."""
+    l00 = control_scale_tril[..., None, :, 0, 0, None]
+    l10 = control_scale_tril[..., None, :, 1, 0, None]
+    l11 = control_scale_tril[..., None, :, 1, 1, None]
+    f0 = jw * l00 + ja * l10  # [..., T(k), T(s), 2(d)]
+    f1 = ja * l11
+    T = f0.shape[-2]
+    a = torch.stack((f0, f1), -1).transpose(-3, -2).reshape(*f0.shape[:-3], 2 * T, 2 * T)  # [..., (k, d), (s, c)]
+    a = a.to(torch.promote_types(a.dtype, torch.float64))  # its smallest eigenvalues are the floor's: keep them
+    return a @ a.transpose(-1, -2)
+
+
+def unicycle_position_gaussian(state0: Tensor, control_mean: Tensor, control_scale_tril: Tensor, dt: float,
+                               joint: bool = False) -> tuple[Tensor, ...]:
     """Mean rollout ``states [..., T, 4]`` and linearised position covariance ``[..., T, 2, 2]``
     for controls ``N(control_mean [..., T, 2], L L^T)``, ``L = control_scale_tril [..., T, 2, 2]``
     (the same as :func:`unicycle_position_jacobian` + :func:`linearised_position_covariance`,
-    without materialising the 2 x 2 Jacobian blocks)."""
+    without materialising the 2 x 2 Jacobian blocks). With ``joint`` also the joint covariance
+    of all the positions ``[..., 2T, 2T]`` (time-major; ``Cov(p_k, p_j) = sum_{s <= min(k, j)}
+    J_ks L_s L_s^T J_js^T``; its diagonal blocks are the per-step covariances), in float64: a
+    float32 rounding of its entries would move its smallest eigenvalues, the independent
+    per-step floor a predictor adds, by a tenth)."""
     states, jw, ja = _jacobian_columns(state0, control_mean, dt)
-    return states, _covariance_from_columns(jw, ja, control_scale_tril)
+    cov = _covariance_from_columns(jw, ja, control_scale_tril)
+    if joint:
+        return states, cov, _joint_covariance_from_columns(jw, ja, control_scale_tril)
+    return states, cov
 
 
 def scale_tril_2d(log_sigma: Tensor, rho: Tensor) -> Tensor:

@@ -630,7 +630,7 @@ class MPF(nn.Module):
 
 def _detached(prediction: Prediction) -> Prediction:
     d = prediction.density
-    density = None if d is None else type(d)(d.log_weights.detach(), d.means.detach(), d.covs.detach())
+    density = None if d is None else d.detach()
     return Prediction(prediction.positions.detach(), prediction.headings.detach(), None, density)
 
 

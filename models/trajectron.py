@@ -16,7 +16,13 @@ step), plus an isotropic floor ``pos_std_floor**2`` that keeps ``P_k`` invertibl
 (the sampler adds the same independent per-step noise, so samples and density agree where the
 linearisation is exact). Where it is not (large heading-rate noise bends the distribution into a
 banana), the density is the Gaussian with the linearised mean and covariance: its pointwise
-log density is off by tenths of a nat (tests/test_log_prob.py measures it).
+log density is off by tenths of a nat (tests/test_log_prob.py measures it). Each latent's
+Gaussian is joint over the horizon: a position depends on every earlier control, so the steps
+are correlated, ``Cov(p_k, p_j) = sum_{s <= min(k, j)} J_ks Sigma_s J_js^T`` (``[2T, 2T]``,
+``TrajectoryMixture.joint_covs``); ``density`` and ``log_prob`` (and so fine-tuning's fused
+likelihood and every reported NLL) use it, and a ``z_sample`` draw is a draw of the process it
+linearises (tests/test_joint_likelihood.py). The training loss keeps Trajectron++'s per-step
+form (each step's marginal mixture, capped), which ignores the correlation.
 
 Decoder feedback (``feedback``, see :meth:`Trajectron.decode`). With ``"mean"`` (this
 project's choice) the decoder is fed its own *mean* control of the previous step (the current
@@ -443,11 +449,14 @@ class Trajectron(nn.Module):
         return self._gaussian_params(out)
 
     def future_distribution(
-        self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None
+        self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None,
+        joint: bool = False,
     ) -> dict[str, Tensor]:
         """Per-latent Gaussians over future positions for a flat batch, all K latents:
-        ``mean [B, K, T, 2]`` (m), ``cov [B, K, T, 2, 2]`` (m^2), ``heading [B, K, T]`` (rad,
-        mean controls), ``log_pz [B, K]``, plus ``x``. Under ``feedback="sample"`` each latent's
+        ``mean [B, K, T, 2]`` (m), ``cov [B, K, T, 2, 2]`` (m^2, each step's marginal),
+        ``heading [B, K, T]`` (rad, mean controls), ``log_pz [B, K]``, plus ``x``; with
+        ``joint`` also ``joint_cov [B, K, 2T, 2T]`` (m^2, time-major), the joint Gaussian of
+        all the steps. Under ``feedback="sample"`` each latent's
         stream is fed one draw of its own controls (``generator``, or the global RNG) and the
         Gaussians are conditional on that draw (see the module doc)."""
         x = self.encode(batch) if x is None else x
@@ -459,9 +468,12 @@ class Trajectron(nn.Module):
         if self.feedback == "sample":
             noise = torch.randn((B, K, T, 2), generator=generator, device=x.device, dtype=x.dtype)
         mu, log_sigma, rho = self.decode(x, z, control0, T, noise=noise)
-        states, cov = unicycle_position_gaussian(state0[:, None], mu, scale_tril_2d(log_sigma, rho), batch.dt)
-        cov = cov + (self.pos_std_floor**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
-        return {"mean": states[..., :2], "cov": cov, "heading": states[..., 2], "log_pz": self.p_z_log_probs(x), "x": x}
+        out = unicycle_position_gaussian(state0[:, None], mu, scale_tril_2d(log_sigma, rho), batch.dt, joint=joint)
+        states, cov = out[0], out[1] + (self.pos_std_floor**2) * torch.eye(2, dtype=out[1].dtype, device=out[1].device)
+        dist = {"mean": states[..., :2], "cov": cov, "heading": states[..., 2], "log_pz": self.p_z_log_probs(x), "x": x}
+        if joint:  # the floor is independent noise per step: on the diagonal of the joint too
+            dist["joint_cov"] = out[2] + (self.pos_std_floor**2) * torch.eye(2 * T, dtype=out[2].dtype, device=cov.device)
+        return dist
 
     # ------------------------------------------------------------------ training
     def annealed(self, step: int) -> tuple[float, float]:
@@ -469,7 +481,10 @@ class Trajectron(nn.Module):
         return sigmoid_anneal(step, *self.kl_anneal), sigmoid_anneal(step, *self.clip_anneal)
 
     def loss(self, batch: AgentBatch, step: int) -> dict[str, Tensor]:
-        """Trajectron++ loss at optimiser ``step`` (see the module doc). Returns scalars ``loss``,
+        """Trajectron++ loss at optimiser ``step`` (see the module doc). Its likelihood term is
+        Trajectron++'s per-step form: the log of the q-weighted mixture at each step, capped,
+        summed over the steps (each step's marginal; the steps' correlation, which
+        :meth:`log_prob` keeps, is left out, as in Trajectron++). Returns scalars ``loss``,
         ``nll`` (minus the capped, q-weighted log-likelihood per sample), ``kl`` (floored),
         ``kl_raw``, ``mi``, ``kl_weight``, ``logit_clip``."""
         batch = batch.flatten() if len(batch.batch_shape) != 1 else batch
@@ -514,14 +529,16 @@ class Trajectron(nn.Module):
         (agent, latent) (``generator`` makes it reproducible; see the module doc)."""
         shape = batch.batch_shape
         flat = batch.flatten() if len(shape) != 1 else batch
-        dist = self.future_distribution(flat, x=x, horizon=horizon, generator=generator)
-        return TrajectoryMixture(dist["log_pz"], dist["mean"], dist["cov"]).reshape(*shape)
+        dist = self.future_distribution(flat, x=x, horizon=horizon, generator=generator, joint=True)
+        return TrajectoryMixture(dist["log_pz"], dist["mean"], dist["cov"], dist["joint_cov"]).reshape(*shape)
 
     def log_prob(self, batch: AgentBatch, future: Tensor, mask: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
         """Log-likelihood ``[*b]`` of future positions ``future [*b, T, 2 or 3]`` (headings are
         ignored; ``T`` may be shorter than the batch's horizon), marginalising z with p(z|x):
-        ``log sum_z p(z|x) prod_k N(y_k; mu_kz, P_kz)`` over the steps in ``mask [*b, T]``
-        (default all). No per-step cap (that is a training device). Under ``feedback="sample"``
+        ``log sum_z p(z|x) N(y; mu_z, Sigma_z)`` with each latent's joint Gaussian over the
+        steps in ``mask [*b, T]`` (default all; the linearised dynamics correlate the steps:
+        ``Sigma_z`` is ``[2T, 2T]``, not block-diagonal). No per-step cap (that is a training
+        device). Under ``feedback="sample"``
         the density of one random feedback draw (``generator``; see the module doc)."""
         T = future.shape[-2]
         return self.density(batch, horizon=T, generator=generator).log_prob(torch.nan_to_num(future[..., :2]), mask)

@@ -172,13 +172,15 @@ def test_log_prob_and_loss_against_torch_distributions_mixtures():
     batch.fut_mask[0, 3] = False  # a partially observed future
     future = batch.fut + 0.3 * torch.randn(5, 4, 3)
     with torch.no_grad():
+        from tests.test_joint_likelihood import model_joint_reference
+
         dist = m.future_distribution(batch)
-        comp = MultivariateNormal(dist["mean"], dist["cov"])  # batch [B, K, T]
-        expected = torch.logsumexp(dist["log_pz"] + comp.log_prob(future[:, None, :, :2]).sum(-1), -1)
-        torch.testing.assert_close(m.log_prob(batch, future), expected, rtol=1e-5, atol=1e-4)
+        # log_prob: each latent's joint Gaussian over the steps (reference: the autograd Jacobian's)
+        torch.testing.assert_close(m.log_prob(batch, future).double(), model_joint_reference(m, batch, future),
+                                   rtol=1e-4, atol=2e-3)
         mask = torch.tensor([True, True, False, False]).expand(5, 4)
-        expected_2 = torch.logsumexp(dist["log_pz"] + comp.log_prob(future[:, None, :, :2])[..., :2].sum(-1), -1)
-        torch.testing.assert_close(m.log_prob(batch, future, mask), expected_2, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(m.log_prob(batch, future, mask).double(), model_joint_reference(m, batch, future, [0, 1]),
+                                   rtol=1e-4, atol=2e-3)
 
         fut_batch = dataclasses.replace(batch, fut=future)
         out = m.loss(fut_batch, 1000)

@@ -185,11 +185,12 @@ def test_feedback_sample_draws_are_the_fed_back_controls_and_density_is_their_co
         torch.testing.assert_close(lp, m.log_prob(batch, batch.fut, generator=torch.Generator().manual_seed(9)), rtol=0, atol=0)
         eps_k = torch.randn(B, K, T, 2, generator=torch.Generator().manual_seed(9))
         mu_k, ls_k, rho_k = reference_decoder(m, x, torch.arange(K).expand(B, K), control0, T, eps=eps_k)
-        states, cov = unicycle_position_gaussian(state0[:, None], mu_k, scale_tril_2d(ls_k, rho_k), batch.dt)
-        cov = cov + m.pos_std_floor**2 * torch.eye(2)
-        comp = torch.distributions.MultivariateNormal(states[..., :2], covariance_matrix=cov)
-        ref = torch.logsumexp(m.p_z_log_probs(x) + comp.log_prob(batch.fut[:, None, :, :2]).sum(-1), -1)
-    torch.testing.assert_close(lp, ref, rtol=1e-4, atol=1e-3)
+        from tests.test_joint_likelihood import joint_reference
+
+        mean, joint = joint_reference(state0[:, None], mu_k, scale_tril_2d(ls_k, rho_k), batch.dt, m.pos_std_floor)
+        comp = torch.distributions.MultivariateNormal(mean.flatten(-2), covariance_matrix=joint)  # each latent's joint Gaussian
+        ref = torch.logsumexp(m.p_z_log_probs(x).double() + comp.log_prob(batch.fut[:, None, :, :2].double().flatten(-2)), -1)
+    torch.testing.assert_close(lp.double(), ref, rtol=1e-4, atol=2e-3)
 
 
 def test_feedback_sample_full_dist_feeds_the_mixture_draw_to_every_stream():

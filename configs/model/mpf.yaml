@@ -21,7 +21,7 @@ fused: [learned, rh]        # MPF fuses these, in the order of the belief (b0 en
 num_samples: 20             # N
 sample_kwargs:
   learned:
-    mode: z_sample          # one z ~ p(z|x) per trajectory: i.i.d. draws of the density log_prob scores (MPF takes the first N^m); full_dist: per-step mixture (Trajectron++ default)
+    mode: z_sample          # one z ~ p(z|x) per trajectory: i.i.d. draws of the process whose linearisation log_prob scores, jointly over the horizon (MPF takes the first N^m); full_dist: per-step mixture (Trajectron++ default)
 non_iid: resample           # samples marked not i.i.d. (mode=per_z) are resampled; or: error
 train_predictor: learned    # trained by experiment=train_learned (its own loss)
 grad_clip_value: 1.0
