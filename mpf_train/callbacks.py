@@ -6,7 +6,7 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import TQDMProgressBar
+from lightning.pytorch.callbacks import ModelSummary, TQDMProgressBar
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
 from mpf_train.atomic import atomic_path
@@ -26,6 +26,54 @@ class StepsProgressBar(TQDMProgressBar):
             left = (max_steps - self.trainer.global_step) * self.trainer.accumulate_grad_batches
             total = min(total, max(left, 0))
         return total
+
+
+class ParameterSummary(ModelSummary):
+    """The model summary printed when training starts: every module down to ``max_depth``
+    levels that holds parameters (at the default 3: MPF, each predictor and the fuser) with its
+    type, its parameter count and how many of them train (0 for a group frozen in fine-tuning),
+    then the totals.
+
+    It replaces Lightning's default summary (the Trainers of :mod:`mpf_train.run` add it unless
+    the callbacks hold a model summary or ``trainer.enable_model_summary`` is false), whose
+    FLOPs column and "Total FLOPs" are measured only by running the module's
+    ``example_input_array``; this module has none, so they read 0."""
+
+    def __init__(self, max_depth: int = 3):
+        super().__init__(max_depth=max_depth)
+
+    def rows(self, pl_module: L.LightningModule) -> list[tuple[str, str, int, int]]:
+        """``(name, type, parameters, trained parameters)`` of each module listed."""
+        rows = []
+        for name, module in pl_module.named_modules():
+            if not name or name.count(".") >= self._max_depth:
+                continue
+            params = list(module.parameters())
+            if params:
+                rows.append((name, type(module).__name__, sum(p.numel() for p in params),
+                             sum(p.numel() for p in params if p.requires_grad)))
+        return rows
+
+    def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self._max_depth or not trainer.is_global_zero:
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"{type(pl_module).__name__}: parameters")
+        table.add_column("module")
+        table.add_column("type")
+        table.add_column("parameters", justify="right")
+        table.add_column("trained", justify="right")
+        for name, kind, total, trained in self.rows(pl_module):
+            table.add_row("  " * name.count(".") + name.rsplit(".", 1)[-1], kind, f"{total:,}", f"{trained:,}")
+        params = list(pl_module.parameters())
+        total = sum(p.numel() for p in params)
+        trained = sum(p.numel() for p in params if p.requires_grad)
+        table.add_section()
+        table.add_row("total", "", f"{total:,}", f"{trained:,}")
+        console = Console() if Console().is_terminal else Console(width=150)
+        console.print(table)
 
 
 class LastCheckpoint(L.Callback):
@@ -50,7 +98,7 @@ class LastCheckpoint(L.Callback):
     def _save(self, trainer: L.Trainer) -> None:
         if trainer.sanity_checking or trainer.fast_dev_run or self._saved_step == trainer.global_step:
             return
-        trainer.save_checkpoint(self.path)
+        trainer.save_checkpoint(self.path, weights_only=False)  # the full trainer state, to resume from
         self._saved_step = trainer.global_step
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -104,4 +152,4 @@ def read_checkpoint(path, map_location: Any = "cpu", require_state_dict: bool = 
     return ckpt
 
 
-__all__ = ["AtomicCheckpointIO", "LastCheckpoint", "read_checkpoint"]
+__all__ = ["AtomicCheckpointIO", "LastCheckpoint", "ParameterSummary", "read_checkpoint"]

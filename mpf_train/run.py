@@ -40,10 +40,16 @@ def _trainer(cfg: DictConfig, **kwargs) -> L.Trainer:
     across processes they shard the evaluation splits without padding
     (:class:`mpf_train.data.datamodule.ShardedBatchSampler`) and give each process its share of
     the training order (:class:`mpf_train.data.datamodule.EpochSampler`); checkpoints written atomically and durably
-    (:class:`mpf_train.callbacks.AtomicCheckpointIO`)."""
-    from mpf_train.callbacks import AtomicCheckpointIO
+    (:class:`mpf_train.callbacks.AtomicCheckpointIO`); the model summary of
+    :class:`mpf_train.callbacks.ParameterSummary` unless ``callbacks`` hold one."""
+    from mpf_train.callbacks import AtomicCheckpointIO, ParameterSummary
 
-    return instantiate(cfg.trainer, use_distributed_sampler=False, plugins=[AtomicCheckpointIO()], **kwargs)
+    callbacks = list(kwargs.pop("callbacks", None) or [])
+    if cfg.trainer.get("enable_model_summary", True) is not False and not any(
+            isinstance(c, L.pytorch.callbacks.ModelSummary) for c in callbacks):
+        callbacks.append(ParameterSummary())  # Lightning's default summary shows FLOPs of 0
+        kwargs["enable_model_summary"] = False  # Lightning adds no default summary of its own (and says nothing about it)
+    return instantiate(cfg.trainer, use_distributed_sampler=False, plugins=[AtomicCheckpointIO()], callbacks=callbacks, **kwargs)
 
 
 def _output_dir(cfg: DictConfig) -> Path:
@@ -549,6 +555,39 @@ def _quiet_known_warnings() -> None:
     warnings.filterwarnings("ignore", message=r".*overridden `transfer_batch_to_device`.*")
 
 
+class _NoAdvertising(logging.Filter):
+    """Drops Lightning's "💡 Tip: ... try installing litlogger / litmodels" records, which every
+    Trainer without Lightning's cloud logger or model registry logs at INFO (Lightning 2.5-2.6
+    has no switch for them: Lightning-AI/pytorch-lightning#21294)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("💡 Tip:")
+
+
+_NO_ADVERTISING = _NoAdvertising()
+
+
+def _terminal_logging() -> None:
+    """One line per log message, and no advertising.
+
+    ``import lightning`` gives the ``lightning`` logger a console handler of its own
+    (``INFO: ...``) while its ``lightning.fabric`` / ``lightning.pytorch`` children propagate to
+    the root logger when it already has handlers (Hydra's job logging, configured before
+    ``run`` imports Lightning): every Lightning message was printed twice, once by each. Where the
+    root logger has handlers, the ``lightning`` loggers lose their own console handlers and
+    propagate, so Hydra's handlers print (and write to the job's log file) each message once;
+    without root handlers (Lightning used outside ``train.py``) they are left as they are."""
+    if logging.getLogger().handlers:
+        for name in ("lightning", "lightning.fabric", "lightning.pytorch"):
+            logger = logging.getLogger(name)
+            for handler in list(logger.handlers):
+                if type(handler) is logging.StreamHandler:  # Lightning's own console handlers (not file handlers)
+                    logger.removeHandler(handler)
+            logger.propagate = True
+    # the tips are logged by lightning.pytorch's rank_zero_info (addFilter keeps one copy)
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(_NO_ADVERTISING)
+
+
 def optimized_value(result: dict, path: str | None):
     """What ``train.py`` returns to a sweeper: ``result`` itself without ``path``, else the
     number at the dotted ``path`` (``results.mdb.paper.mpf``; a key may hold ``/``, e.g.
@@ -572,6 +611,7 @@ def optimized_value(result: dict, path: str | None):
 
 def run(cfg: DictConfig) -> dict:
     _quiet_known_warnings()
+    _terminal_logging()
     task = cfg.get("task")
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (experiment=<name>)")

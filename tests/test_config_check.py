@@ -81,7 +81,8 @@ def test_a_missing_checkpoint_path_is_named_before_any_work(tmp_path, override, 
 
 def test_a_run_writes_only_inside_its_run_and_data_folders(tmp_path):
     """The main job from another working directory: the working directory stays empty, and every
-    file written lies under <root>/data or <root>/logs (the run folder)."""
+    file written lies under <root>/data or <root>/logs (the run folder); its terminal output
+    holds each log message once, no advertising and a model summary with parameter counts."""
     import subprocess
     import sys
     from pathlib import Path
@@ -92,8 +93,11 @@ def test_a_run_writes_only_inside_its_run_and_data_folders(tmp_path):
     cmd = [sys.executable, str(train), "experiment=pipeline", *TINY_DATA, "eval_split=val", "logger=none", "trainer.max_steps=2",
            "trainer.val_check_interval=2", "data.limit_eval_samples=64", "data.limit_eval_episodes=6",
            "evaluation.num_bootstrap=10", f"paths.root_dir={root}"]
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    from tests.terminal_output import terminal_problems
+
+    assert terminal_problems(proc.stdout) == []  # what the terminal shows: each message once, no advertising, a summary
     assert list(cwd.iterdir()) == []
     written = [p.relative_to(root) for p in root.rglob("*") if p.is_file()]
     assert written and {p.parts[0] for p in written} == {"data", "logs"}
