@@ -165,6 +165,43 @@ def test_frozen_groups_stay_bit_identical_and_the_loss_falls_when_overfitting(ep
     assert losses[-1] < losses[0] - 0.05, (losses[0], losses[-1])
 
 
+@pytest.mark.parametrize("frozen", ["rh", "fuser"])
+def test_a_frozen_rh_or_fuser_group_stays_bit_identical(episodes, frozen):
+    """Fine-tuning steps with the RH group, or the fuser group, left out of ``train_groups``: its
+    parameters and buffers are bit-identical afterwards (it gets no gradient and is not in the
+    optimiser), the trained groups moved, and the model summary counts none of it as trained."""
+    from mpf_train.callbacks import ParameterSummary
+
+    trained = [g for g in ("learned", "rh", "fuser") if g != frozen]
+    module = _module(train_groups=trained)
+    prefix = {"rh": "mpf.predictors.rh.", "fuser": "mpf.fuser."}[frozen]
+    before = {k: v.detach().clone() for k, v in module.state_dict().items()}
+    opt = module.configure_optimizers()
+    opt = opt["optimizer"] if isinstance(opt, dict) else opt
+    module.train()
+    for _ in range(3):
+        opt.zero_grad()
+        module.fused_loss(episodes, log=False)["loss"].backward()
+        opt.step()
+    after = module.state_dict()
+    frozen_keys = [k for k in before if k.startswith(prefix)]
+    assert len(frozen_keys) >= {"rh": 10, "fuser": 3}[frozen]
+    assert [k for k in frozen_keys if not torch.equal(after[k], before[k])] == []  # bit-identical
+    assert all(p.grad is None for p in module.parameter_group(frozen))
+    in_optimizer = {id(p) for g in opt.param_groups for p in g["params"]}
+    assert not any(id(p) in in_optimizer for p in module.parameter_group(frozen))
+    names = {id(p): n for n, p in module.named_parameters()}
+    for group in trained:
+        moved = [names[id(p)] for p in module.parameter_group(group) if not torch.equal(after[names[id(p)]], before[names[id(p)]])]
+        assert moved, group
+    moved = {k for k in before if not torch.equal(after[k], before[k])}
+    assert ({"mpf.fuser.raw_eta", "mpf.fuser.raw_gamma"} if frozen == "rh" else {"mpf.predictors.rh.log_zeta"}) <= moved
+    rows = {name: (total, n_trained) for name, _, total, n_trained in ParameterSummary().rows(module)}
+    key = {"rh": "mpf.predictors.rh", "fuser": "mpf.fuser"}[frozen]
+    assert rows[key][0] > 0 and rows[key][1] == 0
+    assert rows["mpf.predictors.learned"][1] > 0
+
+
 @pytest.mark.parametrize("evidence_gradient", [False, True])
 def test_evidence_gradient_switch(episodes, evidence_gradient):
     """The belief's gradient reaches the scored predictions only with ``evidence_gradient``; the
@@ -223,6 +260,47 @@ def test_finetune_experiment_then_compare(tmp_path):
     assert comp["num_aligned"] == comp["num_before"] == comp["num_after"]
     assert res["runs"]["before"]["fuser"]["eta"] == pytest.approx(0.4, abs=1e-9)  # a train_learned checkpoint: the config's eta
     assert res["runs"]["after"]["fuser"]["eta"] == pytest.approx(tuned_eta, abs=1e-9)  # the fine-tuned eta was loaded
+
+
+def test_finetune_fuser_resumed_from_a_mid_run_checkpoint_ends_at_the_uninterrupted_result(tmp_path):
+    """experiment=finetune_fuser for 4 steps with a checkpoint at each validation (steps 2 and
+    4), then again from its step-2 checkpoint (``ckpt_path``, mid-epoch): the same final weights
+    (every predictor and the fuser), optimiser state and validation metrics as the uninterrupted
+    run. The state after validation is what the checkpoint holds (the global RNG state, the
+    training order's place, Adam's moments of both learning-rate groups, the learned schedules'
+    offset), so the resumed run repeats the uninterrupted one's arithmetic: equal to 1e-6 (bit for
+    bit on one processor; 1e-6 leaves room for the last bits that MKL's compatible code path can
+    change with a process's allocation history, docs/reliability.md)."""
+    from mpf_train.run import run
+
+    common = [*TINY_DATA, "logger=none"]
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
+                              "trainer.val_check_interval=1"]))
+    learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
+    ft = ["experiment=finetune_fuser", *common, f"model.learned_init={learned}", "data.limit_eval_episodes=6",
+          "data.windows_per_batch=4", "trainer.max_steps=4", "trainer.val_check_interval=2",
+          "callbacks.model_checkpoint.save_top_k=-1"]  # keep every validation's checkpoint
+    whole = run(_cfg(tmp_path / "whole", ft))
+    (mid,) = (tmp_path / "whole" / "out" / "checkpoints").glob("step_000002-*.ckpt")
+    resumed = run(_cfg(tmp_path / "resumed", [*ft, f"ckpt_path={mid}"]))
+    load = lambda run_dir: torch.load(tmp_path / run_dir / "out" / "checkpoints" / "last.ckpt", weights_only=True)  # noqa: E731
+    a, b, start = load("whole"), load("resumed"), torch.load(mid, weights_only=True)
+    assert a["global_step"] == b["global_step"] == 4 and start["global_step"] == 2
+    assert start["loops"]["fit_loop"]["epoch_progress"]["current"]["completed"] == 0  # mid-epoch
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    worst = max(float((a["state_dict"][k].double() - b["state_dict"][k].double()).abs().max()) for k in a["state_dict"])
+    assert worst <= 1e-6, worst
+    moved = [k for k in ("mpf.fuser.raw_eta", "mpf.predictors.rh.log_zeta", "mpf.predictors.learned.decoder.weight_ih")
+             if k in start["state_dict"] and not torch.equal(a["state_dict"][k], start["state_dict"][k])]
+    assert "mpf.fuser.raw_eta" in moved and "mpf.predictors.rh.log_zeta" in moved  # steps 3-4 trained, the same in both
+    (sa,), (sb,) = a["optimizer_states"], b["optimizer_states"]
+    assert len(sa["param_groups"]) == len(sb["param_groups"]) == 2  # the learned group and the scalars' group
+    for key in sa["state"]:
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(sa["state"][key][name], sb["state"][key][name], atol=1e-6, rtol=0)
+    for key, value in whole["metrics"].items():
+        if key.startswith("val"):
+            assert resumed["metrics"][key] == pytest.approx(value, rel=1e-6, abs=1e-6), key
 
 
 def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
