@@ -400,9 +400,11 @@ class MPF(nn.Module):
     gradient of a loss on the belief flows into the predictions that the performance metric
     scores (default false: the belief is differentiable in the fuser's eta, gamma and scale of
     Gamma, and each predictor learns only through its own density; with it, a predictor that
-    explains the data worse than another one lowers a fused likelihood by making its own
-    one-step predictions worse, so that the fuser trusts the other one: measured in
-    tests/test_finetune.py).
+    explains the data worse than another one can lower a fused likelihood by making its own
+    one-step predictions worse, so that the fuser trusts the other one: the reason it is off,
+    argued, not measured; tests/test_finetune.py::test_evidence_gradient_switch checks only
+    which gradients flow, i.e. that the belief's gradient reaches the scored predictions only
+    with it on and the fuser's parameters either way).
 
     APIs: :meth:`step` (online: one call per new observation of ``B`` agents, the
     :class:`FusionState` passed in and out) and :meth:`forward` (whole
