@@ -40,8 +40,8 @@ the control Gaussians conditional on that draw, as if they were independent of i
 per-step Gaussians Trajectron++ integrates; it ignores how the noise fed back moves later
 means, so it is narrower than the sampler's spread). It is random (a ``generator`` makes it
 reproducible), its exponential is an unbiased one-draw estimate of a density, not the
-sampler's exact marginal; Trajectron++'s training shares one per-step mixture draw between the
-streams instead.
+sampler's exact marginal; Trajectron++'s training likewise feeds each (agent, latent) stream
+one draw of its own controls (``a_t = gmm.rsample()`` per stream in its ``p_y_xz``).
 
 Sampling modes (:meth:`Trajectron.sample`): ``z_sample`` (one z per trajectory; the process
 ``log_prob`` scores), ``full_dist`` (Trajectron++'s default: the latent is re-drawn at every
@@ -381,8 +381,9 @@ class Trajectron(nn.Module):
           same ``noise`` gives exactly the controls that were fed back.
         - ``noise [B, G, T, 2]`` and ``component [B, G, T]`` (long, ``< C``) with ``Z = G * C``:
           the streams form ``G`` groups of ``C`` consecutive streams; at step ``t`` every stream of
-          group ``g`` is fed the draw of its stream ``component[:, g, t]`` (the per-step mixture
-          of ``sample(mode="full_dist")`` under ``feedback="sample"``).
+          group ``g`` is fed the draw of its stream ``component[:, g, t]`` (a draw shared by the
+          group; ``sample(mode="full_dist")`` does not use it: as in Trajectron++ it feeds each
+          stream its own draws).
 
         With ``autocast`` the GRU and its projections run in that precision; the outputs are
         float32, so the draws, the dynamics and the densities stay in float32."""
@@ -585,8 +586,10 @@ class Trajectron(nn.Module):
         every = torch.arange(K, device=x.device)
         if mode == "full_dist":
             latents = z
-            if fed_draws:  # all K streams of a sample, each fed that sample's per-step mixture draw
-                mu, log_sigma, rho = self.decode(x, every.repeat(N).expand(B, N * K), control0, T, noise=eps, component=z)
+            if fed_draws:  # all K streams of a sample, each fed its own draws (Trajectron++); the sample's
+                # control at each step is a separate draw of the per-step mixture over the streams (eps)
+                stream_noise = torch.randn((B, N * K, T, 2), generator=generator, device=x.device, dtype=x.dtype)
+                mu, log_sigma, rho = self.decode(x, every.repeat(N).expand(B, N * K), control0, T, noise=stream_noise)
                 pick = z[:, :, None, :].expand(B, N, 1, T)
                 mu = mu.reshape(B, N, K, T, 2).gather(2, pick[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)
                 log_sigma = log_sigma.reshape(B, N, K, T, 2).gather(2, pick[..., None].expand(-1, -1, -1, -1, 2)).squeeze(2)
@@ -635,9 +638,10 @@ class Trajectron(nn.Module):
           side by side and at *every step* the control is drawn from the per-step mixture
           ``sum_z p(z|x) N(mu_tz, Sigma_tz)``, i.e. the component is re-drawn i.i.d. from
           ``p(z|x)`` at each step (it changes between consecutive steps with probability
-          ``1 - sum_z p(z|x)^2``). Under ``feedback="sample"`` the drawn control is fed back into
-          all K streams (as in Trajectron++; K times the decoder work of ``z_sample``), under
-          ``"mean"`` each stream is fed its own mean. i.i.d. across samples, but not draws of
+          ``1 - sum_z p(z|x)^2``). Under ``feedback="sample"`` each of a sample's K streams is
+          fed its own draws and the sample's control is a separate draw of the per-step mixture
+          over the streams (as in Trajectron++'s ``p_y_xz``; K times the decoder work of
+          ``z_sample``), under ``"mean"`` each stream is fed its own mean. i.i.d. across samples, but not draws of
           :meth:`log_prob`'s density past the first step (that density is the z_sample process).
         - ``"most_likely"``: every sample uses ``argmax_z p(z|x)`` (Trajectron++'s ``z_mode``).
         - ``"per_z"``: one sample per latent value, the ``N`` most likely values in decreasing

@@ -193,7 +193,11 @@ def test_feedback_sample_draws_are_the_fed_back_controls_and_density_is_their_co
     torch.testing.assert_close(lp.double(), ref, rtol=1e-4, atol=2e-3)
 
 
-def test_feedback_sample_full_dist_feeds_the_mixture_draw_to_every_stream():
+def test_feedback_sample_full_dist_feeds_each_stream_its_own_draws_as_trajectron_pp():
+    """Trajectron++'s p_y_xz: each of a sample's K streams is fed its own draw of its own
+    Gaussian (a_t = gmm.rsample() per stream), and the sample's control at each step is a
+    separate draw of the per-step mixture over the streams (a_dist.rsample()): reproduced with a
+    GRUCell loop per stream from the same random numbers."""
     m = small_model(feedback="sample")
     batch = make_synthetic_batch(2, horizon=4)
     B, N, T, K = 2, 3, 4, m.num_latents
@@ -202,12 +206,15 @@ def test_feedback_sample_full_dist_feeds_the_mixture_draw_to_every_stream():
         g = torch.Generator().manual_seed(3)
         x = m.encode(batch)
         comp = torch.multinomial(m.p_z_log_probs(x).exp(), N * T, replacement=True, generator=g).reshape(B, N, T)
-        eps = torch.randn(B, N, T, 2, generator=g)
+        eps = torch.randn(B, N, T, 2, generator=g)  # the sample's mixture draw
+        stream_eps = torch.randn(B, N * K, T, 2, generator=g)  # what each stream is fed
         _, control0 = m.initial_state(batch)
-        mu, ls, rho = reference_decoder(m, x, torch.arange(K).repeat(N).expand(B, N * K), control0, T, eps=eps, groups=N, component=comp)
+        mu, ls, rho = reference_decoder(m, x, torch.arange(K).repeat(N).expand(B, N * K), control0, T, eps=stream_eps)
         L = scale_tril_2d(ls, rho).reshape(B, N, K, T, 2, 2)
-        own = mu.reshape(B, N, K, T, 2) + (L @ eps[:, :, None, :, :, None]).squeeze(-1)
-        expected = own[torch.arange(B)[:, None, None], torch.arange(N)[None, :, None], comp, torch.arange(T)]
+        drawn = mu.reshape(B, N, K, T, 2) + (L @ eps[:, :, None, :, :, None]).squeeze(-1)
+        expected = drawn[torch.arange(B)[:, None, None], torch.arange(N)[None, :, None], comp, torch.arange(T)]
+        fed = mu.reshape(B, N, K, T, 2) + (L @ stream_eps.reshape(B, N, K, T, 2)[..., None]).squeeze(-1)
+        assert not torch.allclose(fed[:, :, 0], fed[:, :, 1])  # the streams are fed different draws
     assert torch.equal(out["latents"], comp)
     torch.testing.assert_close(out["controls"], expected, rtol=1e-5, atol=1e-5)
 
