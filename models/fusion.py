@@ -159,11 +159,49 @@ class ExactLikelihood(PerformanceMetric):
         return prediction.density.first_steps(1).log_prob(observed[..., None, :])
 
 
+def _safe_norm(d: Tensor, dim: int = -1) -> Tensor:
+    """``||d||`` over ``dim`` with a zero (not NaN) gradient where ``d = 0`` (identical samples)."""
+    sq = (d * d).sum(dim)
+    pos = sq > 0
+    return torch.where(pos, torch.sqrt(torch.where(pos, sq, torch.ones_like(sq))), torch.zeros_like(sq))
+
+
+class EnergyScore(PerformanceMetric):
+    """``Gamma = exp(-scale * ES)`` with the energy score of the N one-step samples ``x_i`` at
+    the observed ``y``, a proper scoring rule (its expectation under the true distribution of
+    ``y`` is lowest for the predictor that has that distribution):
+
+        ES = mean_i ||x_i - y|| - 1 / (2 N (N - 1)) sum_{i != j} ||x_i - x_j||   (m)
+
+    (the unbiased, "fair" estimate; N = 1 leaves the first term). Unlike :class:`ExpNegADE`,
+    whose first term alone is lowest for a predictor that puts every sample at the mean, the
+    second term rewards the spread a calibrated predictor has: constant velocity's samples, all
+    one point, earn nothing there (tests/test_fusion.py). ``coordinate=True`` sums the CRPS of
+    each coordinate instead (the same form with ``|.|`` per coordinate)."""
+
+    def __init__(self, scale: float = 1.0, coordinate: bool = False):
+        super().__init__(scale)
+        self.coordinate = bool(coordinate)
+
+    def base_log_gamma(self, prediction: Prediction, observed: Tensor) -> Tensor:
+        x = prediction.positions[..., 0, :]  # [*b, N, 2]
+        N = x.shape[-2]
+        if self.coordinate:
+            to_obs = (x - observed[..., None, :]).abs().sum(-1).mean(-1)
+            pair = (x[..., :, None, :] - x[..., None, :, :]).abs().sum(-1)  # [*b, N, N]
+        else:
+            to_obs = _safe_norm(x - observed[..., None, :]).mean(-1)
+            pair = _safe_norm(x[..., :, None, :] - x[..., None, :, :])
+        spread = pair.sum((-1, -2)) / (2 * N * (N - 1)) if N > 1 else torch.zeros_like(to_obs)
+        return -(to_obs - spread)
+
+
 PERFORMANCE_METRICS = {
     "ade": ExpNegADE,
     "min_distance": ExpNegMinDistance,
     "kde": KDELikelihood,
     "likelihood": ExactLikelihood,
+    "energy": EnergyScore,
 }
 
 
@@ -669,6 +707,7 @@ def sync_clock(device) -> float:
 
 
 __all__ = [
-    "PerformanceMetric", "ExpNegADE", "ExpNegMinDistance", "KDELikelihood", "ExactLikelihood", "PERFORMANCE_METRICS",
+    "PerformanceMetric", "ExpNegADE", "ExpNegMinDistance", "KDELikelihood", "ExactLikelihood", "EnergyScore",
+    "PERFORMANCE_METRICS",
     "Fuser", "MPF", "MPFOutput", "FusionState", "first_step", "compact_episodes", "sync_clock", "UPDATE_FORMS", "SAMPLERS",
 ]

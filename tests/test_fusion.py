@@ -440,3 +440,54 @@ def test_predict_in_chunks_equals_one_call():
         torch.testing.assert_close(parts[k].density.log_prob(y), whole[k].density.log_prob(y))
     with pytest.raises(ValueError, match="max_batch"):
         MPF({"a": _Noisy(0.0), "b": _Noisy(0.0)}, fuser, max_batch=0)
+
+
+def _energy_reference(x: np.ndarray, y: np.ndarray, coordinate: bool = False) -> float:
+    """The fair energy score (or summed CRPS) of samples ``x [N, 2]`` at ``y [2]``, by loops."""
+    d = (lambda a: float(np.abs(a).sum())) if coordinate else (lambda a: float(np.linalg.norm(a)))
+    N = len(x)
+    first = sum(d(x[i] - y) for i in range(N)) / N
+    second = sum(d(x[i] - x[j]) for i in range(N) for j in range(N) if i != j) / (2 * N * (N - 1)) if N > 1 else 0.0
+    return first - second
+
+
+@pytest.mark.parametrize("coordinate", [False, True])
+def test_energy_score_against_loops_and_finite_gradients_for_identical_samples(coordinate):
+    from models.fusion import EnergyScore
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 5, 2)) * [[[1.0, 0.3]]]
+    x[2] = x[2, :1]  # all samples one point (constant velocity)
+    y = rng.normal(size=(3, 2))
+    pos = torch.tensor(x[:, :, None, :], dtype=torch.float64, requires_grad=True)
+    metric = EnergyScore(scale=2.0, coordinate=coordinate).double()
+    log_gamma = metric(Prediction(pos, torch.zeros(3, 5, 1, dtype=torch.float64)), torch.tensor(y))
+    ref = np.array([-2.0 * _energy_reference(x[i], y[i], coordinate) for i in range(3)])
+    np.testing.assert_allclose(log_gamma.detach().numpy(), ref, rtol=1e-7)  # (the scale is stored as a float32 log)
+    log_gamma.sum().backward()
+    assert torch.isfinite(pos.grad).all()
+
+
+def test_energy_score_prefers_the_calibrated_predictor_where_ade_prefers_the_collapsed_one():
+    """Observations drawn from N(0, I): a predictor with 20 samples of that distribution and one
+    with every sample at the mean. Gamma = exp(-ADE) ranks the collapsed one higher (the
+    complaint about it: it rewards no spread); the energy score, proper, ranks the calibrated
+    one higher, so the belief moves to it."""
+    from models.fusion import EnergyScore, ExpNegADE
+
+    g = torch.Generator().manual_seed(0)
+    B, N = 4000, 20
+    y = torch.randn(B, 2, generator=g, dtype=torch.float64)
+    calibrated = torch.randn(B, N, 1, 2, generator=g, dtype=torch.float64)
+    collapsed = torch.zeros(B, N, 1, 2, dtype=torch.float64)
+    heads = torch.zeros(B, N, 1, dtype=torch.float64)
+
+    def mean_log_gamma(metric, pos):
+        return float(metric.double()(Prediction(pos, heads), y).mean())
+
+    assert mean_log_gamma(ExpNegADE(), collapsed) > mean_log_gamma(ExpNegADE(), calibrated) + 0.3
+    assert mean_log_gamma(EnergyScore(), calibrated) > mean_log_gamma(EnergyScore(), collapsed) + 0.05
+    fuser = Fuser(EnergyScore(), eta=1.0, gamma=0.0, num_predictors=2)
+    log_b = fuser.initial_log_belief((B,))
+    log_gamma = torch.stack([fuser.performance_metric(Prediction(p, heads), y) for p in (calibrated, collapsed)], -1)
+    assert float(fuser.update(log_b, log_gamma).exp()[:, 0].mean()) > 0.5
