@@ -383,3 +383,24 @@ def test_an_evaluation_killed_after_its_tables_keeps_the_previous_results_of_a_r
     assert proc.returncode == -signal.SIGKILL, proc.stdout[-2000:] + proc.stderr[-3000:]
     for name, data in first.items():
         assert (run / name).read_bytes() == data, name
+
+
+@pytest.mark.slow
+def test_two_training_runs_of_one_command_give_bit_identical_weights(tmp_path):
+    """The determinism claim (trainer.deterministic on CPU): the same train_learned command run
+    twice, each in its own process, ends with bit-identical weights and optimiser state."""
+    _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])
+    cmd = ["experiment=train_learned", "trainer.max_steps=4", "trainer.val_check_interval=4", "trainer.limit_val_batches=1",
+           "data.limit_eval_samples=32", "num_scene_plots=0"]
+    states = []
+    for run in ("one", "two"):
+        _train_py(tmp_path, run, cmd)
+        ckpt = torch.load(tmp_path / run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+        assert ckpt["global_step"] == 4
+        states.append(ckpt)
+    a, b = states
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for key in a["state_dict"]:
+        assert torch.equal(a["state_dict"][key], b["state_dict"][key]), key
+    for sa, sb in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values()):
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
