@@ -271,10 +271,19 @@ def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max
     """Fit the spread of ``model``'s branch density in place by maximum likelihood of
     ``batch.fut`` over the first ``steps`` steps (observed ones only): ``density_sigma`` and,
     for ``steps > 1``, ``density_sigma_rate``; returns the fitted values and the mean
-    log-likelihood per agent before and after."""
+    log-likelihood per agent before and after. The branches and their probabilities are the
+    evaluated predictor's (``model`` in eval mode for them, whatever its mode: in training mode
+    ``train_smooth_reward`` smooths the reward, which is not what evaluation and the fuser see);
+    the mode is restored after."""
     dt = float(batch.dt)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            dist = model.branch_distribution(batch)
+    finally:
+        model.train(was_training)
     with torch.no_grad():
-        dist = model.branch_distribution(batch)
         y = torch.nan_to_num(batch.fut[:, :steps, :2])
         mask = batch.fut_mask[:, :steps].to(y.dtype)
         d2 = ((dist.trajectories[:, :, :steps, :2] - y[:, None]) ** 2).sum(-1) * mask[:, None]  # [B, K, steps]

@@ -473,7 +473,15 @@ class SplineTree:
                  curvature: Tensor) -> Tensor:
         """Feasibility filter per sample (same shapes in, bool out; rad, m/s, m/s^2, m/s^2,
         rad/s, 1/m); 1e-3 tolerance on every bound. ``lateral_accel = v^2 kappa``, the
-        acceleration normal to the motion; ``curvature`` is ``lateral_accel / max(|v|, 0.5)^2``."""
+        acceleration normal to the motion; ``curvature`` is ``lateral_accel / max(|v|, 0.5)^2``
+        (and ``yaw_rate`` ``lateral_accel / max(|v|, 0.5)``). Below 0.5 m/s this is looser than
+        the kinematic ``kappa = lateral_accel / v^2``, on purpose: a branch that brakes to a stop
+        (every hard-brake terminal) passes through ``v ~ 0``, where the spline's direction of
+        motion and so its curvature are undefined and ``lateral / v^2`` diverges from rounding
+        alone, so the exact check would reject stopping, which real traffic does all the time;
+        and a turn tighter than ``1 / max_curvature`` below 0.5 m/s moves a vehicle by at most
+        0.25 m per 0.5 s step, less than the density's spread. The lateral-acceleration bound
+        holds exactly at every speed."""
         return self._check(heading.abs() <= self.limits["max_heading"] + 1e-3, speed, accel, lateral_accel, yaw_rate,
                            curvature)
 

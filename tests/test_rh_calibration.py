@@ -206,8 +206,8 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
 
     rate = fit["density_sigma_rate"]
 
-    def mean_ll(sigma):
-        m = RHPredictor(density_sigma=sigma, density_sigma_rate=rate)
+    def mean_ll(sigma, training=False):  # the evaluated predictor's likelihood (eval mode: the hard reward)
+        m = RHPredictor(density_sigma=sigma, density_sigma_rate=rate).train(training)
         with torch.no_grad():
             return float(m.log_prob(batch, batch.fut[:, :2]).mean())
 
@@ -215,3 +215,6 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
     assert best == pytest.approx(fit["log_lik_after"], abs=1e-4)
     assert best > mean_ll(fit["density_sigma"] * 1.1) and best > mean_ll(fit["density_sigma"] / 1.1)
     assert not math.isnan(best)
+    assert model.training  # the mode it was given back
+    # the training-mode (smooth-reward) likelihood is another function: not the one fitted
+    assert abs(mean_ll(fit["density_sigma"], training=True) - best) > 1e-3
