@@ -66,5 +66,7 @@ stl_approx: "true"          # true | logsumexp | softmax
 stl_temperature: 0.1
 density_sigma: 0.175        # m, spread of the Gaussian around each branch in log_prob at the first step (learnable)
 density_sigma_rate: 0.798   # m/s, its growth with the lead time: sigma_k = density_sigma + rate * k * dt; both the ML
-                            # fit over 4 s on 4,096 train samples: docs/calibration/rh_density_sigma.json
+                            # fit over 4 s on 4,096 train samples: docs/calibration/rh_density_sigma.json; refit with the
+                            # predictor in eval mode on the current store: 0.17503 + 0.79737 (the same to 3 digits,
+                            # docs/calibration/alternatives/rh_density_sigma_eval_mode.json)
 learn_density_sigma: true
