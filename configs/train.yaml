@@ -1,5 +1,9 @@
 # Main config. Pick a mode with `experiment=...` (prepare_data, train_learned, evaluate, pipeline).
+# Every key here, in an experiment, hparams_search or debug file is checked against the schema
+# (mpf_train/config_schema.py): train_schema for these top-level keys, the _target_'s signature
+# for the instantiated groups (data, model, trainer, callbacks, logger); unknown keys are errors.
 defaults:
+  - train_schema
   - _self_
   - data: sumo_cologne8
   - model: mpf

@@ -1,6 +1,7 @@
 """Start-up checks of a run's config: an out-of-range value is an error naming its key before
-any data is simulated, read or cached (unknown keys are already errors: the configs are
-structured, so ``model.fuser.etaa=0.3`` fails to compose)."""
+any data is simulated, read or cached. Unknown keys are checked first, by
+:mod:`mpf_train.config_schema` (the schema of the run's own keys when Hydra composes, and
+every ``_target_`` node against its target's signature)."""
 from __future__ import annotations
 
 import math

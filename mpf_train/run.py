@@ -576,7 +576,9 @@ def run(cfg: DictConfig) -> dict:
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose one of {sorted(TASKS)} (experiment=<name>)")
     from mpf_train.config_check import check_config
+    from mpf_train.config_schema import validate_config
 
+    validate_config(cfg)  # unknown keys (a typo in any config file) named before any data is touched
     check_config(cfg)  # out-of-range values named before any data is touched
     L.seed_everything(cfg.seed, workers=True)
     return TASKS[task](cfg)

@@ -1,5 +1,6 @@
 """Out-of-range config values are rejected at start-up with the key named, before any data is
-simulated or cached; unknown keys fail to compose."""
+simulated or cached; an unknown key on the command line fails to compose (unknown keys in the
+config files: tests/test_config_schema.py)."""
 from __future__ import annotations
 
 import copy
