@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 from torch import nn
 from torch.func import functional_call
 
@@ -19,7 +20,7 @@ from mpf_train.data.datamodule import MPFDataModule
 from mpf_train.data.synthetic import make_synthetic_batch
 from mpf_train.module import MPFModule
 from tests.conftest import FakeSource
-from tests.test_experiments import TINY_DATA, _cfg
+from tests.test_experiments import CONFIGS, TINY_DATA, _cfg
 
 SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hidden=16, fut_hidden=16, dec_hidden=32)
 
@@ -215,13 +216,15 @@ def test_finetune_experiment_then_compare(tmp_path):
     assert 2 * 3e-4 < abs(moved) <= 2 * 0.01 * 1.003, moved
     raw_eta = float(ck["state_dict"]["mpf.fuser.raw_eta"])
     tuned_eta = 1.0 / (1.0 + math.exp(-raw_eta))  # eta = sigmoid(raw_eta)
-    assert 0 < abs(tuned_eta - 0.4) < 0.01, tuned_eta  # the config's eta = 0.4, moved by two small steps
+    chosen_eta = OmegaConf.load(f"{CONFIGS}/fuser_setting/chosen.yaml").eta  # the val-chosen setting both experiments use
+    assert cfg.model.fuser.eta == chosen_eta
+    assert 0 < abs(tuned_eta - chosen_eta) < 0.01, tuned_eta  # the config's eta, moved by two small steps
     res = run(_cfg(tmp_path / "d", ["experiment=compare_finetune", *common, f"before_ckpt={learned}", f"after_ckpt={tuned}",
                                     "data.limit_eval_episodes=6"]))
     comp = json.loads((tmp_path / "d" / "out" / "comparison.json").read_text())
     assert {"mpf@before", "mpf@after", "learned@after"} <= set(comp["rows"]) and comp["num_aligned"] > 0
     assert comp["num_aligned"] == comp["num_before"] == comp["num_after"]
-    assert res["runs"]["before"]["fuser"]["eta"] == pytest.approx(0.4, abs=1e-9)  # a train_learned checkpoint: the config's eta
+    assert res["runs"]["before"]["fuser"]["eta"] == pytest.approx(chosen_eta, abs=1e-9)  # a train_learned checkpoint: the config's eta
     assert res["runs"]["after"]["fuser"]["eta"] == pytest.approx(tuned_eta, abs=1e-9)  # the fine-tuned eta was loaded
 
 

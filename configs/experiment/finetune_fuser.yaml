@@ -9,7 +9,12 @@
 # Freeze groups with model.train_groups=[fuser] (etc.); resume with ckpt_path=.../last.ckpt.
 # Evaluate the result with experiment=evaluate ckpt_path=<this run>/checkpoints/last.ckpt (a
 # fine-tuned checkpoint loads every predictor and the fuser), or both side by side with
-# experiment=compare_finetune.
+# experiment=compare_finetune. The fuser starts from the setting chosen on val
+# (configs/fuser_setting/chosen.yaml).
+defaults:
+  - /fuser_setting@model.fuser: chosen
+  - _self_
+
 task: finetune_fuser
 
 model:
@@ -20,11 +25,6 @@ model:
   scalar_lr: 0.01
   optimizer:
     lr: 0.0003
-  # the fuser settings chosen on val for the test table (README): the starting point
-  fuser:
-    eta: 0.4
-    performance_metric:
-      scale: 4.0
 
 data:
   train_windows: 8
