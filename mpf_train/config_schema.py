@@ -9,7 +9,7 @@ Two parts, because the tree holds two kinds of nodes:
    so a misspelt key in ``train.yaml``, an experiment, an ``hparams_search`` or a ``debug`` file
    fails composition with the file and the full key named, e.g. ``In 'experiment/evaluate':
    ConfigKeyError ... Key 'num_bootsrap' not in 'EvaluationConfig' full_key:
-   evaluation.num_bootsrap``. The types are checked there too (``seed: fast`` fails).
+   evaluation.num_bootsrap``. The types are checked there too (``seed=fast`` fails).
 
 2. **The nodes Hydra instantiates** (every mapping with a ``_target_``: ``data`` and its
    ``source``, ``model`` with its predictors, fuser, performance metric, optimiser and scheduler,

@@ -141,6 +141,14 @@ def test_keys_added_on_the_command_line_are_checked_too(tmp_path):
         validate_config(cfg)
 
 
+@pytest.mark.parametrize("override,key", [("seed=fast", "seed"), ("evaluation.num_bootstrap=many", "evaluation.num_bootstrap"),
+                                          ("evaluation.figures=maybe", "evaluation.figures")])
+def test_a_wrong_type_for_a_run_key_fails_to_compose(tmp_path, override, key):
+    with pytest.raises(ConfigCompositionException, match=re.escape(override)) as err:
+        _compose(CONFIGS, ["experiment=evaluate", override], tmp_path)
+    assert f"full_key: {key}\n" in str(err.value.__cause__)  # the schema's type, not a string stored
+
+
 @pytest.mark.parametrize("text,key,value", [
     ("evaluation:\n  num_bootstrap: 5", "evaluation.num_bootstrap", 5),
     ("model:\n  fuser:\n    eta: 0.3", "model.fuser.eta", 0.3),
