@@ -177,3 +177,28 @@ def test_the_store_is_checksummed_once_per_node(tmp_path, monkeypatch):
     alone = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
     alone.setup("fit")
     assert len(calls) == 2 * n_files
+
+
+@pytest.mark.parametrize("experiment", ["evaluate", "train_learned", "pipeline"])
+def test_the_real_flows_read_the_store_checksums_once(tmp_path, monkeypatch, experiment):
+    """experiment=evaluate, train_learned and the pipeline (several Trainers in one process) on
+    an existing store: every store file's CRC is computed exactly once in the run (the eval
+    split's check before the Trainer reads the manifest only)."""
+    import mpf_train.data.store as store_mod
+    from mpf_train.run import run
+    from tests.test_experiments import TINY_DATA, _cfg
+
+    run(_cfg(tmp_path / "prep", ["experiment=prepare_data", *TINY_DATA, "logger=none", "num_scene_plots=0"]))
+    calls = []
+    real = store_mod._crc32
+    monkeypatch.setattr(store_mod, "_crc32", lambda path: calls.append(str(Path(path).resolve())) or real(path))
+    overrides = {"evaluate": ["model.learned=null", "model.fused=[rh,cv]", "eval_split=val", "data.limit_eval_episodes=2",
+                              "evaluation.num_bootstrap=5", "evaluation.figures=false"],
+                 "train_learned": ["trainer.max_steps=2", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
+                                   "data.limit_eval_samples=32"],
+                 "pipeline": ["trainer.max_steps=2", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
+                              "data.limit_eval_samples=32", "data.limit_eval_episodes=2", "evaluation.num_bootstrap=5",
+                              "evaluation.figures=false", "eval_split=val", "fuser_selection.split=val"]}[experiment]
+    cfg = _cfg(tmp_path / "prep", [f"experiment={experiment}", *TINY_DATA, "logger=none", "num_scene_plots=0", *overrides])
+    run(cfg)
+    assert calls and len(calls) == len(set(calls)), sorted(calls)

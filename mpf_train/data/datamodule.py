@@ -288,7 +288,11 @@ class MPFDataModule(L.LightningDataModule):
     # ------------------------------------------------------------------ store
     def prepare_data(self) -> None:
         """Build the store, or open the cached one and check its checksums (``verify_cache``).
-        Under a Trainer this runs once per node (local rank 0) before any rank's ``setup``."""
+        Under a Trainer this runs once per node (local rank 0) before any rank's ``setup``; a
+        store this module has already checked (an earlier ``prepare_data`` or ``setup``, e.g. the
+        pipeline's second Trainer) is not read again."""
+        if self.store is not None and self._verified:
+            return
         self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=self.verify_cache)
         self._verified = True
 
@@ -301,6 +305,14 @@ class MPFDataModule(L.LightningDataModule):
             trainer = getattr(self, "trainer", None)
             verify = self.verify_cache and not (self._verified or trainer is not None)
             self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=verify)
+            self._verified = self._verified or verify
+
+    def open_store(self) -> None:
+        """Open the store to read its manifest (its splits) before a Trainer exists, without
+        reading every file's bytes: the checksums are left to ``prepare_data`` (each node's rank 0
+        under the Trainer that follows) or to a later ``setup``."""
+        if self.store is None:
+            self.store = get_or_build(self.source, self.store_dir, self.store_params, verify=False)
 
     def _process(self) -> tuple[int, int]:
         """``(rank, world size)`` of this process under the attached Trainer (``(0, 1)`` without)."""
