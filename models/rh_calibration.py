@@ -310,3 +310,41 @@ def fit_density_sigma(model: RHPredictor, batch: AgentBatch, steps: int = 1, max
         after = float(mean_log_lik())
     return {"density_sigma": float(model.density_sigma.detach()), "density_sigma_rate": float(model.density_sigma_rate.detach()),
             "steps": steps, "log_lik_before": before, "log_lik_after": after, "agents": int(keep.sum()), **counts}
+
+
+def fit_constant_velocity_density(model, batch: AgentBatch, steps: int = 8, max_iter: int = 50) -> dict[str, float]:
+    """Fit the spread of a :class:`models.constant_velocity.ConstantVelocity`'s density
+    (``std_k = density_std + density_std_rate (k + 1) dt``, m) in place by maximum likelihood
+    of ``batch.fut`` over the first ``steps`` steps (observed ones only), as
+    :func:`fit_density_sigma` does for the RH predictor: the exact-likelihood performance
+    metric then scores each predictor with a spread fitted the same way. Both values are fitted
+    in log space (positive); returns them and the mean log-likelihood per agent before and
+    after."""
+    dt = float(batch.dt)
+    with torch.no_grad():
+        positions, _ = model.extrapolate(batch, steps)
+        y = torch.nan_to_num(batch.fut[:, :steps, :2])
+        mask = batch.fut_mask[:, :steps].to(y.dtype)
+        d2 = ((positions - y) ** 2).sum(-1) * mask  # [B, steps]
+        keep = mask.sum(-1) > 0
+    lead = torch.arange(1, steps + 1, dtype=y.dtype) * dt
+    log_std = _Bounded(torch.tensor(math.log(model.density_std)), (math.log(1e-3), math.log(20.0)), True)
+    log_rate = _Bounded(torch.tensor(math.log(max(model.density_std_rate, 1e-3))), (math.log(1e-3), math.log(20.0)), steps > 1)
+
+    def mean_log_lik() -> Tensor:
+        std = log_std().exp() + (log_rate().exp() if steps > 1 else model.density_std_rate) * lead  # [steps]
+        var = std * std
+        ll = -(d2 / (2 * var)).sum(-1) - (mask * torch.log(2 * math.pi * var)).sum(-1)
+        return ll[keep].mean()
+
+    with torch.no_grad():
+        before = float(mean_log_lik())
+    counts = _minimise([log_std.u] + ([log_rate.u] if steps > 1 else []), lambda: -mean_log_lik(), max_iter)
+    with torch.no_grad():
+        after = float(mean_log_lik())
+        model.density_std = float(log_std().exp())
+        if steps > 1:
+            model.density_std_rate = float(log_rate().exp())
+    return {"density_std": model.density_std, "density_std_rate": model.density_std_rate, "steps": steps,
+            "log_lik_before": before, "log_lik_after": after, "agents": int(keep.sum()), **counts}
+

@@ -63,6 +63,38 @@ def _model_settings(model: RHPredictor) -> dict:
             "rules": model.hierarchy.names}
 
 
+def _write_record(record: dict, out: str | None, now) -> Path:
+    path = Path(out) if out else Path("logs/rh_calibrate") / now.strftime("%Y-%m-%d_%H-%M-%S") / "rh_calibration.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    from mpf_train.atomic import write_text_atomic
+
+    write_text_atomic(json.dumps(record, indent=2) + "\n", path)
+    print(f"record: {path}")
+    return path
+
+
+def _cv_record(args, argv_list: list[str], settings: dict, batch) -> dict:
+    """``--cv-density``: :func:`models.rh_calibration.fit_constant_velocity_density` and its record."""
+    from models.constant_velocity import ConstantVelocity
+    from models.rh_calibration import fit_constant_velocity_density
+
+    model = ConstantVelocity(**settings)
+    start = {"density_std": model.density_std, "density_std_rate": model.density_std_rate}
+    fit = fit_constant_velocity_density(model, batch, steps=args.steps, max_iter=args.max_iter)
+    print(json.dumps(fit))
+    now = datetime.datetime.now(datetime.timezone.utc)
+    record = {"fit": fit, "loss": {"name": "mean log-likelihood of the observed positions (higher is better)",
+                                   "before": fit["log_lik_before"], "after": fit["log_lik_after"]},
+              "fitted": ["density_std"] + (["density_std_rate"] if args.steps > 1 else []),
+              "predictor": "models.constant_velocity.ConstantVelocity",
+              "store": Path(args.store).name, "split": args.split, "samples": len(batch), "settings": settings,
+              "start": start, "argv": argv_list,
+              "command": "python -m mpf_train.rh_calibrate " + " ".join(shlex.quote(a) for a in argv_list),
+              "date": now.isoformat(timespec="seconds")}
+    _write_record(record, args.out, now)
+    return record
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--store", required=True)
@@ -84,7 +116,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="an RHPredictor argument for the calibrated model (repeatable), e.g. num_lane_hypotheses=2")
     ap.add_argument("--density-sigma", action="store_true",
                     help="fit only the spread of the RH density (density_sigma) by maximum likelihood")
-    ap.add_argument("--steps", type=int, default=1, help="with --density-sigma: future steps in the likelihood")
+    ap.add_argument("--cv-density", action="store_true",
+                    help="fit the constant-velocity predictor's density spread (density_std, density_std_rate) instead")
+    ap.add_argument("--steps", type=int, default=1, help="with --density-sigma / --cv-density: future steps in the likelihood")
     ap.add_argument("--max-iter", type=int, default=100, help="L-BFGS iterations")
     ap.add_argument("--out", default=None,
                     help="the record's JSON file (default: logs/rh_calibrate/<date>/rh_calibration.json)")
@@ -100,6 +134,8 @@ def main(argv: list[str] | None = None) -> dict:
         init["temperature"] = args.temperature_init
     ds = SampleDataset(Store.open(args.store).split(args.split))
     batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
+    if args.cv_density:
+        return _cv_record(args, argv_list, settings, batch)
     model = RHPredictor(hierarchy=args.hierarchy, **init)
     start = _state(model)
     if args.density_sigma:

@@ -218,3 +218,33 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
     assert model.training  # the mode it was given back
     # the training-mode (smooth-reward) likelihood is another function: not the one fitted
     assert abs(mean_ll(fit["density_sigma"], training=True) - best) > 1e-3
+
+
+def test_constant_velocity_density_fit_is_the_likelihood_maximum():
+    """The fitted (std, rate) maximise the constant-velocity density's log-likelihood: the fit
+    equals log_prob's mean at the fitted values, beats +-10 % in either, and recovers the spread
+    of futures made as the extrapolation plus noise of a known std_k = 0.3 + 0.6 (k + 1) dt."""
+    from models.constant_velocity import ConstantVelocity
+    from models.rh_calibration import fit_constant_velocity_density
+    from mpf_train.data.synthetic import make_synthetic_batch
+
+    batch = make_synthetic_batch(2000, num_neighbors=1, seed=2)
+    cv = ConstantVelocity()
+    positions, _ = cv.extrapolate(batch)
+    T = positions.shape[-2]
+    lead = torch.arange(1, T + 1, dtype=torch.float32) * batch.dt
+    noise = torch.randn(positions.shape, generator=torch.Generator().manual_seed(0)) * (0.3 + 0.6 * lead)[:, None]
+    batch.fut[..., :2] = positions + noise
+    batch.fut_mask[:] = True
+    fit = fit_constant_velocity_density(cv, batch, steps=T)
+    assert fit["density_std"] == pytest.approx(0.3, abs=0.05) and fit["density_std_rate"] == pytest.approx(0.6, abs=0.03)
+
+    def mean_ll(std, rate):
+        with torch.no_grad():
+            return float(ConstantVelocity(density_std=std, density_std_rate=rate).log_prob(batch, batch.fut).mean())
+
+    best = mean_ll(fit["density_std"], fit["density_std_rate"])
+    assert best == pytest.approx(fit["log_lik_after"], abs=1e-3) and fit["log_lik_after"] > fit["log_lik_before"]
+    for f in (1.1, 1 / 1.1):
+        assert best > mean_ll(fit["density_std"] * f, fit["density_std_rate"])
+        assert best > mean_ll(fit["density_std"], fit["density_std_rate"] * f)
