@@ -298,161 +298,352 @@ def validate_tracks(
     Outliers that would blow up the dense frame x agent arrays are errors: a recording with no
     row at all for more than ``max_time_gap`` s (a stray timestamp), or one whose frames (first
     to last timestamp) times agents exceed ``max_dense_factor`` times its rows.
+
+    The checks run in this order (the first failing one raises): each row's values
+    (:func:`_read_track_values`), time order within each agent (:func:`_sort_rows`), one map and
+    one split per recording (:func:`_one_per_recording`), one type per agent
+    (:func:`_check_agent_type_constant`), the time grid (:func:`_frame_grid`), gaps in time
+    (:func:`_check_time_gaps`), the dense array size (:func:`_check_dense_size`) and the
+    physical units (:func:`_check_units`).
     """
+    cols = _read_track_values(table, path)
+    order, same, ts = _sort_rows(path, cols)
+    s = _sorted_tracks(cols, order, same, ts)
+    rec_map = _one_per_recording(path, s, cols.pop_sorted("map_c", order), cols.map_u,
+                                 "refers to several maps {}; one map per recording")
+    rec_split = None
+    if cols.split_c is not None:
+        rec_split = _one_per_recording(path, s, cols.pop_sorted("split_c", order), cols.split_u,
+                                       "has rows in several splits {}; split by recording")
+    at_s = None
+    if cols.atype is not None:
+        at_s = _check_agent_type_constant(path, s, cols.pop_sorted("atype", order))
+    dt, frame, t0 = _frame_grid(path, s, time_tol)
+    T_r = np.maximum.reduceat(frame, s.rec_start[:-1]) + 1  # frames per recording [R]
+    _check_time_gaps(path, s, frame, T_r, t0, dt, max_time_gap)
+    _check_dense_size(path, s, T_r, dt, max_dense_factor)
+    _check_units(path, s, frame, dt)
+    return TrackColumns(
+        group=s.group, rec=s.rec_s, frame=frame, t=s.ts, x=s.xs, y=s.ys, heading=s.hs,
+        speed=s.speed, agent_type=at_s, length=s.length, width=s.width,
+        group_start=s.group_start, group_rec=s.group_rec,
+        agent_names=s.agent_u[s.agent_s[s.group_start[:-1]]],
+        rec_start=s.rec_start, rec_group_start=s.rec_group_start,
+        recordings=s.rec_names, rec_map=rec_map, maps=[str(m) for m in cols.map_u],
+        rec_split=rec_split, splits=None if cols.split_u is None else [str(v) for v in cols.split_u],
+        t0=t0, dt=dt,
+    )
+
+
+# ---- tracks: each row's values, in file order
+@dataclass
+class _FileColumns:
+    """The tracks file's columns in file order, ``N`` rows, after the per-row value checks.
+
+    ``*_c [N]`` int64 codes into the sorted unique names ``rec_names``, ``agent_u``, ``map_u``,
+    ``split_u`` (see :func:`code_column`); ``t`` (s), ``x``, ``y`` (m), ``h`` (heading, rad)
+    ``[N]`` float64; ``speed`` (m/s), ``length``, ``width`` (m) ``[N]`` float64 with NaN where
+    null; ``atype [N]`` int8 index into ``AGENT_TYPES``. Optional columns are ``None`` when the
+    file has none. :meth:`pop_sorted` hands a column over in sorted row order and drops the
+    file-order copy, so that only one copy of each column is held at a time."""
+
+    rec_c: np.ndarray | None
+    rec_names: np.ndarray
+    agent_c: np.ndarray | None
+    agent_u: np.ndarray
+    map_c: np.ndarray | None
+    map_u: np.ndarray
+    t: np.ndarray | None
+    x: np.ndarray | None
+    y: np.ndarray | None
+    h: np.ndarray | None
+    speed: np.ndarray | None
+    atype: np.ndarray | None
+    length: np.ndarray | None
+    width: np.ndarray | None
+    split_c: np.ndarray | None
+    split_u: np.ndarray | None
+
+    def pop_sorted(self, name: str, order: np.ndarray) -> np.ndarray | None:
+        """Column ``name`` permuted by ``order [N]`` (``None`` for an absent column); the
+        file-order copy is released."""
+        col = getattr(self, name)
+        setattr(self, name, None)
+        return None if col is None else col[order]
+
+
+def _read_track_values(table, path: Path) -> _FileColumns:
+    """Read the tracks table's columns and check each row's values on their own: finite
+    time / position / heading, heading in radians, speed >= 0, known agent types, positive
+    extents, no null split."""
     names = table.column_names
-    n = table.num_rows
     rec_c, rec_names = code_column(table, "recording")
     agent_c, agent_u = code_column(table, "agent")
     map_c, map_u = code_column(table, "map")
     t = float_column(table, "t")
     x, y, h = (float_column(table, c) for c in ("x", "y", "heading"))
-    for name, arr in (("t", t), ("x", x), ("y", y), ("heading", h)):
+    _check_finite(path, (("t", t), ("x", x), ("y", y), ("heading", h)))
+    _check_heading_in_radians(path, h)
+    speed = _read_speed(table, path) if "speed" in names else None
+    atype = _read_agent_type(table, path) if "agent_type" in names else None
+    length = float_column(table, "length") if "length" in names else None
+    width = float_column(table, "width") if "width" in names else None
+    _check_extents(path, length, width)
+    split_c = split_u = None
+    if "split" in names:
+        split_c, split_u = _read_split(table, path)
+    return _FileColumns(rec_c=rec_c, rec_names=rec_names, agent_c=agent_c, agent_u=agent_u, map_c=map_c, map_u=map_u,
+                        t=t, x=x, y=y, h=h, speed=speed, atype=atype, length=length, width=width,
+                        split_c=split_c, split_u=split_u)
+
+
+def _check_finite(path: Path, columns) -> None:
+    """``columns``: ``(name, values [N])`` pairs; error at the first non-finite value."""
+    for name, arr in columns:
         bad = ~np.isfinite(arr)
         if bad.any():
             raise DataError(f"{path}: column {name!r} has non-finite values, first at row {_first(bad)}")
+
+
+def _check_heading_in_radians(path: Path, h: np.ndarray) -> None:
+    """``h [N]``: headings beyond ``HEADING_RANGE`` (about 2 pi) in magnitude are degrees."""
     if np.abs(h).max() > HEADING_RANGE:
         row = int(np.argmax(np.abs(h)))
         raise DataError(
             f"{path}: column 'heading' ranges over [{h.min():.1f}, {h.max():.1f}] (row {row}): "
             "this looks like degrees; expected radians counter-clockwise from +x"
         )
-    speed = float_column(table, "speed") if "speed" in names else None
-    if speed is not None:
-        neg = np.isfinite(speed) & (speed < 0)
-        if neg.any():
-            raise DataError(f"{path}: column 'speed' is negative at row {_first(neg)} (speed is a magnitude, m/s)")
-    atype = None
-    if "agent_type" in names:
-        at_c, at_u = code_column(table, "agent_type")
-        lookup = np.asarray([AGENT_TYPES.index(v) if v in AGENT_TYPES else -1 for v in at_u] + [-1], dtype=np.int64)
-        atype = lookup[at_c]  # code -1 (null) -> lookup[-1] = -1
-        if (atype < 0).any():
-            bad_rows = atype < 0
-            bad = sorted({str(at_u[c]) if c >= 0 else "null" for c in np.unique(at_c[bad_rows])})[:5]
-            raise DataError(f"{path}: column 'agent_type' has unknown value(s) {bad} (row {_first(bad_rows)}); allowed: {list(AGENT_TYPES)}")
-        atype = atype.astype(np.int8)
-    length = float_column(table, "length") if "length" in names else None
-    width = float_column(table, "width") if "width" in names else None
+
+
+def _read_speed(table, path: Path) -> np.ndarray:
+    """The ``speed`` column ``[N]`` (m/s, NaN where null); a negative value is an error."""
+    speed = float_column(table, "speed")
+    neg = np.isfinite(speed) & (speed < 0)
+    if neg.any():
+        raise DataError(f"{path}: column 'speed' is negative at row {_first(neg)} (speed is a magnitude, m/s)")
+    return speed
+
+
+def _read_agent_type(table, path: Path) -> np.ndarray:
+    """The ``agent_type`` column as ``[N]`` int8 indices into ``AGENT_TYPES``; a null or an
+    unknown name is an error (listing up to 5 of them)."""
+    at_c, at_u = code_column(table, "agent_type")
+    lookup = np.asarray([AGENT_TYPES.index(v) if v in AGENT_TYPES else -1 for v in at_u] + [-1], dtype=np.int64)
+    atype = lookup[at_c]  # code -1 (null) -> lookup[-1] = -1
+    if (atype < 0).any():
+        bad_rows = atype < 0
+        bad = sorted({str(at_u[c]) if c >= 0 else "null" for c in np.unique(at_c[bad_rows])})[:5]
+        raise DataError(f"{path}: column 'agent_type' has unknown value(s) {bad} (row {_first(bad_rows)}); allowed: {list(AGENT_TYPES)}")
+    return atype.astype(np.int8)
+
+
+def _check_extents(path: Path, length: np.ndarray | None, width: np.ndarray | None) -> None:
+    """``length``, ``width [N]`` (m, NaN where null; ``None`` when absent) must be > 0."""
     for name, arr in (("length", length), ("width", width)):
         if arr is not None:
             bad = np.isfinite(arr) & (arr <= 0)
             if bad.any():
                 raise DataError(f"{path}: column {name!r} must be > 0 (metres) or null, row {_first(bad)} has {arr[bad][0]}")
-    split_c = split_u = None
-    if "split" in names:
-        split_c, split_u = code_column(table, "split")
-        if (split_c < 0).any():
-            raise DataError(f"{path}: column 'split' has null values, first at row {_first(split_c < 0)}")
 
-    # ---- group rows by (recording, agent); keep file order inside each group (stable sort)
-    key = rec_c * max(len(agent_u), 1) + agent_c
+
+def _read_split(table, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The ``split`` column as ``(codes [N], names)`` (:func:`code_column`); nulls are an error."""
+    split_c, split_u = code_column(table, "split")
+    if (split_c < 0).any():
+        raise DataError(f"{path}: column 'split' has null values, first at row {_first(split_c < 0)}")
+    return split_c, split_u
+
+
+# ---- tracks: rows grouped by (recording, agent)
+@dataclass
+class _SortedTracks:
+    """Track rows sorted by (recording, agent), file order kept within each agent, ``N`` rows,
+    ``G`` agents, ``R`` recordings (see :class:`TrackColumns` for the shared fields).
+
+    ``order [N]``: the file row of sorted row i; ``same [N - 1]``: row i + 1 continues the
+    agent of row i; ``same_rec [N - 1]``: row i + 1 is of the recording of row i; ``ts``,
+    ``xs``, ``ys``, ``hs``, ``speed``, ``length``, ``width [N]`` float64 (s, m, rad, m/s, m);
+    ``agent_s``, ``rec_s [N]`` int32 agent / recording codes; ``rec_names [R]``, ``agent_u``
+    the codes' names."""
+
+    order: np.ndarray
+    same: np.ndarray
+    same_rec: np.ndarray
+    ts: np.ndarray
+    xs: np.ndarray
+    ys: np.ndarray
+    hs: np.ndarray
+    speed: np.ndarray | None
+    length: np.ndarray | None
+    width: np.ndarray | None
+    agent_s: np.ndarray
+    rec_s: np.ndarray
+    group: np.ndarray
+    group_start: np.ndarray
+    group_rec: np.ndarray
+    rec_start: np.ndarray
+    rec_group_start: np.ndarray
+    rec_names: np.ndarray
+    agent_u: np.ndarray
+
+
+def _sort_rows(path: Path, cols: _FileColumns) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group the rows by (recording, agent) with a stable sort (file order kept inside each
+    agent) and check that every agent's timestamps increase (no duplicate, no step back).
+    Returns ``order [N]`` (file row of each sorted row), ``same [N - 1]`` (row i + 1 continues
+    the agent of row i) and the sorted timestamps ``ts [N]`` (s); releases ``cols.t``."""
+    key = cols.rec_c * max(len(cols.agent_u), 1) + cols.agent_c
     order = np.argsort(key, kind="stable")
     ks = key[order]
-    ts = t[order]
+    ts = cols.t[order]
     same = ks[1:] == ks[:-1]  # row i + 1 continues the track of row i
     d = np.diff(ts)
     if (same & (d <= 0)).any():
-        _time_order_error(path, t, key, order, same, d, rec_names, agent_u, rec_c, agent_c)
-    del key, ks, t
-    # from here on every per-row array is in sorted order; the file's row of sorted row i is order[i]
-    xs, ys, hs = x[order], y[order], h[order]
-    del x, y, h
-    speed, length, width = (None if a is None else a[order] for a in (speed, length, width))
-    agent_s = agent_c[order].astype(np.int32)
-    del agent_c
+        _time_order_error(path, cols.t, key, order, same, d, cols.rec_names, cols.agent_u, cols.rec_c, cols.agent_c)
+    cols.t = None
+    return order, same, ts
+
+
+def _sorted_tracks(cols: _FileColumns, order: np.ndarray, same: np.ndarray, ts: np.ndarray) -> _SortedTracks:
+    """The position / heading / speed / extent columns in sorted row order (their file-order
+    copies released from ``cols``) and the row offsets of each agent and recording."""
+    n = len(ts)
+    xs, ys, hs = (cols.pop_sorted(c, order) for c in ("x", "y", "h"))
+    speed, length, width = (cols.pop_sorted(c, order) for c in ("speed", "length", "width"))
+    agent_s = cols.pop_sorted("agent_c", order).astype(np.int32)
     brk = np.flatnonzero(~same) + 1
     group_start = np.concatenate([[0], brk, [n]]).astype(np.int64)
     del brk
     G = len(group_start) - 1
     group = np.repeat(np.arange(G, dtype=np.int32 if G < 2**31 else np.int64), np.diff(group_start))
-    rec_s = rec_c[order].astype(np.int32)
-    del rec_c
+    rec_s = cols.pop_sorted("rec_c", order).astype(np.int32)
     group_rec = rec_s[group_start[:-1]].astype(np.int64)
-    R = len(rec_names)
+    R = len(cols.rec_names)
     rec_start = np.searchsorted(rec_s, np.arange(R + 1)).astype(np.int64)
     rec_group_start = np.searchsorted(group_rec, np.arange(R + 1)).astype(np.int64)
-    same_rec = rec_s[1:] == rec_s[:-1]
+    return _SortedTracks(
+        order=order, same=same, same_rec=rec_s[1:] == rec_s[:-1], ts=ts, xs=xs, ys=ys, hs=hs,
+        speed=speed, length=length, width=width, agent_s=agent_s, rec_s=rec_s, group=group,
+        group_start=group_start, group_rec=group_rec, rec_start=rec_start, rec_group_start=rec_group_start,
+        rec_names=cols.rec_names, agent_u=cols.agent_u,
+    )
 
-    # ---- one map (and one split) per recording
-    def per_recording(codes: np.ndarray, names: np.ndarray, problem: str) -> np.ndarray:
-        """The one code per recording of a row column (sorted rows), or a DataError naming
-        the first recording with several."""
-        bad = same_rec & (codes[1:] != codes[:-1])
-        if bad.any():
-            r = rec_s[_first(bad)]
-            sel = codes[rec_start[r]:rec_start[r + 1]]
-            raise DataError(f"{path}: recording {rec_names[r]!r} {problem.format(sorted(names[np.unique(sel)].tolist()))}")
-        return codes[rec_start[:-1]]
 
-    rec_map = per_recording(map_c[order], map_u, "refers to several maps {}; one map per recording")
-    del map_c
-    rec_split = None
-    if split_c is not None:
-        rec_split = per_recording(split_c[order], split_u, "has rows in several splits {}; split by recording")
+def _one_per_recording(path: Path, s: _SortedTracks, codes: np.ndarray, names: np.ndarray, problem: str) -> np.ndarray:
+    """The one code per recording ``[R]`` of a row column (``codes [N]`` in sorted row order,
+    into ``names``), or a DataError naming the first recording with several (``problem``: the
+    message's end, ``{}`` standing for the recording's sorted names)."""
+    bad = s.same_rec & (codes[1:] != codes[:-1])
+    if bad.any():
+        r = s.rec_s[_first(bad)]
+        sel = codes[s.rec_start[r]:s.rec_start[r + 1]]
+        raise DataError(f"{path}: recording {s.rec_names[r]!r} {problem.format(sorted(names[np.unique(sel)].tolist()))}")
+    return codes[s.rec_start[:-1]]
 
-    # ---- agent type constant per agent
-    at_s = None
-    if atype is not None:
-        at_s = atype[order]
-        del atype
-        bad = same & (at_s[1:] != at_s[:-1])
-        if bad.any():
-            i = _first(bad)
-            raise DataError(
-                f"{path}: agent {agent_u[agent_s[i]]!r} of recording {rec_names[rec_s[i]]!r} changes 'agent_type' from "
-                f"{AGENT_TYPES[at_s[i]]!r} (row {int(order[i])}) to {AGENT_TYPES[at_s[i + 1]]!r} (row {int(order[i + 1])}): "
-                "an agent has one type; give a re-classified agent a new id"
-            )
 
-    # ---- time step: robust estimate, least-squares refinement, snap; frames by rounding
-    steps = d[same]
+def _check_agent_type_constant(path: Path, s: _SortedTracks, at_s: np.ndarray) -> np.ndarray:
+    """``at_s [N]`` (int8 agent types in sorted row order) must not change within an agent;
+    returns it."""
+    bad = s.same & (at_s[1:] != at_s[:-1])
+    if bad.any():
+        i = _first(bad)
+        raise DataError(
+            f"{path}: agent {s.agent_u[s.agent_s[i]]!r} of recording {s.rec_names[s.rec_s[i]]!r} changes 'agent_type' from "
+            f"{AGENT_TYPES[at_s[i]]!r} (row {int(s.order[i])}) to {AGENT_TYPES[at_s[i + 1]]!r} (row {int(s.order[i + 1])}): "
+            "an agent has one type; give a re-classified agent a new id"
+        )
+    return at_s
+
+
+# ---- tracks: the time grid
+def _frame_grid(path: Path, s: _SortedTracks, time_tol: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """The files' time step and each row's frame on its recording's grid (see
+    :func:`validate_tracks`): robust estimate, least-squares refinement, snap, frames by
+    rounding. Returns ``dt`` (s), ``frame [N]`` int64 (0 at the recording's first timestamp)
+    and ``t0 [R]`` (s, the time of each recording's frame 0)."""
+    dt0 = _estimate_time_step(path, s, time_tol)
+    R = len(s.rec_names)
+    cnt = np.diff(s.rec_start).astype(np.float64)  # rows per recording
+    tmin = np.minimum.reduceat(s.ts, s.rec_start[:-1])
+    tr = s.ts - tmin[s.rec_s]  # seconds since the recording's first timestamp (exact to ~1e-7 s at 1.7e9 s)
+    dt = _refine_time_step(tr, s.rec_s, cnt, dt0)
+    phase = np.bincount(s.rec_s, tr - np.rint(tr / dt) * dt, R) / cnt
+    rel = tr - phase[s.rec_s]
+    del tr
+    k = _nearest_frames(path, s, rel, dt, tmin, phase, time_tol)
+    del rel
+    kmin = np.minimum.reduceat(k, s.rec_start[:-1])
+    frame = k - kmin[s.rec_s]
+    del k
+    t0 = tmin + phase + kmin * dt
+    _check_duplicate_frames(path, s, frame, dt)
+    return dt, frame, t0
+
+
+def _estimate_time_step(path: Path, s: _SortedTracks, time_tol: float) -> float:
+    """Robust first estimate of the time step (s) from the steps between consecutive
+    timestamps of each agent (:func:`_base_step`); a step of 10 or more is milliseconds."""
+    steps = np.diff(s.ts)[s.same]
     if len(steps) == 0:
         raise DataError(f"{path}: no agent has two timestamps: cannot infer the time step")
     dt0 = _base_step(steps, time_tol)
     if dt0 >= 10.0:
         raise DataError(f"{path}: the time step is {dt0:g} in column 't': this looks like milliseconds; expected seconds")
-    tmin = np.minimum.reduceat(ts, rec_start[:-1])
-    tr = ts - tmin[rec_s]  # seconds since the recording's first timestamp (exact to ~1e-7 s at 1.7e9 s)
-    cnt = np.diff(rec_start).astype(np.float64)
+    return dt0
+
+
+def _refine_time_step(tr: np.ndarray, rec_s: np.ndarray, cnt: np.ndarray, dt0: float) -> float:
+    """Least-squares fit of the times ``tr [N]`` (s since each recording's first timestamp)
+    to their frames on the ``dt0`` grid (both centred per recording; ``rec_s [N]`` recording of
+    each row, ``cnt [R]`` rows per recording), snapped by :func:`_snap_step` (s)."""
+    R = len(cnt)
     kc = np.rint(tr / dt0)
     kc -= (np.bincount(rec_s, kc, R) / cnt)[rec_s]
     den = float(np.dot(kc, kc))
     dt_fit = float(np.dot(kc, tr - (np.bincount(rec_s, tr, R) / cnt)[rec_s]) / den) if den > 0 else dt0
     del kc
-    dt = _snap_step(dt_fit if dt_fit > 0 else dt0)
-    phase = np.bincount(rec_s, tr - np.rint(tr / dt) * dt, R) / cnt
-    rel = tr - phase[rec_s]
-    del tr
+    return _snap_step(dt_fit if dt_fit > 0 else dt0)
+
+
+def _nearest_frames(path: Path, s: _SortedTracks, rel: np.ndarray, dt: float, tmin: np.ndarray, phase: np.ndarray,
+                    time_tol: float) -> np.ndarray:
+    """Each row's frame index ``[N]`` int64 ``round(rel / dt)`` (``rel [N]``: s since the
+    recording's grid origin ``tmin + phase [R]``); a row more than ``time_tol * dt`` off its
+    frame is an error."""
     k = np.rint(rel / dt)
     off = np.abs(rel - k * dt) / dt
-    del rel
     if off.max() > time_tol:
         i = int(np.argmax(off))
-        r = rec_s[i]
+        r = s.rec_s[i]
         raise DataError(
-            f"{path}: irregular time step: t={float(ts[i])!r} (row {int(order[i])}, recording {rec_names[r]!r}) is "
+            f"{path}: irregular time step: t={float(s.ts[i])!r} (row {int(s.order[i])}, recording {s.rec_names[r]!r}) is "
             f"{off[i] * dt:.3g} s off the {dt:g} s grid starting at {float(tmin[r] + phase[r])!r} s (timestamps of a "
             f"recording must be t0 + k * dt, within {time_tol:g} dt; the time step is the median step of the agents)"
         )
     del off
-    k = k.astype(np.int64)
-    kmin = np.minimum.reduceat(k, rec_start[:-1])
-    frame = k - kmin[rec_s]
-    del k
-    t0 = tmin + phase + kmin * dt
-    dup = same & (frame[1:] == frame[:-1])
+    return k.astype(np.int64)
+
+
+def _check_duplicate_frames(path: Path, s: _SortedTracks, frame: np.ndarray, dt: float) -> None:
+    """Two rows of one agent on the same frame (``frame [N]``) are duplicates."""
+    dup = s.same & (frame[1:] == frame[:-1])
     if dup.any():
         i = _first(dup)
         raise DataError(
             f"{path}: {int(dup.sum())} duplicated row(s): two rows of one agent on the same {dt:g} s frame; first: "
-            f"recording={rec_names[rec_s[i]]!r} agent={agent_u[agent_s[i]]!r} t={float(ts[i])!r} and t={float(ts[i + 1])!r} "
-            f"at rows {sorted((int(order[i]), int(order[i + 1])))}"
+            f"recording={s.rec_names[s.rec_s[i]]!r} agent={s.agent_u[s.agent_s[i]]!r} t={float(s.ts[i])!r} and "
+            f"t={float(s.ts[i + 1])!r} at rows {sorted((int(s.order[i]), int(s.order[i + 1])))}"
         )
 
-    # ---- outliers in time that would blow up the dense frame x agent arrays
-    T_r = np.maximum.reduceat(frame, rec_start[:-1]) + 1
+
+# ---- tracks: outliers in time that would blow up the dense frame x agent arrays
+def _check_time_gaps(path: Path, s: _SortedTracks, frame: np.ndarray, T_r: np.ndarray, t0: np.ndarray, dt: float,
+                     max_time_gap: float) -> None:
+    """A recording must have a row at least every ``max_time_gap`` s (frames with no row of
+    any agent, ``frame [N]``, ``T_r [R]`` frames per recording, ``t0 [R]`` s)."""
+    n, R = len(frame), len(s.rec_names)
     width_f = int(T_r.max()) + 1
-    fkey = rec_s * width_f + frame
+    fkey = s.rec_s * width_f + frame
     if R * width_f <= 4 * n:  # dense enough for a bitmap of (recording, frame)
         occ = np.flatnonzero(np.bincount(fkey, minlength=R * width_f))
     else:
@@ -466,104 +657,133 @@ def validate_tracks(
         j = int(np.argmax(gaps))
         r = int(occ_rec[j])
         fa, fb = occ[j] % width_f, occ[j + 1] % width_f
-        rows_r = slice(rec_start[r], rec_start[r + 1])
+        rows_r = slice(s.rec_start[r], s.rec_start[r + 1])
         before = int(np.sum(frame[rows_r] <= fa))
-        after = int(rec_start[r + 1] - rec_start[r]) - before
-        row_b = int(order[rec_start[r] + int(np.argmax(frame[rows_r] == fb))])
+        after = int(s.rec_start[r + 1] - s.rec_start[r]) - before
+        row_b = int(s.order[s.rec_start[r] + int(np.argmax(frame[rows_r] == fb))])
         raise DataError(
-            f"{path}: recording {rec_names[r]!r} has no row for {gaps[j]:.6g} s, from t={float(t0[r] + fa * dt)!r} to "
+            f"{path}: recording {s.rec_names[r]!r} has no row for {gaps[j]:.6g} s, from t={float(t0[r] + fa * dt)!r} to "
             f"t={float(t0[r] + fb * dt)!r} (row {row_b}), which splits it into {before} row(s) before and {after} after: a stray "
             f"timestamp, or two recordings under one id? (gaps over max_time_gap={max_time_gap:g} s are an error: the "
             "recording's frames span its first to its last timestamp)"
         )
-    A_r = np.diff(rec_group_start)
+
+
+def _check_dense_size(path: Path, s: _SortedTracks, T_r: np.ndarray, dt: float, max_dense_factor: float) -> None:
+    """A recording's frames x agents (``T_r [R]`` frames) must not exceed
+    ``max_dense_factor`` times its rows."""
+    cnt = np.diff(s.rec_start).astype(np.float64)
+    A_r = np.diff(s.rec_group_start)
     cells = T_r.astype(np.float64) * A_r
     bad = cells > max_dense_factor * cnt
     if bad.any():
         r = _first(bad)
         raise DataError(
-            f"{path}: recording {rec_names[r]!r} spans {int(T_r[r])} frames of {dt:g} s ({(T_r[r] - 1) * dt:.6g} s) for "
+            f"{path}: recording {s.rec_names[r]!r} spans {int(T_r[r])} frames of {dt:g} s ({(T_r[r] - 1) * dt:.6g} s) for "
             f"{int(A_r[r])} agents but has only {int(cnt[r])} rows: its frame x agent arrays would be more than "
             f"max_dense_factor={max_dense_factor:g} times its rows (a stray timestamp or agent id?)"
         )
 
-    # ---- physical plausibility of units, over the file and per recording
-    step_ok = same & (frame[1:] - frame[:-1] == 1)
-    dx, dy = np.diff(xs)[step_ok], np.diff(ys)[step_ok]
-    vel = np.hypot(dx, dy) / dt
-    step_rec = rec_s[1:][step_ok]
+
+# ---- tracks: physical plausibility of units, over the file and per recording
+def _check_units(path: Path, s: _SortedTracks, frame: np.ndarray, dt: float) -> None:
+    """Units of positions / time, heading and speed, from the agents' moving steps (one frame
+    apart, over 2 m/s): over the whole file, then per recording with >= ``MIN_UNIT_STEPS``
+    of them."""
+    step_ok = s.same & (frame[1:] - frame[:-1] == 1)
+    dx, dy = np.diff(s.xs)[step_ok], np.diff(s.ys)[step_ok]
+    vel = np.hypot(dx, dy) / dt  # [steps] m/s
     moving = vel > 2.0
-    mrec = step_rec[moving]
+    mrec = s.rec_s[1:][step_ok][moving]  # recording of each moving step
+    if not len(vel):
+        return
+    _check_motion_speed(path, s.rec_names, vel, moving, mrec)
+    if moving.sum() < MIN_UNIT_STEPS:
+        return
+    _check_heading_vs_motion(path, s.rec_names, s.hs[1:][step_ok][moving], dx[moving], dy[moving], mrec)
+    if s.speed is not None:
+        _check_speed_column(path, s.rec_names, s.speed[1:][step_ok][moving], vel[moving], mrec)
 
-    def per_rec(values: np.ndarray, rec_of: np.ndarray, bad_fn):
-        """(median per recording, recordings with >= MIN_UNIT_STEPS values whose median fails ``bad_fn``)."""
-        med = group_median(values, rec_of, R)
-        ok_n = np.bincount(rec_of, minlength=R) >= MIN_UNIT_STEPS
-        return med, np.flatnonzero(ok_n & bad_fn(med))
 
-    def rec_list(bad_r, med, fmt):
-        shown = ", ".join(f"{rec_names[r]!r} ({fmt(med[r])})" for r in bad_r[:5])
-        return f"{len(bad_r)} of {R} recording(s), first {shown}"
+def _median_per_recording(values: np.ndarray, rec_of: np.ndarray, R: int, bad_fn):
+    """(median per recording ``[R]``, recordings with >= MIN_UNIT_STEPS values whose median
+    fails ``bad_fn``) of ``values [n]`` of recordings ``rec_of [n]``."""
+    med = group_median(values, rec_of, R)
+    ok_n = np.bincount(rec_of, minlength=R) >= MIN_UNIT_STEPS
+    return med, np.flatnonzero(ok_n & bad_fn(med))
 
-    if len(vel):
-        med = float(np.median(vel[moving])) if moving.any() else 0.0
-        if med > MAX_PLAUSIBLE_SPEED:
-            raise DataError(
-                f"{path}: agents move at a median {med:.0f} m/s: positions are not in metres or 't' not in seconds"
-            )
-        med_r, bad_r = per_rec(vel[moving], mrec, lambda m: m > MAX_PLAUSIBLE_SPEED)
-        if len(bad_r):
-            raise DataError(
-                f"{path}: agents move at a median over {MAX_PLAUSIBLE_SPEED:g} m/s in {rec_list(bad_r, med_r, lambda v: f'{v:.0f} m/s')}: "
-                "positions are not in metres or 't' not in seconds there"
-            )
-        if moving.sum() >= MIN_UNIT_STEPS:
-            motion_dir = np.arctan2(dy[moving], dx[moving])
-            h_mid = hs[1:][step_ok][moving]
-            mismatch = np.abs(np.mod(h_mid - motion_dir + math.pi, 2 * math.pi) - math.pi)
-            hint = "expected radians counter-clockwise from +x (not a compass angle clockwise from north)"
-            if float(np.median(mismatch)) > MAX_HEADING_MISMATCH:
-                raise DataError(
-                    f"{path}: column 'heading' disagrees with the direction of motion (median difference "
-                    f"{math.degrees(float(np.median(mismatch))):.0f} deg): {hint}"
-                )
-            med_r, bad_r = per_rec(mismatch, mrec, lambda m: m > MAX_HEADING_MISMATCH)
-            if len(bad_r):
-                raise DataError(
-                    f"{path}: column 'heading' disagrees with the direction of motion (median difference over "
-                    f"{math.degrees(MAX_HEADING_MISMATCH):.0f} deg) in {rec_list(bad_r, med_r, lambda v: f'{math.degrees(v):.0f} deg')}: {hint}"
-                )
-            if speed is not None:
-                sp = speed[1:][step_ok][moving]
-                fin = np.isfinite(sp)
-                if fin.sum() >= MIN_UNIT_STEPS:
-                    ratios = sp[fin] / vel[moving][fin]
 
-                    def speed_hint(ratio):
-                        return " (km/h? divide by 3.6)" if 3.0 < ratio < 4.3 else (" (mph? multiply by 0.44704)" if 1.9 < ratio < 2.5 else "")
+def _recording_list(rec_names: np.ndarray, bad_r: np.ndarray, med: np.ndarray, fmt) -> str:
+    """The phrase ``k of R recording(s), first 'a' (fmt(median)), ...`` naming up to 5 of the
+    recordings ``bad_r``."""
+    shown = ", ".join(f"{rec_names[r]!r} ({fmt(med[r])})" for r in bad_r[:5])
+    return f"{len(bad_r)} of {len(rec_names)} recording(s), first {shown}"
 
-                    ratio = float(np.median(ratios))
-                    if ratio > 2.0 or ratio < 0.5:
-                        raise DataError(
-                            f"{path}: column 'speed' is {ratio:.2f} x the speed implied by positions and time{speed_hint(ratio)}; "
-                            f"accepted: {SPEED_UNITS}"
-                        )
-                    med_r, bad_r = per_rec(ratios, mrec[fin], lambda m: (m > 2.0) | (m < 0.5))
-                    if len(bad_r):
-                        raise DataError(
-                            f"{path}: column 'speed' is not the speed implied by positions and time in "
-                            f"{rec_list(bad_r, med_r, lambda v: f'{v:.2f} x' + speed_hint(v))}; accepted: {SPEED_UNITS}"
-                        )
-    return TrackColumns(
-        group=group, rec=rec_s, frame=frame, t=ts, x=xs, y=ys, heading=hs,
-        speed=speed, agent_type=at_s, length=length, width=width,
-        group_start=group_start, group_rec=group_rec,
-        agent_names=agent_u[agent_s[group_start[:-1]]],
-        rec_start=rec_start, rec_group_start=rec_group_start,
-        recordings=rec_names, rec_map=rec_map, maps=[str(m) for m in map_u],
-        rec_split=rec_split, splits=None if split_u is None else [str(s) for s in split_u],
-        t0=t0, dt=dt,
-    )
+
+def _check_motion_speed(path: Path, rec_names: np.ndarray, vel: np.ndarray, moving: np.ndarray, mrec: np.ndarray) -> None:
+    """The median speed of the moving steps (``vel [steps]`` m/s, ``moving [steps]``) must be
+    at most ``MAX_PLAUSIBLE_SPEED``, over the file and in each recording."""
+    med = float(np.median(vel[moving])) if moving.any() else 0.0
+    if med > MAX_PLAUSIBLE_SPEED:
+        raise DataError(
+            f"{path}: agents move at a median {med:.0f} m/s: positions are not in metres or 't' not in seconds"
+        )
+    med_r, bad_r = _median_per_recording(vel[moving], mrec, len(rec_names), lambda m: m > MAX_PLAUSIBLE_SPEED)
+    if len(bad_r):
+        raise DataError(
+            f"{path}: agents move at a median over {MAX_PLAUSIBLE_SPEED:g} m/s in "
+            f"{_recording_list(rec_names, bad_r, med_r, lambda v: f'{v:.0f} m/s')}: "
+            "positions are not in metres or 't' not in seconds there"
+        )
+
+
+def _check_heading_vs_motion(path: Path, rec_names: np.ndarray, h_mid: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                             mrec: np.ndarray) -> None:
+    """The heading (``h_mid [m]`` rad, at the end of each moving step ``dx, dy [m]`` m) must
+    agree with the direction of motion to a median of ``MAX_HEADING_MISMATCH``, over the file
+    and in each recording."""
+    motion_dir = np.arctan2(dy, dx)
+    mismatch = np.abs(np.mod(h_mid - motion_dir + math.pi, 2 * math.pi) - math.pi)
+    hint = "expected radians counter-clockwise from +x (not a compass angle clockwise from north)"
+    if float(np.median(mismatch)) > MAX_HEADING_MISMATCH:
+        raise DataError(
+            f"{path}: column 'heading' disagrees with the direction of motion (median difference "
+            f"{math.degrees(float(np.median(mismatch))):.0f} deg): {hint}"
+        )
+    med_r, bad_r = _median_per_recording(mismatch, mrec, len(rec_names), lambda m: m > MAX_HEADING_MISMATCH)
+    if len(bad_r):
+        raise DataError(
+            f"{path}: column 'heading' disagrees with the direction of motion (median difference over "
+            f"{math.degrees(MAX_HEADING_MISMATCH):.0f} deg) in "
+            f"{_recording_list(rec_names, bad_r, med_r, lambda v: f'{math.degrees(v):.0f} deg')}: {hint}"
+        )
+
+
+def _speed_unit_hint(ratio: float) -> str:
+    """A unit guess for a speed column that is ``ratio`` x the speed implied by the positions."""
+    return " (km/h? divide by 3.6)" if 3.0 < ratio < 4.3 else (" (mph? multiply by 0.44704)" if 1.9 < ratio < 2.5 else "")
+
+
+def _check_speed_column(path: Path, rec_names: np.ndarray, sp: np.ndarray, vel: np.ndarray, mrec: np.ndarray) -> None:
+    """The ``speed`` column (``sp [m]`` m/s, NaN where null, at the end of each moving step)
+    must be within 0.5 to 2 x the speed implied by positions and time (``vel [m]`` m/s), over
+    the file and in each recording (checked when >= ``MIN_UNIT_STEPS`` speeds are given)."""
+    fin = np.isfinite(sp)
+    if fin.sum() < MIN_UNIT_STEPS:
+        return
+    ratios = sp[fin] / vel[fin]
+    ratio = float(np.median(ratios))
+    if ratio > 2.0 or ratio < 0.5:
+        raise DataError(
+            f"{path}: column 'speed' is {ratio:.2f} x the speed implied by positions and time{_speed_unit_hint(ratio)}; "
+            f"accepted: {SPEED_UNITS}"
+        )
+    med_r, bad_r = _median_per_recording(ratios, mrec[fin], len(rec_names), lambda m: (m > 2.0) | (m < 0.5))
+    if len(bad_r):
+        raise DataError(
+            f"{path}: column 'speed' is not the speed implied by positions and time in "
+            f"{_recording_list(rec_names, bad_r, med_r, lambda v: f'{v:.2f} x' + _speed_unit_hint(v))}; accepted: {SPEED_UNITS}"
+        )
 
 
 def _time_order_error(path, t, key, order, same, d, rec_names, agent_u, rec_c, agent_c):
