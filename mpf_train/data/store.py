@@ -42,7 +42,7 @@ import os
 import shutil
 import time
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -159,183 +159,313 @@ def _shifted(lanes: RawLanes, offset: np.ndarray) -> RawLanes:
 
 
 def _pack_split(data: SplitData, params: StoreParams, progress=None) -> tuple[dict[str, np.ndarray], dict, dict]:
-    """Pack one split into arrays + names + statistics (memory linear in the agent-steps)."""
+    """Pack one split into arrays + names + statistics (memory linear in the agent-steps): the
+    maps' lanes and grids (:func:`_pack_maps`), every recording's track rows and index
+    (:func:`_pack_tracks`, ``progress`` updated once per recording), the episodes
+    (:func:`_episodes`), then the split's statistics (:func:`_split_stats`)."""
+    maps = _pack_maps(data, params)
+    tracks = _pack_tracks(data, maps, params, progress)
+    samples_arr = np.concatenate(tracks.samples, 0)
+    episodes, n_runs = _episodes(samples_arr, params.max_episode_len)
+    arrays = _split_arrays(maps, tracks, samples_arr, episodes)
+    stats = _split_stats(data, arrays, maps, tracks, n_runs, params)
+    names = {"recordings": tracks.rec_names, "agents": tracks.agent_names, "maps": maps.names, "dt": data.recordings[0].dt}
+    return arrays, names, stats
+
+
+# ---- a split's maps
+@dataclass
+class _MapPools:
+    """The lanes of a split's maps as pieces of the pooled arrays (see the module doc), one per
+    map in ``names`` order (sorted): ``offsets`` (float64 ``(x, y)``, m), ``rows`` (the
+    ``maps`` rows), ``points [Ls, P, 3]`` (map-relative m, rad), ``speed``, ``width [Ls]``
+    (m/s, m), ``succ [Ls, S]`` and ``grids [cells, C]`` (int32 pool indices, -1 none);
+    ``lanes`` / ``segments``: the split's totals; ``fallbacks``: summed counts."""
+
+    names: list[str]
+    offsets: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
+    points: list = field(default_factory=list)
+    speed: list = field(default_factory=list)
+    width: list = field(default_factory=list)
+    succ: list = field(default_factory=list)
+    grids: list = field(default_factory=list)
+    lanes: int = 0
+    segments: int = 0
+    fallbacks: dict = field(default_factory=dict)
+
+
+def _split_map_names(data: SplitData) -> list[str]:
+    """The sorted names of the maps the split's recordings use; an error when the split has
+    no recording or the source did not provide one of them."""
     if not data.recordings:
         raise DataError("a split has no recordings")
     map_names = sorted({r.map_name for r in data.recordings})
     missing = [m for m in map_names if m not in data.maps]
     if missing:
         raise DataError(f"recordings refer to maps that the source did not provide: {missing}")
-    # ---- maps (positions relative to each map's float64 offset)
-    seg_pts, seg_speed, seg_width, seg_succ, map_rows, grids, offsets = [], [], [], [], [], [], []
+    return map_names
+
+
+def _pack_maps(data: SplitData, params: StoreParams) -> _MapPools:
+    """Validate each map, cut its lanes into segments and build its lane grid, positions
+    relative to the map's float64 offset (:func:`_map_offset`); segment and grid indices are
+    offset into the split's pools."""
+    pools = _MapPools(names=_split_map_names(data))
+    fallbacks = pools.fallbacks
     seg_off = grid_off = 0
-    stats_lanes = lanes_total = 0
-    fallbacks: dict[str, int] = {}
-    for name in map_names:
+    for name in pools.names:
         lanes = data.maps[name]
         lanes.validate(f"map {name!r}")
         off = _map_offset(lanes)
-        offsets.append(off)
+        pools.offsets.append(off)
         segs = segment_lanes(_shifted(lanes, off), params.segment_length, params.lane_points, params.max_successors)
         grid = build_grid(segs.points, params.lane_radius, params.grid_cell, params.grid_candidates)
         n = len(segs.points)
-        seg_pts.append(segs.points)
-        seg_speed.append(segs.speed_limit)
-        seg_width.append(segs.width)
-        seg_succ.append(np.where(segs.succ >= 0, segs.succ + seg_off, -1).astype(np.int32))
-        grids.append(np.where(grid.cand >= 0, grid.cand + seg_off, -1).astype(np.int32))
-        map_rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off,
-                         off[0], off[1]])
+        pools.points.append(segs.points)
+        pools.speed.append(segs.speed_limit)
+        pools.width.append(segs.width)
+        pools.succ.append(np.where(segs.succ >= 0, segs.succ + seg_off, -1).astype(np.int32))
+        pools.grids.append(np.where(grid.cand >= 0, grid.cand + seg_off, -1).astype(np.int32))
+        pools.rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off,
+                           off[0], off[1]])
         seg_off += n
         grid_off += len(grid.cand)
-        lanes_total += len(lanes)
-        stats_lanes += n
+        pools.lanes += len(lanes)
+        pools.segments += n
         for k, v in lanes.fallbacks.items():
             fallbacks[k] = fallbacks.get(k, 0) + int(v)
         fallbacks["successor_links_truncated"] = fallbacks.get("successor_links_truncated", 0) + segs.succ_truncated
-    map_id = {name: i for i, name in enumerate(map_names)}
+    return pools
 
-    # ---- tracks (one span of rows per agent) and index
-    tracks, spans, rec_rows, extents, types, frame_ptrs, frame_agents, frame_xys, samples = [], [], [], [], [], [], [], [], []
-    agent_names, rec_names = [], []
-    row_off = agent_off = frame_off = fa_off = 0
-    counts: dict[str, int] = {}
-    T, hmin = params.horizon, params.min_history_steps
-    one_sample_tracks = dropped_at_jumps = unknown_speed = 0
+
+# ---- a split's tracks (one span of rows per agent) and index
+@dataclass
+class _TrackPools:
+    """Per-recording pieces of a split's track pools and index (see the module doc), in
+    recording order: ``tracks [rows_r, 4]`` float32, ``spans [A_r, 3]`` int64 (``FIRST, LEN,
+    ROW``), ``rec_rows`` (the ``rec`` rows), ``extents [A_r, 2]``, ``types [A_r]``,
+    ``frame_ptrs [T_r + 1]``, ``frame_agents [n_r]``, ``frame_xys [n_r, 2]``, ``samples [S_r, 3]``
+    int32; the agents' and recordings' names; the offsets of the next recording in the pools
+    (``row_off`` track rows, ``agent_off`` agents, ``frame_off`` frames, ``fa_off``
+    agent-steps) and the counts that go into the statistics."""
+
+    tracks: list = field(default_factory=list)
+    spans: list = field(default_factory=list)
+    rec_rows: list = field(default_factory=list)
+    extents: list = field(default_factory=list)
+    types: list = field(default_factory=list)
+    frame_ptrs: list = field(default_factory=list)
+    frame_agents: list = field(default_factory=list)
+    frame_xys: list = field(default_factory=list)
+    samples: list = field(default_factory=list)
+    agent_names: list = field(default_factory=list)
+    rec_names: list = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    row_off: int = 0
+    agent_off: int = 0
+    frame_off: int = 0
+    fa_off: int = 0
+    one_sample_tracks: int = 0
+    dropped_at_jumps: int = 0
+    unknown_speed: int = 0
+
+
+def _pack_tracks(data: SplitData, maps: _MapPools, params: StoreParams, progress=None) -> _TrackPools:
+    """Validate every recording (one ``dt`` per split) and append its pieces to the pools."""
+    pools = _TrackPools()
+    map_id = {name: i for i, name in enumerate(maps.names)}
     for r, rec in enumerate(data.recordings):
         rec.validate()
         if abs(rec.dt - data.recordings[0].dt) > 1e-9:
             raise DataError(f"recording {rec.name!r}: dt {rec.dt} differs from {data.recordings[0].dt} in the same split")
-        Tr, Ar = rec.num_frames, rec.num_agents
-        t, a, xy, h, v = rec.steps()  # sorted by agent, then frame; xy float64 world
-        xy = xy - offsets[map_id[rec.map_name]]
-        # glitches: a frame reached from the previous one faster than max_speed is dropped
-        jump = np.zeros(len(t), dtype=bool)
-        jump[1:] = (a[1:] == a[:-1]) & (t[1:] == t[:-1] + 1) & (
-            np.linalg.norm(np.diff(xy, axis=0), axis=-1) > params.max_speed * rec.dt)
-        dropped_at_jumps += int(jump.sum())
-        if jump.any():
-            keep = ~jump
-            t, a, xy, h, v = t[keep], a[keep], xy[keep], h[keep], v[keep]
-        n = len(t)
-        unknown_speed += int(np.isnan(v).sum())
-        # spans: agent g's frame f is row span_row[g] + f - first[g]
-        cnt = np.bincount(a, minlength=Ar)
-        start = np.cumsum(cnt) - cnt
-        has = cnt > 0
-        first = np.zeros(Ar, dtype=np.int64)
-        length = np.zeros(Ar, dtype=np.int64)
-        first[has] = t[start[has]]
-        length[has] = t[start[has] + cnt[has] - 1] - first[has] + 1
-        span_row = row_off + np.cumsum(length) - length
-        trk = np.full((int(length.sum()), 4), np.nan, dtype=np.float32)
-        rows = span_row[a] - row_off + t - first[a]
-        trk[rows, 0:2] = xy
-        trk[rows, 2] = h
-        trk[rows, 3] = v
-        tracks.append(trk)
-        spans.append(np.stack((first, length, span_row), -1))
-        # runs of consecutive frames: a sample needs hmin past and T future frames in its run
-        brk = np.ones(n, dtype=bool)
-        brk[1:] = (a[1:] != a[:-1]) | (t[1:] != t[:-1] + 1)
-        run_start = np.nonzero(brk)[0]
-        run_id = np.cumsum(brk) - 1
-        run_len = np.diff(np.append(run_start, n))
-        pos = np.arange(n) - run_start[run_id]
-        valid = (pos >= hmin) & (run_len[run_id] - pos >= T + 1)
-        samples.append(np.stack((np.full(int(valid.sum()), r), a[valid], t[valid]), -1).astype(np.int32))
-        # per frame, the agents present (CSR, agents ascending)
-        order = np.lexsort((a, t))
-        frame_ptrs.append(fa_off + np.concatenate([[0], np.cumsum(np.bincount(t, minlength=Tr))]))
-        frame_agents.append(a[order].astype(np.int32))
-        frame_xys.append(xy[order].astype(np.float32))
-        rec_rows.append([Tr, Ar, agent_off, map_id[rec.map_name], frame_off])
-        extents.append(rec.extent.astype(np.float32))
-        types.append(rec.agent_type.astype(np.int8))
-        agent_names.extend(rec.agent_ids)
-        rec_names.append(rec.name)
-        one_sample_tracks += int((cnt == 1).sum())
-        for k, c in rec.counts.items():
-            counts[k] = counts.get(k, 0) + int(c)
-        row_off += len(trk)
-        agent_off += Ar
-        frame_off += Tr + 1
-        fa_off += n
+        m = map_id[rec.map_name]
+        _pack_recording(pools, r, rec, m, maps.offsets[m], params)
         if progress is not None:
             progress.update(1)
-    samples_arr = np.concatenate(samples, 0)
-    rec_arr = np.asarray(rec_rows, dtype=np.int64)
-    span_arr = np.concatenate(spans, 0).astype(np.int64)
-    # episodes: maximal runs of consecutive samples of one agent, cut at max_episode_len
-    if len(samples_arr):
-        s = samples_arr.astype(np.int64)
-        brk = np.ones(len(s), dtype=bool)
-        brk[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1]) | (s[1:, 2] != s[:-1, 2] + 1)
-        run_id = np.cumsum(brk) - 1
-        run_start = np.nonzero(brk)[0]
-        pos_in_run = np.arange(len(s)) - run_start[run_id]
-        ep_brk = brk | (pos_in_run % params.max_episode_len == 0)
-        ep_start = np.nonzero(ep_brk)[0]
-        ep_len = np.diff(np.concatenate([ep_start, [len(s)]]))
-        episodes = np.stack((ep_start, ep_len), -1).astype(np.int64)
-        n_runs = len(run_start)
-    else:
-        episodes = np.zeros((0, 2), dtype=np.int64)
-        n_runs = 0
+    return pools
 
-    track_all = np.concatenate(tracks, 0)
-    del tracks
-    arrays = {
+
+def _pack_recording(pools: _TrackPools, r: int, rec, map_index: int, offset: np.ndarray, params: StoreParams) -> None:
+    """Append recording ``r`` (positions made relative to its map's ``offset``, m) to the pools:
+    its track spans, samples, per-frame agents, extents and types, names and counts."""
+    Tr, Ar = rec.num_frames, rec.num_agents
+    t, a, xy, h, v = rec.steps()  # sorted by agent, then frame; xy float64 world
+    xy = xy - offset
+    t, a, xy, h, v, dropped = _drop_jumps(t, a, xy, h, v, params.max_speed * rec.dt)
+    pools.dropped_at_jumps += dropped
+    n = len(t)
+    pools.unknown_speed += int(np.isnan(v).sum())
+    trk, span, cnt = _track_spans(t, a, xy, h, v, Ar, pools.row_off)
+    pools.tracks.append(trk)
+    pools.spans.append(span)
+    pools.samples.append(_sample_index(r, t, a, params.min_history_steps, params.horizon))
+    ptr, agents, agents_xy = _frame_index(t, a, xy, Tr, pools.fa_off)
+    pools.frame_ptrs.append(ptr)
+    pools.frame_agents.append(agents)
+    pools.frame_xys.append(agents_xy)
+    pools.rec_rows.append([Tr, Ar, pools.agent_off, map_index, pools.frame_off])
+    pools.extents.append(rec.extent.astype(np.float32))
+    pools.types.append(rec.agent_type.astype(np.int8))
+    pools.agent_names.extend(rec.agent_ids)
+    pools.rec_names.append(rec.name)
+    pools.one_sample_tracks += int((cnt == 1).sum())
+    for k, c in rec.counts.items():
+        pools.counts[k] = pools.counts.get(k, 0) + int(c)
+    pools.row_off += len(trk)
+    pools.agent_off += Ar
+    pools.frame_off += Tr + 1
+    pools.fa_off += n
+
+
+def _drop_jumps(t: np.ndarray, a: np.ndarray, xy: np.ndarray, h: np.ndarray, v: np.ndarray, max_step: float):
+    """Glitches: drop each agent-step reached from the agent's previous frame by more than
+    ``max_step`` m (``max_speed * dt``). ``t, a [n]`` frame and agent (sorted by agent, then
+    frame), ``xy [n, 2]`` m, ``h, v [n]``; returns the kept steps and the number dropped."""
+    jump = np.zeros(len(t), dtype=bool)
+    jump[1:] = (a[1:] == a[:-1]) & (t[1:] == t[:-1] + 1) & (
+        np.linalg.norm(np.diff(xy, axis=0), axis=-1) > max_step)
+    dropped = int(jump.sum())
+    if jump.any():
+        keep = ~jump
+        t, a, xy, h, v = t[keep], a[keep], xy[keep], h[keep], v[keep]
+    return t, a, xy, h, v, dropped
+
+
+def _track_spans(t: np.ndarray, a: np.ndarray, xy: np.ndarray, h: np.ndarray, v: np.ndarray, Ar: int, row_off: int):
+    """One span of track rows per agent, from its first to its last present frame: agent g's
+    frame f is row ``span_row[g] + f - first[g]``. ``t, a [n]`` (sorted by agent, then frame),
+    ``xy [n, 2]`` m, ``h [n]`` rad, ``v [n]`` m/s; ``Ar`` agents; ``row_off``: the pool row of
+    the recording's first row. Returns ``trk [rows, 4]`` float32 (``x, y, heading, speed``,
+    NaN rows where absent), ``span [Ar, 3]`` (``first, length, span_row``) and the agent-steps
+    per agent ``cnt [Ar]``."""
+    cnt = np.bincount(a, minlength=Ar)
+    start = np.cumsum(cnt) - cnt
+    has = cnt > 0
+    first = np.zeros(Ar, dtype=np.int64)
+    length = np.zeros(Ar, dtype=np.int64)
+    first[has] = t[start[has]]
+    length[has] = t[start[has] + cnt[has] - 1] - first[has] + 1
+    span_row = row_off + np.cumsum(length) - length
+    trk = np.full((int(length.sum()), 4), np.nan, dtype=np.float32)
+    rows = span_row[a] - row_off + t - first[a]
+    trk[rows, 0:2] = xy
+    trk[rows, 2] = h
+    trk[rows, 3] = v
+    return trk, np.stack((first, length, span_row), -1), cnt
+
+
+def _sample_index(r: int, t: np.ndarray, a: np.ndarray, hmin: int, T: int) -> np.ndarray:
+    """The samples ``[S, 3]`` int32 ``(r, agent, t)`` of recording ``r``: agent-steps (``t, a
+    [n]``, sorted by agent, then frame) with ``hmin`` past and ``T`` future frames in their
+    run of consecutive frames."""
+    n = len(t)
+    brk = np.ones(n, dtype=bool)
+    brk[1:] = (a[1:] != a[:-1]) | (t[1:] != t[:-1] + 1)
+    run_start = np.nonzero(brk)[0]
+    run_id = np.cumsum(brk) - 1
+    run_len = np.diff(np.append(run_start, n))
+    pos = np.arange(n) - run_start[run_id]
+    valid = (pos >= hmin) & (run_len[run_id] - pos >= T + 1)
+    return np.stack((np.full(int(valid.sum()), r), a[valid], t[valid]), -1).astype(np.int32)
+
+
+def _frame_index(t: np.ndarray, a: np.ndarray, xy: np.ndarray, Tr: int, fa_off: int):
+    """Per frame, the agents present (CSR, agents ascending): ``ptr [Tr + 1]`` (offset by
+    ``fa_off``, the pool index of the recording's first agent-step), ``agents [n]`` int32 and
+    their positions ``xy [n, 2]`` float32 (map-relative m)."""
+    order = np.lexsort((a, t))
+    ptr = fa_off + np.concatenate([[0], np.cumsum(np.bincount(t, minlength=Tr))])
+    return ptr, a[order].astype(np.int32), xy[order].astype(np.float32)
+
+
+# ---- a split's episodes, arrays and statistics
+def _episodes(samples_arr: np.ndarray, max_episode_len: int) -> tuple[np.ndarray, int]:
+    """Episodes: maximal runs of consecutive samples of one agent (``samples_arr [S, 3]``,
+    sorted), cut at ``max_episode_len``. Returns ``episodes [E, 2]`` int64 ``(first sample,
+    length)`` and the number of runs before the cuts."""
+    if not len(samples_arr):
+        return np.zeros((0, 2), dtype=np.int64), 0
+    s = samples_arr.astype(np.int64)
+    brk = np.ones(len(s), dtype=bool)
+    brk[1:] = (s[1:, 0] != s[:-1, 0]) | (s[1:, 1] != s[:-1, 1]) | (s[1:, 2] != s[:-1, 2] + 1)
+    run_id = np.cumsum(brk) - 1
+    run_start = np.nonzero(brk)[0]
+    pos_in_run = np.arange(len(s)) - run_start[run_id]
+    ep_brk = brk | (pos_in_run % max_episode_len == 0)
+    ep_start = np.nonzero(ep_brk)[0]
+    ep_len = np.diff(np.concatenate([ep_start, [len(s)]]))
+    return np.stack((ep_start, ep_len), -1).astype(np.int64), len(run_start)
+
+
+def _split_arrays(maps: _MapPools, tracks: _TrackPools, samples_arr: np.ndarray, episodes: np.ndarray) -> dict[str, np.ndarray]:
+    """The split's arrays (see the module doc), in the order they are written; the track
+    pieces are released once pooled."""
+    span_arr = np.concatenate(tracks.spans, 0).astype(np.int64)
+    track_all = np.concatenate(tracks.tracks, 0)
+    tracks.tracks = []
+    return {
         "track": track_all,
         "agent_span": span_arr,
-        "rec": rec_arr,
-        "agent_extent": np.concatenate(extents, 0),
-        "agent_type": np.concatenate(types, 0),
-        "frame_ptr": np.concatenate(frame_ptrs, 0).astype(np.int64),
-        "frame_agents": np.concatenate(frame_agents, 0),
-        "frame_xy": np.concatenate(frame_xys, 0),
+        "rec": np.asarray(tracks.rec_rows, dtype=np.int64),
+        "agent_extent": np.concatenate(tracks.extents, 0),
+        "agent_type": np.concatenate(tracks.types, 0),
+        "frame_ptr": np.concatenate(tracks.frame_ptrs, 0).astype(np.int64),
+        "frame_agents": np.concatenate(tracks.frame_agents, 0),
+        "frame_xy": np.concatenate(tracks.frame_xys, 0),
         "samples": samples_arr,
         "episodes": episodes,
-        "lane_points": np.concatenate(seg_pts, 0),
-        "lane_speed": np.concatenate(seg_speed, 0),
-        "lane_width": np.concatenate(seg_width, 0),
-        "lane_succ": np.concatenate(seg_succ, 0),
-        "maps": np.asarray(map_rows, dtype=np.float64),
-        "grid_cand": np.concatenate(grids, 0),
+        "lane_points": np.concatenate(maps.points, 0),
+        "lane_speed": np.concatenate(maps.speed, 0),
+        "lane_width": np.concatenate(maps.width, 0),
+        "lane_succ": np.concatenate(maps.succ, 0),
+        "maps": np.asarray(maps.rows, dtype=np.float64),
+        "grid_cand": np.concatenate(maps.grids, 0),
     }
-    # ---- statistics
-    if len(samples_arr):
-        st = track_all[track_rows(arrays, samples_arr[:, 0].astype(np.int64), samples_arr[:, 1].astype(np.int64),
-                                  samples_arr[:, 2].astype(np.int64))[0]]
-        sp = st[:, 3][np.isfinite(st[:, 3])]
-        mean_speed = float(sp.mean()) if len(sp) else float("nan")
-        no_lane = _samples_without_lanes(st, rec_arr[samples_arr[:, 0], MAP_COL], arrays, params)
-        agents_with = int(len(np.unique(samples_arr[:, 0].astype(np.int64) << 32 | samples_arr[:, 1])))
-    else:
-        mean_speed, no_lane, agents_with = float("nan"), 0, 0
-    stats = {
+
+
+def _sample_stats(arrays: dict[str, np.ndarray], params: StoreParams) -> tuple[float, int, int]:
+    """Over the samples: mean known speed at t (m/s, NaN without one), samples without a lane
+    segment near them (:func:`_samples_without_lanes`) and agents with at least one sample."""
+    samples_arr, rec_arr = arrays["samples"], arrays["rec"]
+    if not len(samples_arr):
+        return float("nan"), 0, 0
+    st = arrays["track"][track_rows(arrays, samples_arr[:, 0].astype(np.int64), samples_arr[:, 1].astype(np.int64),
+                                    samples_arr[:, 2].astype(np.int64))[0]]
+    sp = st[:, 3][np.isfinite(st[:, 3])]
+    mean_speed = float(sp.mean()) if len(sp) else float("nan")
+    no_lane = _samples_without_lanes(st, rec_arr[samples_arr[:, 0], MAP_COL], arrays, params)
+    agents_with = int(len(np.unique(samples_arr[:, 0].astype(np.int64) << 32 | samples_arr[:, 1])))
+    return mean_speed, no_lane, agents_with
+
+
+def _split_stats(data: SplitData, arrays: dict[str, np.ndarray], maps: _MapPools, tracks: _TrackPools, n_runs: int,
+                 params: StoreParams) -> dict:
+    """The split's statistics (the manifest's ``stats``), the sources' counts and the maps'
+    fallbacks last."""
+    mean_speed, no_lane, agents_with = _sample_stats(arrays, params)
+    episodes = arrays["episodes"]
+    return {
         "recordings": len(data.recordings),
-        "agents": int(agent_off),
+        "agents": int(tracks.agent_off),
         "agents_with_samples": agents_with,
-        "agent_steps": int(fa_off),
-        "track_rows": int(len(track_all)),
-        "scenes": int(len(samples_arr)),
+        "agent_steps": int(tracks.fa_off),
+        "track_rows": int(len(arrays["track"])),
+        "scenes": int(len(arrays["samples"])),
         "episodes": int(len(episodes)),
         "episodes_cut_at_max_len": int(len(episodes) - n_runs),
-        "lanes": int(lanes_total),
-        "lane_segments": int(stats_lanes),
+        "lanes": int(maps.lanes),
+        "lane_segments": int(maps.segments),
         "mean_speed": mean_speed,
         "samples_without_lanes": int(no_lane),
         "grid_cells_saturated": int((arrays["grid_cand"][:, -1] >= 0).sum()),
-        "one_sample_tracks": int(one_sample_tracks),
-        "frames_dropped_at_jumps": int(dropped_at_jumps),
-        "agent_steps_unknown_speed": int(unknown_speed),
+        "one_sample_tracks": int(tracks.one_sample_tracks),
+        "frames_dropped_at_jumps": int(tracks.dropped_at_jumps),
+        "agent_steps_unknown_speed": int(tracks.unknown_speed),
         "duration_s": float(sum(max(r.num_frames - 1, 0) for r in data.recordings) * data.recordings[0].dt),
-        **counts,
-        **fallbacks,
+        **tracks.counts,
+        **maps.fallbacks,
     }
-    names = {"recordings": rec_names, "agents": agent_names, "maps": map_names, "dt": data.recordings[0].dt}
-    return arrays, names, stats
 
 
 def track_rows(arrays, r: np.ndarray, a: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
