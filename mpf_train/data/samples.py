@@ -118,6 +118,14 @@ def _packed(fields: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return out
 
 
+def _to_batch(fields: dict[str, np.ndarray], dt: float) -> AgentBatch:
+    """The :class:`AgentBatch` of the NumPy ``fields``; in a DataLoader worker its tensors
+    are views into one buffer per dtype (:func:`_packed`)."""
+    if torch.utils.data.get_worker_info() is not None:
+        return AgentBatch(**_packed(fields), dt=dt)
+    return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
+
+
 class SampleAssembler:
     """Builds :class:`AgentBatch` rows for sample ids of one store split."""
 
@@ -130,83 +138,19 @@ class SampleAssembler:
         return self.split.num_samples
 
     def assemble(self, ids) -> AgentBatch:
+        """The :class:`AgentBatch` of the samples ``ids [B]`` (rows of the split's ``samples``):
+        the agent's history and future (:meth:`_agent_track`), its neighbours at t
+        (:meth:`_neighbours`) and the lanes near it (:meth:`_lanes`), all in the agent frame at t."""
         ids = np.asarray(ids, dtype=np.int64)
-        sp, P = self.store_params, self.params
         arr = self.split.arrays
         dt = self.split.dt
-        H, T = sp.history_steps, sp.horizon
         smp = arr["samples"][ids].astype(np.int64)
         r, a, t = smp[:, 0], smp[:, 1], smp[:, 2]
         rec = arr["rec"][r]
         gagent = rec[:, AGENT_OFF]
-        track = arr["track"]
-        last_row = max(len(track) - 1, 0)
-        B = len(ids)
-
-        # ---- agent history + future (2 extra past frames for velocity / acceleration)
-        span = arr["agent_span"][gagent + a]  # [B, 3]
-        steps = np.arange(-H - 2, T + 1)
-        k = (t - span[:, SPAN_FIRST])[:, None] + steps[None]  # frame - first frame of the span
-        inside = (k >= 0) & (k < span[:, SPAN_LEN, None])
-        rows = np.minimum(span[:, SPAN_ROW, None] + np.clip(k, 0, span[:, SPAN_LEN, None] - 1), last_row)
-        trk = track[rows]
-        trk[~inside] = np.nan
-        origin = trk[:, H + 2, :3].copy()  # [B, 3] pose at t (relative to the map offset)
-        ch = _state_channels(trk[:, : H + 3], dt)
-        present = ch[-1]
-        hist = to_agent_frame(ch, origin[:, None])
-        fut_raw = trk[:, H + 3 :]
-        fut_mask = np.isfinite(fut_raw[..., :3]).all(-1)
-        fut_xy = world_to_agent(np.nan_to_num(fut_raw[..., :2]), origin[:, None])
-        fut_h = wrap_angle(np.nan_to_num(fut_raw[..., 2]) - origin[:, None, 2])
-        fut = np.where(fut_mask[..., None], np.concatenate((fut_xy, fut_h[..., None]), -1), np.float32(0))
-
-        # ---- neighbours present at t: nearest first within the radius
-        M = P.max_neighbors
-        fptr = arr["frame_ptr"]
-        f0 = fptr[rec[:, FRAME_OFF] + t]
-        cnt = fptr[rec[:, FRAME_OFF] + t + 1] - f0
-        amax = max(int(cnt.max()) if B else 0, 1)
-        slot = np.arange(amax)
-        fa = arr["frame_agents"]
-        fidx = np.minimum(f0[:, None] + slot, len(fa) - 1)
-        cand = fa[fidx].astype(np.int64)
-        ok = (slot[None] < cnt[:, None]) & (cand != a[:, None])
-        cpos = arr["frame_xy"][fidx]  # [B, amax, 2] positions at t
-        dx = cpos[..., 0] - origin[:, 0, None]
-        dy = cpos[..., 1] - origin[:, 1, None]
-        d = np.sqrt(dx * dx + dy * dy)
-        d = np.where(ok & (d <= P.neighbor_radius), d, np.inf)
-        if M > 0:
-            k_nb = min(M, amax)
-            part = np.argpartition(d, k_nb - 1, axis=1)[:, :k_nb] if amax > k_nb else np.broadcast_to(slot, (B, amax)).copy()
-            order = np.take_along_axis(part, np.argsort(np.take_along_axis(d, part, 1), axis=1), 1)
-            nb = np.take_along_axis(cand, order, 1)
-            nvalid = np.isfinite(np.take_along_axis(d, order, 1))
-            if k_nb < M:
-                pad = M - k_nb
-                nb = np.pad(nb, ((0, 0), (0, pad)))
-                nvalid = np.pad(nvalid, ((0, 0), (0, pad)))
-        else:
-            nb = np.zeros((B, 0), dtype=np.int64)
-            nvalid = np.zeros((B, 0), dtype=bool)
-        # histories of the occupied slots only (most of the M slots are empty), scattered back
-        bi, si = np.nonzero(nvalid)  # [n] occupied (sample, slot)
-        nspan = arr["agent_span"][gagent[bi] + nb[bi, si]]  # [n, 3]
-        nk = (t[bi] - nspan[:, SPAN_FIRST])[:, None] + steps[None, : H + 3]  # [n, H+3]
-        ninside = (nk >= 0) & (nk < nspan[:, SPAN_LEN, None])
-        nrows = np.minimum(nspan[:, SPAN_ROW, None] + np.clip(nk, 0, np.maximum(nspan[:, SPAN_LEN, None] - 1, 0)), last_row)
-        nch = _state_channels(track[nrows], dt, ninside)  # rows outside a span are clipped into it: masked by ninside
-        npresent = np.zeros((B, M, H + 1), dtype=bool)
-        npresent[bi, si] = nch[-1]
-        neigh_hist = np.zeros((B, M, H + 1, 8), dtype=np.float32)
-        neigh_hist[bi, si] = to_agent_frame(nch, origin[bi, None])
-        neigh_extent = arr["agent_extent"][gagent[:, None] + nb] * nvalid[..., None]
-        neigh_type = arr["agent_type"][gagent[:, None] + nb].astype(np.int64) * nvalid
-
-        # ---- lanes near the point ahead of the agent, nearest to the agent first
-        lanes, lane_mask, lane_speed, lane_width, lane_succ = self._lanes(trk[:, H + 2], rec[:, MAP_COL].astype(np.int64), origin)
-
+        cur, origin, hist, present, fut, fut_mask = self._agent_track(gagent + a, t)
+        nvalid, neigh_hist, npresent, neigh_extent, neigh_type = self._neighbours(rec, gagent, a, t, origin)
+        lanes, lane_mask, lane_speed, lane_width, lane_succ = self._lanes(cur, rec[:, MAP_COL].astype(np.int64), origin)
         fields = dict(
             hist=hist,
             hist_mask=present,
@@ -229,9 +173,106 @@ class SampleAssembler:
             agent=a,
             t=t,
         )
-        if torch.utils.data.get_worker_info() is not None:
-            return AgentBatch(**_packed(fields), dt=dt)
-        return AgentBatch(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in fields.items()}, dt=dt)
+        return _to_batch(fields, dt)
+
+    def _agent_track(self, g: np.ndarray, t: np.ndarray):
+        """History and future of the agents ``g [B]`` (split-global agent index) around frame
+        ``t [B]``, read with 2 extra past frames for velocity / acceleration. Returns the raw
+        track row at t ``cur [B, 4]`` (x, y, heading, speed; map-relative), ``origin [B, 3]``
+        (pose at t, relative to the map offset), ``hist [B, H + 1, 8]`` and ``hist_mask
+        [B, H + 1]`` (:func:`to_agent_frame`), ``fut [B, T, 3]`` (x, y, heading in the agent
+        frame; 0 where absent) and ``fut_mask [B, T]``."""
+        arr, dt = self.split.arrays, self.split.dt
+        H, T = self.store_params.history_steps, self.store_params.horizon
+        track = arr["track"]
+        last_row = max(len(track) - 1, 0)
+        span = arr["agent_span"][g]  # [B, 3]
+        steps = np.arange(-H - 2, T + 1)
+        k = (t - span[:, SPAN_FIRST])[:, None] + steps[None]  # frame - first frame of the span
+        inside = (k >= 0) & (k < span[:, SPAN_LEN, None])
+        rows = np.minimum(span[:, SPAN_ROW, None] + np.clip(k, 0, span[:, SPAN_LEN, None] - 1), last_row)
+        trk = track[rows]
+        trk[~inside] = np.nan
+        origin = trk[:, H + 2, :3].copy()  # [B, 3] pose at t (relative to the map offset)
+        ch = _state_channels(trk[:, : H + 3], dt)
+        present = ch[-1]
+        hist = to_agent_frame(ch, origin[:, None])
+        fut_raw = trk[:, H + 3 :]
+        fut_mask = np.isfinite(fut_raw[..., :3]).all(-1)
+        fut_xy = world_to_agent(np.nan_to_num(fut_raw[..., :2]), origin[:, None])
+        fut_h = wrap_angle(np.nan_to_num(fut_raw[..., 2]) - origin[:, None, 2])
+        fut = np.where(fut_mask[..., None], np.concatenate((fut_xy, fut_h[..., None]), -1), np.float32(0))
+        return trk[:, H + 2], origin, hist, present, fut, fut_mask
+
+    def _neighbours(self, rec: np.ndarray, gagent: np.ndarray, a: np.ndarray, t: np.ndarray, origin: np.ndarray):
+        """The ``M`` nearest neighbours present at t (:meth:`_nearest_neighbours`) with their
+        histories (:meth:`_neighbour_histories`), extents and types. ``rec [B, 5]`` the
+        samples' ``rec`` rows, ``gagent [B]`` their recordings' first agent, ``a, t [B]``
+        recording-local agent and frame, ``origin [B, 3]``. Returns ``neigh_mask [B, M]``,
+        ``neigh_hist [B, M, H + 1, 8]``, ``neigh_hist_mask [B, M, H + 1]``, ``neigh_extent
+        [B, M, 2]`` (m) and ``neigh_type [B, M]`` (0 where the slot is empty)."""
+        arr = self.split.arrays
+        nb, nvalid = self._nearest_neighbours(rec, a, t, origin)
+        neigh_hist, npresent = self._neighbour_histories(gagent, nb, nvalid, t, origin)
+        neigh_extent = arr["agent_extent"][gagent[:, None] + nb] * nvalid[..., None]
+        neigh_type = arr["agent_type"][gagent[:, None] + nb].astype(np.int64) * nvalid
+        return nvalid, neigh_hist, npresent, neigh_extent, neigh_type
+
+    def _nearest_neighbours(self, rec: np.ndarray, a: np.ndarray, t: np.ndarray, origin: np.ndarray):
+        """The agents present at frame ``t [B]`` of each sample's recording other than ``a [B]``,
+        nearest first, within ``neighbor_radius`` m of ``origin [B, 3]``: ``nb [B, M]``
+        (recording-local agent, 0 in empty slots) and ``nvalid [B, M]``."""
+        arr, P = self.split.arrays, self.params
+        M = P.max_neighbors
+        B = len(a)
+        fptr = arr["frame_ptr"]
+        f0 = fptr[rec[:, FRAME_OFF] + t]
+        cnt = fptr[rec[:, FRAME_OFF] + t + 1] - f0
+        amax = max(int(cnt.max()) if B else 0, 1)
+        slot = np.arange(amax)
+        fa = arr["frame_agents"]
+        fidx = np.minimum(f0[:, None] + slot, len(fa) - 1)
+        cand = fa[fidx].astype(np.int64)
+        ok = (slot[None] < cnt[:, None]) & (cand != a[:, None])
+        cpos = arr["frame_xy"][fidx]  # [B, amax, 2] positions at t
+        dx = cpos[..., 0] - origin[:, 0, None]
+        dy = cpos[..., 1] - origin[:, 1, None]
+        d = np.sqrt(dx * dx + dy * dy)
+        d = np.where(ok & (d <= P.neighbor_radius), d, np.inf)
+        if M <= 0:
+            return np.zeros((B, 0), dtype=np.int64), np.zeros((B, 0), dtype=bool)
+        k_nb = min(M, amax)
+        part = np.argpartition(d, k_nb - 1, axis=1)[:, :k_nb] if amax > k_nb else np.broadcast_to(slot, (B, amax)).copy()
+        order = np.take_along_axis(part, np.argsort(np.take_along_axis(d, part, 1), axis=1), 1)
+        nb = np.take_along_axis(cand, order, 1)
+        nvalid = np.isfinite(np.take_along_axis(d, order, 1))
+        if k_nb < M:
+            pad = M - k_nb
+            nb = np.pad(nb, ((0, 0), (0, pad)))
+            nvalid = np.pad(nvalid, ((0, 0), (0, pad)))
+        return nb, nvalid
+
+    def _neighbour_histories(self, gagent: np.ndarray, nb: np.ndarray, nvalid: np.ndarray, t: np.ndarray,
+                             origin: np.ndarray):
+        """Histories of the neighbours ``nb [B, M]`` (occupied slots ``nvalid [B, M]`` only,
+        most of the M slots being empty, scattered back) up to frame ``t [B]``, in the frame of
+        ``origin [B, 3]``: ``neigh_hist [B, M, H + 1, 8]`` and ``neigh_hist_mask [B, M, H + 1]``."""
+        arr, dt = self.split.arrays, self.split.dt
+        H, M = self.store_params.history_steps, self.params.max_neighbors
+        track = arr["track"]
+        last_row = max(len(track) - 1, 0)
+        B = len(t)
+        bi, si = np.nonzero(nvalid)  # [n] occupied (sample, slot)
+        nspan = arr["agent_span"][gagent[bi] + nb[bi, si]]  # [n, 3]
+        nk = (t[bi] - nspan[:, SPAN_FIRST])[:, None] + np.arange(-H - 2, 1)[None]  # [n, H+3]
+        ninside = (nk >= 0) & (nk < nspan[:, SPAN_LEN, None])
+        nrows = np.minimum(nspan[:, SPAN_ROW, None] + np.clip(nk, 0, np.maximum(nspan[:, SPAN_LEN, None] - 1, 0)), last_row)
+        nch = _state_channels(track[nrows], dt, ninside)  # rows outside a span are clipped into it: masked by ninside
+        npresent = np.zeros((B, M, H + 1), dtype=bool)
+        npresent[bi, si] = nch[-1]
+        neigh_hist = np.zeros((B, M, H + 1, 8), dtype=np.float32)
+        neigh_hist[bi, si] = to_agent_frame(nch, origin[bi, None])
+        return neigh_hist, npresent
 
     def _coarse_lanes(self) -> np.ndarray:
         if getattr(self, "_coarse", None) is None:
