@@ -22,6 +22,7 @@ import importlib.util
 import math
 import os
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -213,6 +214,66 @@ def split_track_steps(frame: np.ndarray, veh: np.ndarray, xy: np.ndarray, speed:
     return (count - base).astype(np.int32), gap, jump
 
 
+@dataclass
+class _SumoLog:
+    """What :meth:`SumoSource._record_frames` collects. ``col``: SUMO vehicle id -> agent
+    index (in order of departure); per agent ``lengths``, ``widths`` (m) and ``vtypes``
+    (index into ``AGENT_TYPES``); per recorded frame ``frames_vid [n_f]`` (int64 agent
+    indices), ``frames_val [n_f, 4]`` (float64 SUMO front-bumper x, y (m), angle (degrees
+    clockwise from north), speed (m/s)) and ``teleports`` (teleports started in the frame)."""
+
+    col: dict = field(default_factory=dict)
+    lengths: list = field(default_factory=list)
+    widths: list = field(default_factory=list)
+    vtypes: list = field(default_factory=list)
+    frames_vid: list = field(default_factory=list)
+    frames_val: list = field(default_factory=list)
+    teleports: list = field(default_factory=list)
+
+
+def _subscribed_values(libsumo, col: dict, read: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The subscribed vehicles' ``ids [n]`` (agent indices, int64) and ``vals [n, 4]`` (x, y,
+    angle, speed; float64) after a step; none when ``read`` is False (frame 0)."""
+    from libsumo import constants as tc
+
+    # libsumo keeps the last results of an earlier run in this process: filter them
+    results = {v: r for v, r in libsumo.vehicle.getAllSubscriptionResults().items() if v in col} if read else {}
+    n = len(results)
+    ids = np.fromiter((col[v] for v in results), dtype=np.int64, count=n)
+    vals = np.array(
+        [(r[tc.VAR_POSITION][0], r[tc.VAR_POSITION][1], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]) for r in results.values()],
+        dtype=np.float64,
+    ).reshape(n, 4)
+    return ids, vals
+
+
+def _agent_steps(log: _SumoLog, lanes: RawLanes) -> dict:
+    """:meth:`SumoSource.simulate`'s result from the recorded frames (memory linear in the
+    agent-steps; the per-frame records are released): agent-steps sorted by vehicle, then
+    frame, positions moved from the front bumper to the vehicle centre and headings made
+    radians CCW from east (:func:`sumo_pose_to_centre`)."""
+    T, A = len(log.frames_vid), len(log.col)
+    frame = np.repeat(np.arange(T, dtype=np.int64), [len(i) for i in log.frames_vid])
+    veh = np.concatenate(log.frames_vid) if T else np.zeros(0, dtype=np.int64)
+    vals = np.concatenate(log.frames_val, 0) if T else np.zeros((0, 4))
+    log.frames_vid, log.frames_val = [], []
+    order = np.lexsort((frame, veh))
+    frame, veh, vals = frame[order], veh[order], vals[order]
+    length = np.asarray(log.lengths, dtype=np.float64)
+    centre, heading = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[veh])
+    id_of = [None] * A
+    for vid, c in log.col.items():
+        id_of[c] = vid
+    return {
+        "num_frames": T, "frame": frame, "veh": veh,
+        # float32 keeps ~2 mm resolution at 20 km from the origin (SUMO networks are local)
+        "xy": centre.astype(np.float32), "heading": heading.astype(np.float32), "speed": vals[:, 3].astype(np.float32),
+        "ids": id_of, "length": length, "width": np.asarray(log.widths, dtype=np.float64),
+        "type": np.asarray(log.vtypes, dtype=np.int8), "lanes": lanes,
+        "teleports": np.asarray(log.teleports, dtype=np.int64),
+    }
+
+
 class SumoSource:
     """Headless SUMO simulation recorded into raw tracks (see module doc).
 
@@ -314,16 +375,28 @@ class SumoSource:
     def simulate(self) -> dict:
         """Run SUMO; return its agent-steps (``frame, veh [n]``, ``xy [n, 2]``, ``heading,
         speed [n]``, sorted by vehicle, then frame) over all recorded frames, and per vehicle
-        ``ids, length, width, type``."""
+        ``ids, length, width, type``: the inputs are checked, SUMO started
+        (:meth:`_start_sumo`), the drivers made imperfect (:meth:`_set_driver_imperfection`),
+        every frame recorded (:meth:`_record_frames`) and the records turned into agent-steps
+        (:func:`_agent_steps`)."""
         lanes = read_lanes(self.net_path, self.default_speed_limit)
         for p in self.route_paths:
             _check_route_file(p)
         _ensure_sumo_home()
         import libsumo
-        from libsumo import constants as tc
 
         end = self.begin + max(s1 for _, s1 in self.splits.values())
-        args = [
+        self._start_sumo(libsumo, end)
+        try:
+            self._set_driver_imperfection(libsumo)
+            log = self._record_frames(libsumo, end)
+        finally:
+            libsumo.close()
+        return _agent_steps(log, lanes)
+
+    def _sumo_args(self, end: float) -> list[str]:
+        """SUMO's command line for a run from ``begin`` to ``end`` (s)."""
+        return [
             "sumo",
             "-n", str(self.net_path),
             "-r", ",".join(str(p) for p in self.route_paths),
@@ -339,77 +412,62 @@ class SumoSource:
             "--duration-log.disable", "true",
             "--xml-validation", "never",
         ]
+
+    def _start_sumo(self, libsumo, end: float) -> None:
+        """Start ``libsumo`` on the network and routes; a failure is a :class:`DataError`."""
         try:
-            libsumo.start(args)
+            libsumo.start(self._sumo_args(end))
         except Exception as exc:
             raise DataError(
                 f"SUMO failed to start on {self.net_path} with routes {[str(p) for p in self.route_paths]}: {exc}"
             ) from exc
+
+    def _set_driver_imperfection(self, libsumo) -> None:
+        """Set ``sigma`` and ``speed_dev`` (when not ``None``) on every vehicle type."""
+        if self.sigma is not None or self.speed_dev is not None:
+            for vt in libsumo.vehicletype.getIDList():
+                if self.sigma is not None:
+                    libsumo.vehicletype.setImperfection(vt, float(self.sigma))
+                if self.speed_dev is not None:
+                    libsumo.vehicletype.setSpeedDeviation(vt, float(self.speed_dev))
+
+    def _record_frames(self, libsumo, end: float) -> _SumoLog:
+        """Step the simulation from ``begin`` to ``end`` (s) and record every vehicle every
+        ``dt`` s (frame 0, at ``begin``, is empty: vehicles depart in the first step)."""
+        from tqdm.auto import tqdm
+
+        log = _SumoLog()
+        n_frames = int(round((end - self.begin) / self.dt)) + 1
+        frames = tqdm(range(n_frames), desc=f"SUMO {self.name}", unit="frame", mininterval=2.0, disable=None,
+                      bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} frames of "
+                      f"{self.dt:g} s [{{elapsed}}<{{remaining}}]{{postfix}}")
+        for frame in frames:
+            if frame % 200 == 0:
+                frames.set_postfix_str(f"{len(log.col):,} vehicles", refresh=False)
+            log.teleports.append(0)
+            if frame > 0:
+                self._advance_one_frame(libsumo, log)
+            ids, vals = _subscribed_values(libsumo, log.col, frame > 0)
+            log.frames_vid.append(ids)
+            log.frames_val.append(vals)
+        return log
+
+    def _advance_one_frame(self, libsumo, log: _SumoLog) -> None:
+        """Run the ``substeps`` SUMO steps of one frame: subscribe to each departing vehicle's
+        position, angle and speed and note its size and type; count teleports."""
+        from libsumo import constants as tc
+
         variables = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
-        col: dict[str, int] = {}
-        lengths, widths, vtypes = [], [], []
-        frames_vid, frames_val, teleports = [], [], []
-        try:
-            if self.sigma is not None or self.speed_dev is not None:
-                for vt in libsumo.vehicletype.getIDList():
-                    if self.sigma is not None:
-                        libsumo.vehicletype.setImperfection(vt, float(self.sigma))
-                    if self.speed_dev is not None:
-                        libsumo.vehicletype.setSpeedDeviation(vt, float(self.speed_dev))
-            n_frames = int(round((end - self.begin) / self.dt)) + 1
-            from tqdm.auto import tqdm
-
-            frames = tqdm(range(n_frames), desc=f"SUMO {self.name}", unit="frame", mininterval=2.0, disable=None,
-                          bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} frames of "
-                          f"{self.dt:g} s [{{elapsed}}<{{remaining}}]{{postfix}}")
-            for frame in frames:
-                if frame % 200 == 0:
-                    frames.set_postfix_str(f"{len(col):,} vehicles", refresh=False)
-                teleports.append(0)
-                if frame > 0:
-                    for _ in range(self.substeps):
-                        libsumo.simulationStep()
-                        for vid in libsumo.simulation.getDepartedIDList():
-                            libsumo.vehicle.subscribe(vid, variables)
-                            col[vid] = len(col)
-                            lengths.append(libsumo.vehicle.getLength(vid))
-                            widths.append(libsumo.vehicle.getWidth(vid))
-                            vtypes.append(_VCLASS_TYPE.get(libsumo.vehicle.getVehicleClass(vid), VEHICLE))
-                        teleports[-1] += libsumo.simulation.getStartingTeleportNumber()
-                # libsumo keeps the last results of an earlier run in this process: filter them
-                results = {v: r for v, r in libsumo.vehicle.getAllSubscriptionResults().items() if v in col} if frame > 0 else {}
-                n = len(results)
-                ids = np.fromiter((col[v] for v in results), dtype=np.int64, count=n)
-                vals = np.array(
-                    [(r[tc.VAR_POSITION][0], r[tc.VAR_POSITION][1], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]) for r in results.values()],
-                    dtype=np.float64,
-                ).reshape(n, 4)
-                frames_vid.append(ids)
-                frames_val.append(vals)
-        finally:
-            libsumo.close()
-
-        # agent-steps (memory linear in their number), sorted by vehicle, then frame
-        T, A = len(frames_vid), len(col)
-        frame = np.repeat(np.arange(T, dtype=np.int64), [len(i) for i in frames_vid])
-        veh = np.concatenate(frames_vid) if T else np.zeros(0, dtype=np.int64)
-        vals = np.concatenate(frames_val, 0) if T else np.zeros((0, 4))
-        del frames_vid, frames_val
-        order = np.lexsort((frame, veh))
-        frame, veh, vals = frame[order], veh[order], vals[order]
-        length = np.asarray(lengths, dtype=np.float64)
-        centre, heading = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[veh])
-        id_of = [None] * A
-        for vid, c in col.items():
-            id_of[c] = vid
-        return {
-            "num_frames": T, "frame": frame, "veh": veh,
-            # float32 keeps ~2 mm resolution at 20 km from the origin (SUMO networks are local)
-            "xy": centre.astype(np.float32), "heading": heading.astype(np.float32), "speed": vals[:, 3].astype(np.float32),
-            "ids": id_of, "length": length, "width": np.asarray(widths, dtype=np.float64),
-            "type": np.asarray(vtypes, dtype=np.int8), "lanes": lanes,
-            "teleports": np.asarray(teleports, dtype=np.int64),
-        }
+        col = log.col
+        for _ in range(self.substeps):
+            libsumo.simulationStep()
+            for vid in libsumo.simulation.getDepartedIDList():
+                libsumo.vehicle.subscribe(vid, variables)
+                col[vid] = len(col)
+                log.lengths.append(libsumo.vehicle.getLength(vid))
+                log.widths.append(libsumo.vehicle.getWidth(vid))
+                log.vtypes.append(_VCLASS_TYPE.get(libsumo.vehicle.getVehicleClass(vid), VEHICLE))
+            log.teleports[-1] += libsumo.simulation.getStartingTeleportNumber()
 
     def build(self) -> dict[str, SplitData]:
         sim = self.simulate()
