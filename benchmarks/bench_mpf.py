@@ -64,7 +64,7 @@ def episode_batch(dm, B: int, W: int) -> EpisodeBatch:
     return EpisodeBatch(eb.samples.index((slice(None), slice(0, W))), eb.mask[:, :W].clone(), eb.episode)
 
 
-def main() -> None:
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
@@ -73,79 +73,115 @@ def main() -> None:
     ap.add_argument("--single-agent-steps", type=int, default=48)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--max-batch", type=int, default=256, help="MPF.max_batch (0: one call for the whole batch)")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    device = torch.device(args.device)
+    return ap.parse_args(argv)
 
-    dm = datamodule()
-    eb = episode_batch(dm, args.batch, args.steps).to(device)
+
+def seeded(device: torch.device) -> torch.Generator:
+    """A fresh generator seeded with 0: every timed call draws the same samples."""
+    return torch.Generator(device=device).manual_seed(0)
+
+
+def run_sizes(args: argparse.Namespace, device: torch.device, eb: EpisodeBatch, rh: RHPredictor, max_batch) -> dict:
+    """The sizes of the run: the first keys of the JSON line."""
     B, W = eb.mask.shape
-    steps = int(eb.mask.sum())
-    learned, rh = Trajectron().eval().to(device), RHPredictor().eval().to(device)
-    max_batch = args.max_batch or None
-    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "z_sample"}},
-              max_batch=max_batch).to(device)
-    gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731
-    out: dict = {"device": str(device), "threads": args.threads, "B": B, "W": W, "agent_steps_per_call": steps,
-                 "max_batch": max_batch,
-                 "N": 20, "K": int(rh.tree.num_leaves if hasattr(rh.tree, "num_leaves") else 100),
-                 "neighbours": int(eb.samples.neigh_mask.shape[-1]), "lanes": int(eb.samples.lane_mask.shape[-1])}
-    with torch.no_grad():
-        mpf(eb, gen())  # warm-up
-        if device.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(device)
-        t_full = median_time(synced(lambda: mpf(eb, gen()), device), args.repeats)
-        if device.type == "cuda":
-            out["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated(device) / 2**20
-        parts = []
-        for _ in range(args.repeats):
-            timings: dict = {}
-            mpf(eb, gen(), timings)
-            parts.append(timings)
-        breakdown = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
-        # the predictors' call size, in the same process, interleaved (machine drift cancels)
-        sizes = [128, 256, 512, 1024, None]
-        per_size: dict = {str(k): [] for k in sizes}
-        for _ in range(args.repeats):
-            for k in sizes:
-                mpf.max_batch = k
-                t0 = time.perf_counter()
-                synced(lambda: mpf(eb, gen()), device)()
-                per_size[str(k)].append(time.perf_counter() - t0)
-        mpf.max_batch = max_batch
-        out["agent_steps_per_s_by_max_batch"] = {k: steps / statistics.median(v) for k, v in per_size.items()}
-        predictions = mpf.predict_episodes(eb, gen())
-        t_fuser = median_time(synced(lambda: mpf.fuse_episode(eb, predictions, gen()), device), max(args.repeats, 20))
-        t_learned = breakdown["learned"]
-        t_rh = breakdown["rh"]
+    return {"device": str(device), "threads": args.threads, "B": B, "W": W, "agent_steps_per_call": int(eb.mask.sum()),
+            "max_batch": max_batch,
+            "N": 20, "K": int(rh.tree.num_leaves if hasattr(rh.tree, "num_leaves") else 100),
+            "neighbours": int(eb.samples.neigh_mask.shape[-1]), "lanes": int(eb.samples.lane_mask.shape[-1])}
 
-        def per_step():
+
+def time_whole_episode(mpf: MPF, eb: EpisodeBatch, device: torch.device, repeats: int) -> tuple[float, dict, dict]:
+    """1. Seconds per ``MPF.forward`` over the episode batch (median of ``repeats``, after a
+    warm-up), MPF's own split of a call into learned / RH / fuser seconds (medians) and, on
+    CUDA, the peak GPU memory (MiB) of the timed calls."""
+    extra: dict = {}
+    mpf(eb, seeded(device))  # warm-up
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    t_full = median_time(synced(lambda: mpf(eb, seeded(device)), device), repeats)
+    if device.type == "cuda":
+        extra["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated(device) / 2**20
+    parts = []
+    for _ in range(repeats):
+        timings: dict = {}
+        mpf(eb, seeded(device), timings)
+        parts.append(timings)
+    breakdown = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
+    return t_full, breakdown, extra
+
+
+def rate_by_max_batch(mpf: MPF, eb: EpisodeBatch, device: torch.device, repeats: int, max_batch) -> dict:
+    """Agent-steps per second of ``MPF.forward`` by the predictors' call size, the sizes
+    interleaved in one process (machine drift cancels); ``mpf.max_batch`` is restored."""
+    steps = int(eb.mask.sum())
+    sizes = [128, 256, 512, 1024, None]
+    per_size: dict = {str(k): [] for k in sizes}
+    for _ in range(repeats):
+        for k in sizes:
+            mpf.max_batch = k
+            t0 = time.perf_counter()
+            synced(lambda: mpf(eb, seeded(device)), device)()
+            per_size[str(k)].append(time.perf_counter() - t0)
+    mpf.max_batch = max_batch
+    return {k: steps / statistics.median(v) for k, v in per_size.items()}
+
+
+def time_fuser(mpf: MPF, eb: EpisodeBatch, device: torch.device, repeats: int) -> float:
+    """2. Seconds per ``MPF.fuse_episode`` call on given predictions (median of at least 20)."""
+    predictions = mpf.predict_episodes(eb, seeded(device))
+    return median_time(synced(lambda: mpf.fuse_episode(eb, predictions, seeded(device)), device), max(repeats, 20))
+
+
+def time_per_step_api(mpf: MPF, eb: EpisodeBatch, device: torch.device, repeats: int) -> float:
+    """3. Seconds to run the episode batch through ``MPF.step``, one call per step for all
+    ``B`` agents (median of ``repeats``)."""
+    W = eb.mask.shape[1]
+
+    def per_step():
+        state = None
+        for w in range(W):
+            batch_w, valid = eb.step(w)
+            _, state = mpf.step(batch_w, state, valid, seeded(device))
+
+    return median_time(synced(per_step, device), repeats)
+
+
+def time_one_agent_at_a_time(mpf: MPF, eb: EpisodeBatch, device: torch.device, n_steps: int) -> float:
+    """4. Seconds per agent-step of ``MPF.step`` on one agent per call (the paper's way), over
+    the first ``n_steps`` agent-steps (after a 4-step warm-up)."""
+    B, W = eb.mask.shape
+
+    def single_agent(n_steps: int):
+        done = 0
+        for b in range(B):
             state = None
             for w in range(W):
                 batch_w, valid = eb.step(w)
-                _, state = mpf.step(batch_w, state, valid, gen())
+                one = batch_w.index(slice(b, b + 1))
+                _, state = mpf.step(one, state, valid[b : b + 1], seeded(device))
+                done += 1
+                if done >= n_steps:
+                    return done
+        return done
 
-        t_step = median_time(synced(per_step, device), args.repeats)
+    single_agent(4)  # warm-up
+    t0 = time.perf_counter()
+    n_single = synced(lambda: single_agent(n_steps), device)()
+    return (time.perf_counter() - t0) / n_single
 
-        def single_agent(n_steps: int):
-            done = 0
-            for b in range(B):
-                state = None
-                for w in range(W):
-                    batch_w, valid = eb.step(w)
-                    one = batch_w.index(slice(b, b + 1))
-                    _, state = mpf.step(one, state, valid[b : b + 1], gen())
-                    done += 1
-                    if done >= n_steps:
-                        return done
-            return done
 
-        single_agent(4)  # warm-up
-        t0 = time.perf_counter()
-        n_single = synced(lambda: single_agent(args.single_agent_steps), device)()
-        t_single = (time.perf_counter() - t0) / n_single
-
+def bench_mpf_calls(mpf: MPF, eb: EpisodeBatch, device: torch.device, args: argparse.Namespace, max_batch) -> dict:
+    """Sections 1 to 4 (no gradients): whole-episode MPF and its split, the call sizes, the
+    fuser alone, the per-step API and one agent at a time, as rates and shares."""
+    steps = int(eb.mask.sum())
+    with torch.no_grad():
+        t_full, breakdown, out = time_whole_episode(mpf, eb, device, args.repeats)
+        out["agent_steps_per_s_by_max_batch"] = rate_by_max_batch(mpf, eb, device, args.repeats, max_batch)
+        t_fuser = time_fuser(mpf, eb, device, args.repeats)
+        t_learned = breakdown["learned"]
+        t_rh = breakdown["rh"]
+        t_step = time_per_step_api(mpf, eb, device, args.repeats)
+        t_single = time_one_agent_at_a_time(mpf, eb, device, args.single_agent_steps)
     out.update({
         "mpf_agent_steps_per_s": steps / t_full,
         "mpf_ms_per_agent_step": 1000 * t_full / steps,
@@ -159,8 +195,12 @@ def main() -> None:
         "one_agent_at_a_time_ms_per_agent_step": 1000 * t_single,
         "speedup_batched_vs_one_agent": (steps / t_full) * t_single,
     })
+    return out
 
-    # 5. the end-to-end evaluation loop (data assembly + MPF + metrics + per-scene table)
+
+def bench_evaluate_loop(dm, learned: Trajectron, rh: RHPredictor, device: torch.device, max_batch) -> dict:
+    """5. The end-to-end evaluation loop (data assembly + MPF + metrics + per-scene table) over
+    6 validation batches after one untimed batch: agent-steps per second."""
     from mpf_train.module import MPFModule
     from models.constant_velocity import ConstantVelocity
 
@@ -178,13 +218,17 @@ def main() -> None:
             seen += int(batch.mask.sum())
         synced(lambda: None, device)()
         t_loop = time.perf_counter() - t0
-    out["evaluate_loop_agent_steps_per_s"] = seen / t_loop
-    out["evaluate_loop_episodes_per_batch"] = dm.episodes_per_batch
+    return {"evaluate_loop_agent_steps_per_s": seen / t_loop, "evaluate_loop_episodes_per_batch": dm.episodes_per_batch}
 
-    # 6. a fine-tuning step (forward, backward, optimiser) on windows of the training episodes
+
+def bench_finetune(dm, device: torch.device, repeats: int, max_batch) -> dict:
+    """6. A fine-tuning step through the fuser (fused likelihood and the learned predictor's
+    loss, backward, Adam) on 32 training windows of 8 steps: agent-steps per second and
+    seconds per step (median of ``repeats`` after a warm-up)."""
     import functools
 
     from mpf_train.data.datamodule import EpisodeDataset, episode_windows
+    from mpf_train.module import MPFModule
 
     split = dm.split("train")
     windows = EpisodeDataset(split, dm.sample_params, rows=episode_windows(split["episodes"], 8))
@@ -202,13 +246,16 @@ def main() -> None:
         opt.step()
 
     train_step()  # warm-up
-    t_train = median_time(synced(train_step, device), args.repeats)
-    out["finetune_agent_steps_per_s"] = int(wb.mask.sum()) / t_train
-    out["finetune_step_s"] = t_train
-    out["finetune_window_batch"] = [int(wb.mask.shape[0]), int(wb.mask.shape[1])]
+    t_train = median_time(synced(train_step, device), repeats)
+    return {"finetune_agent_steps_per_s": int(wb.mask.sum()) / t_train, "finetune_step_s": t_train,
+            "finetune_window_batch": [int(wb.mask.shape[0]), int(wb.mask.shape[1])]}
 
+
+def print_summary(out: dict) -> None:
+    """The human-readable table of the figures in ``out``."""
+    B, W, steps = out["B"], out["W"], out["agent_steps_per_call"]
     print(f"MPF over EpisodeBatch [{B}, {W}] ({steps} agent-steps, N = 20, K = {out['K']}, "
-          f"{out['neighbours']} neighbours, {out['lanes']} lanes, {args.threads} threads, {device}):")
+          f"{out['neighbours']} neighbours, {out['lanes']} lanes, {out['threads']} threads, {out['device']}):")
     print(f"  whole-episode MPF      {out['mpf_agent_steps_per_s']:9.0f} agent-steps/s  ({out['mpf_ms_per_agent_step']:.3f} ms each)")
     for k, v in out["breakdown_ms_per_agent_step"].items():
         print(f"    {k:<20} {v:8.4f} ms per agent-step")
@@ -220,11 +267,30 @@ def main() -> None:
     print(f"  one agent at a time    {out['one_agent_at_a_time_agent_steps_per_s']:9.1f} agent-steps/s "
           f"({out['one_agent_at_a_time_ms_per_agent_step']:.1f} ms each; batched is {out['speedup_batched_vs_one_agent']:.0f}x faster)")
     print(f"  evaluation loop        {out['evaluate_loop_agent_steps_per_s']:9.0f} agent-steps/s (data + MPF + metrics, "
-          f"{dm.episodes_per_batch} episodes per batch)")
+          f"{out['evaluate_loop_episodes_per_batch']} episodes per batch)")
     print(f"  fine-tuning step       {out['finetune_agent_steps_per_s']:9.0f} agent-steps/s (windows {out['finetune_window_batch']}, "
           f"{out['finetune_step_s']:.2f} s per step: forward, backward, Adam)")
     if "peak_gpu_memory_MiB" in out:
         print(f"  peak GPU memory        {out['peak_gpu_memory_MiB']:9.0f} MiB (whole-episode MPF)")
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    device = torch.device(args.device)
+
+    dm = datamodule()
+    eb = episode_batch(dm, args.batch, args.steps).to(device)
+    learned, rh = Trajectron().eval().to(device), RHPredictor().eval().to(device)
+    max_batch = args.max_batch or None
+    mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "z_sample"}},
+              max_batch=max_batch).to(device)
+    out = run_sizes(args, device, eb, rh, max_batch)
+    out.update(bench_mpf_calls(mpf, eb, device, args, max_batch))
+    out.update(bench_evaluate_loop(dm, learned, rh, device, max_batch))
+    out.update(bench_finetune(dm, device, args.repeats, max_batch))
+    print_summary(out)
     print(json.dumps(out))
 
 
