@@ -383,3 +383,58 @@ def test_changing_the_future_changes_no_input(tmp_path):
         assert torch.equal(va, getattr(bb, name)), name
     at = torch.from_numpy(samples[ids, 2] == t_star)
     assert not torch.allclose(ba.fut[at], bb.fut[at])  # the future itself did change
+
+
+class _SlowCountingSource:
+    """FakeSource whose build takes a second and leaves a file per build (counted across processes)."""
+
+    def __init__(self, marks):
+        from tests.conftest import FakeSource
+
+        from pathlib import Path
+
+        self.inner, self.marks, self.name = FakeSource(), Path(marks), "fake"
+
+    def describe(self):
+        return self.inner.describe()
+
+    def build(self):
+        import os
+        import time
+
+        (self.marks / f"build-{os.getpid()}").touch()
+        time.sleep(1.0)  # the other process asks for the store meanwhile
+        return self.inner.build()
+
+
+def _build_when_released(root, marks, barrier, out):
+    from mpf_train.data.store import get_or_build
+
+    barrier.wait()
+    store = get_or_build(_SlowCountingSource(marks), root)
+    out.put((str(store.path), int(store.split("train").num_samples)))
+
+
+def test_two_processes_asking_for_one_new_store_at_once_build_it_once(tmp_path):
+    """Two processes released together ask for a store that does not exist: one builds it under
+    the lock, the other waits and opens the same complete store (not a second build, no partial
+    read, no leftover temporary folder)."""
+    import multiprocessing as mp
+
+    from mpf_train.data.store import Store
+
+    ctx = mp.get_context("spawn")  # fresh interpreters: no thread pools inherited from this one
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    barrier, out = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_build_when_released, args=(str(tmp_path / "store"), str(marks), barrier, out)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(timeout=180)
+        assert p.exitcode == 0, "a process failed (its traceback is above)"
+    results = [out.get(timeout=5) for _ in procs]
+    assert len(list(marks.iterdir())) == 1  # built once
+    assert results[0] == results[1] and results[0][1] > 0
+    assert Store.open(results[0][0], verify=True).split("train").num_samples == results[0][1]
+    assert not [p for p in (tmp_path / "store").iterdir() if ".tmp-" in p.name]
