@@ -176,7 +176,8 @@ class Override:
 
     @property
     def alternatives(self) -> list[str]:
-        return [] if _is_placeholder(self.value) else [v for v in self.value.split("|") if v]
+        # a|b: the docs' "one of"; a,b: a multirun's sweep over the options
+        return [] if _is_placeholder(self.value) else [v for v in re.split(r"[|,]", self.value) if v]
 
 
 def _overrides(words: list[str], *, command: bool) -> list[Override]:
@@ -201,8 +202,8 @@ def _overrides(words: list[str], *, command: bool) -> list[Override]:
 
 def _group_choices(overrides: list[Override]) -> tuple[str, ...]:
     """The group choices of a command that compose (placeholders and alternatives left out)."""
-    return tuple(f"{o.key}={o.alternatives[0]}" for o in overrides
-                 if o.group and len(o.alternatives) == 1 and "*" not in o.alternatives[0])
+    return tuple(f"{o.key}={o.alternatives[0]}" for o in overrides  # a sweep composes with each: its first here
+                 if o.group and (len(o.alternatives) == 1 or "," in o.value) and "*" not in o.alternatives[0])
 
 
 # ------------------------------------------------------------------ the checks
