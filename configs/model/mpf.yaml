@@ -35,7 +35,7 @@ learned_init: null          # checkpoint whose learned weights initialise the mo
 elbo_weight: 0.1            # fused mode: weight of the learned predictor's own loss
 train_groups: [learned, rh, fuser]
 scalar_lr: 0.01             # fused mode: learning rate of the RH and fuser scalars
-evidence_gradient: false    # fused mode: gradients into the predictions the performance metric scores (see README)
+evidence_gradient: false    # fused mode: gradients into the predictions the performance metric scores (see docs/fuser.md)
 
 optimizer:
   _target_: torch.optim.Adam

@@ -30,5 +30,5 @@ vel_scale: 10.0
 acc_scale: 3.0
 fut_scale: 20.0
 speed_scale: 20.0
-autocast: null              # bf16 | fp16: encoder and decoder under torch.autocast (outputs float32); README: accuracy effect
-feedback: mean              # mean | sample: what the decoder GRU is fed back (its mean control, or the drawn one as in Trajectron++); README: measured on val
+autocast: null              # bf16 | fp16: encoder and decoder under torch.autocast (outputs float32); accuracy effect: CHANGELOG.md, docs/scale.md
+feedback: mean              # mean | sample: what the decoder GRU is fed back (its mean control, or the drawn one as in Trajectron++); measured on val: CHANGELOG.md, docs/predictors.md
