@@ -180,6 +180,8 @@ def _joint_log_prob(residual: Tensor, joint: Tensor, mask: Tensor | None) -> Ten
     r = residual.flatten(-2).double()  # [*b, C, 2T], time-major
     S = joint.double()
     n = r.shape[-1]
+    if mask is not None and bool(mask.all()):  # every step observed: the unmasked path (half the work)
+        mask = None
     if mask is not None:
         m = mask.repeat_interleave(2, -1)[..., None, :]  # [*b, 1, 2T]
         r = torch.where(m, r, torch.zeros((), dtype=r.dtype, device=r.device))
