@@ -49,7 +49,33 @@ def _trainer(cfg: DictConfig, **kwargs) -> L.Trainer:
             isinstance(c, L.pytorch.callbacks.ModelSummary) for c in callbacks):
         callbacks.append(ParameterSummary())  # Lightning's default summary shows FLOPs of 0
         kwargs["enable_model_summary"] = False  # Lightning adds no default summary of its own (and says nothing about it)
-    return instantiate(cfg.trainer, use_distributed_sampler=False, plugins=[AtomicCheckpointIO()], callbacks=callbacks, **kwargs)
+    trainer = instantiate(cfg.trainer, use_distributed_sampler=False, plugins=[AtomicCheckpointIO()], callbacks=callbacks,
+                          **kwargs)
+    limit = trainer.limit_val_batches
+    if isinstance(limit, int) and trainer.world_size > 1:  # a global count: Lightning's counts per process
+        trainer.limit_val_batches = global_batch_limit(limit, trainer.world_size)
+    return trainer
+
+
+def global_batch_limit(limit: int, world_size: int) -> int:
+    """Per-process batch limit for a global ``trainer.limit_val_batches`` of ``limit`` batches:
+    the evaluation samplers give process ``r`` the global batches ``r, r + W, ...``, so each
+    taking ``ceil(limit / W)`` validates the global batches ``0 .. W ceil(limit / W) - 1``: the
+    ``limit`` batches one process validates (and fewer than ``W`` more where ``W`` does not
+    divide it)."""
+    return -(-int(limit) // int(world_size))
+
+
+def _refuse_processes(cfg: DictConfig, task: str) -> None:
+    """pipeline and compare_finetune chain several Trainers and files in one process: refused
+    across processes (run their stages, train_learned / finetune_fuser / evaluate, with trainer=ddp)."""
+    t = cfg.get("trainer") or {}
+    devices, nodes, strategy = t.get("devices", 1), int(t.get("num_nodes", 1) or 1), str(t.get("strategy", "auto"))
+    several = (isinstance(devices, int) and devices > 1) or (isinstance(devices, (list, tuple)) and len(devices) > 1)
+    if several or nodes > 1 or "ddp" in strategy:
+        raise ValueError(f"experiment={task} runs in one process (it chains several Trainers and their files); "
+                         f"trainer.devices={devices}, num_nodes={nodes}, strategy={strategy}: run its stages "
+                         "(experiment=train_learned / finetune_fuser / evaluate) across processes instead")
 
 
 def _output_dir(cfg: DictConfig) -> Path:
@@ -648,5 +674,7 @@ def run(cfg: DictConfig) -> dict:
 
     validate_config(cfg)  # unknown keys (a typo in any config file) named before any data is touched
     check_config(cfg)  # out-of-range values named before any data is touched
+    if task in ("pipeline", "compare_finetune"):
+        _refuse_processes(cfg, task)
     L.seed_everything(cfg.seed, workers=True)
     return TASKS[task](cfg)

@@ -202,3 +202,46 @@ def test_the_real_flows_read_the_store_checksums_once(tmp_path, monkeypatch, exp
     cfg = _cfg(tmp_path / "prep", [f"experiment={experiment}", *TINY_DATA, "logger=none", "num_scene_plots=0", *overrides])
     run(cfg)
     assert calls and len(calls) == len(set(calls)), sorted(calls)
+
+
+def test_the_training_batch_is_global_and_the_processes_share_each_one(tmp_path):
+    """data.batch_size is the global batch: with 2 processes each loader yields batches of half
+    of it, and the two processes' batch k together is the one-process batch k; a batch that is
+    not a multiple of the processes is refused. trainer.limit_val_batches is global too."""
+    from mpf_train.data.datamodule import MPFDataModule
+    from mpf_train.data.raw import DataError
+    from mpf_train.run import global_batch_limit
+    from tests.conftest import FakeSource
+
+    MPFDataModule(FakeSource(), store_dir=str(tmp_path)).prepare_data()
+
+    class _Trainer:
+        def __init__(self, rank, world):
+            self.global_rank, self.world_size = rank, world
+            self.fit_loop = type("F", (), {"restarting": False})()
+
+    def batches(rank, world, batch_size=8):
+        dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), batch_size=batch_size)
+        if world > 1:
+            dm.trainer = _Trainer(rank, world)
+        dm.setup("fit")
+        return [(b.recording.tolist(), b.agent.tolist(), b.t.tolist()) for b in list(dm.train_dataloader())[:3]]
+
+    one, r0, r1 = batches(0, 1), batches(0, 2), batches(1, 2)
+    assert all(len(b[0]) == 4 for b in r0 + r1) and all(len(b[0]) == 8 for b in one)
+    for k in range(3):
+        whole = set(zip(*one[k]))
+        assert set(zip(*r0[k])) | set(zip(*r1[k])) == whole and not set(zip(*r0[k])) & set(zip(*r1[k]))
+    with pytest.raises(DataError, match="not a multiple of the 2 processes"):
+        batches(0, 2, batch_size=7)
+    assert [global_batch_limit(40, w) for w in (1, 2, 3)] == [40, 20, 14]
+
+
+def test_pipeline_and_compare_finetune_are_refused_across_processes(tmp_path):
+    from mpf_train.run import run
+    from tests.test_experiments import TINY_DATA, _cfg
+
+    for experiment in ("pipeline", "compare_finetune"):
+        with pytest.raises(ValueError, match=f"experiment={experiment} runs in one process"):
+            run(_cfg(tmp_path / experiment, [f"experiment={experiment}", *TINY_DATA, "logger=none", "trainer=ddp_cpu"]))
+        assert not (tmp_path / experiment / "data").exists()

@@ -362,7 +362,10 @@ class MPFDataModule(L.LightningDataModule):
 
     def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
         """Training (``shuffle``): :class:`EpochSampler` (a seeded order per epoch, each process
-        its share, resumed mid-epoch where the checkpoint stopped), incomplete last batch dropped. Evaluation:
+        its share, resumed mid-epoch where the checkpoint stopped), incomplete last batch dropped;
+        ``batch_size`` is the global batch: each of ``W`` processes takes ``batch_size / W`` (a
+        multiple is required), so that the processes' batch ``k`` together is the one-process
+        batch ``k``. Evaluation:
         :class:`ShardedBatchSampler` (in order; across processes every item exactly once).
         The Trainers of ``mpf_train.run`` keep these samplers (``use_distributed_sampler=False``)."""
         rank, world = self._process()
@@ -376,6 +379,10 @@ class MPFDataModule(L.LightningDataModule):
                                 f"fewer than the {world} processes: lower data.eval_batch_size / data.episodes_per_batch "
                                 "or use fewer devices")
             return DataLoader(dataset, batch_sampler=sampler, **common)
+        if batch_size % world:
+            raise DataError(f"the training batch of {batch_size} (data.batch_size / data.windows_per_batch: the global batch) "
+                            f"is not a multiple of the {world} processes")
+        batch_size //= world  # each process its share of every global batch (EpochSampler: every world-th item)
         sampler = EpochSampler(len(dataset), self.seed, rank, world)
         trainer = getattr(self, "trainer", None)
         if trainer is not None and trainer.fit_loop.restarting:  # resumed from a checkpoint saved mid-epoch
