@@ -718,12 +718,10 @@ def load_weights(module: "MPFModule", ckpt_path: str, scope: str = "auto", keep:
                 k: v for k, v in current.items() if not k.startswith(("mpf.", "others."))}, strict=True)
         except RuntimeError as exc:
             raise ValueError(f"checkpoint {path} does not fit the model: {exc}") from exc
-        if config_values:
-            with torch.no_grad():
-                after = module.state_dict()
-                for k, v in config_values.items():
-                    after[k].copy_(v)
-        after = module.state_dict()
+        after = module.state_dict()  # views of the module's tensors
+        with torch.no_grad():
+            for k, v in config_values.items():
+                after[k].copy_(v)
         for key, (entry, show) in CHECKPOINT_SETTINGS.items():
             keys = _state_keys(after, entry)
             if keys:

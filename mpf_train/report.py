@@ -248,9 +248,7 @@ def table_and_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndar
             b = draws["draws"][f"cvar/{r}/{m}"]
             table[r][m]["cvar_ci"] = 1.96 * float(b.std(ddof=1)) if len(b) > 1 else math.nan
     paired = {name: paired_interval(draws, name, num_bootstrap) for name in stats}
-    claims = [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
-              for text, key, better, unit in specs]
-    return table, paired, claims
+    return table, paired, _claims(paired, specs)
 
 
 def verdict(difference: dict, better: str) -> str:
@@ -332,9 +330,14 @@ def paper_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray,
                  for m in SCENE_METRICS} for r in rows}
     stats, specs = claim_statistics(point, rows)
     paired = clustered_paired_bootstrap(values, clusters, stats, alpha, num_bootstrap, seed)
-    claims = [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
-              for text, key, better, unit in specs]
-    return {"paired": paired, "claims": claims}
+    return {"paired": paired, "claims": _claims(paired, specs)}
+
+
+def _claims(paired: dict, specs: list) -> list[dict]:
+    """One entry per claim ``(text, name, better, unit)`` of :func:`claim_statistics`: its
+    paired difference and :func:`verdict`."""
+    return [{"claim": text, "name": key, "unit": unit, "verdict": verdict(paired[key], better), **paired[key]}
+            for text, key, better, unit in specs]
 
 
 def _per_episode_range(episode: np.ndarray, value: np.ndarray) -> float:

@@ -165,12 +165,7 @@ def main(argv: list[str] | None = None) -> dict:
         "command": "python -m mpf_train.rh_calibrate " + " ".join(shlex.quote(a) for a in argv_list),
         "date": now.isoformat(timespec="seconds"),
     }
-    out = Path(args.out) if args.out else Path("logs/rh_calibrate") / now.strftime("%Y-%m-%d_%H-%M-%S") / "rh_calibration.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from mpf_train.atomic import write_text_atomic
-
-    write_text_atomic(json.dumps(record, indent=2) + "\n", out)
-    print(f"record: {out}")
+    _write_record(record, args.out, now)
     return record
 
 

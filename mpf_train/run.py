@@ -215,7 +215,7 @@ def _print_sources(info: dict) -> None:
 
 
 def _check_eval_split(dm, split: str) -> None:
-    (dm.open_store if hasattr(dm, "open_store") else dm.setup)()  # the manifest only: the Trainer's prepare_data checks the files
+    dm.open_store()  # the manifest only: the Trainer's prepare_data checks the files
     name = dm.split_names.get(split, split)
     if name not in dm.store.split_names:
         raise ValueError(f"eval_split={split!r}: the store {dm.store.path.name} has no {name!r} split (it has "

@@ -12,27 +12,17 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
 from hydra.errors import ConfigCompositionException
-from omegaconf import OmegaConf, open_dict
+from omegaconf import OmegaConf
 
 from mpf_train.config_schema import validate_config
-from tests.test_experiments import CONFIGS, TINY_DATA
+from tests.test_experiments import CONFIGS, TINY_DATA, _cfg
 
 ROOT = Path(CONFIGS).parent
 
 
 def _compose(config_dir, overrides, tmp_path):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
-        cfg = compose(config_name="train", overrides=[*overrides, f"paths.root_dir={tmp_path}"], return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.output_dir = str(tmp_path / "out")
-        cfg.hydra.runtime.output_dir = str(tmp_path / "out")
-    HydraConfig().set_config(cfg)
-    return cfg
+    return _cfg(tmp_path, overrides, config_dir)
 
 
 def _names(group):

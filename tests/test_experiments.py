@@ -23,9 +23,10 @@ TINY_DATA = [
 ]
 
 
-def _cfg(tmp_path, overrides):
+def _cfg(tmp_path, overrides, config_dir=CONFIGS):
+    """``train.yaml`` of ``config_dir`` composed with ``overrides``, its paths under ``tmp_path``."""
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
         cfg = compose(config_name="train", overrides=[*overrides, f"paths.root_dir={tmp_path}"], return_hydra_config=True)
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path / "out")
