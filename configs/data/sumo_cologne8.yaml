@@ -24,6 +24,12 @@ source:
   max_accel: 9.0
   jump_slack: 1.0
   default_speed_limit: 13.89
+  # other drivers and traffic (the shifted test sets of experiment=shift_suite, configs/shift/):
+  car_follow_model: null    # SUMO --carfollow.model (IDM, EIDM, W99, ...); null: Krauss
+  lane_change: null         # lane-change parameters on every vehicle, e.g. {lcSpeedGain: 10, lcAssertive: 5}
+  lateral_resolution: null  # m: the sublane model (then lanechange_duration does not apply)
+  demand_scale: 1.0         # SUMO --scale: the route files' demand times this
+  truck_share: 0.0          # fraction of the cars given a truck's vehicle type
 store_dir: ${paths.data_dir}/store
 store:
   history_steps: 4

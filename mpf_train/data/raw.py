@@ -100,7 +100,7 @@ class RawRecording:
     heading: np.ndarray
     speed: np.ndarray
     map_name: str
-    counts: dict[str, int] = field(default_factory=dict)
+    counts: dict[str, float] = field(default_factory=dict)
 
     @property
     def num_frames(self) -> int:
@@ -169,7 +169,7 @@ class SparseRecording:
     heading: np.ndarray
     speed: np.ndarray
     map_name: str
-    counts: dict[str, int] = field(default_factory=dict)
+    counts: dict[str, float] = field(default_factory=dict)
 
     @property
     def num_agents(self) -> int:

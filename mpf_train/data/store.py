@@ -311,7 +311,7 @@ def _pack_recording(pools: _TrackPools, r: int, rec, map_index: int, offset: np.
     pools.rec_names.append(rec.name)
     pools.one_sample_tracks += int((cnt == 1).sum())
     for k, c in rec.counts.items():
-        pools.counts[k] = pools.counts.get(k, 0) + int(c)
+        pools.counts[k] = pools.counts.get(k, 0) + (float(c) if isinstance(c, float) else int(c))  # sums (sumo_*_sum) stay floats
     pools.row_off += len(trk)
     pools.agent_off += Ar
     pools.frame_off += Tr + 1

@@ -13,6 +13,15 @@ every vehicle at ``dt`` (default 0.5 s). The pitfalls of SUMO tracks are handled
 - drivers are imperfect (``sigma``, ``speed_dev`` set on every vehicle type) and positions get
   Gaussian observation noise (``obs_noise_std``), since SUMO drivers sit exactly on lane centres.
 
+Other drivers and traffic, for shifted test sets (``configs/shift/``): another car-following
+model (``car_follow_model``: SUMO's ``--carfollow.model``, for every vehicle type that does not
+name its own), lane-change parameters of LC2013 / SL2015 (``lane_change``, set on every vehicle
+at departure), the sublane model (``lateral_resolution``), a demand scale (``demand_scale``:
+SUMO's ``--scale``) and a share of the passenger vehicles turned into trucks (``truck_share``).
+What each vehicle recorded in a split's window really drove with is counted into the store
+statistics (``sumo_*``: :data:`RECORDED_FACTS`), so that a shift can be checked to change what it
+claims.
+
 Splits are disjoint windows of simulated time (seconds after ``begin``), separated by gaps of
 at least history + future, so no sample of one split sees a frame of another.
 """
@@ -31,6 +40,27 @@ from models.batch import BICYCLE, MOTORCYCLE, PEDESTRIAN, VEHICLE
 from mpf_train.data.raw import DataError, RawLanes, SparseRecording, SplitData
 
 ROAD_CLASSES = ("passenger",)
+#: SUMO's vClass defaults for ``truck`` (length, width in m, accel, decel in m/s^2, max speed in
+#: m/s: sumo.dlr.de "Vehicle Type Parameter Defaults"), given to the vehicles ``truck_share`` picks
+TRUCK = {"length": 7.1, "width": 2.4, "accel": 1.3, "decel": 4.0, "max_speed": 130 / 3.6}
+#: lateral offset from the lane centre (m) above which a recorded step counts as off-centre
+OFF_CENTRE = 0.3
+#: the counts a SUMO recording adds to the store statistics (per split window): what the recorded
+#: vehicles drove with (at departure) and how they moved
+RECORDED_FACTS = {
+    "sumo_vehicles": "vehicles present in the window",
+    "sumo_vehicles_car_follow_<model>": "of them, driving with car-following model <model>",
+    "sumo_vehicles_truck": "of them, of vClass truck",
+    "sumo_vehicles_with_sigma": "of them, with a driver imperfection (the model has one)",
+    "sumo_sigma_sum": "the sum of their driver imperfections (sigma; / sumo_vehicles_with_sigma: the mean)",
+    "sumo_speed_factor_dev_sum": "the sum of |speed factor - 1| (/ sumo_vehicles: the mean deviation)",
+    "sumo_lc_assertive_sum": "the sum of their lane-change lcAssertive (/ sumo_vehicles: the mean)",
+    "sumo_lc_speed_gain_sum": "the sum of their lane-change lcSpeedGain (/ sumo_vehicles: the mean)",
+    "sumo_lane_changes": "changes of lane index on one road between two recorded frames",
+    "sumo_steps_off_centre": f"recorded steps more than {OFF_CENTRE} m off their lane's centre",
+    "sumo_sublane_runs": "1 where the run used the sublane model (lateral resolution > 0)",
+}
+
 _VCLASS_TYPE = {
     "pedestrian": PEDESTRIAN,
     "bicycle": BICYCLE,
@@ -152,6 +182,25 @@ def _check_route_file(path: Path) -> None:
         raise DataError(f"malformed SUMO route file {path}: {exc}") from exc
 
 
+def route_car_follow_models(paths: list[Path]) -> dict[str, str]:
+    """vType id -> the car-following model its definition in the route files names (the
+    ``carFollowModel`` attribute or a ``carFollowing-<model>`` child); types that name none are
+    left out (they drive with ``--carfollow.model``, Krauss by default)."""
+    models = {}
+    for path in paths:
+        for _, node in ET.iterparse(path):
+            if node.tag.rsplit("}", 1)[-1] != "vType" or node.get("id") is None:
+                continue
+            model = node.get("carFollowModel")
+            for child in node:
+                tag = child.tag.rsplit("}", 1)[-1]
+                if tag.startswith("carFollowing-"):
+                    model = tag.split("-", 1)[1]
+            if model:
+                models[node.get("id")] = model
+    return models
+
+
 def sumo_pose_to_centre(front: np.ndarray, angle_deg: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """SUMO's front-bumper position ``[n, 2]`` and angle (degrees clockwise from north) ->
     the vehicle centre ``[n, 2]`` and heading (radians counter-clockwise from east)."""
@@ -228,12 +277,24 @@ class _SumoLog:
     vtypes: list = field(default_factory=list)
     frames_vid: list = field(default_factory=list)
     frames_val: list = field(default_factory=list)
+    frames_lane: list = field(default_factory=list)
     teleports: list = field(default_factory=list)
+    #: per agent, what it drove with (at departure): car-following model, imperfection (-1: the
+    #: model has none), speed factor, lane-change lcAssertive and lcSpeedGain
+    car_follow: list = field(default_factory=list)
+    sigma: list = field(default_factory=list)
+    speed_factor: list = field(default_factory=list)
+    lc_assertive: list = field(default_factory=list)
+    lc_speed_gain: list = field(default_factory=list)
+    is_truck: list = field(default_factory=list)
+    roads: dict = field(default_factory=dict)
 
 
-def _subscribed_values(libsumo, col: dict, read: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The subscribed vehicles' ``ids [n]`` (agent indices, int64) and ``vals [n, 4]`` (x, y,
-    angle, speed; float64) after a step; none when ``read`` is False (frame 0)."""
+def _subscribed_values(libsumo, col: dict, read: bool, roads: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The subscribed vehicles' ``ids [n]`` (agent indices, int64), ``vals [n, 5]`` (x, y,
+    angle, speed, lateral offset from the lane centre; float64) and ``lane [n, 2]`` (road, as an
+    index into ``roads`` (road id -> index, grown here), and lane index; int64) after a step;
+    none when ``read`` is False (frame 0)."""
     from libsumo import constants as tc
 
     # libsumo keeps the last results of an earlier run in this process: filter them
@@ -241,10 +302,13 @@ def _subscribed_values(libsumo, col: dict, read: bool) -> tuple[np.ndarray, np.n
     n = len(results)
     ids = np.fromiter((col[v] for v in results), dtype=np.int64, count=n)
     vals = np.array(
-        [(r[tc.VAR_POSITION][0], r[tc.VAR_POSITION][1], r[tc.VAR_ANGLE], r[tc.VAR_SPEED]) for r in results.values()],
+        [(r[tc.VAR_POSITION][0], r[tc.VAR_POSITION][1], r[tc.VAR_ANGLE], r[tc.VAR_SPEED], r[tc.VAR_LANEPOSITION_LAT])
+         for r in results.values()],
         dtype=np.float64,
-    ).reshape(n, 4)
-    return ids, vals
+    ).reshape(n, 5)
+    lane = np.array([(roads.setdefault(r[tc.VAR_ROAD_ID], len(roads)), r[tc.VAR_LANE_INDEX]) for r in results.values()],
+                    dtype=np.int64).reshape(n, 2)
+    return ids, vals, lane
 
 
 def _agent_steps(log: _SumoLog, lanes: RawLanes) -> dict:
@@ -255,10 +319,11 @@ def _agent_steps(log: _SumoLog, lanes: RawLanes) -> dict:
     T, A = len(log.frames_vid), len(log.col)
     frame = np.repeat(np.arange(T, dtype=np.int64), [len(i) for i in log.frames_vid])
     veh = np.concatenate(log.frames_vid) if T else np.zeros(0, dtype=np.int64)
-    vals = np.concatenate(log.frames_val, 0) if T else np.zeros((0, 4))
-    log.frames_vid, log.frames_val = [], []
+    vals = np.concatenate(log.frames_val, 0) if T else np.zeros((0, 5))
+    lane = np.concatenate(log.frames_lane, 0) if T else np.zeros((0, 2), dtype=np.int64)
+    log.frames_vid, log.frames_val, log.frames_lane = [], [], []
     order = np.lexsort((frame, veh))
-    frame, veh, vals = frame[order], veh[order], vals[order]
+    frame, veh, vals, lane = frame[order], veh[order], vals[order], lane[order]
     length = np.asarray(log.lengths, dtype=np.float64)
     centre, heading = sumo_pose_to_centre(vals[:, :2], vals[:, 2], length[veh])
     id_of = [None] * A
@@ -271,7 +336,44 @@ def _agent_steps(log: _SumoLog, lanes: RawLanes) -> dict:
         "ids": id_of, "length": length, "width": np.asarray(log.widths, dtype=np.float64),
         "type": np.asarray(log.vtypes, dtype=np.int8), "lanes": lanes,
         "teleports": np.asarray(log.teleports, dtype=np.int64),
+        "lane": lane, "lateral": vals[:, 4].astype(np.float32), "is_truck": np.asarray(log.is_truck, dtype=bool),
+        "car_follow": list(log.car_follow), "sigma": np.asarray(log.sigma, dtype=np.float64),
+        "speed_factor": np.asarray(log.speed_factor, dtype=np.float64),
+        "lc_assertive": np.asarray(log.lc_assertive, dtype=np.float64),
+        "lc_speed_gain": np.asarray(log.lc_speed_gain, dtype=np.float64),
     }
+
+
+def recorded_facts(sim: dict, w: np.ndarray, v_of: np.ndarray, sublane: bool) -> dict:
+    """:data:`RECORDED_FACTS` of one split window: ``w [n]`` the window's agent-steps (indices
+    into ``sim``'s arrays, any order), ``v_of`` the vehicles present in it. A lane change is a
+    change of lane index between two consecutive frames of one vehicle on one road."""
+    vehicles = np.unique(v_of)
+    facts: dict = {"sumo_vehicles": int(len(vehicles))}
+    models, counts = np.unique(np.asarray(sim["car_follow"], dtype=object)[vehicles].astype(str), return_counts=True)
+    facts.update({f"sumo_vehicles_car_follow_{m}": int(c) for m, c in zip(models, counts)})
+    facts["sumo_vehicles_truck"] = int(np.count_nonzero(sim["is_truck"][vehicles]))
+    sigma = sim["sigma"][vehicles]
+    facts["sumo_vehicles_with_sigma"] = int(np.count_nonzero(sigma >= 0))
+    facts["sumo_sigma_sum"] = float(sigma[sigma >= 0].sum())
+    facts["sumo_speed_factor_dev_sum"] = float(np.abs(sim["speed_factor"][vehicles] - 1.0).sum())
+    facts["sumo_lc_assertive_sum"] = float(np.nansum(sim["lc_assertive"][vehicles]))
+    facts["sumo_lc_speed_gain_sum"] = float(np.nansum(sim["lc_speed_gain"][vehicles]))
+    w = np.sort(w)  # the agent-steps are sorted by vehicle, then frame
+    veh, frame, lane = sim["veh"][w], sim["frame"][w], sim["lane"][w]
+    consecutive = (veh[1:] == veh[:-1]) & (frame[1:] == frame[:-1] + 1) & (lane[1:, 0] == lane[:-1, 0])
+    facts["sumo_lane_changes"] = int(np.count_nonzero(consecutive & (lane[1:, 1] != lane[:-1, 1])))
+    facts["sumo_steps_off_centre"] = int(np.count_nonzero(np.abs(sim["lateral"][w]) > OFF_CENTRE))
+    facts["sumo_sublane_runs"] = int(sublane)
+    return facts
+
+
+def _float_parameter(vehicle, vid: str, key: str) -> float:
+    """A numeric SUMO vehicle parameter (NaN where the model has none)."""
+    try:
+        return float(vehicle.getParameter(vid, key))
+    except (ValueError, Exception):  # '' or libsumo's TraCIException
+        return math.nan
 
 
 class SumoSource:
@@ -290,6 +392,16 @@ class SumoSource:
             (``None`` keeps the route file's values).
         obs_noise_std: std (m) of Gaussian noise added to recorded positions.
         max_accel, jump_slack: physical limits that define a track jump (m/s^2, m).
+        car_follow_model: SUMO's ``--carfollow.model`` (``Krauss``, ``IDM``, ``EIDM``, ``W99``,
+            ...) for every vehicle type that does not name its own; ``None``: SUMO's (Krauss).
+        lane_change: lane-change model parameters set on every vehicle at departure
+            (``{lcSpeedGain: 10, lcAssertive: 5, ...}``: LC2013's, or SL2015's with the sublane
+            model); ``None``: the route file's.
+        lateral_resolution: SUMO's ``--lateral-resolution`` (m): the sublane model (lane changes
+            then move at the vehicle's lateral speed; ``lanechange_duration`` does not apply).
+        demand_scale: SUMO's ``--scale``: the route files' demand times this.
+        truck_share: the fraction of passenger vehicles given a truck's vehicle type (SUMO's
+            ``truck`` defaults, :data:`TRUCK`), drawn per vehicle from ``seed``.
     """
 
     def __init__(
@@ -310,6 +422,11 @@ class SumoSource:
         max_accel: float = 9.0,
         jump_slack: float = 1.0,
         default_speed_limit: float = 13.89,
+        car_follow_model: str | None = None,
+        lane_change: dict | None = None,
+        lateral_resolution: float | None = None,
+        demand_scale: float = 1.0,
+        truck_share: float = 0.0,
     ) -> None:
         self.network = network if net_file is None else None
         self.net_path, self.route_paths, cfg_begin, _ = resolve_network(network, net_file, route_files)
@@ -339,6 +456,24 @@ class SumoSource:
         self.max_accel = float(max_accel)
         self.jump_slack = float(jump_slack)
         self.default_speed_limit = float(default_speed_limit)
+        self._set_shift(car_follow_model, lane_change, lateral_resolution, demand_scale, truck_share)
+
+    def _set_shift(self, car_follow_model, lane_change, lateral_resolution, demand_scale, truck_share) -> None:
+        """Check and keep the other drivers and traffic of a shifted test set (class doc)."""
+        self.car_follow_model = None if car_follow_model is None else str(car_follow_model)
+        self.lane_change = {str(k): float(v) for k, v in dict(lane_change or {}).items()}
+        bad = [k for k in self.lane_change if not k.startswith("lc")]
+        if bad:
+            raise DataError(f"lane_change keys are SUMO lane-change parameters (lcSpeedGain, lcAssertive, ...): {bad}")
+        self.lateral_resolution = None if lateral_resolution is None else float(lateral_resolution)
+        if self.lateral_resolution is not None and not self.lateral_resolution > 0:
+            raise DataError(f"lateral_resolution must be > 0 m (or null), got {lateral_resolution}")
+        self.demand_scale = float(demand_scale)
+        self.truck_share = float(truck_share)
+        if not self.demand_scale > 0:
+            raise DataError(f"demand_scale must be > 0, got {demand_scale}")
+        if not 0.0 <= self.truck_share <= 1.0:
+            raise DataError(f"truck_share must lie in [0, 1], got {truck_share}")
 
     # ------------------------------------------------------------------ identity
     def describe(self) -> dict:
@@ -365,6 +500,12 @@ class SumoSource:
             "max_accel": self.max_accel,
             "jump_slack": self.jump_slack,
             "default_speed_limit": self.default_speed_limit,
+            "car_follow_model": self.car_follow_model,
+            "lane_change": dict(sorted(self.lane_change.items())),
+            "lateral_resolution": self.lateral_resolution,
+            "demand_scale": self.demand_scale,
+            "truck_share": self.truck_share,
+            "recorded_facts": 1,  # the store statistics count RECORDED_FACTS
         }
 
     @property
@@ -386,6 +527,9 @@ class SumoSource:
         import libsumo
 
         end = self.begin + max(s1 for _, s1 in self.splits.values())
+        self._route_models = route_car_follow_models(self.route_paths)
+        self._truck_rng = np.random.default_rng([self.seed, 7])
+        self._truck_types: dict[str, str] = {}
         self._start_sumo(libsumo, end)
         try:
             self._set_driver_imperfection(libsumo)
@@ -404,7 +548,10 @@ class SumoSource:
             "--end", repr(end + self.step_length),
             "--step-length", repr(self.step_length),
             "--seed", str(self.seed),
-            "--lanechange.duration", repr(self.lanechange_duration),
+            *(["--lateral-resolution", repr(self.lateral_resolution)] if self.lateral_resolution is not None
+              else ["--lanechange.duration", repr(self.lanechange_duration)]),
+            *(["--carfollow.model", self.car_follow_model] if self.car_follow_model is not None else []),
+            *(["--scale", repr(self.demand_scale)] if self.demand_scale != 1.0 else []),
             "--time-to-teleport", "-1",
             "--collision.action", "warn",
             "--no-step-log", "true",
@@ -447,27 +594,70 @@ class SumoSource:
             log.teleports.append(0)
             if frame > 0:
                 self._advance_one_frame(libsumo, log)
-            ids, vals = _subscribed_values(libsumo, log.col, frame > 0)
+            ids, vals, lane = _subscribed_values(libsumo, log.col, frame > 0, log.roads)
             log.frames_vid.append(ids)
             log.frames_val.append(vals)
+            log.frames_lane.append(lane)
         return log
 
     def _advance_one_frame(self, libsumo, log: _SumoLog) -> None:
-        """Run the ``substeps`` SUMO steps of one frame: subscribe to each departing vehicle's
-        position, angle and speed and note its size and type; count teleports."""
+        """Run the ``substeps`` SUMO steps of one frame: give the newly loaded vehicles their
+        truck types (:meth:`_make_trucks`), subscribe to each departing vehicle's position,
+        angle, speed, road, lane and lateral offset and note what it drives with
+        (:meth:`_note_departure`); count teleports."""
         from libsumo import constants as tc
 
-        variables = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED)
-        col = log.col
+        variables = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ROAD_ID, tc.VAR_LANE_INDEX, tc.VAR_LANEPOSITION_LAT)
         for _ in range(self.substeps):
             libsumo.simulationStep()
+            if self.truck_share > 0:
+                self._make_trucks(libsumo, libsumo.simulation.getLoadedIDList())
             for vid in libsumo.simulation.getDepartedIDList():
                 libsumo.vehicle.subscribe(vid, variables)
-                col[vid] = len(col)
-                log.lengths.append(libsumo.vehicle.getLength(vid))
-                log.widths.append(libsumo.vehicle.getWidth(vid))
-                log.vtypes.append(_VCLASS_TYPE.get(libsumo.vehicle.getVehicleClass(vid), VEHICLE))
+                self._note_departure(libsumo, vid, log)
             log.teleports[-1] += libsumo.simulation.getStartingTeleportNumber()
+
+    def _make_trucks(self, libsumo, loaded) -> None:
+        """Give each loaded passenger vehicle, with probability ``truck_share`` (one uniform per
+        vehicle in load order, from ``seed``), a truck copy of its vehicle type."""
+        for vid in loaded:
+            if self._truck_rng.random() >= self.truck_share or libsumo.vehicle.getVehicleClass(vid) != "passenger":
+                continue
+            base = libsumo.vehicle.getTypeID(vid)
+            truck = f"{base}@truck"
+            if truck not in self._truck_types:
+                libsumo.vehicletype.copy(base, truck)
+                libsumo.vehicletype.setVehicleClass(truck, "truck")
+                libsumo.vehicletype.setLength(truck, TRUCK["length"])
+                libsumo.vehicletype.setWidth(truck, TRUCK["width"])
+                libsumo.vehicletype.setAccel(truck, TRUCK["accel"])
+                libsumo.vehicletype.setDecel(truck, TRUCK["decel"])
+                libsumo.vehicletype.setMaxSpeed(truck, TRUCK["max_speed"])
+                self._truck_types[truck] = base
+            libsumo.vehicle.setType(vid, truck)
+
+    def _note_departure(self, libsumo, vid: str, log: _SumoLog) -> None:
+        """A departing vehicle: its agent index, size and type, its lane-change parameters
+        (``lane_change``) and what it drives with (:data:`RECORDED_FACTS`)."""
+        veh = libsumo.vehicle
+        log.col[vid] = len(log.col)
+        log.lengths.append(veh.getLength(vid))
+        log.widths.append(veh.getWidth(vid))
+        vclass = veh.getVehicleClass(vid)
+        log.vtypes.append(_VCLASS_TYPE.get(vclass, VEHICLE))
+        log.is_truck.append(vclass == "truck")
+        for key, value in self.lane_change.items():
+            try:
+                veh.setParameter(vid, f"laneChangeModel.{key}", repr(value))
+            except Exception as exc:  # libsumo's TraCIException: a parameter the model does not have
+                raise DataError(f"lane_change: SUMO refuses {key}={value} for vehicle {vid}: {exc}") from exc
+        vtype = veh.getTypeID(vid)
+        vtype = self._truck_types.get(vtype, vtype)
+        log.car_follow.append(self._route_models.get(vtype, self.car_follow_model or "Krauss"))
+        log.sigma.append(float(veh.getImperfection(vid)))
+        log.speed_factor.append(float(veh.getSpeedFactor(vid)))
+        log.lc_assertive.append(_float_parameter(veh, vid, "laneChangeModel.lcAssertive"))
+        log.lc_speed_gain.append(_float_parameter(veh, vid, "laneChangeModel.lcSpeedGain"))
 
     def build(self) -> dict[str, SplitData]:
         sim = self.simulate()
@@ -517,6 +707,7 @@ class SumoSource:
                     "track_splits_gap": int((gap & in_window).sum()),
                     "track_splits_jump": int((jump & in_window).sum()),
                     "teleports": int(sim["teleports"][f0 + 1 : f1 + 1].sum()),
+                    **recorded_facts(sim, w, v_of, self.lateral_resolution is not None),
                 },
             )
             rec.validate()
