@@ -242,10 +242,11 @@ class MPFModule(L.LightningModule):
             return batch.to(device)
         return super().transfer_batch_to_device(batch, device, dataloader_idx)
 
-    def sample(self, name: str, batch: AgentBatch, generator: torch.Generator | None = None) -> Prediction:
-        """``num_samples`` samples of predictor ``name`` (its ``sample_kwargs`` applied)."""
+    def sample(self, name: str, batch: AgentBatch, generator: torch.Generator | None = None, **kwargs) -> Prediction:
+        """``num_samples`` samples of predictor ``name`` (its ``sample_kwargs`` applied, then
+        ``kwargs``, e.g. ``density_steps``)."""
         return self.predictor(name).sample(batch, self.hparams.num_samples, generator=generator,
-                                           **self.sample_kwargs.get(name, {}))
+                                           **{**self.sample_kwargs.get(name, {}), **kwargs})
 
     def forward(self, batch: AgentBatch | EpisodeBatch, generator: torch.Generator | None = None):
         """MPF over an :class:`EpisodeBatch`; the trained (else first) predictor's samples for
@@ -411,13 +412,14 @@ class MPFModule(L.LightningModule):
             raise ValueError("episode evaluation needs MPF: configure at least two predictors in model.fused")
         generator = self._generator(batch_idx)
         timings = self._timings
-        recording = self.cache_chunks is not None  # the fused predictors' one-step densities too (prediction_cache)
+        recording = self.cache_chunks is not None  # every predictor's one-step density too (prediction_cache)
         predictions = self.mpf.predict_episodes(batch, generator, timings, density_steps=1 if recording else None)
         if len(self.others):
             compact, index = compact_episodes(batch)
             for name in self.others:
                 start = sync_clock(compact.device)
-                predictions[name] = self.sample(name, compact, generator).index(index)
+                extra = {"density_steps": 1} if recording else {}
+                predictions[name] = self.sample(name, compact, generator, **extra).index(index)
                 timings[name] = timings.get(name, 0.0) + sync_clock(compact.device) - start
         out = self.mpf.fuse_episode(batch, {n: predictions[n] for n in self.fused_names}, generator, timings)
         rows = {n: predictions[n] for n in self.predictor_names}

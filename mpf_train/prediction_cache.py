@@ -4,9 +4,9 @@ The fuser is 0.5 % of an evaluation's work: the predictors are the rest. One pas
 ``experiment=evaluate`` with ``evaluation.prediction_cache`` set records, for every sample of
 every evaluation episode (the padding excluded), in episode order:
 
-- each predictor's ``N`` samples (``positions [S, N, T, 2]`` m, ``headings [S, N, T]`` rad) and,
-  for the fused predictors, the density over the first step (what the exact-likelihood metric
-  scores: ``log_weights [S, C]``, ``means [S, C, 1, 2]``, ``covs [S, C', 1, 2, 2]``);
+- each predictor's ``N`` samples (``positions [S, N, T, 2]`` m, ``headings [S, N, T]`` rad) and
+  its density over the first step (what the exact-likelihood metric scores: ``log_weights
+  [S, C]``, ``means [S, C, 1, 2]``, ``covs [S, C', 1, 2, 2]``; required of the fused ones);
 - the uniforms the random belief sampler thresholds ``[S, N]`` (drawn after the predictors with
   the batch's generator, so they do not depend on the fuser's settings);
 - what the belief update and the metrics read: ``origin [S, 3]`` (world pose of the agent
@@ -20,6 +20,12 @@ seconds. A cache is a folder of ``.npy`` files and ``meta.json`` (what it was ma
 store, the split, the checkpoint, the predictors' configuration, the seed, N), published by one
 rename once complete. A sweep of predictor parameters (the RH temperature) needs new samples:
 :func:`cache_key` covers the predictors' configuration, so such a sweep builds a cache per job.
+
+Which predictors are fused is not part of the samples: the module draws them in one order
+(MPF's fused predictors, then the others, from one generator per batch), so a cache made with
+``model.fused=[learned,rh]`` holds the samples a pass with ``[learned,rh,cv]`` draws (the same
+order: learned, rh, cv), and :func:`evaluate_from_cache` fuses any of its predictors (the key
+records the order, not the fused set; ``tests/test_prediction_cache.py``).
 """
 from __future__ import annotations
 
@@ -37,7 +43,7 @@ from models.batch import Prediction
 from models.density import TrajectoryMixture
 from mpf_train.metrics import SCENE_METRICS, displacement_errors
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: every predictor's one-step density
 IDENTITY = ("recording", "agent", "t", "episode", "step")
 
 
@@ -71,8 +77,8 @@ class PredictionCache:
 def batch_arrays(batch, predictions: dict[str, Prediction], fused: list[str], uniforms: torch.Tensor | None
                  ) -> dict[str, np.ndarray]:
     """The cache's arrays for the valid steps of one ``EpisodeBatch`` ``[B, W]`` and every
-    predictor's samples for it (``predictions``, batch shape ``[B, W]``; the fused ones with
-    their one-step density)."""
+    predictor's samples for it (``predictions``, batch shape ``[B, W]``) with their one-step
+    density (required of the ``fused`` ones)."""
     mask = batch.mask
     B, W = mask.shape
     s = batch.samples
@@ -86,9 +92,9 @@ def batch_arrays(batch, predictions: dict[str, Prediction], fused: list[str], un
     for name, p in predictions.items():
         out[f"pred/{name}/positions"] = p.positions[mask]
         out[f"pred/{name}/headings"] = p.headings[mask]
-        if name in fused:
-            if p.density is None:
-                raise ValueError(f"prediction cache: the fused predictor {name!r} came without its one-step density")
+        if name in fused and p.density is None:
+            raise ValueError(f"prediction cache: the fused predictor {name!r} came without its one-step density")
+        if p.density is not None:
             d = p.density.first_steps(1)
             covs = d.covs.expand(B, W, *d.covs.shape[-4:]) if d.covs.dim() > 4 else d.covs.expand(B, W, *d.covs.shape)
             out[f"density/{name}/log_weights"] = d.log_weights[mask]
@@ -241,10 +247,15 @@ def _prediction(cache: PredictionCache, name: str, index: torch.Tensor, with_den
 def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True) -> dict[str, np.ndarray]:
     """The per-scene table (the columns ``MPFModule.scene_table`` has: identity, every row's
     ADE / FDE / minADE / minFDE, MPF's belief and counts, ``updated``, ``nan_gamma``) of the
-    fuser of ``mpf`` (an :class:`models.fusion.MPF` over the cache's fused predictors, in their
-    order) on the cached samples."""
-    if list(mpf.names) != cache.fused:
-        raise ValueError(f"evaluate_from_cache: MPF fuses {list(mpf.names)}, the cache holds samples fused as {cache.fused}")
+    fuser of ``mpf`` (an :class:`models.fusion.MPF` over any of the cache's predictors, in its
+    own order) on the cached samples."""
+    fused = list(mpf.names)
+    if missing := [n for n in fused if n not in cache.names]:
+        raise ValueError(f"evaluate_from_cache: MPF fuses {missing}, which the cache does not hold (it has {cache.names})")
+    if mpf.fuser.performance_metric.needs_density and (
+            no_density := [n for n in fused if f"density/{n}/log_weights" not in cache.arrays]):
+        raise ValueError(f"evaluate_from_cache: {type(mpf.fuser.performance_metric).__name__} needs the one-step density "
+                         f"of {no_density}, which this cache does not hold (made before densities were kept for every predictor)")
     if int(mpf.num_samples) != int(cache.meta["num_samples"]):
         raise ValueError(f"evaluate_from_cache: N = {mpf.num_samples}, the cache holds N = {cache.meta['num_samples']}")
     if mpf.fuser.sampler == "random" and "uniforms" not in cache.arrays:
@@ -261,9 +272,9 @@ def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True
                           fut_mask.any(-1).numpy())
     index, mask, steps, uniforms, truth, valid = memo["layout"]
     needs_density = bool(mpf.fuser.performance_metric.needs_density)
-    if ("predictions", needs_density) not in memo:
-        memo[("predictions", needs_density)] = {n: _prediction(cache, n, index, needs_density and n in cache.fused) for n in cache.fused}
-    predictions = memo[("predictions", needs_density)]
+    if ("predictions", needs_density, tuple(fused)) not in memo:
+        memo[("predictions", needs_density, tuple(fused))] = {n: _prediction(cache, n, index, needs_density) for n in fused}
+    predictions = memo[("predictions", needs_density, tuple(fused))]
     flat = mask.reshape(-1)
 
     def columns(row: str, prediction: Prediction) -> dict[str, np.ndarray]:
@@ -280,18 +291,18 @@ def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True
     with torch.no_grad():
         out = mpf.fuse_episode(_Episodes(steps, mask), predictions, uniforms=uniforms)
         if static_mixture:  # the belief held at b0: depends on the sampler and b0 only
-            prior_key = ("static", mpf.fuser.sampler, tuple(float(v) for v in mpf.fuser.log_prior.detach().reshape(-1)))
+            prior_key = ("static", tuple(fused), mpf.fuser.sampler, tuple(float(v) for v in mpf.fuser.log_prior.detach().reshape(-1)))
             if prior_key not in memo:
                 prior = mpf.fuser.initial_log_belief(mask.shape, mask.device)
                 counts = mpf.fuser.sample_counts(prior, mpf.num_samples, uniforms=uniforms)
-                p = mpf.fuser.combine([predictions[n] for n in cache.fused], counts)[0].reshape(-1)
+                p = mpf.fuser.combine([predictions[n] for n in fused], counts)[0].reshape(-1)
                 memo[prior_key] = columns("static", Prediction(p.positions[flat], p.headings[flat]))
             table.update(memo[prior_key])
         p = out.prediction.reshape(-1)
         table.update(columns("mpf", Prediction(p.positions[flat], p.headings[flat])))
-    belief = out.belief.reshape(-1, len(cache.fused))[flat].numpy()[valid]
-    counts = out.counts.reshape(-1, len(cache.fused))[flat].numpy()[valid]
-    for m, name in enumerate(cache.fused):
+    belief = out.belief.reshape(-1, len(fused))[flat].numpy()[valid]
+    counts = out.counts.reshape(-1, len(fused))[flat].numpy()[valid]
+    for m, name in enumerate(fused):
         table[f"belief/{name}"] = belief[:, m]
         table[f"count/{name}"] = counts[:, m]
     table["updated"] = out.updated.reshape(-1)[flat].numpy()[valid]

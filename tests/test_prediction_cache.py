@@ -28,10 +28,10 @@ def episodes(tmp_path_factory):
     return list(dm.episode_dataloader("val"))
 
 
-def _module(fuser: Fuser) -> MPFModule:
+def _module(fuser: Fuser, fused=("learned", "rh")) -> MPFModule:
     torch.manual_seed(0)
     return MPFModule(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
-                     fused=["learned", "rh"], num_samples=6)
+                     fused=list(fused), num_samples=6)
 
 
 FUSERS = {
@@ -42,8 +42,8 @@ FUSERS = {
 }
 
 
-def _full_run(tmp_path, episodes, fuser: Fuser, record: bool = False):
-    module = _module(fuser)
+def _full_run(tmp_path, episodes, fuser: Fuser, record: bool = False, fused=("learned", "rh")):
+    module = _module(fuser, fused)
     if record:
         module.cache_chunks = []
     trainer(tmp_path).test(module, DataLoader(episodes, batch_size=None))
@@ -135,11 +135,31 @@ def test_a_kept_cache_gives_the_tables_of_a_fresh_read_and_a_rebuilt_one_is_read
     pc.forget_open()
 
 
+@pytest.mark.parametrize("fuser", ["paper_3", "exact_likelihood_3"])
+def test_a_two_way_cache_gives_the_three_way_evaluation(tmp_path, episodes, cache, fuser):
+    """A cache made with model.fused=[learned,rh] holds what a pass with [learned,rh,cv] draws
+    (the same order; constant velocity draws nothing) and every predictor's one-step density:
+    MPF over the three from it equals rolling three-way MPF over the episodes, column by column
+    (the exact likelihood reads constant velocity's cached density)."""
+    make = {"paper_3": lambda: Fuser(ExpNegADE(1.0), eta=0.7, gamma=0.02, num_predictors=3),
+            "exact_likelihood_3": lambda: Fuser(ExactLikelihood(), eta=0.4, gamma=0.02, update="likelihood", num_predictors=3)}
+    cached, _ = cache
+    assert cached.fused == ["learned", "rh"]
+    three = ("learned", "rh", "cv")
+    full = _full_run(tmp_path, episodes, make[fuser](), fused=three).scene_table
+    table = pc.evaluate_from_cache(cached, _module(make[fuser](), three).mpf, static_mixture=True)
+    assert set(table) == set(full) and "belief/cv" in table
+    for key in full:
+        np.testing.assert_allclose(np.asarray(table[key], dtype=np.float64), np.asarray(full[key], dtype=np.float64),
+                                   rtol=1e-6, atol=1e-6, err_msg=key)
+    assert not np.allclose(table["belief/cv"], 1 / 3, atol=1e-4)
+
+
 def test_a_cache_is_used_only_with_its_predictors_and_n(cache):
     cached, _ = cache
-    other = MPF({"rh": RHPredictor(), "learned": Trajectron(**SMALL)}, Fuser(), num_samples=6)
-    with pytest.raises(ValueError, match="fuses"):
-        pc.evaluate_from_cache(cached, other)
+    absent = MPF({"learned": Trajectron(**SMALL), "other": RHPredictor()}, Fuser(), num_samples=6)
+    with pytest.raises(ValueError, match=r"fuses \['other'\], which the cache does not hold"):
+        pc.evaluate_from_cache(cached, absent)
     fewer = MPF({"learned": Trajectron(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
     with pytest.raises(ValueError, match="N = 5"):
         pc.evaluate_from_cache(cached, fewer)
