@@ -39,7 +39,7 @@ import dataclasses
 import difflib
 import inspect
 from dataclasses import dataclass, field
-from typing import Any, Callable, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -74,6 +74,34 @@ class FuserSelectionConfig:
 
 
 @dataclass
+class ShiftCheckConfig:
+    stat: str = MISSING
+    per: Optional[str] = None
+    relative: bool = False
+    min: Optional[float] = None
+    max: Optional[float] = None
+
+
+@dataclass
+class ShiftSpecConfig:
+    description: str = ""
+    data: Optional[str] = None
+    overrides: List[str] = field(default_factory=list)
+    split: Optional[str] = None
+    checks: List[ShiftCheckConfig] = field(default_factory=list)
+
+
+@dataclass
+class ShiftConfig:
+    split: str = MISSING
+    reference: Optional[str] = MISSING
+    limit_eval_episodes: Optional[int] = MISSING
+    figures_per_shift: bool = MISSING
+    strict: bool = MISSING
+    shifts: Dict[str, ShiftSpecConfig] = field(default_factory=dict)
+
+
+@dataclass
 class PathsConfig:
     root_dir: str = MISSING
     data_dir: str = MISSING
@@ -97,6 +125,8 @@ class TrainConfig:
     paths: PathsConfig = field(default_factory=PathsConfig)
     # experiment=pipeline
     fuser_selection: Optional[FuserSelectionConfig] = None
+    # experiment=shift_suite (configs/shift/)
+    shift: Optional[ShiftConfig] = None
     # experiment=compare_finetune
     before_ckpt: Optional[str] = None
     after_ckpt: Optional[str] = None
@@ -241,11 +271,26 @@ def _check_schema(node: Any, schema: type, path: str, errors: list[str]) -> None
         if key not in fields:
             errors.append(_unknown(str(key), path, set(fields), f"not a key of {schema.__name__} (mpf_train/config_schema.py)"))
             continue
-        ftype = fields[key].type
-        sub = f"{path}.{key}" if path else str(key)
-        inner = _dataclass_of(ftype)
-        if inner is not None:
-            _check_schema(item, inner, sub, errors)
+        _check_field(item, fields[key].type, f"{path}.{key}" if path else str(key), errors)
+
+
+def _check_field(item: Any, ftype: Any, path: str, errors: list[str]) -> None:
+    """A field's value against its type: a dataclass (its keys), or a ``Dict[str, dataclass]`` /
+    ``List[dataclass]`` (each value's keys: ``shift.shifts.<name>``, its ``checks[i]``)."""
+    import typing
+
+    args = [a for a in typing.get_args(ftype) if a is not type(None)]
+    origin = typing.get_origin(ftype)
+    if origin is typing.Union and len(args) == 1:  # Optional[X]
+        ftype, origin, args = args[0], typing.get_origin(args[0]), list(typing.get_args(args[0]))
+    if origin is dict and len(args) == 2 and dataclasses.is_dataclass(args[1]) and isinstance(item, dict):
+        for k, v in item.items():
+            _check_schema(v, args[1], f"{path}.{k}", errors)
+    elif origin is list and args and dataclasses.is_dataclass(args[0]) and isinstance(item, list):
+        for i, v in enumerate(item):
+            _check_schema(v, args[0], f"{path}[{i}]", errors)
+    elif (inner := _dataclass_of(ftype)) is not None:
+        _check_schema(item, inner, path, errors)
 
 
 def _dataclass_of(ftype: Any) -> Optional[type]:

@@ -299,6 +299,13 @@ def claim_statistics(table: dict, rows: list[str]) -> tuple[dict, list]:
         stats[f"mpf_minus_{best_all}_mdb_all"] = _mdb_diff(rows, "mpf", best_all)
         specs.append((f"MPF has the lowest MDB of all rows (MPF minus {ROW_LABELS.get(best_all, best_all)}, the best other)",
                       f"mpf_minus_{best_all}_mdb_all", "lower", "points"))
+        singles = [r for r in others if r != "static"]  # the predictors themselves (not the static mixture)
+        if singles:
+            best_single = min(singles, key=lambda r: mdb_all[r])
+            stats["mpf_minus_best_single_mdb_all"] = _mdb_diff(rows, "mpf", best_single)
+            if best_single != best_all:
+                specs.append((f"MPF has a lower MDB (all rows) than the best single predictor "
+                              f"({ROW_LABELS.get(best_single, best_single)})", "mpf_minus_best_single_mdb_all", "lower", "points"))
     if "rh" in rows:
         for m in ("ade", "fde"):
             stats[f"mpf_minus_rh_{m}"] = metric_diff(m, "rh")

@@ -257,10 +257,13 @@ def _weights_hash(model) -> str:
 def prediction_cache_parts(cfg: DictConfig, dm, model, split: str) -> dict:
     """What a prediction cache's samples depend on (its key): the store, the split and how it is
     cut into episodes and batches, the predictors' weights and configuration (everything of
-    ``model`` but the fuser), the evaluation seed, N, and the predictors' source code."""
+    ``model`` but the fuser and which predictors are fused: the order they draw their samples in
+    instead), the evaluation seed, N, and the predictors' source code."""
     model_cfg = OmegaConf.to_container(cfg.model, resolve=True) if "model" in cfg else {}
     model_cfg.pop("fuser", None)
     model_cfg.pop("static_mixture", None)
+    model_cfg.pop("fused", None)  # not the samples: the order the predictors draw them in is (module doc of prediction_cache)
+    model_cfg["draw_order"] = list(model.fused_names) + [n for n in model.predictor_names if n not in model.fused_names]
     return {"store": dm.store.path.name, "split": split, "eval_episodes": getattr(dm, "eval_episodes", "piece"),
             "limit_eval_episodes": dm.limit_eval_episodes, "episodes_per_batch": dm.episodes_per_batch,
             "sample": vars(dm.sample_params) if hasattr(dm.sample_params, "__dict__") else str(dm.sample_params),
@@ -316,33 +319,31 @@ def _evaluate_with_cache(cfg: DictConfig, dm, model, trainer, split: str, root: 
     return pc.evaluate_from_cache(cache, model.mpf, bool(model.hparams.static_mixture)), {"path": str(path), "hit": True}
 
 
-def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
-    """Roll MPF over every episode of ``eval_split`` and evaluate the learned, RH and
-    constant-velocity predictors, the static mixture and MPF on the same samples; write Table 1
-    (terminal, Markdown, CSV, ``results.json``), the per-scene values (Parquet), the figures
-    and the runtime breakdown to the run folder. The learned predictor's weights come from
-    ``ckpt_path`` (or ``model``, already trained, in the pipeline)."""
-    from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
-    from mpf_train.report import (ROW_LABELS, claim_lines, evaluation_results, paired_sentence, results_csv, results_markdown, results_table_rich,
-                                  runtime_table, write_parquet_atomic)
+def evaluation_model(cfg: DictConfig, model=None):
+    """The model ``experiment=evaluate`` evaluates: ``model`` as given (already trained, in the
+    pipeline), else ``cfg.model`` with ``ckpt_path``'s weights (``load_scope``; a setting given on
+    the command line keeps its value). Returns ``(model, load_info)`` (``None`` without a
+    checkpoint); without one a learned predictor is an error."""
+    if model is not None:
+        return model, None
+    model = instantiate(cfg.model)
+    if cfg.get("ckpt_path"):
+        load_info = load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"),
+                                 keep=explicit_model_keys(_task_overrides(cfg)))
+        log.info("evaluating %s (weights: %s, step %d)", cfg.ckpt_path, load_info["scope"], load_info["global_step"])
+        _print_sources(load_info)
+        return model, load_info
+    if "learned" in model.predictor_names:
+        raise ValueError(
+            f"experiment={cfg.get('task')} needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
+            "predictor (or model.learned=null model.fused=[rh,cv] to evaluate without one)"
+        )
+    return model, None
 
-    dm = dm if dm is not None else instantiate(cfg.data)
-    load_info = None
-    if model is None:
-        model = instantiate(cfg.model)
-        if cfg.get("ckpt_path"):
-            load_info = load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"),
-                                     keep=explicit_model_keys(_task_overrides(cfg)))
-            log.info("evaluating %s (weights: %s, step %d)", cfg.ckpt_path, load_info["scope"], load_info["global_step"])
-            _print_sources(load_info)
-        elif "learned" in model.predictor_names:
-            raise ValueError(
-                "experiment=evaluate needs ckpt_path=<checkpoint of experiment=train_learned> for the learned "
-                "predictor (or model.learned=null model.fused=[rh,cv] to evaluate without one)"
-            )
-    split = cfg.get("eval_split", "test")
-    if split not in ("val", "test"):
-        raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
+
+def _evaluation_trainer(cfg: DictConfig):
+    """The Trainer of an evaluation (its loggers, the progress bar only) and its loggers; the
+    spawning strategies are refused (the per-scene values would stay in the spawned processes)."""
     loggers = _instantiate_list(cfg.get("logger"))
     callbacks = [c for c in _instantiate_list(cfg.get("callbacks")) if isinstance(c, L.pytorch.callbacks.ProgressBar)]
     trainer = _trainer(cfg, logger=loggers or False, callbacks=callbacks, enable_checkpointing=False)
@@ -352,24 +353,28 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
         raise ValueError(f"experiment=evaluate cannot run under the spawning strategy {type(trainer.strategy).__name__} "
                          f"(start method {getattr(trainer.strategy, '_start_method', '?')}): the per-scene values would stay "
                          "in the spawned processes. Use strategy=ddp (trainer=ddp or trainer=ddp_cpu)")
-    _check_eval_split(dm, split)
-    ev = cfg.get("evaluation") or {}
-    cache_root = ev.get("prediction_cache")
-    cache_info = None
+    return trainer, loggers
+
+
+def _evaluation_scenes(cfg: DictConfig, dm, model, trainer, split: str):
+    """The per-scene table of ``split``: from the prediction cache when
+    ``evaluation.prediction_cache`` is set (one process), else by rolling MPF over the split's
+    episodes. Returns ``(scenes, cache_info)``; ``scenes`` is ``None`` on ranks other than 0."""
+    cache_root = (cfg.get("evaluation") or {}).get("prediction_cache")
     if cache_root:
         if trainer.world_size > 1:
             raise ValueError("evaluation.prediction_cache needs one process (the cache is one pass of one process): "
                              "drop trainer=ddp* for sweeps")
-        scenes, cache_info = _evaluate_with_cache(cfg, dm, model, trainer, split, Path(str(cache_root)))
-    else:
-        _test_episodes(trainer, model, dm, split)
-        if not trainer.is_global_zero:  # rank 0 holds every scene (gathered) and writes the run's files
-            return {"results": None, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
-        scenes = model.scene_table
-    if not scenes:
-        raise ValueError(f"evaluation on the {split!r} split saw no scene with an observed future")
-    results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
-                                 num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
+        return _evaluate_with_cache(cfg, dm, model, trainer, split, Path(str(cache_root)))
+    _test_episodes(trainer, model, dm, split)
+    if not trainer.is_global_zero:  # rank 0 holds every scene (gathered) and writes the run's files
+        return None, None
+    return model.scene_table, None
+
+
+def _evaluation_record(cfg: DictConfig, results: dict, dm, model, split: str, load_info, cache_info) -> None:
+    """What ``results.json`` records beside Table 1: the split, the cache, how episodes were
+    cut, the checkpoint and where its settings came from, N, the fallbacks and the fuser."""
     results["split"] = split
     if results.get("fuser_nan_gamma_steps"):
         log.warning("%d evaluated scenes had a NaN performance metric Gamma at their belief update: the belief was kept "
@@ -391,19 +396,29 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                             "metric_scale": float(f.performance_metric.scale.detach()),
                             "prior": [float(v) for v in f.log_prior.detach().exp()]}
 
-    out = _output_dir(cfg)
-    title = f"Table 1: {split} split, N = {results['num_samples']}, {results['num_scenes']:,} scenes"
-    figures = {}
-    if bool(ev.get("figures", True)):  # a sweep's jobs leave them out (hparams_search=eta_sweep, optuna_fuser)
-        figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
-        figures["test/violins"] = plot_violins(scenes, model.rows, ROW_LABELS)
-        if {"learned", "rh"} <= set(model.predictor_names):
-            figures["test/ade_learned_vs_rh"] = plot_ade_scatter(
-                scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
-        if model.fused_names:
-            figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
-    # one set: written into a staging folder, then moved in with results.json last (publish_set), so
-    # results.json is never beside the tables of another run, even in a reused run folder
+
+def _evaluation_figures(cfg: DictConfig, model, scenes: dict) -> dict:
+    """The figures of an evaluation (none when ``evaluation.figures`` is false, as in sweeps)."""
+    from mpf_train.plots import plot_ade_scatter, plot_beliefs, plot_violins
+    from mpf_train.report import ROW_LABELS
+
+    if not bool((cfg.get("evaluation") or {}).get("figures", True)):
+        return {}
+    figures = dict(model.last_figures)  # MPF's samples of a few scenes; RH trees (the paper's Fig. 3)
+    figures["test/violins"] = plot_violins(scenes, model.rows, ROW_LABELS)
+    if {"learned", "rh"} <= set(model.predictor_names):
+        figures["test/ade_learned_vs_rh"] = plot_ade_scatter(
+            scenes, "learned", "rh", "belief/learned" if "learned" in model.fused_names else None, ROW_LABELS)
+    if model.fused_names:
+        figures["test/beliefs"] = plot_beliefs(scenes, model.fused_names[0], seed=int(cfg.seed))
+    return figures
+
+
+def _publish_evaluation(out: Path, scenes: dict, results: dict, title: str, figures: dict, model, loggers) -> None:
+    """Write the evaluation's files as one set (``results.json`` last: never beside the tables
+    of another run, even in a reused run folder) and its figures to TensorBoard."""
+    from mpf_train.report import results_csv, results_markdown, write_parquet_atomic
+
     with publish_set(out, last="results.json") as stage:
         write_parquet_atomic(scenes, stage / "scenes.parquet")
         write_text_atomic(results_markdown(results, title), stage / "table1.md")
@@ -419,6 +434,10 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
                 lg.experiment.add_figure(tag, fig, global_step=0, close=False)
             lg.experiment.flush()
 
+
+def _print_evaluation(results: dict, title: str, model, out: Path) -> None:
+    from mpf_train.report import claim_lines, paired_sentence, results_table_rich, runtime_table
+
     console = _console()
     console.print(results_table_rich(results, title))
     if "mpf_minus_static_mdb_all" in results.get("paired", {}):
@@ -431,6 +450,40 @@ def evaluate(cfg: DictConfig, model=None, dm=None) -> dict:
     if model.runtime:
         console.print(runtime_table(model.runtime, model.fused_names))
     console.print(f"results: {out / 'results.json'}  table: {out / 'table1.md'}  scenes: {out / 'scenes.parquet'}")
+
+
+def evaluate(cfg: DictConfig, model=None, dm=None, verbose: bool = True) -> dict:
+    """Roll MPF over every episode of ``eval_split`` and evaluate the learned, RH and
+    constant-velocity predictors, the static mixture and MPF on the same samples; write Table 1
+    (terminal, Markdown, CSV, ``results.json``), the per-scene values (Parquet), the figures
+    and the runtime breakdown to the run folder. The learned predictor's weights come from
+    ``ckpt_path`` (or ``model``, already trained, in the pipeline). ``verbose=False`` (the
+    shift suite) prints one line instead of the table, the claims and the runtime."""
+    from mpf_train.report import evaluation_results
+
+    dm = dm if dm is not None else instantiate(cfg.data)
+    model, load_info = evaluation_model(cfg, model)
+    split = cfg.get("eval_split", "test")
+    if split not in ("val", "test"):
+        raise ValueError(f"eval_split={split!r}: choose one of ['test', 'val']")
+    trainer, loggers = _evaluation_trainer(cfg)
+    _check_eval_split(dm, split)
+    scenes, cache_info = _evaluation_scenes(cfg, dm, model, trainer, split)
+    if scenes is None:
+        return {"results": None, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
+    if not scenes:
+        raise ValueError(f"evaluation on the {split!r} split saw no scene with an observed future")
+    ev = cfg.get("evaluation") or {}
+    results = evaluation_results(scenes, model.rows, model.fused_names, alpha=float(ev.get("cvar_alpha", 0.1)),
+                                 num_bootstrap=int(ev.get("num_bootstrap", 1000)), seed=int(cfg.seed))
+    _evaluation_record(cfg, results, dm, model, split, load_info, cache_info)
+    out = _output_dir(cfg)
+    title = f"Table 1: {split} split, N = {results['num_samples']}, {results['num_scenes']:,} scenes"
+    _publish_evaluation(out, scenes, results, title, _evaluation_figures(cfg, model, scenes), model, loggers)
+    if verbose:
+        _print_evaluation(results, title, model, out)
+    else:
+        _console().print(f"{title}: {out / 'results.json'}")
     return {"results": results, "metrics": {k: float(v) for k, v in trainer.callback_metrics.items()}}
 
 
@@ -599,8 +652,15 @@ def compare_finetune(cfg: DictConfig) -> dict:
     return {"comparison": res, "runs": runs}
 
 
+def shift_suite(cfg: DictConfig) -> dict:
+    """``experiment=shift_suite``: :func:`mpf_train.shift_suite.shift_suite`."""
+    from mpf_train.shift_suite import shift_suite as run_suite
+
+    return run_suite(cfg)
+
+
 TASKS = {"prepare_data": prepare_data, "train_learned": train_learned, "finetune_fuser": train_learned,
-         "evaluate": evaluate, "pipeline": pipeline, "compare_finetune": compare_finetune}
+         "evaluate": evaluate, "pipeline": pipeline, "compare_finetune": compare_finetune, "shift_suite": shift_suite}
 
 
 def _quiet_known_warnings() -> None:

@@ -22,7 +22,6 @@ ALLOWED_LONG = {
     "models/spline_tree.py::SplineTree._duplicates": 104,
     "models/trajectron.py::Trajectron.__init__": 82,
     "mpf_train/module.py::MPFModule.__init__": 94,
-    "mpf_train/run.py::evaluate": 111,
 }
 
 # Split into one function per check or stage (issue 23): they must stay short.
