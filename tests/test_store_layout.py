@@ -184,3 +184,32 @@ def test_agent_spans_of_the_hand_made_recording(tmp_path, fake_source):
     span = np.asarray(split["agent_span"])
     assert span[:, 1].tolist() == [60, 50, 1, 60]  # agents 0..3 of make_recording()
     assert len(split["track"]) == int(span[:, 1].sum())
+
+
+def test_only_target_agents_get_samples_the_others_stay_neighbours(tmp_path):
+    """``target``: agent 1 of make_recording() (frames 5..54) is the only target, so the store
+    has its samples only (t = 6..46 for 1 past and 8 future steps: 41, cut into episodes of 40
+    and 1), and agent 0 (not a target) is still its neighbour: at t = 10 agent 0 is at x = 55,
+    y = 0 and agent 1 at x = 65, y = 3.5, heading east, so agent 0 sits at (-10, -3.5) in agent
+    1's frame. Without ``target`` every agent with 1 + 8 steps has samples (as before)."""
+    from mpf_train.data.raw import DataError
+
+    everyone = get_or_build(FakeSource({"train": [make_recording()]}, tag="all"), tmp_path).split("train")
+    assert sorted(set(np.asarray(everyone["samples"])[:, 1].tolist())) == [0, 1, 3]
+    rec = make_recording()
+    rec.target = np.array([False, True, False, False])
+    split = get_or_build(FakeSource({"train": [rec]}, tag="target"), tmp_path).split("train")
+    s = np.asarray(split["samples"])
+    assert set(s[:, 1].tolist()) == {1} and s[:, 2].tolist() == list(range(6, 47))
+    assert np.asarray(split["episodes"]).tolist() == [[0, 40], [40, 1]]
+    batch = SampleDataset(split).__getitems__(np.array([4]))  # t = 10
+    assert int(batch.t[0]) == 10 and bool(batch.neigh_mask[0, 0])
+    assert np.allclose(batch.neigh_hist[0, 0, -1, :2].numpy(), [-10.0, -3.5], atol=1e-4)
+    sparse = SparseRecording(name="s", dt=0.5, t0=0.0, agent_ids=["a", "b"], agent_type=np.zeros(2, np.int8),
+                             extent=np.ones((2, 2), np.float32), num_frames=2, frame=np.array([0, 1]), agent=np.array([0, 1]),
+                             xy=np.zeros((2, 2)), heading=np.zeros(2, np.float32), speed=np.zeros(2, np.float32), map_name="m",
+                             target=np.array([True, False]))
+    assert sparse.dense().target.tolist() == [True, False]
+    rec.target = np.array([1, 0, 0, 0])
+    with pytest.raises(DataError, match="target must be a bool array of the 4 agents"):
+        rec.validate()

@@ -19,6 +19,11 @@ only used at a track's first frame (elsewhere velocities are backward difference
 positions); there, an unknown speed leaves the frame's velocity unknown, and the sample
 inputs mask that frame (see :func:`mpf_train.data.samples.states_from_track`). A source must
 never fill a first-frame speed from later frames (that would leak the future into inputs).
+
+Prediction targets: ``target [A]`` (bool, optional) marks the agents the store makes samples
+(and so episodes) for; the others are neighbours only (they still appear in every sample's
+neighbour set). ``None``, the default, makes every agent a target (SUMO, trajdata, your files);
+Argoverse 2 predicts its focal track by default (:mod:`mpf_train.data.av2_source`).
 """
 from __future__ import annotations
 
@@ -44,6 +49,10 @@ class RawLanes:
     - ``successors``: per lane, indices of the lanes that continue it (through junctions).
     - ``fallbacks``: counts of documented fallbacks applied while building (e.g. a default
       speed limit where the map has none), reported in the statistics table.
+    - ``neighbors``: optional ``[Lr, 2]`` int64 indices of each lane's left and right
+      neighbour lane (same direction, for lane changes; -1: none), where the map has them
+      (Argoverse 2); ``None`` otherwise. Not packed into the store: kept for the sources'
+      consumers and checked here.
     """
 
     ids: list[str]
@@ -52,6 +61,7 @@ class RawLanes:
     width: np.ndarray
     successors: list[list[int]]
     fallbacks: dict[str, int] = field(default_factory=dict)
+    neighbors: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -75,6 +85,16 @@ class RawLanes:
             for j in succ:
                 if not 0 <= j < n:
                     raise DataError(f"{where}: lane {self.ids[i]!r} has successor index {j} outside [0, {n})")
+        if self.neighbors is not None:
+            nb = np.asarray(self.neighbors)
+            if nb.shape != (n, 2) or np.any((nb < -1) | (nb >= n)):
+                raise DataError(f"{where}: lanes.neighbors must be [{n}, 2] lane indices in [-1, {n}), got shape {nb.shape}")
+
+
+def _check_target(target, A: int, where: str) -> None:
+    if target is not None and (np.shape(target) != (A,) or np.asarray(target).dtype != np.bool_):
+        raise DataError(f"{where}: target must be a bool array of the {A} agents (or None: every agent), "
+                        f"got {np.asarray(target).dtype} {np.shape(target)}")
 
 
 @dataclass
@@ -88,6 +108,7 @@ class RawRecording:
     - ``map_name``: key of this recording's lane map in the split's maps.
     - ``t0``: time (s) of frame 0 in the source's clock.
     - ``counts``: source-side counters (tracks split at jumps, noise applied, ...).
+    - ``target [A]``: optional bool, the agents to predict (see the module doc); ``None``: all.
     """
 
     name: str
@@ -101,6 +122,7 @@ class RawRecording:
     speed: np.ndarray
     map_name: str
     counts: dict[str, int] = field(default_factory=dict)
+    target: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -126,6 +148,7 @@ class RawRecording:
             raise DataError(f"{where}: agent extents must be finite and > 0 (fill a documented default in the source)")
         if not (self.dt > 0):
             raise DataError(f"{where}: dt must be > 0, got {self.dt}")
+        _check_target(self.target, A, where)
         for name in ("xy", "heading", "speed"):
             inf = np.isinf(np.asarray(getattr(self, name), dtype=np.float64))
             if inf.any():
@@ -153,7 +176,8 @@ class SparseRecording:
     extent [A, 2], map_name, counts``) plus ``num_frames`` T and, per agent-step,
     ``frame [n]`` (0..T-1), ``agent [n]`` (0..A-1), ``xy [n, 2]`` (float64 or float32 world
     metres), ``heading [n]`` (rad), ``speed [n]`` (m/s, NaN where unknown). Each
-    ``(agent, frame)`` appears at most once; rows may come in any order.
+    ``(agent, frame)`` appears at most once; rows may come in any order. ``target [A]``: as for
+    :class:`RawRecording`.
     """
 
     name: str
@@ -170,6 +194,7 @@ class SparseRecording:
     speed: np.ndarray
     map_name: str
     counts: dict[str, int] = field(default_factory=dict)
+    target: np.ndarray | None = None
 
     @property
     def num_agents(self) -> int:
@@ -188,6 +213,7 @@ class SparseRecording:
             raise DataError(f"{where}: agent extents must be finite and > 0 (fill a documented default in the source)")
         if not (self.dt > 0):
             raise DataError(f"{where}: dt must be > 0, got {self.dt}")
+        _check_target(self.target, A, where)
         if n and (self.frame.min() < 0 or self.frame.max() >= self.num_frames or self.agent.min() < 0 or self.agent.max() >= A):
             raise DataError(f"{where}: agent-step frame / agent index outside [0, {self.num_frames}) / [0, {A})")
         if not (np.isfinite(self.xy).all() and np.isfinite(self.heading).all()):
@@ -208,7 +234,7 @@ class SparseRecording:
         heading[self.frame, self.agent] = self.heading
         speed[self.frame, self.agent] = self.speed
         return RawRecording(self.name, self.dt, self.t0, list(self.agent_ids), self.agent_type, self.extent, xy, heading,
-                            speed, self.map_name, dict(self.counts))
+                            speed, self.map_name, dict(self.counts), self.target)
 
     def steps(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`RawRecording.steps`."""

@@ -18,7 +18,8 @@ samples from many recordings is gathered in one vectorised step:
 - ``frame_ptr``/``frame_agents``/``frame_xy``: per recording frame, the agents present
   (CSR, agents ascending) and their positions (float32, map-relative), for neighbour queries.
 - ``samples [S, 3]`` int32 ``(recording, agent, t)``, sorted, so an agent's consecutive
-  samples are adjacent; ``episodes [E, 2]`` int64 ``(first sample, length)``.
+  samples are adjacent (only of the recording's target agents, ``RawRecording.target``; every
+  agent where the source marks none); ``episodes [E, 2]`` int64 ``(first sample, length)``.
 - lanes of every map: ``lane_points [Ls, P, 3]``, ``lane_speed [Ls]``, ``lane_width [Ls]``,
   ``lane_succ [Ls, S]`` (pool indices); ``maps [n, 10]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
   CELL, NX, NY, GRID_OFF, OX, OY`` (grid origin relative to the map offset ``OX, OY``, world
@@ -288,7 +289,8 @@ def _pack_tracks(data: SplitData, maps: _MapPools, params: StoreParams, progress
 
 def _pack_recording(pools: _TrackPools, r: int, rec, map_index: int, offset: np.ndarray, params: StoreParams) -> None:
     """Append recording ``r`` (positions made relative to its map's ``offset``, m) to the pools:
-    its track spans, samples, per-frame agents, extents and types, names and counts."""
+    its track spans, samples (of its target agents), per-frame agents (all), extents and
+    types, names and counts."""
     Tr, Ar = rec.num_frames, rec.num_agents
     t, a, xy, h, v = rec.steps()  # sorted by agent, then frame; xy float64 world
     xy = xy - offset
@@ -299,7 +301,10 @@ def _pack_recording(pools: _TrackPools, r: int, rec, map_index: int, offset: np.
     trk, span, cnt = _track_spans(t, a, xy, h, v, Ar, pools.row_off)
     pools.tracks.append(trk)
     pools.spans.append(span)
-    pools.samples.append(_sample_index(r, t, a, params.min_history_steps, params.horizon))
+    samples = _sample_index(r, t, a, params.min_history_steps, params.horizon)
+    if rec.target is not None:  # neighbour-only agents get no samples (and so no episodes)
+        samples = samples[np.asarray(rec.target, dtype=bool)[samples[:, 1]]]
+    pools.samples.append(samples)
     ptr, agents, agents_xy = _frame_index(t, a, xy, Tr, pools.fa_off)
     pools.frame_ptrs.append(ptr)
     pools.frame_agents.append(agents)
