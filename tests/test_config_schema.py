@@ -98,6 +98,8 @@ def test_a_typo_in_a_file_of_the_run_keys_fails_to_compose_naming_key_and_file(t
      "'min_lane_coverage'?): not an argument of mpf_train.data.files_source.FilesSource"),
     ("data/trajdata_nuscenes.yaml", ["data=trajdata_nuscenes"], ("  scene_fraction: null", "  scene_fractio: null"),
      "unknown key 'data.source.scene_fractio' (did you mean 'scene_fraction'?)"),
+    ("data/av2.yaml", ["data=av2"], ("  max_scenarios: null", "  max_scenario: null"),
+     "unknown key 'data.source.max_scenario' (did you mean 'max_scenarios'?): not an argument of mpf_train.data.av2_source.Av2Source"),
     ("trainer/default.yaml", [], "max_step: 3", "unknown key 'trainer.max_step' (did you mean 'max_steps'"),
     ("callbacks/default.yaml", [], ("  logging_interval: step", "  logging_intervl: step"), "unknown key 'callbacks.lr_monitor.logging_intervl'"),
     ("scheduler/exponential.yaml", [], "gama: 0.9", "unknown key 'model.scheduler.gama' (did you mean 'gamma'?)"),

@@ -142,7 +142,7 @@ def test_empty_or_missing_evaluation_splits_are_clear_errors(tmp_path):
 
 def test_no_dataset_config_evaluates_on_its_model_selection_split():
     """In every data config, val (model selection) and test are different splits, loaded from
-    different data (split windows / trajdata tags), so a test score is never selected on."""
+    different data (split windows / trajdata tags / AV2 folders), so a test score is never selected on."""
     import yaml
 
     for path in sorted(Path(CONFIGS, "data").glob("*.yaml")):
@@ -150,7 +150,7 @@ def test_no_dataset_config_evaluates_on_its_model_selection_split():
         val, test = cfg.get("val_split", "val"), cfg.get("test_split", "test")
         assert val != test, f"{path.name}: val_split and test_split are both {val!r}"
         src = cfg["source"]
-        for key in ("desired_data", "splits"):
+        for key in ("desired_data", "splits", "folders"):
             parts = src.get(key) or {}
             if isinstance(parts, dict) and val in parts and test in parts:
                 assert parts[val] != parts[test], f"{path.name}: {key} gives val and test the same data"
