@@ -2,13 +2,14 @@
 # data_dir: the folder with train/ and val/ (and test/), each holding <scenario_id>/ with
 # scenario_<scenario_id>.parquet and log_map_archive_<scenario_id>.json.
 # Each scenario is one recording with its own map: 11 s at 10 Hz, resampled to dt on the grid
-# through timestep 49 (AV2's last observed step): 22 frames at 0.5 s, 5 s of history, 6 s of
-# future. The focal track is the prediction target; every other track is a neighbour only.
+# through timestep 49 (AV2's last observed step): 22 frames at 0.5 s (timesteps 4, 9, ..., 109),
+# frames 0-9 in AV2's 5 s observed part, frames 10-21 in its 6 s future. The focal track is the
+# prediction target; every other track is a neighbour only.
 # AV2's test folder has no futures, so AV2's val is the test split and model selection uses a
 # held-out 10 % of the training scenarios (split val): val and test never share a scenario.
 # The store keeps the default data's 2 s of history and 4 s of future (history_steps 4, horizon 8),
 # so a model trained on another data config evaluates here unchanged: each focal track gives 13
-# samples, t = 0.5 .. 6.5 s. AV2's own protocol (5 s observed, 6 s predicted, one sample at
+# samples (frames 1-13). AV2's own protocol (5 s observed, 6 s predicted, one sample at
 # timestep 49): data.store.history_steps=9 data.store.min_history_steps=9 data.store.horizon=12.
 _target_: mpf_train.data.datamodule.MPFDataModule
 # set on the command line: data.data_dir=/path/to/av2/motion-forecasting
