@@ -53,13 +53,14 @@ def apply_overrides(cfg: DictConfig, overrides: list[str]) -> None:
         key = o.key_or_group
         parent_key, _, leaf = key.rpartition(".")
         parent = OmegaConf.select(cfg, parent_key) if parent_key else cfg
+        present = parent is not None and leaf in list(parent.keys())  # `in` says False for a ??? value
         if o.is_delete():
-            if parent is None or leaf not in parent:
+            if not present:
                 raise ValueError(f"shift override ~{key}: no such key")
             with open_dict(parent):
                 del parent[leaf]
             continue
-        if not (o.is_add() or o.is_force_add()) and (parent is None or leaf not in parent):
+        if not (o.is_add() or o.is_force_add()) and not present:
             raise ValueError(f"shift override {o.input_line!r}: {key!r} is not a key of the data config "
                              "(add a new key with +key=value)")
         with open_dict(cfg):

@@ -252,3 +252,29 @@ def test_a_strict_suite_stops_at_a_shift_that_does_not_change_what_it_claims(tmp
     cfg = _suite_cfg(tmp_path, {"in_distribution": SHIFTS["in_distribution"], "trucks": SHIFTS["trucks"]}, ["shift.strict=true"])
     with pytest.raises(ValueError, match="shift 'trucks' does not change what it claims.*sumo_vehicles_truck"):
         run(cfg)
+
+
+def test_a_users_own_shift_file_extends_the_default_suite(tmp_path):
+    """The documented way to add a test set: configs/shift/<mine>.yaml extending `default` (here a
+    folder of the user's own tracks, data=files), chosen with shift=<mine>."""
+    import shutil
+
+    from hydra.utils import instantiate
+
+    from test_experiments import CONFIGS
+
+    configs = tmp_path / "configs"
+    shutil.copytree(CONFIGS, configs)
+    (configs / "shift" / "mine.yaml").write_text(
+        "defaults:\n  - default\n  - _self_\nshifts:\n  my_city:\n    description: my recordings\n"
+        "    data: files\n    overrides: [data.path=/data/my_city]\n")
+    cfg = _cfg(tmp_path, ["experiment=shift_suite", "shift=mine"], config_dir=configs)
+    assert "idm" in cfg.shift.shifts and "my_city" in cfg.shift.shifts
+    sub = shift_config(cfg, "my_city", cfg.shift.shifts.my_city, tmp_path / "out")
+    assert sub.data.source._target_ == "mpf_train.data.files_source.FilesSource"
+    assert sub.data.path == "/data/my_city" and sub.data.source.path == "/data/my_city"
+    assert sub.data.limit_eval_episodes == 150 and sub.eval_split == "test"
+    from hydra.errors import InstantiationException
+
+    with pytest.raises((DataError, InstantiationException), match="/data/my_city is not a folder"):
+        instantiate(sub.data).prepare_data()  # a missing folder is named, as for data=files
