@@ -98,6 +98,7 @@ class ShiftConfig:
     limit_eval_episodes: Optional[int] = MISSING
     figures_per_shift: bool = MISSING
     strict: bool = MISSING
+    select_fuser: bool = MISSING
     shifts: Dict[str, ShiftSpecConfig] = field(default_factory=dict)
 
 

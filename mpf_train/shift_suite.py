@@ -1,7 +1,8 @@
 """Robustness under distribution shift (``experiment=shift_suite``).
 
 One checkpoint and one fuser setting (the main job's choice on the in-distribution val split,
-``configs/fuser_setting/chosen.yaml``) are evaluated unchanged on a list of test sets
+``configs/fuser_setting/chosen.yaml``; or, with ``shift.select_fuser=true``, chosen here on the
+reference shift's val split by the main job's criterion and grid) are evaluated unchanged on a list of test sets
 (``shift.shifts``, ``configs/shift/default.yaml``): each is a data config plus overrides, e.g. the
 training network's test window simulated with other drivers, other RESCO networks, or a user's
 own ``data=files`` / trajdata config. Per shift this is ``experiment=evaluate`` (the same Table 1,
@@ -304,6 +305,38 @@ def _evaluate_shift(cfg: DictConfig, name: str, spec: DictConfig, out: Path, mod
     return summary, split_stats, belief
 
 
+def _select_fuser_on_val(cfg: DictConfig, shifts, reference_name: str | None, out: Path, model) -> dict:
+    """``shift.select_fuser``: the fuser setting of ``fuser_selection.grid`` with the lowest MPF
+    MDB over all rows on the reference shift's validation split (the main job's criterion,
+    :func:`mpf_train.run.select_fuser`; its whole val split unless the run's data limits it),
+    installed in ``model`` for every shift. Returns the selection (``fuser_selection.json``)."""
+    from hydra.utils import instantiate
+
+    from mpf_train.atomic import write_json_atomic
+    from mpf_train.run import _console, _fuser_of, _selection_table, select_fuser
+
+    if reference_name is None or not cfg.get("fuser_selection"):
+        raise ValueError("shift.select_fuser=true needs shift.reference (its val split is where the fuser is chosen) "
+                         "and fuser_selection (configs/fuser_selection/val_grid.yaml)")
+    sub = shift_config(cfg, reference_name, shifts[reference_name], out)
+    with open_dict(sub):
+        sub.data.limit_eval_episodes = cfg.data.get("limit_eval_episodes")
+        sub.paths.output_dir = str(out / "fuser_selection")
+    dm = instantiate(sub.data)
+    dm.prepare_data()
+    cache_root = Path(str(cfg.evaluation.get("prediction_cache") or out / "prediction_cache"))
+    f = model.mpf.fuser
+    before = {"update": f.update_form, "eta": round(float(f.eta.detach()), 6), "gamma": round(float(f.gamma.detach()), 6),
+              "scale": round(float(f.performance_metric.scale.detach()), 6)}
+    selection = select_fuser(sub, model, dm, cache_root)
+    _console().print(_selection_table(selection, before))
+    model.mpf.fuser = _fuser_of(cfg, model, selection["setting"])
+    _console().print(f"the fuser chosen on {reference_name}'s {selection['split']} split, used on every shift: "
+                     f"{selection['setting']}")
+    write_json_atomic(selection, out / "fuser_selection.json")
+    return selection
+
+
 def shift_suite(cfg: DictConfig) -> dict:
     """``experiment=shift_suite``: evaluate the checkpoint and fuser setting on every shift of
     ``shift.shifts`` (the reference shift first), then write and print the robustness tables,
@@ -324,6 +357,7 @@ def shift_suite(cfg: DictConfig) -> dict:
     model, load_info = _load_model(cfg)
     out = _output_dir(cfg)
     console = _console()
+    selection = _select_fuser_on_val(cfg, shifts, reference_name, out, model) if cfg.shift.get("select_fuser") else None
     suite, beliefs, reference, clock = {}, {}, None, time.perf_counter()
     for k, name in enumerate(order, 1):
         spec = shifts[name]
@@ -342,6 +376,7 @@ def shift_suite(cfg: DictConfig) -> dict:
     result = {"ckpt_path": cfg.get("ckpt_path"), "fuser": fuser, "rows": rows, "fused": fused, "reference": reference_name,
               "limit_eval_episodes": cfg.shift.get("limit_eval_episodes"), "shifts": suite,
               "settings_source": load_info["sources"] if load_info else None,
+              "fuser_selection": None if selection is None else {k: selection[k] for k in ("split", "criterion", "setting")},
               "seconds": round(time.perf_counter() - clock, 1)}
     header = (f"Robustness under shift: {len(suite)} test sets, one checkpoint ({cfg.get('ckpt_path') or 'none'}) and one "
               f"fuser ({fuser['update']} update, eta {fuser['eta']:g}, gamma {fuser['gamma']:g}, "

@@ -67,7 +67,7 @@ def _append(path: Path, text: str | tuple[str, str]) -> None:
 
 @pytest.mark.parametrize("file,overrides,text,key,where", [
     ("experiment/evaluate.yaml", ["experiment=evaluate"], "evaluation:\n  num_bootsrap: 5", "num_bootsrap", "experiment/evaluate"),
-    ("experiment/pipeline.yaml", ["experiment=pipeline"], ("    gamma: [", "    gama: ["), "gama", "experiment/pipeline"),
+    ("fuser_selection/val_grid.yaml", ["experiment=pipeline"], ("  gamma: [", "  gama: ["), "gama", "fuser_selection/val_grid"),
     ("experiment/finetune_fuser.yaml", ["experiment=finetune_fuser"], "seeed: 3", "seeed", "experiment/finetune_fuser"),
     ("hparams_search/eta_sweep.yaml", ["experiment=evaluate", "hparams_search=eta_sweep"], ("  figures: false", "  figurs: false"),
      "figurs", "hparams_search/eta_sweep"),

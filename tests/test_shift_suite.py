@@ -278,3 +278,23 @@ def test_a_users_own_shift_file_extends_the_default_suite(tmp_path):
 
     with pytest.raises((DataError, InstantiationException), match="/data/my_city is not a folder"):
         instantiate(sub.data).prepare_data()  # a missing folder is named, as for data=files
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_the_suite_can_choose_its_fuser_on_the_reference_val_split_first(tmp_path):
+    """shift.select_fuser=true: the main job's selection (fuser_selection grid, MDB over all rows)
+    on the reference's val split, then every shift evaluated with the chosen setting."""
+    from mpf_train.run import run
+
+    TEST_WINDOW = ["+data.source.splits.test=[250,330]", "data.source.duration=330"]
+    cfg = _suite_cfg(tmp_path, {"in_distribution": SHIFTS["in_distribution"]},
+                     ["shift.select_fuser=true", "shift.split=test", *TEST_WINDOW, "fuser_selection.grid.update=[paper]",
+                      "fuser_selection.grid.eta=[0.1,1.0]", "fuser_selection.grid.gamma=[0.02]", "fuser_selection.grid.scale=[1.0]"])
+    out = run(cfg)["results"]
+    selection = json.loads((tmp_path / "out" / "fuser_selection.json").read_text())
+    assert selection["split"] == "val" and len(selection["table"]) == 2
+    best = min(selection["table"], key=lambda r: r["mdb_all"])
+    assert out["fuser_selection"]["setting"] == {k: best[k] for k in ("update", "eta", "gamma", "scale")}
+    assert out["fuser"]["eta"] == pytest.approx(best["eta"], abs=1e-5)  # eta is kept inside (0, 1)
+    res = json.loads((tmp_path / "out" / "shifts" / "in_distribution" / "results.json").read_text())
+    assert res["split"] == "test" and res["fuser"]["eta"] == pytest.approx(best["eta"], abs=1e-5)

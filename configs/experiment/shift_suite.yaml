@@ -5,10 +5,14 @@
 # training network, other RESCO networks; add your own data there). Writes robustness.md,
 # shift_results.json and robustness.png to the run folder, each shift's Table 1 to shifts/<name>/:
 #   python train.py experiment=shift_suite ckpt_path=<main job's run>/checkpoints/last.ckpt
-# Three predictors fused: model.fused=[learned,rh,cv] (with its own chosen setting, docs/fuser.md).
+# Three predictors fused, the fuser chosen on the reference data's val split first (the main job's
+# criterion and grid, configs/fuser_selection/val_grid.yaml), e.g. with the energy score:
+#   python train.py experiment=shift_suite ckpt_path=... 'model.fused=[learned,rh,cv]' shift.select_fuser=true \
+#     performance_metric@model.fuser.performance_metric=energy
 defaults:
   - /fuser_setting@model.fuser: chosen
   - /shift: default
+  - /fuser_selection: val_grid  # read only with shift.select_fuser=true
   - _self_
 
 task: shift_suite

@@ -12,6 +12,7 @@ reference: in_distribution # evaluated first; the relative checks compare with i
 limit_eval_episodes: 150   # agent tracks per shift, evenly spread (null: all): the suite's time budget
 figures_per_shift: false   # each shift's Table-1 figures (violins, beliefs, samples) in shifts/<name>/
 strict: false              # a failed check stops the suite (false: it is flagged and recorded)
+select_fuser: false        # true: choose the fuser on the reference's val split first (fuser_selection), not chosen.yaml
 shifts:
   in_distribution:
     description: the training network's test window, as trained (no shift)
