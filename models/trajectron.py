@@ -59,6 +59,7 @@ from __future__ import annotations
 import contextlib
 import math
 import warnings
+from typing import Mapping
 
 import torch
 import torch.nn.functional as F
@@ -67,6 +68,9 @@ from torch import Tensor, nn
 from models.batch import AgentBatch, Prediction, STATE_DIM
 from models.density import TrajectoryMixture, gaussian2d_log_prob
 from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_rollout
+from models.trajectron_config import (
+    MOVED_KEYS, DecoderConfig, EncoderConfig, LatentConfig, ScheduleConfig, TrainingConfig, as_group, groups_from_flat,
+)
 from geometry.frames import wrap_angle
 
 SAMPLE_MODES = ("z_sample", "full_dist", "most_likely", "per_z")
@@ -143,102 +147,110 @@ class _Attention(nn.Module):
 class Trajectron(nn.Module):
     """Trajectron++-style CVAE (see the module doc). Defaults are the Trajectron++ sizes.
 
-    Sizes: ``hist_hidden`` (history LSTM 8 -> 32), ``neigh_hidden`` (neighbour LSTM 16 -> 32),
-    ``attn_dim`` (neighbour attention embedding), ``lane_hidden`` (lane point MLP and lane
-    attention), ``num_latents`` K, ``p_hidden`` (p(z|x) MLP), ``fut_hidden`` (future
-    bi-LSTM 2 -> 32), ``dec_hidden`` (GRUCell(K + 96 + 2 -> 128)). Input normalisation:
-    positions / ``pos_scale`` m, velocities / ``vel_scale`` m/s, accelerations / ``acc_scale``,
-    future positions / ``fut_scale`` m, speed limits / ``speed_scale`` m/s.
-    ``hist_noise_std``: std of Gaussian noise added to the normalised agent and neighbour
-    history inputs in training mode (0 disables). ``augment``: whether training mode applies
-    that noise and the history dropout at all (in ``loss``, ``sample`` and ``log_prob`` alike);
-    fine-tuning through the fuser can switch them off without leaving training mode.
-    ``feedback``: ``"mean"`` or ``"sample"``, what the decoder GRU is fed back (module doc); a
-    plain attribute, not saved with the weights, so checkpoints of either load into either.
+    Its settings come in groups (:mod:`models.trajectron_config`, each a frozen dataclass with
+    every field documented; ``None`` takes a group's defaults, a mapping of its fields works
+    too): ``encoder`` (:class:`EncoderConfig`: history LSTM, neighbour LSTM and attention,
+    lane MLP and attention, input normalisation), ``latent`` (:class:`LatentConfig`: K, the
+    p(z|x) and q(z|x, y) networks, the KL floor and mutual-information weight), ``decoder``
+    (:class:`DecoderConfig`: the GRU, its ``feedback``, the control log-sigma range, the
+    position floor), ``schedules`` (:class:`ScheduleConfig`: the KL weight's and the logit
+    clip's sigmoid annealing), ``training`` (:class:`TrainingConfig`: history dropout and
+    noise, ``augment``, the per-step log-likelihood cap). ``autocast``: ``None``, ``"bf16"`` or
+    ``"fp16"`` (encoder and decoder under ``torch.autocast``). The former flat keyword
+    arguments: :meth:`from_flat`.
+
+    The settings are also plain attributes (``num_latents``, ``hist_noise_std``, ``augment``,
+    ``feedback``, ``kl_anneal``, ...): ``augment`` and ``feedback`` may be switched on a built
+    model (fine-tuning switches ``augment`` off without leaving training mode); ``feedback`` is
+    not saved with the weights, so checkpoints of either load into either.
     """
+
+    #: the former flat arguments (and config keys) -> their group (the config check names it)
+    MOVED_KEYS = MOVED_KEYS
 
     def __init__(
         self,
-        hist_hidden: int = 32,
-        neigh_hidden: int = 32,
-        attn_dim: int = 32,
-        lane_hidden: int = 32,
-        num_latents: int = 25,
-        p_hidden: int = 32,
-        fut_hidden: int = 32,
-        dec_hidden: int = 128,
-        hist_dropout: float = 0.25,
-        hist_noise_std: float = 0.05,
-        augment: bool = True,
-        kl_min: float = 0.07,
-        kl_weight_start: float = 0.0,
-        kl_weight_final: float = 100.0,
-        kl_center_step: float = 400.0,
-        kl_width_steps: float = 100.0,
-        logit_clip_start: float = 0.05,
-        logit_clip_final: float = 5.0,
-        logit_clip_center_step: float = 300.0,
-        logit_clip_width_steps: float = 60.0,
-        mi_weight: float = 1.0,
-        log_p_yt_max: float = 6.0,
-        log_sigma_min: float = -7.0,
-        log_sigma_max: float = 3.0,
-        pos_std_floor: float = 0.01,
-        pos_scale: float = 10.0,
-        vel_scale: float = 10.0,
-        acc_scale: float = 3.0,
-        fut_scale: float = 20.0,
-        speed_scale: float = 20.0,
+        encoder: EncoderConfig | Mapping | None = None,
+        latent: LatentConfig | Mapping | None = None,
+        decoder: DecoderConfig | Mapping | None = None,
+        schedules: ScheduleConfig | Mapping | None = None,
+        training: TrainingConfig | Mapping | None = None,
         autocast: str | None = None,
-        feedback: str = "mean",
     ):
         super().__init__()
-        if feedback not in FEEDBACK_MODES:
-            raise ValueError(f"feedback must be one of {FEEDBACK_MODES}, got {feedback!r}")
-        self.feedback = feedback
+        self.encoder_config, self.latent_config = as_group(encoder, "encoder"), as_group(latent, "latent")
+        self.decoder_config, self.schedule_config = as_group(decoder, "decoder"), as_group(schedules, "schedules")
+        self.training_config = as_group(training, "training")
+        self._set_settings(autocast)
+        # the layers in the order of the former constructor: the same seed gives the same weights
+        self._build_encoder(self.encoder_config, self.training_config)
+        self._build_latent(self.latent_config)
+        self._build_decoder(self.decoder_config)
+
+    @classmethod
+    def from_flat(cls, **flat) -> "Trajectron":
+        """The model of the former flat keyword arguments (``Trajectron.from_flat(dec_hidden=64,
+        kl_min=0.1)``; :data:`MOVED_KEYS` says where each went)."""
+        return cls(**groups_from_flat(**flat))
+
+    def _set_settings(self, autocast: str | None) -> None:
+        """The plain attributes and buffers the methods read, from the groups."""
+        enc, lat, dec = self.encoder_config, self.latent_config, self.decoder_config
+        sched, train = self.schedule_config, self.training_config
+        if dec.feedback not in FEEDBACK_MODES:
+            raise ValueError(f"feedback must be one of {FEEDBACK_MODES}, got {dec.feedback!r}")
+        self.feedback = dec.feedback
         if autocast is not None and autocast not in AUTOCAST_DTYPES:
             raise ValueError(f"autocast must be one of {sorted(AUTOCAST_DTYPES)} or None, got {autocast!r}")
         self.autocast = autocast
         self._lstm_fallback_warned = False
-        self.num_latents = K = num_latents
-        self.hist_noise_std = hist_noise_std
-        self.augment = augment
-        self.kl_min = kl_min
-        self.kl_anneal = (kl_weight_start, kl_weight_final, kl_center_step, kl_width_steps)
-        self.clip_anneal = (logit_clip_start, logit_clip_final, logit_clip_center_step, logit_clip_width_steps)
-        self.mi_weight = mi_weight
-        self.log_p_yt_max = log_p_yt_max
-        self.log_sigma_range = (log_sigma_min, log_sigma_max)
-        self.pos_std_floor = pos_std_floor
-        self.fut_scale = fut_scale
-        self.speed_scale = speed_scale
-        self.pos_scale = pos_scale
+        self.num_latents = lat.num_latents
+        self.hist_noise_std = train.hist_noise_std
+        self.augment = train.augment
+        self.kl_min = lat.kl_min
+        self.kl_anneal = sched.kl_weight
+        self.clip_anneal = sched.logit_clip
+        self.mi_weight = lat.mi_weight
+        self.log_p_yt_max = train.log_p_yt_max
+        self.log_sigma_range = (dec.log_sigma_min, dec.log_sigma_max)
+        self.pos_std_floor = dec.pos_std_floor
+        self.fut_scale = lat.fut_scale
+        self.speed_scale = enc.speed_scale
+        self.pos_scale = enc.pos_scale
         self.register_buffer(
             "state_scale",
-            torch.tensor([pos_scale, pos_scale, vel_scale, vel_scale, acc_scale, acc_scale, 1.0, 1.0]),
+            torch.tensor([enc.pos_scale, enc.pos_scale, enc.vel_scale, enc.vel_scale, enc.acc_scale, enc.acc_scale, 1.0, 1.0]),
             persistent=False,
         )
         # the current logit clip (annealed by `loss`, saved with the weights)
-        self.register_buffer("logit_clip", torch.tensor(float(logit_clip_start)))
+        self.register_buffer("logit_clip", torch.tensor(float(sched.logit_clip_start)))
 
-        self.hist_lstm = nn.LSTM(STATE_DIM, hist_hidden, batch_first=True)
-        self.hist_dropout = nn.Dropout(hist_dropout)
-        self.neigh_lstm = nn.LSTM(2 * STATE_DIM, neigh_hidden, batch_first=True)
-        self.neigh_attention = _Attention(hist_hidden, neigh_hidden, attn_dim)
+    def _build_encoder(self, enc: EncoderConfig, train: TrainingConfig) -> None:
+        """History LSTM, neighbour LSTM and attention, lane MLP and attention: ``x [B, x_dim]``."""
+        self.hist_lstm = nn.LSTM(STATE_DIM, enc.hist_hidden, batch_first=True)
+        self.hist_dropout = nn.Dropout(train.hist_dropout)
+        self.neigh_lstm = nn.LSTM(2 * STATE_DIM, enc.neigh_hidden, batch_first=True)
+        self.neigh_attention = _Attention(enc.hist_hidden, enc.neigh_hidden, enc.attn_dim)
         self.lane_point_mlp = nn.Sequential(
-            nn.Linear(5, lane_hidden), nn.ReLU(), nn.Linear(lane_hidden, lane_hidden)
+            nn.Linear(5, enc.lane_hidden), nn.ReLU(), nn.Linear(enc.lane_hidden, enc.lane_hidden)
         )
-        self.lane_attention = _Attention(hist_hidden, lane_hidden, lane_hidden)
-        self.x_dim = x_dim = hist_hidden + attn_dim + lane_hidden
+        self.lane_attention = _Attention(enc.hist_hidden, enc.lane_hidden, enc.lane_hidden)
+        self.x_dim = enc.x_dim
 
-        self.p_z = nn.Sequential(nn.Linear(x_dim, p_hidden), nn.ReLU(), nn.Linear(p_hidden, K))
-        self.fut_lstm = nn.LSTM(2, fut_hidden, batch_first=True, bidirectional=True)
-        self.q_z = nn.Linear(x_dim + 4 * fut_hidden, K)
+    def _build_latent(self, lat: LatentConfig) -> None:
+        """``p(z|x)`` (an MLP) and ``q(z|x, y)`` (a bidirectional LSTM over the future, then linear)."""
+        K, x_dim = lat.num_latents, self.x_dim
+        self.p_z = nn.Sequential(nn.Linear(x_dim, lat.p_hidden), nn.ReLU(), nn.Linear(lat.p_hidden, K))
+        self.fut_lstm = nn.LSTM(2, lat.fut_hidden, batch_first=True, bidirectional=True)
+        self.q_z = nn.Linear(x_dim + 4 * lat.fut_hidden, K)
 
-        self.dec_hidden = dec_hidden
-        self.decoder_init = nn.Linear(K + x_dim, dec_hidden)
-        self.decoder_cell = nn.GRUCell(K + x_dim + 2, dec_hidden)
-        self.decoder_out = nn.Linear(dec_hidden, 5)  # mu (2), log sigma (2), rho (1)
+    def _build_decoder(self, dec: DecoderConfig) -> None:
+        """The GRU decoder: its initial state from ``(z, x)``, the cell, the control Gaussian head."""
+        K, x_dim = self.num_latents, self.x_dim
+        self.dec_hidden = dec.hidden
+        self.decoder_init = nn.Linear(K + x_dim, dec.hidden)
+        self.decoder_cell = nn.GRUCell(K + x_dim + 2, dec.hidden)
+        self.decoder_out = nn.Linear(dec.hidden, 5)  # mu (2), log sigma (2), rho (1)
 
     # ------------------------------------------------------------------ encoder
     def _normalise(self, states: Tensor, mask: Tensor) -> Tensor:
@@ -680,4 +692,5 @@ class Trajectron(nn.Module):
         return self.sample(batch, num_samples, mode=mode, gmm_mode=gmm_mode)
 
 
-__all__ = ["Trajectron", "SAMPLE_MODES", "FEEDBACK_MODES", "RENAMED_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]  # gaussian2d_log_prob: from models.density
+__all__ = ["Trajectron", "EncoderConfig", "LatentConfig", "DecoderConfig", "ScheduleConfig", "TrainingConfig", "MOVED_KEYS",
+           "SAMPLE_MODES", "FEEDBACK_MODES", "RENAMED_MODES", "gaussian2d_log_prob", "sigmoid_anneal"]  # gaussian2d_log_prob: from models.density

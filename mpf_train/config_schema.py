@@ -15,9 +15,12 @@ Two parts, because the tree holds two kinds of nodes:
    ``source``, ``model`` with its predictors, fuser, performance metric, optimiser and scheduler,
    ``trainer``, each callback and logger) are checked after composition by
    :func:`validate_config` against the signature of the class or function their ``_target_``
-   names (``inspect.signature``). A dataclass per group would repeat about 150 constructor
-   arguments, and drift from them whenever one is added; the signature is what instantiation
-   accepts, so it cannot disagree with the code. A target that accepts ``**kwargs`` is exempt;
+   names (``inspect.signature``; a dataclass target, such as the learned predictor's setting
+   groups ``model.learned.decoder`` of :mod:`models.trajectron_config`, against its fields).
+   The signature is what instantiation accepts, so it cannot disagree with the code. A target
+   whose class lists former argument names in ``MOVED_KEYS`` (``Trajectron``) has such a key
+   named with its new place (``'model.learned.dec_hidden' moved to
+   'model.learned.decoder.hidden'``). A target that accepts ``**kwargs`` is exempt;
    Hydra's own keys (``_target_``, ``_partial_``, ``_convert_``, ``_recursive_``, ``_args_``)
    are allowed everywhere. Plain mappings passed whole to a constructor are checked where
    their keys are known (:data:`NESTED`: ``data.store`` against ``StoreParams``, ``data.sample``
@@ -177,20 +180,27 @@ def _accepted(obj: Callable) -> Optional[set[str]]:
     return {p.name for p in params if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)}
 
 
-def _unknown(key: str, path: str, allowed: set[str], where: str) -> str:
+def _unknown(key: str, path: str, allowed: set[str], where: str, moved: Optional[dict] = None) -> str:
     full = f"{path}.{key}" if path else key
+    if moved and key in moved:  # a former name: where it went
+        new = f"{path}.{moved[key]}" if path else moved[key]
+        return f"unknown key {full!r}: {key!r} moved to {new!r} ({where})"
     close = difflib.get_close_matches(key, sorted(allowed), n=3, cutoff=0.6)
     hint = f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else ""
     return f"unknown key {full!r}{hint}: {where}"
 
 
 def _check_keys(node: dict, obj: Callable, path: str, where: str, errors: list[str]) -> Optional[set[str]]:
+    """Append an error for each key of ``node`` that ``obj`` does not accept; a target whose
+    ``MOVED_KEYS`` (former name -> its new key under the node, e.g. ``Trajectron``'s
+    ``dec_hidden`` -> ``decoder.hidden``) lists the key is named with its new place."""
     allowed = _accepted(obj)
     if allowed is None:
         return None
+    moved = getattr(obj, "MOVED_KEYS", None)
     for key in node:
         if key not in allowed and key not in HYDRA_KEYS:
-            errors.append(_unknown(str(key), path, allowed, where))
+            errors.append(_unknown(str(key), path, allowed, where, moved if isinstance(moved, dict) else None))
     return allowed
 
 

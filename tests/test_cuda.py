@@ -15,7 +15,7 @@ import torch
 from models.constant_velocity import ConstantVelocity
 from models.fusion import MPF, ExactLikelihood, Fuser
 from models.rh_predictor import RHPredictor
-from models.trajectron import Trajectron
+from models.trajectron import TrainingConfig, Trajectron
 from mpf_train.data.synthetic import make_synthetic_batch
 from mpf_train.module import MPFModule
 from tests.test_fusion import _episodes
@@ -89,7 +89,7 @@ def test_fused_fine_tuning_step_on_cuda_matches_the_cpu():
     """With a deterministic loss (the learned model without augmentation noise, Gamma the exact
     likelihood: no sampled value enters it), the CUDA loss and gradients are the CPU ones."""
     torch.manual_seed(0)
-    p = {"learned": Trajectron(augment=False), "rh": RHPredictor()}
+    p = {"learned": Trajectron(training=TrainingConfig(augment=False)), "rh": RHPredictor()}
     module = MPFModule(learned=p["learned"], rh=p["rh"], fuser=Fuser(ExactLikelihood(), num_predictors=2), train_mode="fused",
                        optimizer=functools.partial(torch.optim.Adam, lr=1e-3)).train()
     module_cpu = copy.deepcopy(module)

@@ -27,7 +27,7 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 
 def _module(**kw) -> MPFModule:
     torch.manual_seed(0)
-    args = dict(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(),
+    args = dict(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(),
                 fuser=Fuser(ExpNegADE(scale=2.0), eta=0.5, gamma=0.05), num_samples=8, train_mode="fused",
                 optimizer=functools.partial(torch.optim.Adam, lr=1e-3), scalar_lr=0.05)
     args.update(kw)
@@ -311,7 +311,7 @@ def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
 
     common = [*TINY_DATA, "logger=none"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
-                              "trainer.val_check_interval=1", "model.learned.dec_hidden=64"]))
+                              "trainer.val_check_interval=1", "model.learned.decoder.hidden=64"]))
     other = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     from hydra.errors import InstantiationException  # hydra wraps what the module's constructor raises
 

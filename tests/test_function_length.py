@@ -20,7 +20,6 @@ ALLOWED_LONG = {
     "models/rh_calibration.py::calibrate": 96,
     "models/rh_predictor.py::RHPredictor.__init__": 97,
     "models/spline_tree.py::SplineTree._duplicates": 104,
-    "models/trajectron.py::Trajectron.__init__": 82,
     "mpf_train/module.py::MPFModule.__init__": 94,
     "mpf_train/run.py::evaluate": 111,
 }

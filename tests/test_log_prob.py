@@ -33,7 +33,7 @@ def _trained_like_trajectron(log_sigma: float = -1.5) -> Trajectron:
     """Random weights, control noise ``exp(log_sigma)`` (rad/s, m/s^2), a few latent values
     with most of the weight."""
     torch.manual_seed(3)
-    model = Trajectron(**SMALL).eval()
+    model = Trajectron.from_flat(**SMALL).eval()
     with torch.no_grad():
         model.decoder_out.weight.mul_(0.1)
         model.decoder_out.bias[2:4] = log_sigma
@@ -47,7 +47,7 @@ def _linear_dynamics_trajectron(acc_log_sigma: float = -1.0) -> Trajectron:
     deterministic, so the positions are affine in the acceleration draws: the linearised
     density is the exact distribution of the samples (no approximation to tolerate)."""
     torch.manual_seed(3)
-    model = Trajectron(**SMALL, log_sigma_min=-12.0).eval()
+    model = Trajectron.from_flat(**SMALL, log_sigma_min=-12.0).eval()
     with torch.no_grad():
         model.decoder_out.weight.mul_(0.1)
         model.decoder_out.weight[2:4] = 0.0
@@ -311,5 +311,5 @@ def test_log_prob_finite_for_any_finite_future(offset, scale, seed):
     future = batch.fut[..., :2] + offset + scale * torch.randn(2, 8, 2, generator=g)
     torch.manual_seed(0)
     with torch.no_grad():
-        for predictor in (Trajectron(**SMALL).eval(), RHPredictor(), ConstantVelocity()):
+        for predictor in (Trajectron.from_flat(**SMALL).eval(), RHPredictor(), ConstantVelocity()):
             assert torch.isfinite(predictor.log_prob(batch, future)).all(), type(predictor).__name__

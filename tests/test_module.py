@@ -38,7 +38,7 @@ def trainer(tmp_path, **kw):
 def small_module(**kw):
     torch.manual_seed(0)
     return MPFModule(
-        learned=Trajectron(**SMALL),
+        learned=Trajectron.from_flat(**SMALL),
         cv=ConstantVelocity(),
         fused=[],
         optimizer=functools.partial(torch.optim.Adam, lr=1e-3),
@@ -225,7 +225,7 @@ def test_episode_evaluation_counts_every_sample_once_and_matches_the_rollout(tmp
     from models.fusion import Fuser
 
     torch.manual_seed(0)
-    module = MPFModule(learned=Trajectron(**SMALL), cv=ConstantVelocity(), fuser=Fuser(eta=1.0), fused=["learned", "cv"],
+    module = MPFModule(learned=Trajectron.from_flat(**SMALL), cv=ConstantVelocity(), fuser=Fuser(eta=1.0), fused=["learned", "cv"],
                        num_samples=6)
     base = make_synthetic_batch(12, num_neighbors=2, seed=3)
     base.t = torch.arange(4).repeat(3)

@@ -30,7 +30,7 @@ def episodes(tmp_path_factory):
 
 def _module(fuser: Fuser) -> MPFModule:
     torch.manual_seed(0)
-    return MPFModule(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
+    return MPFModule(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
                      fused=["learned", "rh"], num_samples=6)
 
 
@@ -137,10 +137,10 @@ def test_a_kept_cache_gives_the_tables_of_a_fresh_read_and_a_rebuilt_one_is_read
 
 def test_a_cache_is_used_only_with_its_predictors_and_n(cache):
     cached, _ = cache
-    other = MPF({"rh": RHPredictor(), "learned": Trajectron(**SMALL)}, Fuser(), num_samples=6)
+    other = MPF({"rh": RHPredictor(), "learned": Trajectron.from_flat(**SMALL)}, Fuser(), num_samples=6)
     with pytest.raises(ValueError, match="fuses"):
         pc.evaluate_from_cache(cached, other)
-    fewer = MPF({"learned": Trajectron(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
+    fewer = MPF({"learned": Trajectron.from_flat(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
     with pytest.raises(ValueError, match="N = 5"):
         pc.evaluate_from_cache(cached, fewer)
 

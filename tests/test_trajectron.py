@@ -14,7 +14,7 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 
 def small_model(seed=0, **kw) -> Trajectron:
     torch.manual_seed(seed)
-    return Trajectron(**{**SMALL, **kw}).eval()
+    return Trajectron.from_flat(**{**SMALL, **kw}).eval()
 
 
 def sharpen_prior(model: Trajectron, scale: float = 0.3) -> None:
@@ -296,7 +296,7 @@ def test_loss_falls_when_overfitting_a_few_samples():
     """200 Adam steps on 8 samples, the learning rate decayed to 0 (cosine): without the decay
     the last iterate lands on a loss spike or not depending on the processor's last bits."""
     torch.manual_seed(0)
-    m = Trajectron(**SMALL, hist_dropout=0.0)
+    m = Trajectron.from_flat(**SMALL, hist_dropout=0.0)
     batch = make_synthetic_batch(8, num_neighbors=2, seed=1)
     opt = torch.optim.Adam(m.parameters(), lr=3e-3)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 200)

@@ -25,7 +25,7 @@ EARLY, LATE = 0, 10_000  # kl_weight 100 / (1 + e^4) = 1.80 and 100.0
 
 def _model(seed: int = 0, **kw) -> Trajectron:
     torch.manual_seed(seed)
-    return Trajectron(**{**SMALL, **kw}).eval()
+    return Trajectron.from_flat(**{**SMALL, **kw}).eval()
 
 
 def _fix_latents(model: Trajectron, p_logits: torch.Tensor, q_logits: torch.Tensor) -> None:

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from models.dynamics import scale_tril_2d, unicycle_position_gaussian
-from models.trajectron import Trajectron, _compact, _read_last
+from models.trajectron import DecoderConfig, Trajectron, _compact, _read_last
 from mpf_train.data.synthetic import make_synthetic_batch
 
 SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hidden=16, fut_hidden=16, dec_hidden=32)
@@ -15,7 +15,7 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 
 def small_model(seed=0, **kw) -> Trajectron:
     torch.manual_seed(seed)
-    return Trajectron(**{**SMALL, **kw}).eval()
+    return Trajectron.from_flat(**{**SMALL, **kw}).eval()
 
 
 def sharpen_prior(model: Trajectron, scale: float = 0.25) -> None:
@@ -221,7 +221,7 @@ def test_feedback_sample_full_dist_feeds_each_stream_its_own_draws_as_trajectron
 
 def test_feedback_is_validated_and_gmm_mode_feeds_the_means():
     with pytest.raises(ValueError, match="feedback"):
-        Trajectron(feedback="teacher")
+        Trajectron(decoder=DecoderConfig(feedback="teacher"))
     a, b = small_model(feedback="mean"), small_model(feedback="sample")
     batch = make_synthetic_batch(3)
     with torch.no_grad():

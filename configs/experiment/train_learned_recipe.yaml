@@ -18,10 +18,11 @@ model:
   optimizer:
     lr: 0.001
   learned:
-    kl_center_step: 250
-    kl_width_steps: 50
-    logit_clip_center_step: 200
-    logit_clip_width_steps: 40
+    schedules:
+      kl_center_step: 250
+      kl_width_steps: 50
+      logit_clip_center_step: 200
+      logit_clip_width_steps: 40
 
 trainer:
   max_epochs: 3               # 1,078 batches per epoch on the default data
