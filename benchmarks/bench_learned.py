@@ -76,9 +76,9 @@ def predictor_kwargs(feedback: str | None) -> dict:
     from omegaconf import OmegaConf
 
     cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "configs" / "predictor" / "trajectron.yaml"))
-    cfg.pop("_target_", None)
+    cfg.pop("_target_", None)  # the groups' own _target_ are dropped by Trajectron (models.trajectron_config.as_group)
     if feedback is not None:
-        cfg["feedback"] = feedback
+        cfg["decoder"]["feedback"] = feedback
     return cfg
 
 
@@ -95,7 +95,7 @@ def end_to_end(steps: int, warmup: int, data: str, feedback: str | None) -> dict
     out_dir = tempfile.mkdtemp(prefix="bench_learned_")  # nothing is written there (no logger, no checkpoints)
     overrides = ["experiment=train_learned", f"data={data}", f"paths.root_dir={ROOT}", f"paths.output_dir={out_dir}"]
     if feedback is not None:
-        overrides.append(f"model.learned.feedback={feedback}")
+        overrides.append(f"model.learned.decoder.feedback={feedback}")
     with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
         cfg = compose("train", overrides=overrides)
 
@@ -163,7 +163,7 @@ def baseline_comparison(rev: str, rounds: int, steps: int, warmup: int, data: st
             "e2e_speedup_vs_baseline": round(cur / base, 3), "baseline_rounds": sides["baseline"], "current_rounds": sides["current"]}
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
@@ -180,30 +180,38 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
-    torch.set_num_threads(args.threads)
-    if args.e2e_only:
-        results = {"torch_threads": args.threads, "data_config": args.data}
-        if args.baseline:
-            results.update(baseline_comparison(args.baseline, args.rounds, args.e2e_steps, args.e2e_warmup, args.data, args.feedback, args.threads))
-            print(f"end to end: this tree {results['current_e2e_samples_per_s']:.1f} samples/s, {args.baseline} "
-                  f"{results['baseline_e2e_samples_per_s']:.1f}: {results['e2e_speedup_vs_baseline']:.3f}x")
-        else:
-            results.update(end_to_end(args.e2e_steps, args.e2e_warmup, args.data, args.feedback))
-        print(json.dumps(results))
-        return
-    torch.manual_seed(0)
+    return args
+
+
+def end_to_end_only(args: argparse.Namespace) -> dict:
+    """``--e2e-only``: the end-to-end figures of this tree (and of ``--baseline``)."""
+    results = {"torch_threads": args.threads, "data_config": args.data}
+    if args.baseline:
+        results.update(baseline_comparison(args.baseline, args.rounds, args.e2e_steps, args.e2e_warmup, args.data, args.feedback, args.threads))
+        print(f"end to end: this tree {results['current_e2e_samples_per_s']:.1f} samples/s, {args.baseline} "
+              f"{results['baseline_e2e_samples_per_s']:.1f}: {results['e2e_speedup_vs_baseline']:.3f}x")
+    else:
+        results.update(end_to_end(args.e2e_steps, args.e2e_warmup, args.data, args.feedback))
+    return results
+
+
+def synthetic_batch(args: argparse.Namespace):
+    """The synthetic batch at the data config's sizes, ``--present`` of its neighbour slots occupied."""
     sizes = data_sizes(args.data)
-    B = args.batch_size or sizes["batch_size"]
-    N = args.num_samples
-    batch = make_synthetic_batch(B, num_hist=sizes["num_hist"], horizon=sizes["horizon"], num_neighbors=sizes["num_neighbors"],
-                                 num_lanes=sizes["num_lanes"], lane_points=sizes["lane_points"], seed=0)
+    batch = make_synthetic_batch(args.batch_size or sizes["batch_size"], num_hist=sizes["num_hist"], horizon=sizes["horizon"],
+                                 num_neighbors=sizes["num_neighbors"], num_lanes=sizes["num_lanes"],
+                                 lane_points=sizes["lane_points"], seed=0)
     if args.present < 1.0:
         import dataclasses
 
         keep = torch.rand(batch.neigh_mask.shape, generator=torch.Generator().manual_seed(1)) < args.present
         batch = dataclasses.replace(batch, neigh_mask=batch.neigh_mask & keep, neigh_hist_mask=batch.neigh_hist_mask & keep[..., None])
-    model = Trajectron(**predictor_kwargs(args.feedback))
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    return batch
+
+
+def describe(args: argparse.Namespace, batch, model: Trajectron) -> dict:
+    """The settings the figures belong to (printed too)."""
+    B, N = len(batch), args.num_samples
     results: dict[str, float | int | str] = {
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
@@ -222,7 +230,12 @@ def main() -> None:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, B={B}, N={N}, T={batch.horizon}, "
           f"{results['num_neighbors']} neighbour slots ({results['neighbors_present']:.0%} present), "
           f"{results['num_lanes']} lanes x {results['lane_points']} points, feedback={model.feedback}, {args.repeats} timed runs")
+    return results
 
+
+def time_training(model: Trajectron, batch, repeats: int) -> dict:
+    """Samples/s of one optimiser step of the model alone (loss, backward, value clip 1.0, Adam)."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     model.train()
     step = [0]
 
@@ -234,24 +247,42 @@ def main() -> None:
         optimizer.step()
         step[0] += 1
 
-    t = median_seconds(train_step, args.repeats)
-    results["train_samples_per_s"] = round(B / t, 1)
+    B = len(batch)
+    t = median_seconds(train_step, repeats)
     print(f"training (model alone): {B / t:9.1f} samples/s ({1000 * t:.1f} ms per batch)")
+    return {"train_samples_per_s": round(B / t, 1)}
 
+
+def time_inference(model: Trajectron, batch, num_samples: int, repeats: int) -> dict:
+    """Agents/s of ``sample`` in every mode (with and without ``gmm_mode``) and of ``log_prob``."""
+    B, results = len(batch), {}
     model.eval()
     with torch.inference_mode():
         for mode in SAMPLE_MODES:
             for gmm in (False, True):
-                t = median_seconds(lambda: model.sample(batch, N, mode=mode, gmm_mode=gmm), args.repeats)
+                t = median_seconds(lambda: model.sample(batch, num_samples, mode=mode, gmm_mode=gmm), repeats)
                 key = f"infer_{mode}{'_gmm' if gmm else ''}_agents_per_s"
                 results[key] = round(B / t, 1)
                 print(f"sample mode={mode:<11} gmm_mode={gmm!s:<5}: {B / t:9.1f} agents/s ({1000 * t:.1f} ms)")
-        t = median_seconds(lambda: model.log_prob(batch, batch.fut), args.repeats)
+        t = median_seconds(lambda: model.log_prob(batch, batch.fut), repeats)
         results["log_prob_agents_per_s"] = round(B / t, 1)
         print(f"log_prob: {B / t:9.1f} agents/s ({1000 * t:.1f} ms)")
-    infer = [v for k, v in results.items() if k.startswith("infer_")]
-    results["infer_min_agents_per_s"] = min(infer)
+    results["infer_min_agents_per_s"] = min(v for k, v in results.items() if k.startswith("infer_"))
+    return results
 
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(args.threads)
+    if args.e2e_only:
+        print(json.dumps(end_to_end_only(args)))
+        return
+    torch.manual_seed(0)
+    batch = synthetic_batch(args)
+    model = Trajectron(**predictor_kwargs(args.feedback))
+    results = describe(args, batch, model)
+    results.update(time_training(model, batch, args.repeats))
+    results.update(time_inference(model, batch, args.num_samples, args.repeats))
     if args.baseline:
         results.update(baseline_comparison(args.baseline, args.rounds, args.e2e_steps, args.e2e_warmup, args.data, args.feedback, args.threads))
     if args.e2e_steps > 0:
