@@ -97,25 +97,12 @@ def real_batch(B: int):
     return ds.__getitems__(np.linspace(0, len(ds) - 1, B).astype(int))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--batch", type=int, default=256)
-    ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    B, N, M = args.batch, 20, 16
-    batch = make_synthetic_batch(B, num_neighbors=M, horizon=8, seed=0)
-    model = RHPredictor()
-    model.eval()
-    result: dict = {"threads": torch.get_num_threads(), "batch": B, "horizon": batch.horizon, "neighbours": M}
-
-    # ------------------------------------------------------------------ 1. STL
+def stl_comparison(model: RHPredictor, batch, repeats: int) -> dict:
+    """Part 1: four ``Always`` rules on the RH predictor's branch signals, ours (robustness and
+    full trace) against stlcgpp's vmapped formulas: times, speed-ups and the largest difference."""
     with torch.no_grad():
         signals = predicate_signals(model, batch)
-    K = signals["clearance"].shape[1]
+    B, K = signals["clearance"].shape[:2]
     thresholds = {"clearance": 0.0, "lateral": 1.0, "heading_error": 0.3, "speed_over": 0.0}
     ours = [
         stl.Always(stl.GreaterThan("clearance", thresholds["clearance"])),
@@ -151,9 +138,12 @@ def main() -> None:
         t_ours = median_time(run_ours, 51)
         t_trace = median_time(run_ours_trace, 21)
         run_theirs()  # warm-up (the vmap trace) outside the timing
-        theirs_runs = timings(run_theirs, args.repeats)[0]
+        theirs_runs = timings(run_theirs, repeats)[0]
         t_theirs = statistics.median(theirs_runs)
-    result.update({
+    print(f"STL, 4 Always rules on {B} x {K} x {batch.horizon}: ours {1e3 * t_ours:.2f} ms "
+          f"(full trace {1e3 * t_trace:.2f} ms), stlcgpp vmapped {1e3 * t_theirs:.1f} ms -> "
+          f"{t_theirs / t_ours:.0f}x; max |diff| {max_diff:.2e}")
+    return {
         "stl_branches": K,
         "stl_ours_ms": 1e3 * t_ours,
         "stl_ours_trace_ms": 1e3 * t_trace,
@@ -162,18 +152,22 @@ def main() -> None:
         "stl_speedup": t_theirs / t_ours,
         "stl_speedup_trace": t_theirs / t_trace,
         "stl_max_abs_diff": max_diff,
-    })
-    print(f"STL, 4 Always rules on {B} x {K} x {batch.horizon}: ours {1e3 * t_ours:.2f} ms "
-          f"(full trace {1e3 * t_trace:.2f} ms), stlcgpp vmapped {1e3 * t_theirs:.1f} ms -> "
-          f"{t_theirs / t_ours:.0f}x; max |diff| {max_diff:.2e}")
+    }
 
-    # ------------------------------------------------------------------ 2. the RH predictor
+
+def rh_synthetic(model: RHPredictor, batch, num_samples: int, repeats: int) -> dict:
+    """Part 2: the RH predictor on the synthetic batch, against evaluating every candidate."""
+    B, M = len(batch), batch.neigh_mask.shape[1]
     with torch.no_grad():
         dist = model.branch_distribution(batch)
-    fast, slow = rh_timings(model, batch, N, args.repeats)
+    fast, slow = rh_timings(model, batch, num_samples, repeats)
     t_pred, t_best = statistics.median(fast[0]), min(fast[0])
     t_slow = statistics.median(slow[0])
-    result.update({
+    print(f"RH predictor, B={B}, K={dist.valid.shape[1]}, N={num_samples}, {M} neighbours, "
+          f"{torch.get_num_threads()} threads: median {1e3 * t_pred:.1f} ms per batch = {B / t_pred:.0f} agents/s "
+          f"(best {B / t_best:.0f} agents/s; {1e3 * fast[1]:.0f} ms CPU per batch); every candidate evaluated: "
+          f"{B / t_slow:.0f} agents/s -> {t_slow / t_pred:.2f}x")
+    return {
         "rh_batch_ms": 1e3 * t_pred,
         "rh_batch_ms_best": 1e3 * t_best,
         "rh_cpu_ms_per_batch": 1e3 * fast[1],
@@ -185,31 +179,48 @@ def main() -> None:
         "rh_speedup_vs_every_candidate": t_slow / t_pred,
         "rh_num_branches": dist.valid.shape[1],
         "rh_valid_fraction": dist.valid.float().mean().item(),
-        "rh_num_samples": N,
-    })
-    print(f"RH predictor, B={B}, K={dist.valid.shape[1]}, N={N}, {M} neighbours, "
-          f"{torch.get_num_threads()} threads: median {1e3 * t_pred:.1f} ms per batch = {B / t_pred:.0f} agents/s "
-          f"(best {B / t_best:.0f} agents/s; {1e3 * fast[1]:.0f} ms CPU per batch); every candidate evaluated: "
-          f"{B / t_slow:.0f} agents/s -> {t_slow / t_pred:.2f}x")
+        "rh_num_samples": num_samples,
+    }
 
-    # ------------------------------------------------------------------ 3. real validation samples
+
+def rh_real(model: RHPredictor, B: int, num_samples: int, repeats: int) -> dict:
+    """Part 3: the RH predictor on ``B`` real validation samples."""
+    real = real_batch(B)
+    with torch.no_grad():
+        dist = model.branch_distribution(real)
+    fast, slow = rh_timings(model, real, num_samples, repeats)
+    t_real, t_real_slow = statistics.median(fast[0]), statistics.median(slow[0])
+    print(f"RH predictor on {B} real validation samples ({real.lanes.shape[1]} lanes, {real.neigh_mask.shape[1]} "
+          f"neighbour slots): median {B / t_real:.0f} agents/s; every candidate evaluated: {B / t_real_slow:.0f} "
+          f"agents/s -> {t_real_slow / t_real:.2f}x")
+    return {
+        "rh_real_agents_per_s": B / t_real,
+        "rh_real_agents_per_s_runs": [round(B / t) for t in fast[0]],
+        "rh_real_every_candidate_agents_per_s": B / t_real_slow,
+        "rh_real_speedup_vs_every_candidate": t_real_slow / t_real,
+        "rh_real_lanes": real.lanes.shape[1],
+        "rh_real_valid_fraction": dist.valid.float().mean().item(),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    B, N, M = args.batch, 20, 16
+    batch = make_synthetic_batch(B, num_neighbors=M, horizon=8, seed=0)
+    model = RHPredictor()
+    model.eval()
+    result: dict = {"threads": torch.get_num_threads(), "batch": B, "horizon": batch.horizon, "neighbours": M}
+    result.update(stl_comparison(model, batch, args.repeats))
+    result.update(rh_synthetic(model, batch, N, args.repeats))
     if not args.no_real:
-        real = real_batch(B)
-        with torch.no_grad():
-            dist = model.branch_distribution(real)
-        fast, slow = rh_timings(model, real, N, args.repeats)
-        t_real, t_real_slow = statistics.median(fast[0]), statistics.median(slow[0])
-        result.update({
-            "rh_real_agents_per_s": B / t_real,
-            "rh_real_agents_per_s_runs": [round(B / t) for t in fast[0]],
-            "rh_real_every_candidate_agents_per_s": B / t_real_slow,
-            "rh_real_speedup_vs_every_candidate": t_real_slow / t_real,
-            "rh_real_lanes": real.lanes.shape[1],
-            "rh_real_valid_fraction": dist.valid.float().mean().item(),
-        })
-        print(f"RH predictor on {B} real validation samples ({real.lanes.shape[1]} lanes, {real.neigh_mask.shape[1]} "
-              f"neighbour slots): median {B / t_real:.0f} agents/s; every candidate evaluated: {B / t_real_slow:.0f} "
-              f"agents/s -> {t_real_slow / t_real:.2f}x")
+        result.update(rh_real(model, B, N, args.repeats))
     print(json.dumps(result))
 
 
