@@ -169,6 +169,63 @@ def expected_min_error(probs: Tensor, errors: Tensor, num_samples: int) -> Tenso
     return (weight * torch.where(weight > 0, e_sorted, torch.zeros_like(e_sorted))).sum(-1)
 
 
+def _branch_targets(model: RHPredictor, batch: AgentBatch):
+    """The plan of ``batch`` and what the fit scores it against: ``(route, tree, signals,
+    usable, target, has_future, ade, rule_mask)``: the usable branches, the closest usable
+    branch to the ground truth (and whether the agent has a future), every branch's ADE (0 where
+    unusable), the rules that apply (lane rules not on lane-free agents)."""
+    with torch.no_grad():
+        route, tree, signals = model.plan(batch)
+    usable = model.usable_branches(tree)
+    target, has_future = closest_branch(tree.positions, usable, batch)
+    with torch.no_grad():
+        ade = branch_ade(tree.positions, batch)
+        ade = torch.where(usable, ade, torch.zeros_like(ade))
+    rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
+    return route, tree, signals, usable, target, has_future, ade, rule_mask
+
+
+def _branch_importance(model: RHPredictor, batch: AgentBatch, route, tree, prior: bool):
+    """``(importance_of, prior_params)``: a function giving every branch's importance (the
+    fitted branch prior's, from ``prior_params``, its stage weights, acceleration interactions
+    and bias, trainable when ``prior``; else the tree's normalised importance) and those
+    parameters (empty without a branch prior)."""
+    bp = model.branch_prior
+    if bp is None:
+        importance_unit = model.tree.normalised_importance(tree.importance)
+        return (lambda: importance_unit), []
+    H = route.num_hypotheses if route is not None else 0
+    cand_feats = model.tree.candidate_features(H, device=tree.candidate.device)
+    agent = bp.agent_features(batch, route)
+    prior_params = [bp.stage_weights.detach().clone().requires_grad_(prior),
+                    bp.accel_interactions.detach().clone().requires_grad_(prior),
+                    bp.bias.detach().clone().requires_grad_(prior)]
+    return (lambda: torch.sigmoid(prior_logit(cand_feats, tree.candidate, agent, *prior_params))), prior_params
+
+
+def _raw_robustness(model: RHPredictor, signals) -> Tensor:
+    """Every rule's raw robustness ``[B, K, n]`` of the branches, capped at its saturation."""
+    with torch.no_grad():
+        raw = torch.stack([r.raw_robustness(signals, model.stl_approx, model.stl_temperature)
+                           for r in model.hierarchy.rules], -1)  # [B, K, n]
+        sat = torch.tensor([math.inf if r.saturation is None else r.saturation for r in model.hierarchy.rules])
+        return torch.minimum(raw, sat.to(raw))
+
+
+def _write_back(model: RHPredictor, log_zeta: Tensor, weight: Tensor, log_scales: Tensor, prior_params: list[Tensor]) -> None:
+    """The fitted values into ``model`` (the branch prior's only where ``prior_params`` were fitted)."""
+    with torch.no_grad():
+        model.log_zeta.copy_(log_zeta)
+        model.importance_weight.copy_(weight)
+        for r, ls in zip(model.hierarchy.rules, log_scales):
+            r.log_scale.copy_(ls)
+        if prior_params:
+            bp = model.branch_prior
+            bp.stage_weights.copy_(prior_params[0])
+            bp.accel_interactions.copy_(prior_params[1])
+            bp.bias.copy_(prior_params[2])
+
+
 def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, scales: bool = False,
               prior: bool = False, objective: str = "nll", beta: float = 3.0, num_samples: int = 20,
               max_iter: int = 100) -> dict[str, float]:
@@ -186,30 +243,8 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         raise ValueError(f"calibrate: objective must be 'nll' or 'metrics', got {objective!r}")
     if prior and model.branch_prior is None:
         raise ValueError("calibrate(prior=True) needs a model with a fitted branch prior (branch_prior='fitted')")
-    with torch.no_grad():
-        route, tree, signals = model.plan(batch)
-    usable = model.usable_branches(tree)
-    target, has_future = closest_branch(tree.positions, usable, batch)
-    with torch.no_grad():
-        ade = branch_ade(tree.positions, batch)
-        ade = torch.where(usable, ade, torch.zeros_like(ade))
-    rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
-    bp = model.branch_prior
-    if bp is not None:
-        H = route.num_hypotheses if route is not None else 0
-        cand_feats = model.tree.candidate_features(H, device=tree.candidate.device)
-        agent = bp.agent_features(batch, route)
-        prior_params = [bp.stage_weights.detach().clone().requires_grad_(prior),
-                        bp.accel_interactions.detach().clone().requires_grad_(prior),
-                        bp.bias.detach().clone().requires_grad_(prior)]
-    else:
-        importance_unit = model.tree.normalised_importance(tree.importance)
-        prior_params = []
-
-    def importance_of() -> Tensor:
-        if bp is None:
-            return importance_unit
-        return torch.sigmoid(prior_logit(cand_feats, tree.candidate, agent, *prior_params))
+    route, tree, signals, usable, target, has_future, ade, rule_mask = _branch_targets(model, batch)
+    importance_of, prior_params = _branch_importance(model, batch, route, tree, prior)
 
     # the bounded values (BOUNDS) are fitted through unbounded leaves; the others stay as they are
     zeta_fit = _Bounded(model.log_zeta, BOUNDS["log_zeta"], True)
@@ -226,11 +261,7 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
             return torch.stack([f() for f in scale_fits])
         return torch.stack([r.log_scale.detach() for r in model.hierarchy.rules])
 
-    with torch.no_grad():
-        raw = torch.stack([r.raw_robustness(signals, model.stl_approx, model.stl_temperature)
-                           for r in model.hierarchy.rules], -1)  # [B, K, n]
-        sat = torch.tensor([math.inf if r.saturation is None else r.saturation for r in model.hierarchy.rules])
-        raw = torch.minimum(raw, sat.to(raw))
+    raw = _raw_robustness(model, signals)
 
     def loss() -> Tensor:
         rho = torch.tanh(log_scales().exp() * raw)
@@ -248,14 +279,7 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         before = float(loss())
     counts = _minimise(params, loss, max_iter)
     with torch.no_grad():
-        model.log_zeta.copy_(zeta_fit())
-        model.importance_weight.copy_(weight())
-        for r, ls in zip(model.hierarchy.rules, log_scales()):
-            r.log_scale.copy_(ls)
-        if prior:
-            bp.stage_weights.copy_(prior_params[0])
-            bp.accel_interactions.copy_(prior_params[1])
-            bp.bias.copy_(prior_params[2])
+        _write_back(model, zeta_fit(), weight(), log_scales(), prior_params if prior else [])
         after = float(loss())
     out = {"temperature": float(model.zeta.detach()), "importance_weight": float(weight().detach()),
            "objective": objective, "loss_before": before, "loss_after": after, **counts}
@@ -263,7 +287,7 @@ def calibrate(model: RHPredictor, batch: AgentBatch, importance: bool = False, s
         out.update(beta=float(beta), num_samples=int(num_samples))
     out.update({f"scale_{r.name}": float(r.scale.detach()) for r in model.hierarchy.rules})
     if prior:
-        out["branch_prior"] = bp.weights(ndigits=5)
+        out["branch_prior"] = model.branch_prior.weights(ndigits=5)
     return out
 
 

@@ -15,7 +15,6 @@ MAX_LINES = 80
 # Functions that are still longer than MAX_LINES, with their length when this test was
 # written. This list may only shrink: split a function, then remove it here; never add one.
 ALLOWED_LONG = {
-    "models/rh_calibration.py::calibrate": 96,
     "models/rh_predictor.py::RHPredictor.__init__": 97,
     "models/spline_tree.py::SplineTree._duplicates": 104,
     "mpf_train/module.py::MPFModule.__init__": 94,
