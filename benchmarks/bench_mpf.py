@@ -202,10 +202,12 @@ def bench_evaluate_loop(dm, learned: Trajectron, rh: RHPredictor, device: torch.
     """5. The end-to-end evaluation loop (data assembly + MPF + metrics + per-scene table) over
     6 validation batches after one untimed batch: agent-steps per second."""
     from mpf_train.module import MPFModule
+    from mpf_train.module_config import MPFSamplingConfig
     from models.constant_velocity import ConstantVelocity
 
     module = MPFModule(learned=learned, rh=rh, cv=ConstantVelocity(), fuser=Fuser(num_predictors=2), num_samples=20,
-                       sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch).to(device).eval()
+                       sampling=MPFSamplingConfig(sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch)
+                       ).to(device).eval()
     loader = dm.episode_dataloader("val")
     n_batches = 6
     with torch.no_grad():
@@ -229,13 +231,15 @@ def bench_finetune(dm, device: torch.device, repeats: int, max_batch) -> dict:
 
     from mpf_train.data.datamodule import EpisodeDataset, episode_windows
     from mpf_train.module import MPFModule
+    from mpf_train.module_config import MPFFinetuneConfig, MPFSamplingConfig
 
     split = dm.split("train")
     windows = EpisodeDataset(split, dm.sample_params, rows=episode_windows(split["episodes"], 8))
     pick = np.linspace(0, len(windows) - 1, 32).astype(int)
     wb = windows.__getitems__(pick).to(device)
     tuned = MPFModule(learned=Trajectron(), rh=RHPredictor(), fuser=Fuser(num_predictors=2), num_samples=20,
-                      sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch, train_mode="fused",
+                      sampling=MPFSamplingConfig(sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=max_batch),
+                      finetune=MPFFinetuneConfig(train_mode="fused"),
                       optimizer=functools.partial(torch.optim.Adam, lr=3e-4)).to(device).train()
     opt = tuned.configure_optimizers()
     opt = opt["optimizer"] if isinstance(opt, dict) else opt

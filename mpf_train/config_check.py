@@ -27,11 +27,11 @@ CHECKS: list[tuple[str, Callable[[Any], bool], str]] = [
     ("model.fuser.gamma", lambda v: _number(v) and 0 <= v < 1, "a number in [0, 1)"),
     ("model.fuser.performance_metric.scale", lambda v: _number(v) and v > 0, "a number > 0"),
     ("model.num_samples", lambda v: _int(v) and v >= 1, "an integer >= 1 (N)"),
-    ("model.max_batch", lambda v: v is None or (_int(v) and v >= 1), "an integer >= 1 or null"),
+    ("model.sampling.max_batch", lambda v: v is None or (_int(v) and v >= 1), "an integer >= 1 or null"),
     ("model.rh.temperature", lambda v: _number(v) and v > 0, "a number > 0 (zeta)"),
     ("model.rh.hierarchy.base", lambda v: _number(v) and v > 2, "a number > 2 (a, so the reward keeps the rank order)"),
     ("model.rh.density_sigma", lambda v: _number(v) and v > 0, "a number > 0 (m)"),
-    ("model.elbo_weight", lambda v: _number(v) and v >= 0, "a number >= 0"),
+    ("model.finetune.elbo_weight", lambda v: _number(v) and v >= 0, "a number >= 0"),
     ("data.batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
     ("data.eval_batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
     ("data.episodes_per_batch", lambda v: _int(v) and v >= 1, "an integer >= 1"),
@@ -51,7 +51,7 @@ def check_config(cfg: DictConfig) -> None:
     """Raise ``ValueError`` naming the first key whose value is out of range (see ``CHECKS``),
     when the data's time step ``data.source.dt`` is not a whole multiple of the simulation
     step ``data.source.step_length``, and when a task that trains with
-    ``model.train_mode=fused`` has no episode windows (``data.train_windows`` < 1 or null)."""
+    ``model.finetune.train_mode=fused`` has no episode windows (``data.train_windows`` < 1 or null)."""
     for key, ok, what in CHECKS:
         value = OmegaConf.select(cfg, key, default=_MISSING)
         if value is _MISSING:
@@ -64,14 +64,14 @@ def check_config(cfg: DictConfig) -> None:
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ValueError(f"config: data.source.dt = {dt!r} must be a whole multiple of data.source.step_length = {step!r} "
                              "(samples are taken every dt from a simulation advancing step_length at a time)")
-    for key in ("ckpt_path", "model.learned_init", "before_ckpt", "after_ckpt"):
+    for key in ("ckpt_path", "model.finetune.learned_init", "before_ckpt", "after_ckpt"):
         value = OmegaConf.select(cfg, key, default=None)
         if value not in (None, "", "???") and not Path(str(value)).is_file():
             raise ValueError(f"config: {key} = {value!r} is not a file")
     trains = cfg.get("task") in TRAINING_TASKS and cfg.get("train", True)
     windows = OmegaConf.select(cfg, "data.train_windows", default=None)
-    if trains and OmegaConf.select(cfg, "model.train_mode", default=None) == "fused" and not (_int(windows) and windows >= 1):
-        raise ValueError(f"config: data.train_windows = {windows!r} must be an integer >= 1 with model.train_mode=fused: "
+    if trains and OmegaConf.select(cfg, "model.finetune.train_mode", default=None) == "fused" and not (_int(windows) and windows >= 1):
+        raise ValueError(f"config: data.train_windows = {windows!r} must be an integer >= 1 with model.finetune.train_mode=fused: "
                          "the fused loss trains on episode windows of that many steps (0 / null trains on sample batches, "
                          "which it cannot use); experiment=finetune_fuser sets 8")
     split = OmegaConf.select(cfg, "eval_split")

@@ -26,7 +26,7 @@ Two parts, because the tree holds two kinds of nodes:
    their keys are known (:data:`NESTED`: ``data.store`` against ``StoreParams``, ``data.sample``
    against ``SampleParams``, ``model.rh.hierarchy`` against ``RuleHierarchy`` and each of its
    rules against that rule's class); the other plain mappings (e.g. ``data.source.splits``,
-   ``model.sample_kwargs``) have free keys and are not checked. The ``hydra`` node is Hydra's
+   ``model.sampling.sample_kwargs``) have free keys and are not checked. The ``hydra`` node is Hydra's
    (its own schema and its plugins' validate it). :func:`validate_config` checks the keys of
    part 1 against the dataclasses as well (a key added with ``+key=...`` on the command line).
 

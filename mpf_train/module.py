@@ -38,6 +38,10 @@ from models.batch import AgentBatch, EpisodeBatch, Prediction
 from models.fusion import MPF, Fuser, compact_episodes, sync_clock
 from mpf_train.data.datamodule import global_batch_index
 from mpf_train.metrics import ADE, FDE, MinADE, MinFDE, SCENE_METRICS, displacement_errors
+from mpf_train.module_config import (
+    MOVED_KEYS, MPFEvaluationConfig, MPFFinetuneConfig, MPFSamplingConfig, MPFTrainingConfig, as_group, flat_settings,
+    groups_from_flat,
+)
 from mpf_train.plots import plot_predictions
 
 METRICS = {"ADE": ADE, "FDE": FDE, "minADE": MinADE, "minFDE": MinFDE}
@@ -52,42 +56,33 @@ def _metric_dict() -> nn.ModuleDict:
 class MPFModule(L.LightningModule):
     """The learned, RH and constant-velocity predictors and the fuser (see the module doc).
 
-    Args:
+    Args (the parts):
         learned, rh, cv: the predictors (``None`` leaves one out; evaluation without a learned
             predictor needs no checkpoint).
         fuser: the :class:`models.fusion.Fuser`, or a factory ``num_predictors -> Fuser`` (the
             hydra config is a ``_partial_``); MPF fuses the predictors named in ``fused`` (at
             least two, in the order of the fuser's belief; default: learned and RH).
         num_samples: N, per predictor and for the fused prediction.
-        sample_kwargs: extra ``sample`` arguments per predictor (``{"learned": {"mode": "z_sample"}}``).
-        non_iid: MPF's handling of not-i.i.d. samples (``"resample"`` or ``"error"``).
-        train_predictor: the predictor ``train_learned`` trains with its own ``loss``; every
-            other parameter is frozen in this mode.
         optimizer / scheduler: hydra ``_partial_`` factories (params -> Optimizer, optimizer ->
             LRScheduler stepped after every optimiser step).
-        grad_clip_value: gradients clipped by value unless the Trainer sets its own clipping.
-        eval_seed: evaluation samples come from generators seeded by ``(eval_seed, global batch
-            index)`` (:func:`mpf_train.data.datamodule.global_batch_index`: the batch's place in
-            the split, whatever the number of processes), so a checkpoint's metrics depend
-            neither on what ran before nor on the world size (``None``: the global RNG).
-        static_mixture: also evaluate the fused samples with the belief held at ``b0``.
-        num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
-        max_batch: MPF calls its predictors on at most this many samples at a time.
-        train_mode: ``"learned"`` (the learned predictor's own loss on sample batches) or
-            ``"fused"`` (the fused likelihood on episode windows, see the module doc).
-        learned_init: a checkpoint whose learned-predictor weights initialise this module (weights
-            only, not a trainer state; a mismatched architecture is an error); the learned
-            model's annealing schedules continue from the checkpoint's step.
-        elbo_weight: weight of the learned predictor's own loss in the fused mode (0: none; its
-            posterior network ``q(z|x, y)`` is then frozen, as nothing else reaches it).
-        train_groups: what the fused mode trains: any of ``learned``, ``rh``, ``fuser``; the
-            others keep their values bit for bit.
-        scalar_lr: learning rate of the RH and fuser parameters (a few scalars each; ``None``:
-            the optimiser's own).
-        evidence_gradient: let the fused loss's gradient reach the predictions that the
-            performance metric scores (see :class:`models.fusion.MPF`; off by default: a
-            predictor could then lower the loss by degrading its own one-step predictions).
+
+    Args (the settings, in groups of :mod:`mpf_train.module_config`, each a dataclass, a
+    mapping of its fields or ``None`` for its defaults; every field documented there):
+        sampling: :class:`MPFSamplingConfig` (``sample_kwargs``, ``non_iid``, ``max_batch``).
+        training: :class:`MPFTrainingConfig` (``train_predictor``, ``grad_clip_value``).
+        evaluation: :class:`MPFEvaluationConfig` (``eval_seed``, ``static_mixture``,
+            ``num_plot_scenes``).
+        finetune: :class:`MPFFinetuneConfig` (``train_mode``, ``learned_init``, ``elbo_weight``,
+            ``train_groups``, ``scalar_lr``, ``evidence_gradient``).
+
+    ``self.hparams`` (and so a checkpoint's ``hyper_parameters``) holds ``fused``,
+    ``num_samples`` and every group's fields flat, under the names they had as arguments
+    before the groups (``hparams.eval_seed``, ``hparams["train_mode"]``); :meth:`from_flat`
+    builds the module from those names.
     """
+
+    #: the former top-level arguments (and ``model.`` keys) -> their group (the config check names it)
+    MOVED_KEYS = MOVED_KEYS
 
     def __init__(
         self,
@@ -97,82 +92,36 @@ class MPFModule(L.LightningModule):
         fuser: Fuser | Callable[..., Fuser] | None = None,
         fused: Sequence[str] | None = None,
         num_samples: int = 20,
-        sample_kwargs: Mapping[str, Mapping] | None = None,
-        non_iid: str = "resample",
-        train_predictor: str | None = "learned",
         optimizer: Callable[..., torch.optim.Optimizer] | None = None,
         scheduler: Callable[..., Any] | None = None,
-        grad_clip_value: float | None = 1.0,
-        eval_seed: int | None = 0,
-        static_mixture: bool = True,
-        num_plot_scenes: int = 4,
-        max_batch: int | None = 256,
-        train_mode: str = "learned",
-        learned_init: str | None = None,
-        elbo_weight: float = 0.1,
-        train_groups: Sequence[str] = ("learned", "rh", "fuser"),
-        scalar_lr: float | None = 0.01,
-        evidence_gradient: bool = False,
+        sampling: MPFSamplingConfig | Mapping | None = None,
+        training: MPFTrainingConfig | Mapping | None = None,
+        evaluation: MPFEvaluationConfig | Mapping | None = None,
+        finetune: MPFFinetuneConfig | Mapping | None = None,
     ):
         super().__init__()
-        # modules and the optimiser / scheduler partials stay out of the checkpoint's hparams: they
-        # live in the hydra config, and pickled callables would make `last.ckpt` unloadable with
-        # torch.load(weights_only=True)
-        self.save_hyperparameters(ignore=["learned", "rh", "cv", "fuser", "optimizer", "scheduler"])
+        self.sampling_config, self.training_config = as_group(sampling, "sampling"), as_group(training, "training")
+        self.evaluation_config, self.finetune_config = as_group(evaluation, "evaluation"), as_group(finetune, "finetune")
+        # the settings flat, as before the groups; modules and the optimiser / scheduler partials stay
+        # out of the checkpoint's hparams: they live in the hydra config, and pickled callables would
+        # make `last.ckpt` unloadable with torch.load(weights_only=True)
+        flat = {"fused": fused, "num_samples": num_samples,
+                **flat_settings(sampling=self.sampling_config, training=self.training_config,
+                                evaluation=self.evaluation_config, finetune=self.finetune_config)}
         for key in ("fused", "sample_kwargs"):  # plain containers: checkpoints load with weights_only=True
-            if self.hparams.get(key) is not None:
-                self.hparams[key] = _plain(self.hparams[key])
+            if flat[key] is not None:
+                flat[key] = _plain(flat[key])
+        self.save_hyperparameters(flat)
         available = {n: p for n, p in zip(PREDICTOR_NAMES, (learned, rh, cv)) if p is not None}
-        if not available:
-            raise ValueError("MPFModule needs at least one predictor (learned, rh or cv)")
-        if fused is None:
-            fused = [n for n in ("learned", "rh") if n in available]
-        fused = list(fused)
-        if unknown := [n for n in fused if n not in available]:
-            raise ValueError(f"model.fused names predictors that are not configured: {unknown} (have {sorted(available)})")
-        kwargs = {k: dict(v) for k, v in (sample_kwargs or {}).items() if k in available}
-        self.mpf: MPF | None = None
-        if len(fused) >= 2:
-            if fuser is None:
-                fuser = Fuser(num_predictors=len(fused))
-            elif not isinstance(fuser, Fuser):  # a factory (hydra _partial_): the fuser is sized here
-                fuser = fuser(num_predictors=len(fused))
-            self.mpf = MPF({n: available[n] for n in fused}, fuser, num_samples,
-                           {k: v for k, v in kwargs.items() if k in fused}, non_iid, max_batch, evidence_gradient)
-        elif len(fused) == 1:
-            raise ValueError(f"model.fused needs at least two predictors, got {fused}")
-        self.others = nn.ModuleDict({n: p for n, p in available.items() if n not in fused})
-        self.predictor_names = [n for n in PREDICTOR_NAMES if n in available]
-        self.sample_kwargs = kwargs
-        if train_predictor is not None and train_predictor not in available:
-            train_predictor = None
-        self.train_predictor = train_predictor
-        if train_mode not in ("learned", "fused"):
-            raise ValueError(f"model.train_mode must be 'learned' or 'fused', got {train_mode!r}")
-        if unknown_groups := set(train_groups) - {"learned", "rh", "fuser"}:
-            raise ValueError(f"model.train_groups: unknown groups {sorted(unknown_groups)} (choose from learned, rh, fuser)")
-        if train_mode == "fused" and self.mpf is None:
-            raise ValueError("model.train_mode=fused needs MPF: configure at least two predictors in model.fused")
-        self.train_mode = train_mode
+        self._build_fusion(available, fuser, fused)
+        self._set_modes(available)
         self.register_buffer("learned_step_offset", torch.zeros((), dtype=torch.long))
-        if learned_init:
+        if self.finetune_config.learned_init:
             if "learned" not in available:
-                raise ValueError("model.learned_init given, but the module has no learned predictor")
-            info = load_weights(self, learned_init, scope="learned")
+                raise ValueError("model.finetune.learned_init given, but the module has no learned predictor")
+            info = load_weights(self, self.finetune_config.learned_init, scope="learned")
             self.learned_step_offset.fill_(int(info.get("global_step") or 0))
-        self.requires_grad_(False)
-        if train_mode == "learned":
-            if self.trainable:
-                self.predictor(train_predictor).requires_grad_(True)
-        else:
-            for group in train_groups:
-                for p in self.parameter_group(group):
-                    p.requires_grad_(True)
-            if "learned" in train_groups and "learned" in available and elbo_weight == 0:
-                learned_net = self.predictor("learned")
-                for name in ("q_z", "fut_lstm"):  # reached only by the ELBO: frozen, so every trained parameter has a gradient
-                    if hasattr(learned_net, name):
-                        getattr(learned_net, name).requires_grad_(False)
+        self._set_trainable(available)
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.metrics = nn.ModuleDict({
@@ -183,6 +132,72 @@ class MPFModule(L.LightningModule):
         self.last_figures: dict = {}
         self.validated_at_step: int | None = None
         self._reset_evaluation()
+
+    @classmethod
+    def from_flat(cls, **kwargs) -> "MPFModule":
+        """The module of the former top-level arguments (``MPFModule.from_flat(rh=..., cv=...,
+        train_mode="fused", scalar_lr=0.1)``; :data:`MOVED_KEYS` says where each went)."""
+        return cls(**groups_from_flat(**kwargs))
+
+    def _build_fusion(self, available: dict[str, nn.Module], fuser, fused: Sequence[str] | None) -> None:
+        """MPF over the ``fused`` predictors (``self.mpf``; ``None`` when fewer than two are
+        configured and none are named), the others in ``self.others``."""
+        if not available:
+            raise ValueError("MPFModule needs at least one predictor (learned, rh or cv)")
+        if fused is None:
+            fused = [n for n in ("learned", "rh") if n in available]
+        fused = list(fused)
+        if unknown := [n for n in fused if n not in available]:
+            raise ValueError(f"model.fused names predictors that are not configured: {unknown} (have {sorted(available)})")
+        sampling = self.sampling_config
+        kwargs = {k: dict(v) for k, v in (sampling.sample_kwargs or {}).items() if k in available}
+        self.mpf: MPF | None = None
+        if len(fused) >= 2:
+            if fuser is None:
+                fuser = Fuser(num_predictors=len(fused))
+            elif not isinstance(fuser, Fuser):  # a factory (hydra _partial_): the fuser is sized here
+                fuser = fuser(num_predictors=len(fused))
+            self.mpf = MPF({n: available[n] for n in fused}, fuser, self.hparams.num_samples,
+                           {k: v for k, v in kwargs.items() if k in fused}, sampling.non_iid, sampling.max_batch,
+                           self.finetune_config.evidence_gradient)
+        elif len(fused) == 1:
+            raise ValueError(f"model.fused needs at least two predictors, got {fused}")
+        self.others = nn.ModuleDict({n: p for n, p in available.items() if n not in fused})
+        self.predictor_names = [n for n in PREDICTOR_NAMES if n in available]
+        self.sample_kwargs = kwargs
+
+    def _set_modes(self, available: dict[str, nn.Module]) -> None:
+        """``train_predictor`` (``None`` when its slot is empty) and ``train_mode``, checked."""
+        train_predictor = self.training_config.train_predictor
+        if train_predictor is not None and train_predictor not in available:
+            train_predictor = None
+        self.train_predictor = train_predictor
+        ft = self.finetune_config
+        if ft.train_mode not in ("learned", "fused"):
+            raise ValueError(f"model.finetune.train_mode must be 'learned' or 'fused', got {ft.train_mode!r}")
+        if unknown_groups := set(ft.train_groups) - {"learned", "rh", "fuser"}:
+            raise ValueError(f"model.finetune.train_groups: unknown groups {sorted(unknown_groups)} (choose from learned, rh, fuser)")
+        if ft.train_mode == "fused" and self.mpf is None:
+            raise ValueError("model.finetune.train_mode=fused needs MPF: configure at least two predictors in model.fused")
+        self.train_mode = ft.train_mode
+
+    def _set_trainable(self, available: dict[str, nn.Module]) -> None:
+        """``requires_grad`` on what the mode trains: the trained predictor (``learned`` mode) or
+        the ``train_groups`` (``fused`` mode; without the ELBO the learned posterior is frozen)."""
+        ft = self.finetune_config
+        self.requires_grad_(False)
+        if ft.train_mode == "learned":
+            if self.trainable:
+                self.predictor(self.train_predictor).requires_grad_(True)
+            return
+        for group in ft.train_groups:
+            for p in self.parameter_group(group):
+                p.requires_grad_(True)
+        if "learned" in ft.train_groups and "learned" in available and ft.elbo_weight == 0:
+            learned_net = self.predictor("learned")
+            for name in ("q_z", "fut_lstm"):  # reached only by the ELBO: frozen, so every trained parameter has a gradient
+                if hasattr(learned_net, name):
+                    getattr(learned_net, name).requires_grad_(False)
 
     # ------------------------------------------------------------------ structure
     def predictor(self, name: str) -> nn.Module:

@@ -19,7 +19,7 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 
 def _module(metric=None, update: str = "paper", eta: float = 0.5, temperature: float = 0.326) -> MPFModule:
     torch.manual_seed(0)
-    return MPFModule(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(temperature=temperature), cv=ConstantVelocity(),
+    return MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(temperature=temperature), cv=ConstantVelocity(),
                      fuser=Fuser(metric if metric is not None else ExpNegADE(scale=2.0), eta=eta, gamma=0.05, update=update),
                      num_samples=8, train_mode="fused", optimizer=functools.partial(torch.optim.Adam, lr=1e-3))
 

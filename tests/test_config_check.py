@@ -38,9 +38,9 @@ def test_out_of_range_values_are_named_before_any_work(tmp_path, override, key):
     assert not (tmp_path / "data").exists()  # no store built, nothing simulated
 
 
-EDGES = {"model.fuser.eta": 1.0, "model.fuser.gamma": 0.0, "data.source.dt": 0.3, "model.max_batch": None}
+EDGES = {"model.fuser.eta": 1.0, "model.fuser.gamma": 0.0, "data.source.dt": 0.3, "model.sampling.max_batch": None}
 # just past each edge: eta above 1, gamma below 0, dt 3.01 simulation steps of 0.1 s, max_batch below 1
-PAST_EDGES = {"model.fuser.eta": 1.0 + 1e-9, "model.fuser.gamma": -1e-9, "data.source.dt": 0.301, "model.max_batch": 0}
+PAST_EDGES = {"model.fuser.eta": 1.0 + 1e-9, "model.fuser.gamma": -1e-9, "data.source.dt": 0.301, "model.sampling.max_batch": 0}
 
 
 def test_the_defaults_and_edge_values_pass(tmp_path):
@@ -68,7 +68,7 @@ def test_an_unknown_key_fails_to_compose(tmp_path):
         _cfg(tmp_path, ["experiment=evaluate", "model.fuser.etaa=0.3"])
 
 
-@pytest.mark.parametrize("override,key", [("ckpt_path={missing}", "ckpt_path"), ("model.learned_init={missing}", "model.learned_init")])
+@pytest.mark.parametrize("override,key", [("ckpt_path={missing}", "ckpt_path"), ("model.finetune.learned_init={missing}", "model.finetune.learned_init")])
 def test_a_missing_checkpoint_path_is_named_before_any_work(tmp_path, override, key):
     from mpf_train.run import run
 
@@ -120,7 +120,7 @@ def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_p
     a TypeError at the first step after the data was built) or negative is named at start-up."""
     from mpf_train.run import run
 
-    cfg = _cfg(tmp_path, ["experiment=finetune_fuser", *TINY_DATA, "logger=none", "model.learned_init=null",
+    cfg = _cfg(tmp_path, ["experiment=finetune_fuser", *TINY_DATA, "logger=none", "model.finetune.learned_init=null",
                           f"data.train_windows={windows}"])
     with pytest.raises(ValueError, match=r"config: data[.]train_windows = (0|None|-1) must be an integer"):
         run(cfg)
@@ -128,13 +128,13 @@ def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_p
 
 
 def test_train_windows_are_checked_only_where_the_fused_mode_trains(tmp_path):
-    fused = _cfg(tmp_path, ["experiment=finetune_fuser", "model.learned_init=null"])
+    fused = _cfg(tmp_path, ["experiment=finetune_fuser", "model.finetune.learned_init=null"])
     check_config(fused)  # its own 8 windows
     OmegaConf.update(fused, "data.train_windows", 1)
     check_config(fused)
     for override in ("data.train_windows=0", "data.train_windows=null"):
         check_config(_cfg(tmp_path, ["experiment=train_learned", override]))  # sample batches: what train_learned uses
-        check_config(_cfg(tmp_path, ["experiment=evaluate", "model.train_mode=fused", override]))  # nothing trains
-        check_config(_cfg(tmp_path, ["experiment=finetune_fuser", "model.learned_init=null", "train=false", override]))
+        check_config(_cfg(tmp_path, ["experiment=evaluate", "model.finetune.train_mode=fused", override]))  # nothing trains
+        check_config(_cfg(tmp_path, ["experiment=finetune_fuser", "model.finetune.learned_init=null", "train=false", override]))
     with pytest.raises(ValueError, match="config: data.train_windows = -1 must be an integer >= 0 or null"):
         check_config(_cfg(tmp_path, ["experiment=train_learned", "data.train_windows=-1"]))

@@ -90,7 +90,7 @@ def test_fused_fine_tuning_step_on_cuda_matches_the_cpu():
     likelihood: no sampled value enters it), the CUDA loss and gradients are the CPU ones."""
     torch.manual_seed(0)
     p = {"learned": Trajectron(training=TrainingConfig(augment=False)), "rh": RHPredictor()}
-    module = MPFModule(learned=p["learned"], rh=p["rh"], fuser=Fuser(ExactLikelihood(), num_predictors=2), train_mode="fused",
+    module = MPFModule(learned=p["learned"], rh=p["rh"], fuser=Fuser(ExactLikelihood(), num_predictors=2), finetune={"train_mode": "fused"},
                        optimizer=functools.partial(torch.optim.Adam, lr=1e-3)).train()
     module_cpu = copy.deepcopy(module)
     module.to(CUDA)

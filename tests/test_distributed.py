@@ -105,7 +105,7 @@ def test_two_process_training_and_evaluation_match_one_process(tmp_path):
     assert not (tmp_path / "two" / "train_ddp_process_1.log").read_text().count("Table 1")  # rank 1 writes nothing
 
     # fine-tuning through the fuser on 2 processes (episode windows, MPF validation gathered)
-    _train_py(tmp_path, "ft", ["experiment=finetune_fuser", "trainer=ddp_cpu", f"model.learned_init={ckpt}",
+    _train_py(tmp_path, "ft", ["experiment=finetune_fuser", "trainer=ddp_cpu", f"model.finetune.learned_init={ckpt}",
                                "+trainer.limit_train_batches=2", "trainer.val_check_interval=1.0", "data.windows_per_batch=8",
                                "data.limit_eval_episodes=32", "data.episodes_per_batch=8"])
     ft = json.loads((tmp_path / "ft" / "metrics.json").read_text())

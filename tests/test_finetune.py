@@ -31,7 +31,7 @@ def _module(**kw) -> MPFModule:
                 fuser=Fuser(ExpNegADE(scale=2.0), eta=0.5, gamma=0.05), num_samples=8, train_mode="fused",
                 optimizer=functools.partial(torch.optim.Adam, lr=1e-3), scalar_lr=0.05)
     args.update(kw)
-    return MPFModule(**args)
+    return MPFModule.from_flat(**args)
 
 
 @pytest.fixture
@@ -229,7 +229,7 @@ def test_finetune_experiment_then_compare(tmp_path):
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
                               "trainer.val_check_interval=2"]))
     learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    ft = ["experiment=finetune_fuser", *common, f"model.learned_init={learned}", "data.limit_eval_episodes=6", "data.windows_per_batch=4"]
+    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limit_eval_episodes=6", "data.windows_per_batch=4"]
     cfg = _cfg(tmp_path / "b", [*ft, "+trainer.fast_dev_run=1"])
     out = run(cfg)
     m = out["metrics"]
@@ -280,7 +280,7 @@ def test_finetune_fuser_resumed_from_a_mid_run_checkpoint_ends_at_the_uninterrup
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
                               "trainer.val_check_interval=1"]))
     learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    ft = ["experiment=finetune_fuser", *common, f"model.learned_init={learned}", "data.limit_eval_episodes=6",
+    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limit_eval_episodes=6",
           "data.windows_per_batch=4", "trainer.max_steps=4", "trainer.val_check_interval=2",
           "callbacks.model_checkpoint.save_top_k=-1"]  # keep every validation's checkpoint
     whole = run(_cfg(tmp_path / "whole", ft))
@@ -316,6 +316,6 @@ def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
     from hydra.errors import InstantiationException  # hydra wraps what the module's constructor raises
 
     with pytest.raises(InstantiationException, match="does not fit the model: .*size mismatch for decoder"):
-        run(_cfg(tmp_path / "b", ["experiment=finetune_fuser", *common, f"model.learned_init={other}"]))
-    with pytest.raises(ValueError, match="config: model.learned_init = .*missing.ckpt' is not a file"):  # checked at start-up
-        run(_cfg(tmp_path / "c", ["experiment=finetune_fuser", *common, f"model.learned_init={tmp_path / 'missing.ckpt'}"]))
+        run(_cfg(tmp_path / "b", ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={other}"]))
+    with pytest.raises(ValueError, match="config: model.finetune.learned_init = .*missing.ckpt' is not a file"):  # checked at start-up
+        run(_cfg(tmp_path / "c", ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={tmp_path / 'missing.ckpt'}"]))

@@ -17,7 +17,6 @@ MAX_LINES = 80
 ALLOWED_LONG = {
     "models/rh_predictor.py::RHPredictor.__init__": 97,
     "models/spline_tree.py::SplineTree._duplicates": 104,
-    "mpf_train/module.py::MPFModule.__init__": 94,
     "mpf_train/run.py::evaluate": 111,
 }
 

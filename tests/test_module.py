@@ -16,6 +16,7 @@ from models.batch import EpisodeBatch, Prediction
 from models.constant_velocity import ConstantVelocity
 from models.trajectron import Trajectron
 from mpf_train.data.synthetic import make_synthetic_batch
+from models.trajectron_config import MOVED_KEYS
 from mpf_train.module import MPFModule
 from mpf_train.metrics import displacement_errors
 
@@ -37,7 +38,7 @@ def trainer(tmp_path, **kw):
 
 def small_module(**kw):
     torch.manual_seed(0)
-    return MPFModule(
+    return MPFModule.from_flat(
         learned=Trajectron.from_flat(**SMALL),
         cv=ConstantVelocity(),
         fused=[],
@@ -160,7 +161,9 @@ def test_resume_from_last_checkpoint_continues_global_step(tmp_path):
     OmegaConf.set_struct(cfg, False)
     cfg.rh = None
     cfg.fused = []
-    cfg.learned.update(SMALL)
+    for group, field in MOVED_KEYS.items():  # SMALL in the config's groups (model.learned.decoder.hidden)
+        if group in SMALL:
+            OmegaConf.update(cfg.learned, field, SMALL[group])
     cfg.num_samples = 3
     ckpt_dir = tmp_path / "ckpt"
 
@@ -225,7 +228,7 @@ def test_episode_evaluation_counts_every_sample_once_and_matches_the_rollout(tmp
     from models.fusion import Fuser
 
     torch.manual_seed(0)
-    module = MPFModule(learned=Trajectron.from_flat(**SMALL), cv=ConstantVelocity(), fuser=Fuser(eta=1.0), fused=["learned", "cv"],
+    module = MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), cv=ConstantVelocity(), fuser=Fuser(eta=1.0), fused=["learned", "cv"],
                        num_samples=6)
     base = make_synthetic_batch(12, num_neighbors=2, seed=3)
     base.t = torch.arange(4).repeat(3)
@@ -270,7 +273,7 @@ def _good_and_bad_module(sampler: str, num_samples: int = 8) -> MPFModule:
     from models.fusion import ExpNegADE, Fuser
 
     fuser = Fuser(ExpNegADE(1.0), prior=[0.25, 0.75], eta=1.0, gamma=0.02, sampler=sampler)
-    return MPFModule(learned=_Offset([0.0, GOOD]), rh=_Offset([-BAD, 0.0]), fuser=fuser, fused=["learned", "rh"],
+    return MPFModule.from_flat(learned=_Offset([0.0, GOOD]), rh=_Offset([-BAD, 0.0]), fuser=fuser, fused=["learned", "rh"],
                      num_samples=num_samples)
 
 
@@ -367,7 +370,7 @@ def test_updates_with_a_nan_gamma_are_counted_in_the_results(tmp_path, consisten
     from mpf_train.report import evaluation_results
 
     fuser = Fuser(ExpNegADE(1.0), prior=[0.25, 0.75], eta=1.0, gamma=0.02, sampler="rounded")
-    module = MPFModule(learned=_NaNEveryFifthStep([0.0, GOOD]), rh=_Offset([-BAD, 0.0]), fuser=fuser,
+    module = MPFModule.from_flat(learned=_NaNEveryFifthStep([0.0, GOOD]), rh=_Offset([-BAD, 0.0]), fuser=fuser,
                        fused=["learned", "rh"], num_samples=8)
     trainer(tmp_path).test(module, DataLoader(consistent_episodes, batch_size=None))
     table = module.scene_table
@@ -429,7 +432,7 @@ def _fused_module(**kw) -> MPFModule:
     from tests.test_fusion_reference import _ShiftedCV
 
     fuser = Fuser(ExpNegADE(1.5), prior=[0.35, 0.65], eta=0.6, gamma=0.05)
-    return MPFModule(rh=_ShiftedCV(offset=(0.8, -0.4), density_std=0.2, density_std_rate=0.1),
+    return MPFModule.from_flat(rh=_ShiftedCV(offset=(0.8, -0.4), density_std=0.2, density_std_rate=0.1),
                      cv=ConstantVelocity(density_std=0.3, density_std_rate=0.4), fuser=fuser, fused=["rh", "cv"],
                      num_samples=3, train_mode="fused", train_groups=("fuser",), **kw)
 

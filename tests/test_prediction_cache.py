@@ -30,7 +30,7 @@ def episodes(tmp_path_factory):
 
 def _module(fuser: Fuser) -> MPFModule:
     torch.manual_seed(0)
-    return MPFModule(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
+    return MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
                      fused=["learned", "rh"], num_samples=6)
 
 

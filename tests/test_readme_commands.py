@@ -355,8 +355,8 @@ def test_a_renamed_key_group_option_target_or_module_fails(tmp_path):
         page.write_text(text)
         return [p for s in _snippets(page) for p in check_snippet(s, targets)]
 
-    assert not problems("`python train.py experiment=finetune_fuser model.learned_init=<ckpt> model.scalar_lr=0.1`")
-    assert problems("`python train.py experiment=finetune_fuser model.learned_init=<ckpt> model.scalar_lrate=0.1`")
+    assert not problems("`python train.py experiment=finetune_fuser model.finetune.learned_init=<ckpt> model.finetune.scalar_lr=0.1`")
+    assert problems("`python train.py experiment=finetune_fuser model.finetune.learned_init=<ckpt> model.finetune.scalar_lrate=0.1`")
     assert not problems("`model.fuser.performance_metric.scale=4`") and problems("`model.fuser.performance_metric.scal=4`")
     assert not problems("`model.scheduler.T_max=2000`")  # exists with experiment=train_learned's cosine
     assert problems("`python train.py experiment=evaluate model.scheduler.T_max=2000`")  # not with evaluate's

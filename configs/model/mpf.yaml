@@ -19,23 +19,31 @@ _target_: mpf_train.module.MPFModule
 _convert_: all              # plain lists / dicts (checkpoints load with weights_only=True)
 fused: [learned, rh]        # MPF fuses these, in the order of the belief (b0 entries follow it)
 num_samples: 20             # N
-sample_kwargs:
-  learned:
-    mode: z_sample          # one z ~ p(z|x) per trajectory: i.i.d. draws of the process whose linearisation log_prob scores, jointly over the horizon (MPF takes the first N^m); full_dist: per-step mixture (Trajectron++ default)
-non_iid: resample           # samples marked not i.i.d. (mode=per_z) are resampled; or: error
-train_predictor: learned    # trained by experiment=train_learned (its own loss)
-grad_clip_value: 1.0
-eval_seed: 0
-static_mixture: true        # evaluate the fused samples with the belief held at b0 too
-num_plot_scenes: 4
-max_batch: 256              # MPF calls each predictor on at most this many samples at a time (faster on CPU)
-# fine-tuning (experiment=finetune_fuser sets train_mode: fused and learned_init)
-train_mode: learned         # learned: the learned predictor's own loss | fused: the fused likelihood on episode windows
-learned_init: null          # checkpoint whose learned weights initialise the module (weights only)
-elbo_weight: 0.1            # fused mode: weight of the learned predictor's own loss
-train_groups: [learned, rh, fuser]
-scalar_lr: 0.01             # fused mode: learning rate of the RH and fuser scalars
-evidence_gradient: false    # fused mode: gradients into the predictions the performance metric scores (see docs/fuser.md)
+# the settings, in groups (mpf_train/module_config.py: every field's meaning there)
+sampling:
+  _target_: mpf_train.module_config.MPFSamplingConfig
+  sample_kwargs:
+    learned:
+      mode: z_sample        # one z ~ p(z|x) per trajectory: i.i.d. draws of the process whose linearisation log_prob scores, jointly over the horizon (MPF takes the first N^m); full_dist: per-step mixture (Trajectron++ default)
+  non_iid: resample         # samples marked not i.i.d. (mode=per_z) are resampled; or: error
+  max_batch: 256            # MPF calls each predictor on at most this many samples at a time (faster on CPU)
+training:
+  _target_: mpf_train.module_config.MPFTrainingConfig
+  train_predictor: learned  # trained by experiment=train_learned (its own loss)
+  grad_clip_value: 1.0
+evaluation:
+  _target_: mpf_train.module_config.MPFEvaluationConfig
+  eval_seed: 0
+  static_mixture: true      # evaluate the fused samples with the belief held at b0 too
+  num_plot_scenes: 4
+finetune:                   # experiment=finetune_fuser sets train_mode: fused and learned_init
+  _target_: mpf_train.module_config.MPFFinetuneConfig
+  train_mode: learned       # learned: the learned predictor's own loss | fused: the fused likelihood on episode windows
+  learned_init: null        # checkpoint whose learned weights initialise the module (weights only)
+  elbo_weight: 0.1          # fused mode: weight of the learned predictor's own loss
+  train_groups: [learned, rh, fuser]
+  scalar_lr: 0.01           # fused mode: learning rate of the RH and fuser scalars
+  evidence_gradient: false  # fused mode: gradients into the predictions the performance metric scores (see docs/fuser.md)
 
 optimizer:
   _target_: torch.optim.Adam

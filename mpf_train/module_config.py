@@ -1,0 +1,174 @@
+"""The settings of :class:`mpf_train.module.MPFModule` beyond its parts, in four groups.
+
+The parts stay plain arguments of the module (and top-level keys of ``configs/model/mpf.yaml``):
+the predictors ``learned``, ``rh``, ``cv``, the ``fuser``, which predictors are ``fused``, the
+number of samples ``num_samples`` (N), the ``optimizer`` and ``scheduler`` factories. The
+groups:
+
+==============  =============================================  ==================================
+group           fields                                         used by
+==============  =============================================  ==================================
+``sampling``    ``sample_kwargs``, ``non_iid``, ``max_batch``  MPF and every predictor's ``sample``
+``training``    ``train_predictor``, ``grad_clip_value``       ``training_step`` (train_learned),
+                                                               ``configure_gradient_clipping``
+``evaluation``  ``eval_seed``, ``static_mixture``,             validation / test: the generators,
+                ``num_plot_scenes``                            the evaluated rows, the figures
+``finetune``    ``train_mode``, ``learned_init``,              ``experiment=finetune_fuser``: the
+                ``elbo_weight``, ``train_groups``,             fused loss, what trains, the
+                ``scalar_lr``, ``evidence_gradient``           optimiser's groups, the initial weights
+==============  =============================================  ==================================
+
+In the Hydra config each group is a node with its own ``_target_`` (``model.finetune.scalar_lr``);
+an unknown key in a group is an error naming it, a former top-level key
+(``model.scalar_lr``) is named with its new place (:data:`MOVED_KEYS`). A checkpoint records
+the settings flat, under their former names, as before (``checkpoint["hyper_parameters"]
+["train_mode"]``): :func:`flat_settings`, and :func:`groups_from_flat` back.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional, Sequence
+
+
+@dataclass(frozen=True)
+class MPFSamplingConfig:
+    """How the predictors are sampled (inside MPF and on their own).
+
+    Attributes:
+        sample_kwargs: extra ``sample`` arguments per predictor slot (``{"learned": {"mode":
+            "z_sample"}}``); ``None``: none.
+        non_iid: MPF's handling of samples marked not i.i.d. (``log_weights``, e.g. mode
+            ``per_z``): ``"resample"`` (by their weights) or ``"error"``.
+        max_batch: MPF calls each predictor on at most this many samples at a time (agents;
+            ``None``: all at once).
+    """
+
+    sample_kwargs: Optional[Mapping[str, Mapping]] = None
+    non_iid: str = "resample"
+    max_batch: Optional[int] = 256
+
+
+@dataclass(frozen=True)
+class MPFTrainingConfig:
+    """Training the learned predictor on its own loss (``experiment=train_learned``).
+
+    Attributes:
+        train_predictor: the predictor slot trained with its own ``loss`` (every other
+            parameter is frozen in this mode; ``None`` or an absent slot: nothing trains). Its
+            metrics are logged as ``<stage>/<metric>``, the others' as ``<stage>_<row>/<metric>``.
+        grad_clip_value: gradients are clipped by this value unless the Trainer sets its own
+            clipping (``None`` / 0: no clipping).
+    """
+
+    train_predictor: Optional[str] = "learned"
+    grad_clip_value: Optional[float] = 1.0
+
+
+@dataclass(frozen=True)
+class MPFEvaluationConfig:
+    """Validation and test.
+
+    Attributes:
+        eval_seed: evaluation samples come from generators seeded by ``(eval_seed, global batch
+            index)``, so a checkpoint's metrics depend neither on what ran before nor on the
+            number of processes (``None``: the global RNG).
+        static_mixture: also evaluate the fused samples with the belief held at ``b0`` (the
+            ``static`` row).
+        num_plot_scenes: scenes in the sampled-futures figure (and RH trees) per epoch.
+    """
+
+    eval_seed: Optional[int] = 0
+    static_mixture: bool = True
+    num_plot_scenes: int = 4
+
+
+@dataclass(frozen=True)
+class MPFFinetuneConfig:
+    """Fine-tuning end to end through the fuser (``experiment=finetune_fuser``).
+
+    Attributes:
+        train_mode: ``"learned"`` (the learned predictor's own loss on sample batches) or
+            ``"fused"`` (the fused likelihood on episode windows).
+        learned_init: a checkpoint whose learned-predictor weights initialise the module
+            (weights only; the learned model's annealing schedules continue from its step).
+        elbo_weight: weight of the learned predictor's own loss in the fused mode (0: none;
+            its posterior network is then frozen).
+        train_groups: what the fused mode trains: any of ``learned``, ``rh``, ``fuser``; the
+            others keep their values bit for bit.
+        scalar_lr: learning rate of the RH and fuser parameters (``None``: the optimiser's own).
+        evidence_gradient: let the fused loss's gradient reach the predictions that the
+            performance metric scores (off by default; see :class:`models.fusion.MPF`).
+    """
+
+    train_mode: str = "learned"
+    learned_init: Optional[str] = None
+    elbo_weight: float = 0.1
+    train_groups: Sequence[str] = ("learned", "rh", "fuser")
+    scalar_lr: Optional[float] = 0.01
+    evidence_gradient: bool = False
+
+
+#: the groups, by the name of the :class:`mpf_train.module.MPFModule` argument taking them
+GROUPS: dict[str, type] = {
+    "sampling": MPFSamplingConfig,
+    "training": MPFTrainingConfig,
+    "evaluation": MPFEvaluationConfig,
+    "finetune": MPFFinetuneConfig,
+}
+
+#: the former top-level arguments (and ``model.`` keys) -> their place in the groups
+MOVED_KEYS: dict[str, str] = {f.name: f"{group}.{f.name}" for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
+
+_HYDRA_KEYS = ("_target_", "_convert_", "_recursive_")
+
+
+def as_group(value: Any, name: str) -> Any:
+    """The group ``name`` from ``value``: ``None`` (the defaults), an instance of its class or a
+    mapping of its fields (an unknown key is a ``TypeError`` naming it and, for a former
+    top-level name, its new place)."""
+    cls = GROUPS[name]
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, Mapping) or hasattr(value, "items"):
+        fields = {f.name for f in dataclasses.fields(cls)}
+        items = {str(k): v for k, v in value.items() if k not in _HYDRA_KEYS}
+        for key in items:
+            if key not in fields:
+                close = difflib.get_close_matches(key, sorted(fields), n=3, cutoff=0.6)
+                hint = (f"moved to {MOVED_KEYS[key]}" if key in MOVED_KEYS else
+                        "did you mean " + " or ".join(repr(c) for c in close) + "?" if close else
+                        "its fields are " + ", ".join(sorted(fields)))
+                raise TypeError(f"MPFModule: unknown key {key!r} in group {name!r} ({cls.__name__}): {hint}")
+        return cls(**items)
+    raise TypeError(f"MPFModule: group {name!r} must be a {cls.__name__}, a mapping or None, got {type(value).__name__}")
+
+
+def flat_settings(**groups: Any) -> dict[str, Any]:
+    """Every group's fields under their own (the former top-level) names."""
+    out: dict[str, Any] = {}
+    for name, group in groups.items():
+        out.update({f.name: getattr(group, f.name) for f in dataclasses.fields(GROUPS[name])})
+    return out
+
+
+def groups_from_flat(**flat: Any) -> dict[str, Any]:
+    """``{group: config}`` from former top-level settings (``scalar_lr=0.1`` ->
+    ``finetune=MPFFinetuneConfig(scalar_lr=0.1)``); other keys (the parts) pass through."""
+    grouped: dict[str, dict[str, Any]] = {name: {} for name in GROUPS}
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        if key in MOVED_KEYS:
+            group, field = MOVED_KEYS[key].split(".")
+            grouped[group][field] = value
+        else:
+            out[key] = value
+    out.update({name: GROUPS[name](**values) for name, values in grouped.items()})
+    return out
+
+
+__all__ = ["MPFSamplingConfig", "MPFTrainingConfig", "MPFEvaluationConfig", "MPFFinetuneConfig", "GROUPS", "MOVED_KEYS",
+           "as_group", "flat_settings", "groups_from_flat"]
