@@ -25,10 +25,11 @@ fields, :func:`as_group` when a plain mapping is passed), and a former flat name
 """
 from __future__ import annotations
 
-import dataclasses
-import difflib
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
+
+from models import config_groups
+from models.config_groups import moved_keys
 
 
 @dataclass(frozen=True)
@@ -168,67 +169,25 @@ GROUPS: dict[str, type] = {
 }
 
 #: the former flat keyword arguments (and config keys) -> their place in the groups
-MOVED_KEYS: dict[str, str] = {
-    **{name: f"encoder.{name}" for name in ("hist_hidden", "neigh_hidden", "attn_dim", "lane_hidden",
-                                             "pos_scale", "vel_scale", "acc_scale", "speed_scale")},
-    **{name: f"latent.{name}" for name in ("num_latents", "p_hidden", "fut_hidden", "fut_scale", "kl_min", "mi_weight")},
-    "dec_hidden": "decoder.hidden",
-    **{name: f"decoder.{name}" for name in ("feedback", "log_sigma_min", "log_sigma_max", "pos_std_floor")},
-    **{f.name: f"schedules.{f.name}" for f in dataclasses.fields(ScheduleConfig)},
-    **{f.name: f"training.{f.name}" for f in dataclasses.fields(TrainingConfig)},
-}
+MOVED_KEYS: dict[str, str] = moved_keys(GROUPS, renamed={"dec_hidden": "decoder.hidden"})
 
 
 def as_group(value: Any, name: str) -> Any:
     """The group ``name`` (a key of :data:`GROUPS`) from ``value``: ``None`` (the defaults),
     an instance of its class, or a mapping of its fields (an unknown key is a ``TypeError``
     naming it, and where it is a former flat name, its new place)."""
-    cls = GROUPS[name]
-    if value is None:
-        return cls()
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, Mapping) or hasattr(value, "items"):
-        fields = {f.name for f in dataclasses.fields(cls)}
-        items = {str(k): v for k, v in value.items() if k not in ("_target_", "_convert_", "_recursive_")}
-        for key in items:
-            if key not in fields:
-                raise TypeError(f"Trajectron: unknown key {key!r} in group {name!r} ({cls.__name__}): "
-                                + moved_hint(key, fields))
-        return cls(**items)
-    raise TypeError(f"Trajectron: group {name!r} must be a {cls.__name__}, a mapping or None, got {type(value).__name__}")
-
-
-def moved_hint(key: str, fields: set[str] | None = None) -> str:
-    """``"moved to decoder.hidden"`` for a former flat name, else the closest fields (or the
-    list of the groups' fields)."""
-    if key.split(".")[-1] in MOVED_KEYS:
-        return f"moved to {MOVED_KEYS[key.split('.')[-1]]}"
-    if fields:
-        close = difflib.get_close_matches(key, sorted(fields), n=3, cutoff=0.6)
-        if close:
-            return "did you mean " + " or ".join(repr(c) for c in close) + "?"
-        return "its fields are " + ", ".join(sorted(fields))
-    return "not a setting of Trajectron"
+    return config_groups.as_group(value, name, GROUPS, "Trajectron", MOVED_KEYS)
 
 
 def groups_from_flat(**flat: Any) -> dict[str, Any]:
     """The keyword arguments of :class:`models.trajectron.Trajectron` (its groups, and
     ``autocast``) from the former flat ones (``dec_hidden=64`` -> ``decoder=DecoderConfig(hidden=64)``);
     an unknown name is a ``TypeError`` naming it."""
-    grouped: dict[str, dict[str, Any]] = {name: {} for name in GROUPS}
-    out: dict[str, Any] = {}
-    for key, value in flat.items():
-        if key == "autocast":
-            out["autocast"] = value
-            continue
-        if key not in MOVED_KEYS:
-            raise TypeError(f"Trajectron: unknown setting {key!r}: " + moved_hint(key, set(MOVED_KEYS) | {"autocast"}))
-        group, field = MOVED_KEYS[key].split(".")
-        grouped[group][field] = value
-    out.update({name: GROUPS[name](**values) for name, values in grouped.items()})
-    return out
+    if unknown := [k for k in flat if k not in MOVED_KEYS and k != "autocast"]:
+        key = unknown[0]
+        raise TypeError(f"Trajectron: unknown setting {key!r}: " + config_groups.hint(key, set(MOVED_KEYS) | {"autocast"}, {}))
+    return config_groups.groups_from_flat(flat, GROUPS, MOVED_KEYS)
 
 
 __all__ = ["EncoderConfig", "LatentConfig", "DecoderConfig", "ScheduleConfig", "TrainingConfig", "GROUPS", "MOVED_KEYS",
-           "as_group", "groups_from_flat", "moved_hint"]
+           "as_group", "groups_from_flat"]

@@ -26,10 +26,11 @@ the settings flat, under their former names, as before (``checkpoint["hyper_para
 """
 from __future__ import annotations
 
-import dataclasses
-import difflib
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional, Sequence
+
+from models import config_groups
+from models.config_groups import moved_keys
 
 
 @dataclass(frozen=True)
@@ -119,55 +120,25 @@ GROUPS: dict[str, type] = {
 }
 
 #: the former top-level arguments (and ``model.`` keys) -> their place in the groups
-MOVED_KEYS: dict[str, str] = {f.name: f"{group}.{f.name}" for group, cls in GROUPS.items() for f in dataclasses.fields(cls)}
-
-_HYDRA_KEYS = ("_target_", "_convert_", "_recursive_")
+MOVED_KEYS: dict[str, str] = moved_keys(GROUPS)
 
 
 def as_group(value: Any, name: str) -> Any:
     """The group ``name`` from ``value``: ``None`` (the defaults), an instance of its class or a
     mapping of its fields (an unknown key is a ``TypeError`` naming it and, for a former
     top-level name, its new place)."""
-    cls = GROUPS[name]
-    if value is None:
-        return cls()
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, Mapping) or hasattr(value, "items"):
-        fields = {f.name for f in dataclasses.fields(cls)}
-        items = {str(k): v for k, v in value.items() if k not in _HYDRA_KEYS}
-        for key in items:
-            if key not in fields:
-                close = difflib.get_close_matches(key, sorted(fields), n=3, cutoff=0.6)
-                hint = (f"moved to {MOVED_KEYS[key]}" if key in MOVED_KEYS else
-                        "did you mean " + " or ".join(repr(c) for c in close) + "?" if close else
-                        "its fields are " + ", ".join(sorted(fields)))
-                raise TypeError(f"MPFModule: unknown key {key!r} in group {name!r} ({cls.__name__}): {hint}")
-        return cls(**items)
-    raise TypeError(f"MPFModule: group {name!r} must be a {cls.__name__}, a mapping or None, got {type(value).__name__}")
+    return config_groups.as_group(value, name, GROUPS, "MPFModule", MOVED_KEYS)
 
 
 def flat_settings(**groups: Any) -> dict[str, Any]:
     """Every group's fields under their own (the former top-level) names."""
-    out: dict[str, Any] = {}
-    for name, group in groups.items():
-        out.update({f.name: getattr(group, f.name) for f in dataclasses.fields(GROUPS[name])})
-    return out
+    return config_groups.flat_settings(GROUPS, **groups)
 
 
 def groups_from_flat(**flat: Any) -> dict[str, Any]:
     """``{group: config}`` from former top-level settings (``scalar_lr=0.1`` ->
     ``finetune=MPFFinetuneConfig(scalar_lr=0.1)``); other keys (the parts) pass through."""
-    grouped: dict[str, dict[str, Any]] = {name: {} for name in GROUPS}
-    out: dict[str, Any] = {}
-    for key, value in flat.items():
-        if key in MOVED_KEYS:
-            group, field = MOVED_KEYS[key].split(".")
-            grouped[group][field] = value
-        else:
-            out[key] = value
-    out.update({name: GROUPS[name](**values) for name, values in grouped.items()})
-    return out
+    return config_groups.groups_from_flat(flat, GROUPS, MOVED_KEYS)
 
 
 __all__ = ["MPFSamplingConfig", "MPFTrainingConfig", "MPFEvaluationConfig", "MPFFinetuneConfig", "GROUPS", "MOVED_KEYS",
