@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from mpf_train.data.datamodule import MPFDataModule, SampleDataset  # noqa: E402
+from mpf_train.data.datamodule_config import DataLoaderConfig  # noqa: E402
 from mpf_train.data.store import get_or_build  # noqa: E402
 from mpf_train.data.sumo import SumoSource  # noqa: E402
 
@@ -70,7 +71,8 @@ def main() -> None:
         out["cologne8_train_samples"] = stats["train"]["scenes"]
         print(f"cologne8 1 h: simulate + store + index {seconds:.1f} s, {out['cologne8_agent_steps']:,} agent-steps")
 
-        dm = MPFDataModule(SumoSource(network="cologne8", duration=3600.0, splits=SPLITS, seed=42), store_dir=tmp, batch_size=256)
+        dm = MPFDataModule(SumoSource(network="cologne8", duration=3600.0, splits=SPLITS, seed=42), store_dir=tmp,
+                           loader=DataLoaderConfig(batch_size=256))
         dm.setup()
         ds = SampleDataset(dm.split("train"), dm.sample_params)
         rng = np.random.default_rng(0)

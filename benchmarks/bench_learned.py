@@ -63,7 +63,7 @@ def data_sizes(data: str) -> dict[str, int]:
 
     cfg = OmegaConf.load(ROOT / "configs" / "data" / f"{data}.yaml")
     return {
-        "batch_size": int(cfg.batch_size),
+        "batch_size": int(cfg.loader.batch_size),
         "num_hist": int(cfg.store.history_steps) + 1,
         "horizon": int(cfg.store.horizon),
         "num_neighbors": int(cfg.sample.max_neighbors),
@@ -119,7 +119,7 @@ def end_to_end(steps: int, warmup: int, data: str, feedback: str | None) -> dict
     intervals = [b - a for a, b in zip(timer.ends[warmup:], timer.ends[warmup + 1:])]
     if len(intervals) < 1:
         raise RuntimeError(f"end-to-end run gave {len(timer.ends)} steps, fewer than warm-up {warmup} + 2")
-    B = int(cfg.data.batch_size)
+    B = int(cfg.data.loader.batch_size)
     return {
         "e2e_train_samples_per_s": round(B / statistics.median(intervals), 1),
         "e2e_train_samples_per_s_mean": round(B * len(intervals) / sum(intervals), 1),

@@ -56,7 +56,7 @@ def datamodule():
 
 def episode_batch(dm, B: int, W: int) -> EpisodeBatch:
     """``B`` episodes of at least ``W`` steps of the validation split, cut to ``W`` steps."""
-    ds = dm.episode_dataset("val")  # whole tracks or the store's pieces (data.eval_episodes): its own rows
+    ds = dm.episode_dataset("val")  # whole tracks or the store's pieces (data.episodes.eval_episodes): its own rows
     lengths = (ds.split["episodes"] if ds.rows is None else ds.rows)[:, 1]
     ids = np.flatnonzero(lengths >= W)
     ids = ids[np.linspace(0, len(ids) - 1, num=min(B, len(ids))).astype(int)]

@@ -32,11 +32,11 @@ CHECKS: list[tuple[str, Callable[[Any], bool], str]] = [
     ("model.rh.hierarchy.base", lambda v: _number(v) and v > 2, "a number > 2 (a, so the reward keeps the rank order)"),
     ("model.rh.density_sigma", lambda v: _number(v) and v > 0, "a number > 0 (m)"),
     ("model.finetune.elbo_weight", lambda v: _number(v) and v >= 0, "a number >= 0"),
-    ("data.batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
-    ("data.eval_batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
-    ("data.episodes_per_batch", lambda v: _int(v) and v >= 1, "an integer >= 1"),
-    ("data.num_workers", lambda v: _int(v) and v >= 0, "an integer >= 0"),
-    ("data.train_windows", lambda v: v is None or (_int(v) and v >= 0), "an integer >= 0 or null (0 / null: sample batches)"),
+    ("data.loader.batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.loader.eval_batch_size", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.loader.episodes_per_batch", lambda v: _int(v) and v >= 1, "an integer >= 1"),
+    ("data.loader.num_workers", lambda v: _int(v) and v >= 0, "an integer >= 0"),
+    ("data.episodes.train_windows", lambda v: v is None or (_int(v) and v >= 0), "an integer >= 0 or null (0 / null: sample batches)"),
     ("data.source.dt", lambda v: _number(v) and v > 0, "a number > 0 (s)"),
     ("evaluation.cvar_alpha", lambda v: _number(v) and 0 < v <= 1, "a number in (0, 1]"),
     ("evaluation.num_bootstrap", lambda v: _int(v) and v >= 1, "an integer >= 1"),
@@ -51,7 +51,7 @@ def check_config(cfg: DictConfig) -> None:
     """Raise ``ValueError`` naming the first key whose value is out of range (see ``CHECKS``),
     when the data's time step ``data.source.dt`` is not a whole multiple of the simulation
     step ``data.source.step_length``, and when a task that trains with
-    ``model.finetune.train_mode=fused`` has no episode windows (``data.train_windows`` < 1 or null)."""
+    ``model.finetune.train_mode=fused`` has no episode windows (``data.episodes.train_windows`` < 1 or null)."""
     for key, ok, what in CHECKS:
         value = OmegaConf.select(cfg, key, default=_MISSING)
         if value is _MISSING:
@@ -69,9 +69,9 @@ def check_config(cfg: DictConfig) -> None:
         if value not in (None, "", "???") and not Path(str(value)).is_file():
             raise ValueError(f"config: {key} = {value!r} is not a file")
     trains = cfg.get("task") in TRAINING_TASKS and cfg.get("train", True)
-    windows = OmegaConf.select(cfg, "data.train_windows", default=None)
+    windows = OmegaConf.select(cfg, "data.episodes.train_windows", default=None)
     if trains and OmegaConf.select(cfg, "model.finetune.train_mode", default=None) == "fused" and not (_int(windows) and windows >= 1):
-        raise ValueError(f"config: data.train_windows = {windows!r} must be an integer >= 1 with model.finetune.train_mode=fused: "
+        raise ValueError(f"config: data.episodes.train_windows = {windows!r} must be an integer >= 1 with model.finetune.train_mode=fused: "
                          "the fused loss trains on episode windows of that many steps (0 / null trains on sample batches, "
                          "which it cannot use); experiment=finetune_fuser sets 8")
     split = OmegaConf.select(cfg, "eval_split")

@@ -148,6 +148,11 @@ def _sample_params():
     return SampleParams
 
 
+def _split_names():
+    from mpf_train.data.datamodule_config import DataSplitNamesConfig
+    return DataSplitNamesConfig
+
+
 def _rule_hierarchy():
     from rules.hierarchy import RuleHierarchy
     return RuleHierarchy
@@ -158,6 +163,7 @@ def _rule_hierarchy():
 NESTED: dict[tuple[str, str], tuple[Callable[[], Callable], Optional[Callable]]] = {
     ("mpf_train.data.datamodule.MPFDataModule", "store"): (_store_params, None),
     ("mpf_train.data.datamodule.MPFDataModule", "sample"): (_sample_params, None),
+    ("mpf_train.data.datamodule.MPFDataModule", "split_names"): (_split_names, None),  # +data.split_names.* (no _target_)
     ("models.rh_predictor.RHPredictor", "hierarchy"): (_rule_hierarchy, {"rules": _hierarchy_rules}),
 }
 

@@ -277,7 +277,7 @@ class MPFModule(L.LightningModule):
             return None
         if self.train_mode == "fused":
             if not isinstance(batch, EpisodeBatch):
-                raise TypeError("train_mode=fused trains on episode windows: set data.train_windows (experiment=finetune_fuser)")
+                raise TypeError("train_mode=fused trains on episode windows: set data.episodes.train_windows (experiment=finetune_fuser)")
             return self.fused_loss(batch)["loss"]
         # with learned_init the annealing schedules continue from the checkpoint's step
         out = self.predictor(self.train_predictor).loss(batch, int(self.learned_step_offset) + self.global_step)

@@ -25,7 +25,7 @@ def _store(tmp_path, rec=None, lanes=None, val=None):
 def _predict_all(tmp_path, rec=None, lanes=None):
     """Every predictor and MPF on every sample and episode of the train split: all finite."""
     src = FakeSource({"train": [rec if rec is not None else make_recording()], "val": [make_recording(name="rec-val")]}, lanes=lanes)
-    dm = MPFDataModule(src, store_dir=str(tmp_path), episodes_per_batch=64)
+    dm = MPFDataModule.from_flat(src, store_dir=str(tmp_path), episodes_per_batch=64)
     dm.setup()
     ds = dm.sample_dataset("train")
     batch = ds.__getitems__(np.arange(len(ds)))
@@ -84,7 +84,7 @@ def test_heading_wrap_around_at_pi_keeps_agent_frame_inputs_continuous(tmp_path)
     rec.xy[:, 0, 0] = 400.0 - 10.0 * np.arange(T) * rec.dt  # westwards on the same road
     rec.heading[:, 0] = np.where(np.arange(T) % 2 == 0, np.pi - 1e-3, -np.pi + 1e-3)
     src = FakeSource({"train": [rec], "val": [make_recording(name="rec-val")]})
-    dm = MPFDataModule(src, store_dir=str(tmp_path))
+    dm = MPFDataModule.from_flat(src, store_dir=str(tmp_path))
     dm.setup()
     split = dm.split("train")
     ids = np.flatnonzero(split["samples"][:, 1] == 0)
@@ -125,7 +125,7 @@ def test_an_empty_evaluation_split_is_an_error_when_used(tmp_path):
     short = make_recording(name="short")
     short.xy[6:], short.heading[6:] = np.nan, np.nan  # 6 frames: too short for history + future, no sample
     src = FakeSource({"train": [make_recording()], "val": [short]})
-    dm = MPFDataModule(src, store_dir=str(tmp_path))
+    dm = MPFDataModule.from_flat(src, store_dir=str(tmp_path))
     dm.setup()
     assert dm.split("val").num_episodes == 0
     with pytest.raises(DataError, match="split .* has no episodes to evaluate"):

@@ -19,7 +19,7 @@ def test_the_mpf_benchmark_batch_is_episodes_of_the_asked_length(tmp_path, eval_
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), store={"max_episode_len": 7}, eval_episodes=eval_episodes)
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), store={"max_episode_len": 7}, eval_episodes=eval_episodes)
     dm.prepare_data()
     eb = episode_batch(dm, 2, 3)
     assert eb.mask.shape == (2, 3) and bool(eb.mask.all())

@@ -39,7 +39,7 @@ def _tuned_checkpoint(path, module: MPFModule, eta: float = 0.3, scale: float = 
 def test_overrides_name_the_model_keys_they_set():
     assert explicit_model_keys(["model.fuser.eta=0.7", "seed=3", "+model.rh.temperature=0.5",
                                 "performance_metric@model.fuser.performance_metric=likelihood", "fuser@model.fuser=paper",
-                                "data.batch_size=8"]) == {"fuser.eta", "rh.temperature", "fuser.performance_metric", "fuser"}
+                                "data.loader.batch_size=8"]) == {"fuser.eta", "rh.temperature", "fuser.performance_metric", "fuser"}
     assert explicit_model_keys(None) == set()
 
 
@@ -90,7 +90,7 @@ def test_evaluate_with_an_override_of_a_fine_tuned_checkpoint_uses_the_override(
 
     from mpf_train.run import run
 
-    common = ["experiment=evaluate", "eval_split=val", *TINY_DATA, "data.limit_eval_episodes=2", "logger=none",
+    common = ["experiment=evaluate", "eval_split=val", *TINY_DATA, "data.limits.limit_eval_episodes=2", "logger=none",
               "evaluation.num_bootstrap=5", "evaluation.figures=false"]
     module = instantiate(_cfg(tmp_path / "m", common).model)
     ckpt = _tuned_checkpoint(tmp_path / "t.ckpt", module)

@@ -23,7 +23,7 @@ BAD = [
     ("model.rh.temperature=-1", "model.rh.temperature"),
     ("model.fuser.performance_metric.scale=0", "model.fuser.performance_metric.scale"),
     ("data.source.dt=0.25", "data.source.dt"),  # step_length 0.1 s: 2.5 steps
-    ("data.batch_size=0", "data.batch_size"),
+    ("data.loader.batch_size=0", "data.loader.batch_size"),
     ("evaluation.cvar_alpha=0", "evaluation.cvar_alpha"),
 ]
 
@@ -92,7 +92,7 @@ def test_a_run_writes_only_inside_its_run_and_data_folders(tmp_path):
     cwd.mkdir()
     train = Path(__file__).resolve().parents[1] / "train.py"
     cmd = [sys.executable, str(train), "experiment=pipeline", *TINY_DATA, "eval_split=val", "logger=none", "trainer.max_steps=2",
-           "trainer.val_check_interval=2", "data.limit_eval_samples=64", "data.limit_eval_episodes=6",
+           "trainer.val_check_interval=2", "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=6",
            "evaluation.num_bootstrap=10", f"paths.root_dir={root}"]
     proc = subprocess.run(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:]
@@ -116,13 +116,13 @@ def test_the_pipeline_checks_its_evaluation_split_before_training(tmp_path):
 
 @pytest.mark.parametrize("windows", ["0", "null", "-1"])
 def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_path, windows):
-    """train_mode=fused trains on episode windows: data.train_windows 0 / null (sample batches,
+    """train_mode=fused trains on episode windows: data.episodes.train_windows 0 / null (sample batches,
     a TypeError at the first step after the data was built) or negative is named at start-up."""
     from mpf_train.run import run
 
     cfg = _cfg(tmp_path, ["experiment=finetune_fuser", *TINY_DATA, "logger=none", "model.finetune.learned_init=null",
-                          f"data.train_windows={windows}"])
-    with pytest.raises(ValueError, match=r"config: data[.]train_windows = (0|None|-1) must be an integer"):
+                          f"data.episodes.train_windows={windows}"])
+    with pytest.raises(ValueError, match=r"config: data[.]episodes[.]train_windows = (0|None|-1) must be an integer"):
         run(cfg)
     assert not (tmp_path / "data").exists()  # no store built, nothing simulated
 
@@ -130,11 +130,11 @@ def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_p
 def test_train_windows_are_checked_only_where_the_fused_mode_trains(tmp_path):
     fused = _cfg(tmp_path, ["experiment=finetune_fuser", "model.finetune.learned_init=null"])
     check_config(fused)  # its own 8 windows
-    OmegaConf.update(fused, "data.train_windows", 1)
+    OmegaConf.update(fused, "data.episodes.train_windows", 1)
     check_config(fused)
-    for override in ("data.train_windows=0", "data.train_windows=null"):
+    for override in ("data.episodes.train_windows=0", "data.episodes.train_windows=null"):
         check_config(_cfg(tmp_path, ["experiment=train_learned", override]))  # sample batches: what train_learned uses
         check_config(_cfg(tmp_path, ["experiment=evaluate", "model.finetune.train_mode=fused", override]))  # nothing trains
         check_config(_cfg(tmp_path, ["experiment=finetune_fuser", "model.finetune.learned_init=null", "train=false", override]))
-    with pytest.raises(ValueError, match="config: data.train_windows = -1 must be an integer >= 0 or null"):
-        check_config(_cfg(tmp_path, ["experiment=train_learned", "data.train_windows=-1"]))
+    with pytest.raises(ValueError, match="config: data.episodes.train_windows = -1 must be an integer >= 0 or null"):
+        check_config(_cfg(tmp_path, ["experiment=train_learned", "data.episodes.train_windows=-1"]))

@@ -1,6 +1,7 @@
 """DataModule: shuffled deterministic training batches, ordered evaluation, workers, episodes."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -18,7 +19,7 @@ CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
 
 
 def _dm(tmp_path, **kw) -> MPFDataModule:
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), batch_size=16, eval_batch_size=16, episodes_per_batch=3, **kw)
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), batch_size=16, eval_batch_size=16, episodes_per_batch=3, **kw)
     dm.prepare_data()
     dm.setup("fit")
     return dm
@@ -113,9 +114,9 @@ def test_split_windows_closer_than_history_plus_future_are_an_error(tmp_path):
 
     close = SumoSource(network="cologne1", duration=240, splits={"train": [0, 150], "val": [153, 240]})
     with pytest.raises(DataError, match=r"'train' and 'val' split windows are 3 s apart, less than .* = 6 s"):
-        MPFDataModule(close, store_dir=str(tmp_path))
+        MPFDataModule.from_flat(close, store_dir=str(tmp_path))
     far = SumoSource(network="cologne1", duration=240, splits={"train": [0, 150], "val": [156, 240]})
-    MPFDataModule(far, store_dir=str(tmp_path))  # exactly history + future apart: allowed
+    MPFDataModule.from_flat(far, store_dir=str(tmp_path))  # exactly history + future apart: allowed
 
 
 def test_empty_or_missing_evaluation_splits_are_clear_errors(tmp_path):
@@ -127,16 +128,16 @@ def test_empty_or_missing_evaluation_splits_are_clear_errors(tmp_path):
     short = make_recording(name="short")
     short.xy, short.heading, short.speed = short.xy[:9], short.heading[:9], short.speed[:9]  # < 1 past + 8 future frames
     src = FakeSource({"train": [make_recording()], "val": [short], "test": [short]}, tag="empty-eval")
-    dm = MPFDataModule(src, store_dir=str(tmp_path), batch_size=16, eval_batch_size=16)
+    dm = MPFDataModule.from_flat(src, store_dir=str(tmp_path), batch_size=16, eval_batch_size=16)
     dm.prepare_data()
     dm.setup("fit")
     with pytest.raises(DataError, match=r"'val' split \(val\) .* has no samples"):
         dm.val_dataloader()
     with pytest.raises(DataError, match=r"'test' split \(test\) .* has no samples"):
         dm.test_dataloader()
-    dm2 = MPFDataModule(FakeSource({"train": [make_recording()]}, tag="no-test"), store_dir=str(tmp_path), eval_batch_size=16)
+    dm2 = MPFDataModule.from_flat(FakeSource({"train": [make_recording()]}, tag="no-test"), store_dir=str(tmp_path), eval_batch_size=16)
     dm2.prepare_data()
-    with pytest.raises(DataError, match=r"has no split 'test' \(data.test_split\); it has \['train'\]"):
+    with pytest.raises(DataError, match=r"has no split 'test' \(data.split_names.test_split\); it has \['train'\]"):
         dm2.test_dataloader()
 
 
@@ -157,3 +158,54 @@ def test_no_dataset_config_evaluates_on_its_model_selection_split():
         held = (src.get("holdout") or {}).get(val)
         if held is not None:
             assert held["from"] != test, f"{path.name}: val is held out of the test split"
+
+
+# ------------------------------------------------------------------ the setting groups (mpf_train/data/datamodule_config.py)
+def test_the_groups_build_the_datamodule_of_the_flat_arguments(tmp_path):
+    import dataclasses
+
+    from mpf_train.data.datamodule_config import (
+        GROUPS, MOVED_KEYS, DataEpisodesConfig, DataLimitsConfig, DataLoaderConfig, DataSplitNamesConfig,
+    )
+
+    former = dict(batch_size=256, eval_batch_size=256, episodes_per_batch=16, num_workers=0, pin_memory=False, seed=0,
+                  train_split="train", val_split="val", test_split="test", limit_train_samples=None, limit_eval_samples=None,
+                  limit_eval_episodes=None, train_windows=None, windows_per_batch=32, episode_validation=False,
+                  eval_episodes="track")  # the former flat arguments and their defaults
+    assert set(MOVED_KEYS) == set(former)
+    assert {f.name: f.default for cls in GROUPS.values() for f in dataclasses.fields(cls)} == former
+    flat = dict(batch_size=16, eval_batch_size=8, episodes_per_batch=3, seed=5, limit_eval_episodes=4, train_windows=6,
+                windows_per_batch=4, episode_validation=True, eval_episodes="piece", test_split="val")
+    a = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), **flat)
+    b = MPFDataModule(FakeSource(), store_dir=str(tmp_path), loader=DataLoaderConfig(batch_size=16, eval_batch_size=8, episodes_per_batch=3, seed=5),
+                      limits={"limit_eval_episodes": 4},  # a mapping works too
+                      episodes=DataEpisodesConfig(train_windows=6, windows_per_batch=4, episode_validation=True, eval_episodes="piece"),
+                      split_names=DataSplitNamesConfig(test_split="val"))
+    for dm in (a, b):
+        assert {k: getattr(dm, k) for k in former if not k.endswith("_split")} == {k: v for k, v in {**former, **flat}.items()
+                                                                                   if not k.endswith("_split")}
+        assert dm.split_names == {"train": "train", "val": "val", "test": "val"} and dm.limits_config == DataLimitsConfig(limit_eval_episodes=4)
+    with pytest.raises(TypeError, match=r"unknown key 'batch_sise' in group 'loader' \(DataLoaderConfig\): did you mean 'batch_size' or 'eval_batch_size'\?"):
+        MPFDataModule(FakeSource(), store_dir=str(tmp_path), loader={"batch_sise": 3})
+    with pytest.raises(TypeError, match=r"unknown key 'limit_eval_episodes' in group 'loader'.*moved to limits.limit_eval_episodes"):
+        MPFDataModule(FakeSource(), store_dir=str(tmp_path), loader={"limit_eval_episodes": 3})
+    with pytest.raises(TypeError):
+        MPFDataModule(FakeSource(), store_dir=str(tmp_path), batch_size=16)  # the former flat arguments: from_flat
+
+
+def test_every_data_config_instantiates_the_groups_with_the_defaults(tmp_path):
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from mpf_train.data.datamodule_config import GROUPS
+    from tests.test_experiments import CONFIGS, _cfg
+
+    for name in sorted(p.stem for p in (Path(CONFIGS) / "data").glob("*.yaml")):
+        data = _cfg(tmp_path, [f"data={name}"]).data
+        for group in ("loader", "limits", "episodes"):
+            node = {k: v for k, v in OmegaConf.to_container(data[group], resolve=True).items() if k != "_target_"}
+            defaults = {f.name: f.default for f in dataclasses.fields(GROUPS[group])}
+            assert node == {**defaults, **({"seed": 42} if group == "loader" else {})}, (name, group)  # seed: ${seed}
+    cfg = _cfg(tmp_path, ["data.limits.limit_eval_episodes=8", "+data.split_names.test_split=val"]).data
+    assert instantiate(cfg.limits).limit_eval_episodes == 8
+    assert instantiate(cfg, source=FakeSource(), store_dir=str(tmp_path)).split_names["test"] == "val"

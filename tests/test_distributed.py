@@ -49,7 +49,7 @@ def test_fewer_batches_than_processes_is_a_clear_error(tmp_path):
     class _Trainer:  # what the DataModule reads from its Trainer
         global_rank, world_size = 0, 4
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=10_000)
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=10_000)
     dm.setup()
     dm.trainer = _Trainer()
     assert len(dm.episode_dataset("val")) > 0
@@ -59,7 +59,7 @@ def test_fewer_batches_than_processes_is_a_clear_error(tmp_path):
 
 TINY = [
     "data.source.network=cologne1", "data.source.duration=240", "data.source.splits.train=[0,150]",
-    "data.source.splits.val=[160,240]", "~data.source.splits.test", "data.batch_size=32", "data.eval_batch_size=64",
+    "data.source.splits.val=[160,240]", "~data.source.splits.test", "data.loader.batch_size=32", "data.loader.eval_batch_size=64",
     "logger=none",
 ]
 
@@ -84,13 +84,13 @@ def test_two_process_training_and_evaluation_match_one_process(tmp_path):
     from mpf_train.report import read_scenes
 
     _train_py(tmp_path, "train", ["experiment=train_learned", "trainer=ddp_cpu", "+trainer.limit_train_batches=3", "trainer.val_check_interval=1.0",
-                                  "data.limit_eval_samples=128"])
+                                  "data.limits.limit_eval_samples=128"])
     ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
     assert ckpt.is_file()
     metrics = json.loads((tmp_path / "train" / "metrics.json").read_text())
     assert metrics["global_step"] == 3 and metrics["metrics"]["val/minADE"] > 0
     ev = ["experiment=evaluate", "eval_split=val", f"ckpt_path={ckpt}", "evaluation.num_bootstrap=50",
-          "data.episodes_per_batch=8"]
+          "data.loader.episodes_per_batch=8"]
     _train_py(tmp_path, "one", ev)
     _train_py(tmp_path, "two", [*ev, "trainer=ddp_cpu"])
     one, two = (tmp_path / "one" / "results.json").read_bytes(), (tmp_path / "two" / "results.json").read_bytes()
@@ -106,8 +106,8 @@ def test_two_process_training_and_evaluation_match_one_process(tmp_path):
 
     # fine-tuning through the fuser on 2 processes (episode windows, MPF validation gathered)
     _train_py(tmp_path, "ft", ["experiment=finetune_fuser", "trainer=ddp_cpu", f"model.finetune.learned_init={ckpt}",
-                               "+trainer.limit_train_batches=2", "trainer.val_check_interval=1.0", "data.windows_per_batch=8",
-                               "data.limit_eval_episodes=32", "data.episodes_per_batch=8"])
+                               "+trainer.limit_train_batches=2", "trainer.val_check_interval=1.0", "data.episodes.windows_per_batch=8",
+                               "data.limits.limit_eval_episodes=32", "data.loader.episodes_per_batch=8"])
     ft = json.loads((tmp_path / "ft" / "metrics.json").read_text())
     assert ft["global_step"] == 2 and ft["metrics"]["val_mpf/minADE"] > 0
     assert ft["metrics"]["fuser/eta"] != pytest.approx(0.4, abs=1e-6)  # the fuser's eta was trained
@@ -132,7 +132,7 @@ def test_worker_copies_share_the_memory_mapped_store(tmp_path):
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path))
     dm.prepare_data()
     ds = dm.episode_dataset("train")
     ds[0]  # the parent has the arrays open
@@ -154,12 +154,12 @@ def test_the_store_is_checksummed_once_per_node(tmp_path, monkeypatch):
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    MPFDataModule(FakeSource(), store_dir=str(tmp_path)).prepare_data()  # build
+    MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path)).prepare_data()  # build
     calls = []
     real = store_mod._crc32
     monkeypatch.setattr(store_mod, "_crc32", lambda path: calls.append(path) or real(path))
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path))
     dm.prepare_data()
     n_files = len(calls)
     assert n_files > 10
@@ -169,12 +169,12 @@ def test_the_store_is_checksummed_once_per_node(tmp_path, monkeypatch):
     class _Trainer:
         global_rank, world_size = 1, 2
 
-    other_rank = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    other_rank = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path))
     other_rank.trainer = _Trainer()
     other_rank.setup("fit")
     assert len(calls) == n_files and other_rank.store is not None
 
-    alone = MPFDataModule(FakeSource(), store_dir=str(tmp_path))
+    alone = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path))
     alone.setup("fit")
     assert len(calls) == 2 * n_files
 
@@ -192,12 +192,12 @@ def test_the_real_flows_read_the_store_checksums_once(tmp_path, monkeypatch, exp
     calls = []
     real = store_mod._crc32
     monkeypatch.setattr(store_mod, "_crc32", lambda path: calls.append(str(Path(path).resolve())) or real(path))
-    overrides = {"evaluate": ["model.learned=null", "model.fused=[rh,cv]", "eval_split=val", "data.limit_eval_episodes=2",
+    overrides = {"evaluate": ["model.learned=null", "model.fused=[rh,cv]", "eval_split=val", "data.limits.limit_eval_episodes=2",
                               "evaluation.num_bootstrap=5", "evaluation.figures=false"],
                  "train_learned": ["trainer.max_steps=2", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
-                                   "data.limit_eval_samples=32"],
+                                   "data.limits.limit_eval_samples=32"],
                  "pipeline": ["trainer.max_steps=2", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
-                              "data.limit_eval_samples=32", "data.limit_eval_episodes=2", "evaluation.num_bootstrap=5",
+                              "data.limits.limit_eval_samples=32", "data.limits.limit_eval_episodes=2", "evaluation.num_bootstrap=5",
                               "evaluation.figures=false", "eval_split=val", "fuser_selection.split=val"]}[experiment]
     cfg = _cfg(tmp_path / "prep", [f"experiment={experiment}", *TINY_DATA, "logger=none", "num_scene_plots=0", *overrides])
     run(cfg)
@@ -205,7 +205,7 @@ def test_the_real_flows_read_the_store_checksums_once(tmp_path, monkeypatch, exp
 
 
 def test_the_training_batch_is_global_and_the_processes_share_each_one(tmp_path):
-    """data.batch_size is the global batch: with 2 processes each loader yields batches of half
+    """data.loader.batch_size is the global batch: with 2 processes each loader yields batches of half
     of it, and the two processes' batch k together is the one-process batch k; a batch that is
     not a multiple of the processes is refused. trainer.limit_val_batches is global too."""
     from mpf_train.data.datamodule import MPFDataModule
@@ -213,7 +213,7 @@ def test_the_training_batch_is_global_and_the_processes_share_each_one(tmp_path)
     from mpf_train.run import global_batch_limit
     from tests.conftest import FakeSource
 
-    MPFDataModule(FakeSource(), store_dir=str(tmp_path)).prepare_data()
+    MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path)).prepare_data()
 
     class _Trainer:
         def __init__(self, rank, world):
@@ -221,7 +221,7 @@ def test_the_training_batch_is_global_and_the_processes_share_each_one(tmp_path)
             self.fit_loop = type("F", (), {"restarting": False})()
 
     def batches(rank, world, batch_size=8):
-        dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), batch_size=batch_size)
+        dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), batch_size=batch_size)
         if world > 1:
             dm.trainer = _Trainer(rank, world)
         dm.setup("fit")

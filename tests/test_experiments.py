@@ -18,8 +18,8 @@ TINY_DATA = [
     "data.source.splits.train=[0,150]",
     "data.source.splits.val=[160,240]",
     "~data.source.splits.test",
-    "data.batch_size=32",
-    "data.eval_batch_size=64",
+    "data.loader.batch_size=32",
+    "data.loader.eval_batch_size=64",
 ]
 
 
@@ -64,7 +64,7 @@ def _datamodule(cfg):
 def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
     from mpf_train.run import run
 
-    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limit_eval_samples=128"])
+    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limits.limit_eval_samples=128"])
     out = run(cfg)
     m = out["metrics"]
     for key in ("val/ADE", "val/FDE", "val/minADE", "val/minFDE", "val_cv/ADE", "val_cv/minFDE"):
@@ -86,7 +86,7 @@ def test_last_checkpoint_holds_the_final_weights(tmp_path):
     from mpf_train.run import run
 
     out = run(_cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=3", "trainer.val_check_interval=2",
-                              "data.limit_eval_samples=64", "logger=none"]))
+                              "data.limits.limit_eval_samples=64", "logger=none"]))
     ck = torch.load(out["last_checkpoint"], map_location="cpu", weights_only=True)
     assert ck["global_step"] == 3 and out["last_checkpoint"].endswith("last.ckpt")
 
@@ -98,7 +98,7 @@ def test_train_learned_fast_dev_run(tmp_path):
 
     from mpf_train.run import run
 
-    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limit_eval_samples=128"])
+    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limits.limit_eval_samples=128"])
     out = run(cfg)
     m = out["metrics"]
     assert 0 < m["val/minADE"] <= m["val/ADE"] and m["val/minFDE"] <= m["val/FDE"]
@@ -120,7 +120,7 @@ def test_train_then_resume_and_evaluate_agree(tmp_path):
 
     from mpf_train.run import run
 
-    base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limit_eval_samples=64", "logger=none",
+    base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limits.limit_eval_samples=64", "logger=none",
             "model.scheduler.T_max=5"]
     run(_cfg(tmp_path / "a", [*base, "trainer.max_steps=3"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
@@ -154,7 +154,7 @@ def test_unknown_task_is_a_clear_error(tmp_path):
 def test_train_learned_ddp_spawn_two_cpu_processes(tmp_path):
     from mpf_train.run import run
 
-    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer=ddp_sim", "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limit_eval_samples=128", "logger=none"])
+    cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer=ddp_sim", "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limits.limit_eval_samples=128", "logger=none"])
     out = run(cfg)
     assert out["metrics"]["val/minADE"] > 0
 
@@ -171,7 +171,7 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
     from mpf_train.run import run
 
     common = [*TINY_DATA, "logger=none"]
-    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=2",
                               "trainer.val_check_interval=2"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     ev = ["experiment=evaluate", *common, "eval_split=val", f"ckpt_path={last}", "evaluation.num_bootstrap=50"]
@@ -226,7 +226,7 @@ def test_pipeline_trains_then_evaluates(tmp_path):
     from mpf_train.run import run
 
     out = run(_cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2",
-                              "data.limit_eval_samples=64", "data.limit_eval_episodes=12", "eval_split=val", "logger=none",
+                              "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=12", "eval_split=val", "logger=none",
                               "evaluation.num_bootstrap=20", "fuser_selection.grid.eta=[0.1,1.0]",
                               "fuser_selection.grid.gamma=[0.02]", "fuser_selection.grid.scale=[1.0,4.0]"]))
     assert out["metrics"]["val/minADE"] > 0
@@ -268,7 +268,7 @@ def test_evaluate_loads_only_the_learned_weights(tmp_path, monkeypatch):
     import mpf_train.run as run_module
     from mpf_train.run import run
 
-    common = [*TINY_DATA, "data.limit_eval_samples=64", "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]
+    common = [*TINY_DATA, "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
     last = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     loaded = []
@@ -304,7 +304,7 @@ def test_evaluate_without_a_learned_predictor_needs_no_checkpoint(tmp_path):
     from mpf_train.run import run
 
     res = run(_cfg(tmp_path, ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", *TINY_DATA, "eval_split=val",
-                              "data.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]))["results"]
+                              "data.limits.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]))["results"]
     assert res["table"]["rh"]["min_ade"]["mean"] < res["table"]["rh"]["ade"]["mean"]  # RH's samples spread
     assert res["table"]["cv"]["min_ade"]["mean"] == pytest.approx(res["table"]["cv"]["ade"]["mean"])  # CV's do not
     assert "paper" not in res["mdb"]  # no learned row: the paper's three are not all there
@@ -324,7 +324,7 @@ def test_eta_sweep_runs_and_collects(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, str(root / "train.py"), "experiment=evaluate", "hparams_search=eta_sweep", "model.learned=null",
-           "model.fused=[rh,cv]", *TINY_DATA, "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=10",
+           "model.fused=[rh,cv]", *TINY_DATA, "data.limits.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=10",
            "model.fuser.eta=0.1,1.0", "model.fuser.update=likelihood", "model.fuser.performance_metric.scale=1.0"]
     env = {k: v for k, v in os.environ.items() if k != "MPF_ROOT"}
     env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
@@ -347,10 +347,10 @@ def test_evaluate_is_byte_identical_with_0_and_2_workers(tmp_path):
     from mpf_train.run import run
 
     common = [*TINY_DATA, "logger=none", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
-              "data.limit_eval_episodes=24", "data.episodes_per_batch=4", "evaluation.num_bootstrap=50"]
+              "data.limits.limit_eval_episodes=24", "data.loader.episodes_per_batch=4", "evaluation.num_bootstrap=50"]
     outs = []
     for workers in (0, 2):
-        run(_cfg(tmp_path / f"w{workers}", ["experiment=evaluate", *common, f"data.num_workers={workers}"]))
+        run(_cfg(tmp_path / f"w{workers}", ["experiment=evaluate", *common, f"data.loader.num_workers={workers}"]))
         outs.append((tmp_path / f"w{workers}" / "out" / "results.json").read_bytes())
     assert outs[0] == outs[1]
     assert json.loads(outs[0])["num_scenes"] > 100

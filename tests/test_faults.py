@@ -245,7 +245,7 @@ def test_an_evaluation_killed_midway_leaves_no_results(tmp_path):
     run = tmp_path / "eval"
     _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])  # the store first
     proc, out = _popen(tmp_path, "eval", ["experiment=evaluate", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
-                                          "data.episodes_per_batch=2"])
+                                          "data.loader.episodes_per_batch=2"])
     # the test loop has run some batches: its progress bar has moved past 0
     _wait_for(lambda: re.search(r"Testing DataLoader 0:\s+\d*[1-9]\d*%", out.read_text(errors="replace")) is not None,
               proc, 180, "the evaluation loop running")
@@ -268,7 +268,7 @@ def test_training_killed_mid_epoch_resumes_to_the_uninterrupted_result(tmp_path)
     """SIGKILL a 24-step run after its step-12 checkpoint (mid-epoch: 168 batches per epoch),
     resume from last.ckpt: the final weights and validation metrics equal the uninterrupted run's
     (the training order continues where it stopped and the RNG state is restored)."""
-    common = ["experiment=train_learned", "trainer.max_steps=24", "trainer.val_check_interval=6", "data.limit_eval_samples=64"]
+    common = ["experiment=train_learned", "trainer.max_steps=24", "trainer.val_check_interval=6", "data.limits.limit_eval_samples=64"]
     _train_py(tmp_path, "whole", common)
     proc, _ = _popen(tmp_path, "cut", common)
     ckpt = tmp_path / "cut" / "checkpoints" / "last.ckpt"
@@ -363,7 +363,7 @@ def test_an_evaluation_killed_after_its_tables_keeps_the_previous_results_of_a_r
     the first run's results.json and tables, byte for byte."""
     _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])
     common = ["experiment=evaluate", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
-              "data.episodes_per_batch=2", "data.limit_eval_episodes=4", "evaluation.num_bootstrap=20"]
+              "data.loader.episodes_per_batch=2", "data.limits.limit_eval_episodes=4", "evaluation.num_bootstrap=20"]
     _train_py(tmp_path, "eval", [*common, "model.fuser.eta=0.1"])
     run = tmp_path / "eval"
     first = {n: (run / n).read_bytes() for n in ("results.json", "table1.md", "table1.csv", "scenes.parquet")}
@@ -391,7 +391,7 @@ def test_two_training_runs_of_one_command_give_bit_identical_weights(tmp_path):
     twice, each in its own process, ends with bit-identical weights and optimiser state."""
     _train_py(tmp_path, "prep", ["experiment=prepare_data", "num_scene_plots=0"])
     cmd = ["experiment=train_learned", "trainer.max_steps=4", "trainer.val_check_interval=4", "trainer.limit_val_batches=1",
-           "data.limit_eval_samples=32", "num_scene_plots=0"]
+           "data.limits.limit_eval_samples=32", "num_scene_plots=0"]
     states = []
     for run in ("one", "two"):
         _train_py(tmp_path, run, cmd)

@@ -36,7 +36,7 @@ def _module(**kw) -> MPFModule:
 
 @pytest.fixture
 def episodes(tmp_path):
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=4, train_windows=6, windows_per_batch=4)
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), episodes_per_batch=4, train_windows=6, windows_per_batch=4)
     dm.prepare_data()
     dm.setup("fit")
     batch = next(iter(dm.train_dataloader()))
@@ -226,10 +226,10 @@ def test_finetune_experiment_then_compare(tmp_path):
     from tests.test_experiments import _cv_ade, _datamodule
 
     common = [*TINY_DATA, "logger=none", "evaluation.num_bootstrap=20"]
-    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=2",
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=2",
                               "trainer.val_check_interval=2"]))
     learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limit_eval_episodes=6", "data.windows_per_batch=4"]
+    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limits.limit_eval_episodes=6", "data.episodes.windows_per_batch=4"]
     cfg = _cfg(tmp_path / "b", [*ft, "+trainer.fast_dev_run=1"])
     out = run(cfg)
     m = out["metrics"]
@@ -257,7 +257,7 @@ def test_finetune_experiment_then_compare(tmp_path):
     assert cfg.model.fuser.eta == chosen_eta
     assert 0 < abs(tuned_eta - chosen_eta) < 0.01, tuned_eta  # the config's eta, moved by two small steps
     res = run(_cfg(tmp_path / "d", ["experiment=compare_finetune", *common, f"before_ckpt={learned}", f"after_ckpt={tuned}",
-                                    "data.limit_eval_episodes=6"]))
+                                    "data.limits.limit_eval_episodes=6"]))
     comp = json.loads((tmp_path / "d" / "out" / "comparison.json").read_text())
     assert {"mpf@before", "mpf@after", "learned@after"} <= set(comp["rows"]) and comp["num_aligned"] > 0
     assert comp["num_aligned"] == comp["num_before"] == comp["num_after"]
@@ -277,11 +277,11 @@ def test_finetune_fuser_resumed_from_a_mid_run_checkpoint_ends_at_the_uninterrup
     from mpf_train.run import run
 
     common = [*TINY_DATA, "logger=none"]
-    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=1",
                               "trainer.val_check_interval=1"]))
     learned = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
-    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limit_eval_episodes=6",
-          "data.windows_per_batch=4", "trainer.max_steps=4", "trainer.val_check_interval=2",
+    ft = ["experiment=finetune_fuser", *common, f"model.finetune.learned_init={learned}", "data.limits.limit_eval_episodes=6",
+          "data.episodes.windows_per_batch=4", "trainer.max_steps=4", "trainer.val_check_interval=2",
           "callbacks.model_checkpoint.save_top_k=-1"]  # keep every validation's checkpoint
     whole = run(_cfg(tmp_path / "whole", ft))
     (mid,) = (tmp_path / "whole" / "out" / "checkpoints").glob("step_000002-*.ckpt")
@@ -310,7 +310,7 @@ def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
     from mpf_train.run import run
 
     common = [*TINY_DATA, "logger=none"]
-    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limit_eval_samples=64", "trainer.max_steps=1",
+    run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=1",
                               "trainer.val_check_interval=1", "model.learned.decoder.hidden=64"]))
     other = tmp_path / "a" / "out" / "checkpoints" / "last.ckpt"
     from hydra.errors import InstantiationException  # hydra wraps what the module's constructor raises

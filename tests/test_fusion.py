@@ -186,7 +186,7 @@ def _circle_source() -> FakeSource:
 
 
 def test_observed_state_moves_exactly_into_the_previous_frame(tmp_path):
-    dm = MPFDataModule(_circle_source(), store_dir=str(tmp_path), episodes_per_batch=4)
+    dm = MPFDataModule.from_flat(_circle_source(), store_dir=str(tmp_path), episodes_per_batch=4)
     dm.prepare_data()
     eb = next(iter(dm.episode_dataloader("val")))
     s = eb.samples

@@ -284,7 +284,7 @@ def consistent_episodes(tmp_path_factory):
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), episodes_per_batch=4)
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), episodes_per_batch=4)
     dm.prepare_data()
     return list(dm.episode_dataloader("val"))
 

@@ -22,7 +22,7 @@ def episodes(tmp_path_factory):
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 7},
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 7},
                        episodes_per_batch=2)
     dm.prepare_data()
     return list(dm.episode_dataloader("val"))
@@ -160,7 +160,7 @@ def test_evaluate_with_the_cache_gives_the_tables_of_full_runs(tmp_path):
     from tests.test_experiments import TINY_DATA, _cfg
 
     common = ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", "eval_split=val", *TINY_DATA,
-              "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=20"]
+              "data.limits.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=20"]
     cache_dir = f"evaluation.prediction_cache={tmp_path / 'pc'}"
     settings = [["model.fuser.eta=0.1"], ["model.fuser.eta=0.7", "model.fuser.update=likelihood",
                                           "model.fuser.performance_metric.scale=4.0"]]

@@ -81,7 +81,7 @@ def test_checksums_are_verified_once_per_open_with_verify(tmp_path, fake_source,
     calls = []
     real = store_mod._crc32
     monkeypatch.setattr(store_mod, "_crc32", lambda p: calls.append(p) or real(p))
-    dm = MPFDataModule(fake_source, store_dir=str(tmp_path))
+    dm = MPFDataModule.from_flat(fake_source, store_dir=str(tmp_path))
     dm.prepare_data()
     dm.setup("fit")
     n_files = sum(len(info["files"]) for info in dm.store.manifest["splits"].values())

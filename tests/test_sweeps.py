@@ -65,7 +65,7 @@ def test_tiny_optuna_sweep_runs_through_submitit_local(tmp_path):
     cmd = [sys.executable, str(ROOT / "train.py"), "experiment=evaluate", "hparams_search=optuna_fuser",
            "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10", "hydra.sweeper.n_trials=2",
            "hydra.sweeper.sampler.n_startup_trials=2", "model.learned=null", "model.fused=[rh,cv]",
-           "optimized_metric=results.mdb.all.mpf", *TINY_DATA, "data.limit_eval_episodes=6", "logger=none",
+           "optimized_metric=results.mdb.all.mpf", *TINY_DATA, "data.limits.limit_eval_episodes=6", "logger=none",
            "evaluation.num_bootstrap=10", f"paths.root_dir={tmp_path}", f"hydra.sweep.dir={sweep}"]
     proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]

@@ -16,7 +16,7 @@ from tests.test_fusion_reference import _ShiftedCV
 @pytest.fixture(scope="module")
 def short_pieces(tmp_path_factory):
     """The hand-made recordings with episodes cut every 5 steps (tracks of up to ~45 steps)."""
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 5},
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 5},
                        episodes_per_batch=64)
     dm.prepare_data()
     dm.setup()
@@ -105,6 +105,6 @@ def test_the_episode_api_over_a_track_gives_the_per_step_beliefs_across_the_cuts
 
 
 def test_eval_episodes_is_checked(tmp_path):
-    with pytest.raises(ValueError, match="data.eval_episodes must be 'track' or 'piece'"):
-        MPFDataModule(FakeSource(), store_dir=str(tmp_path), eval_episodes="run")
-    assert MPFDataModule(FakeSource(), store_dir=str(tmp_path)).eval_episodes == "track"
+    with pytest.raises(ValueError, match="data.episodes.eval_episodes must be 'track' or 'piece'"):
+        MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path), eval_episodes="run")
+    assert MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path)).eval_episodes == "track"

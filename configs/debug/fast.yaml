@@ -8,5 +8,6 @@ trainer:
   val_check_interval: 1.0
   log_every_n_steps: 1
 data:
-  limit_train_samples: 2048
-  limit_eval_samples: 1024
+  limits:
+    limit_train_samples: 2048
+    limit_eval_samples: 1024

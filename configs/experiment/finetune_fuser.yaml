@@ -28,10 +28,12 @@ model:
     lr: 0.0003
 
 data:
-  train_windows: 8
-  windows_per_batch: 32
-  episode_validation: true
-  limit_eval_episodes: 300
+  episodes:
+    train_windows: 8
+    windows_per_batch: 32
+    episode_validation: true
+  limits:
+    limit_eval_episodes: 300
 
 trainer:
   max_epochs: 1

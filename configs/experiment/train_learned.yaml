@@ -27,4 +27,5 @@ trainer:
   limit_val_batches: 40
 
 data:
-  limit_eval_samples: 10240
+  limits:
+    limit_eval_samples: 10240

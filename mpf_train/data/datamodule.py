@@ -8,8 +8,10 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
+from typing import Mapping
 
 import lightning as L
 import numpy as np
@@ -19,6 +21,9 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from models.batch import AgentBatch, EpisodeBatch
 from mpf_train.data.raw import DataError, Source
 from mpf_train.data.samples import SampleAssembler, SampleParams
+from mpf_train.data.datamodule_config import (
+    MOVED_KEYS, DataEpisodesConfig, DataLimitsConfig, DataLoaderConfig, DataSplitNamesConfig, as_group, groups_from_flat,
+)
 from mpf_train.data.store import Store, StoreParams, StoreSplit, get_or_build
 
 log = logging.getLogger(__name__)
@@ -191,29 +196,31 @@ class EpisodeDataset(Dataset):
 class MPFDataModule(L.LightningDataModule):
     """Builds (or reuses) the store of ``source`` and serves samples and episodes.
 
-    Args:
+    Args (the data):
         source: a data source (``mpf_train.data.raw.Source``), e.g. ``SumoSource``.
         store_dir: folder of cached stores.
         store: :class:`StoreParams` keyword arguments (history, horizon, lanes, episodes).
         sample: :class:`SampleParams` keyword arguments (neighbours, lanes per sample).
-        batch_size / eval_batch_size: samples per training / evaluation batch.
-        episodes_per_batch: episodes per :class:`EpisodeBatch`.
-        num_workers: DataLoader worker processes (0: assemble in the main process).
-        seed: shuffling seed (training order is deterministic for a seed).
         verify_cache: check every file's CRC32 when opening a cached store.
-        limit_train_samples / limit_eval_samples: use only n samples, evenly spread (fast runs).
-        limit_eval_episodes: evaluate MPF on only n episodes, evenly spread.
-        train_windows: train on :class:`EpisodeBatch` es of windows of this many steps of the
-            training episodes (``windows_per_batch`` each, shuffled) instead of sample batches
-            (fine-tuning through the fuser); ``None``: sample batches.
-        episode_validation: validate on episode batches (MPF) instead of sample batches.
-        eval_episodes: what MPF rolls over in evaluation: ``"track"`` (default) each agent's
-            continuous track, so the belief restarts only where a track starts (the paper);
-            ``"piece"`` the store's episodes, cut at ``store.max_episode_len`` steps (the belief
-            restarts at ``b0`` at every cut). Fine-tuning windows are cut from the pieces either way.
         data_dir, path: where a real dataset / a user's files live; only read by the source
-            config (``${data.data_dir}``), accepted here so the data configs stay flat.
+            config (``${data.data_dir}``), accepted here so the data configs can name them.
+
+    Args (how it is served, in groups of :mod:`mpf_train.data.datamodule_config`, each a
+    dataclass, a mapping of its fields or ``None`` for its defaults; every field documented there):
+        loader: :class:`DataLoaderConfig` (``batch_size``, ``eval_batch_size``,
+            ``episodes_per_batch``, ``num_workers``, ``pin_memory``, ``seed``).
+        limits: :class:`DataLimitsConfig` (``limit_train_samples``, ``limit_eval_samples``,
+            ``limit_eval_episodes``: only n, evenly spread).
+        episodes: :class:`DataEpisodesConfig` (``train_windows``, ``windows_per_batch``,
+            ``episode_validation``, ``eval_episodes``: ``"track"`` or ``"piece"``).
+        split_names: :class:`DataSplitNamesConfig` (``train_split``, ``val_split``, ``test_split``).
+
+    Every field is also a plain attribute of the module (``dm.batch_size``,
+    ``dm.limit_eval_episodes``); :meth:`from_flat` takes the former flat keyword arguments.
     """
+
+    #: the former top-level arguments (and ``data.`` keys) -> their group (the config check names it)
+    MOVED_KEYS = MOVED_KEYS
 
     def __init__(
         self,
@@ -221,23 +228,11 @@ class MPFDataModule(L.LightningDataModule):
         store_dir: str = "data/store",
         store: dict | None = None,
         sample: dict | None = None,
-        batch_size: int = 256,
-        eval_batch_size: int = 256,
-        episodes_per_batch: int = 16,
-        num_workers: int = 0,
-        pin_memory: bool = False,
-        seed: int = 0,
         verify_cache: bool = True,
-        train_split: str = "train",
-        val_split: str = "val",
-        test_split: str = "test",
-        limit_train_samples: int | None = None,
-        limit_eval_samples: int | None = None,
-        limit_eval_episodes: int | None = None,
-        train_windows: int | None = None,
-        windows_per_batch: int = 32,
-        episode_validation: bool = False,
-        eval_episodes: str = "track",
+        loader: DataLoaderConfig | Mapping | None = None,
+        limits: DataLimitsConfig | Mapping | None = None,
+        episodes: DataEpisodesConfig | Mapping | None = None,
+        split_names: DataSplitNamesConfig | Mapping | None = None,
         data_dir: str | None = None,
         path: str | None = None,
     ) -> None:
@@ -246,27 +241,26 @@ class MPFDataModule(L.LightningDataModule):
         self.store_dir = Path(store_dir)
         self.store_params = StoreParams(**(store or {}))
         self.sample_params = SampleParams(**(sample or {}))
-        self.batch_size = batch_size
-        self.eval_batch_size = eval_batch_size
-        self.episodes_per_batch = episodes_per_batch
-        self.num_workers = num_workers
-        self.pin_memory = pin_memory
-        self.seed = seed
         self.verify_cache = verify_cache
-        self.split_names = {"train": train_split, "val": val_split, "test": test_split}
-        self.limit_train_samples = limit_train_samples
-        self.limit_eval_samples = limit_eval_samples
-        self.limit_eval_episodes = limit_eval_episodes
-        self.train_windows = train_windows
-        self.windows_per_batch = windows_per_batch
-        self.episode_validation = episode_validation
-        if eval_episodes not in ("track", "piece"):
-            raise ValueError(f"data.eval_episodes must be 'track' or 'piece', got {eval_episodes!r}")
-        self.eval_episodes = eval_episodes
+        self.loader_config, self.limits_config = as_group(loader, "loader"), as_group(limits, "limits")
+        self.episodes_config, self.split_names_config = as_group(episodes, "episodes"), as_group(split_names, "split_names")
+        if self.episodes_config.eval_episodes not in ("track", "piece"):
+            raise ValueError(f"data.episodes.eval_episodes must be 'track' or 'piece', got {self.episodes_config.eval_episodes!r}")
+        for group in (self.loader_config, self.limits_config, self.episodes_config):  # the attributes the methods read
+            for f in dataclasses.fields(group):
+                setattr(self, f.name, getattr(group, f.name))
+        names = self.split_names_config
+        self.split_names = {"train": names.train_split, "val": names.val_split, "test": names.test_split}
         self.episode_test: str | None = None
         self.store: Store | None = None
         self._verified = False
         self._check_split_gaps()
+
+    @classmethod
+    def from_flat(cls, source: Source, **kwargs) -> "MPFDataModule":
+        """The DataModule of the former flat keyword arguments (``MPFDataModule.from_flat(source,
+        batch_size=32, limit_eval_episodes=8)``; :data:`MOVED_KEYS` says where each went)."""
+        return cls(source, **groups_from_flat(**kwargs))
 
     def _check_split_gaps(self) -> None:
         """Sources that cut splits from one timeline (``splits`` windows in s, ``dt``): windows
@@ -325,7 +319,7 @@ class MPFDataModule(L.LightningDataModule):
         self.setup()
         name = self.split_names.get(which, which)
         if name not in self.store.split_names:
-            hint = f" (data.{which}_split)" if which in self.split_names else ""
+            hint = f" (data.split_names.{which}_split)" if which in self.split_names else ""
             raise DataError(f"the store {self.store.path} has no split {name!r}{hint}; it has {self.store.split_names}: "
                             "define it in the data source (its splits / desired_data) or choose one of those")
         return self.store.split(name)
@@ -336,7 +330,7 @@ class MPFDataModule(L.LightningDataModule):
             raise DataError(
                 f"the {self.split_names.get(which, which)!r} split ({which}) of {self.store.path} has no {what}: its tracks are "
                 f"shorter than {self.store_params.min_history_steps} history + {self.store_params.horizon} future steps, or it "
-                "has no recordings long enough; enlarge it in the data source or point data."
+                "has no recordings long enough; enlarge it in the data source or point data.split_names."
                 f"{which}_split at another split")
         return ds
 
@@ -376,11 +370,11 @@ class MPFDataModule(L.LightningDataModule):
             if world > 1 and sampler.num_global_batches < world:
                 # a process without a batch would never join the metrics' end-of-epoch reduction
                 raise DataError(f"{len(dataset)} evaluation items make {sampler.num_global_batches} batches of {batch_size}, "
-                                f"fewer than the {world} processes: lower data.eval_batch_size / data.episodes_per_batch "
+                                f"fewer than the {world} processes: lower data.loader.eval_batch_size / data.loader.episodes_per_batch "
                                 "or use fewer devices")
             return DataLoader(dataset, batch_sampler=sampler, **common)
         if batch_size % world:
-            raise DataError(f"the training batch of {batch_size} (data.batch_size / data.windows_per_batch: the global batch) "
+            raise DataError(f"the training batch of {batch_size} (data.loader.batch_size / data.episodes.windows_per_batch: the global batch) "
                             f"is not a multiple of the {world} processes")
         batch_size //= world  # each process its share of every global batch (EpochSampler: every world-th item)
         sampler = EpochSampler(len(dataset), self.seed, rank, world)

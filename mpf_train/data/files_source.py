@@ -222,7 +222,7 @@ class FilesSource:
         if bad:
             raise DataError(
                 f"{where}: split name(s) {bad} are not among the splits {list(self.allowed_splits)} that the data module "
-                "uses: rename them, or list them in data.source.allowed_splits (and name them in data.train_split / "
+                "uses: rename them, or list them in data.source.allowed_splits (and name them in data.split_names.train_split / "
                 "val_split / test_split)"
             )
 
