@@ -15,13 +15,8 @@ MAX_LINES = 80
 # Functions that are still longer than MAX_LINES, with their length when this test was
 # written. This list may only shrink: split a function, then remove it here; never add one.
 ALLOWED_LONG = {
-    "benchmarks/bench_learned.py::main": 97,
-    "benchmarks/bench_rules.py::main": 114,
-    "models/rh_calibration.py::calibrate": 96,
     "models/rh_predictor.py::RHPredictor.__init__": 97,
     "models/spline_tree.py::SplineTree._duplicates": 104,
-    "models/trajectron.py::Trajectron.__init__": 82,
-    "mpf_train/module.py::MPFModule.__init__": 94,
 }
 
 # Split into one function per check or stage (issue 23): they must stay short.

@@ -22,7 +22,7 @@ def episodes(tmp_path_factory):
     from mpf_train.data.datamodule import MPFDataModule
     from tests.conftest import FakeSource
 
-    dm = MPFDataModule(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 7},
+    dm = MPFDataModule.from_flat(FakeSource(), store_dir=str(tmp_path_factory.mktemp("store")), store={"max_episode_len": 7},
                        episodes_per_batch=2)
     dm.prepare_data()
     return list(dm.episode_dataloader("val"))
@@ -30,7 +30,7 @@ def episodes(tmp_path_factory):
 
 def _module(fuser: Fuser, fused=("learned", "rh")) -> MPFModule:
     torch.manual_seed(0)
-    return MPFModule(learned=Trajectron(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
+    return MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(), cv=ConstantVelocity(), fuser=fuser,
                      fused=list(fused), num_samples=6)
 
 
@@ -157,10 +157,10 @@ def test_a_two_way_cache_gives_the_three_way_evaluation(tmp_path, episodes, cach
 
 def test_a_cache_is_used_only_with_its_predictors_and_n(cache):
     cached, _ = cache
-    absent = MPF({"learned": Trajectron(**SMALL), "other": RHPredictor()}, Fuser(), num_samples=6)
+    absent = MPF({"learned": Trajectron.from_flat(**SMALL), "other": RHPredictor()}, Fuser(), num_samples=6)
     with pytest.raises(ValueError, match=r"fuses \['other'\], which the cache does not hold"):
         pc.evaluate_from_cache(cached, absent)
-    fewer = MPF({"learned": Trajectron(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
+    fewer = MPF({"learned": Trajectron.from_flat(**SMALL), "rh": RHPredictor()}, Fuser(), num_samples=5)
     with pytest.raises(ValueError, match="N = 5"):
         pc.evaluate_from_cache(cached, fewer)
 
@@ -180,7 +180,7 @@ def test_evaluate_with_the_cache_gives_the_tables_of_full_runs(tmp_path):
     from tests.test_experiments import TINY_DATA, _cfg
 
     common = ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", "eval_split=val", *TINY_DATA,
-              "data.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=20"]
+              "data.limits.limit_eval_episodes=6", "logger=none", "evaluation.num_bootstrap=20"]
     cache_dir = f"evaluation.prediction_cache={tmp_path / 'pc'}"
     settings = [["model.fuser.eta=0.1"], ["model.fuser.eta=0.7", "model.fuser.update=likelihood",
                                           "model.fuser.performance_metric.scale=4.0"]]
