@@ -261,7 +261,7 @@ def prediction_cache_parts(cfg: DictConfig, dm, model, split: str) -> dict:
     instead), the evaluation seed, N, and the predictors' source code."""
     model_cfg = OmegaConf.to_container(cfg.model, resolve=True) if "model" in cfg else {}
     model_cfg.pop("fuser", None)
-    model_cfg.pop("static_mixture", None)
+    (model_cfg.get("evaluation") or {}).pop("static_mixture", None)  # the rows, not the samples
     model_cfg.pop("fused", None)  # not the samples: the order the predictors draw them in is (module doc of prediction_cache)
     model_cfg["draw_order"] = list(model.fused_names) + [n for n in model.predictor_names if n not in model.fused_names]
     return {"store": dm.store.path.name, "split": split, "eval_episodes": getattr(dm, "eval_episodes", "piece"),

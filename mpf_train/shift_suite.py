@@ -92,7 +92,7 @@ def shift_config(cfg: DictConfig, name: str, spec: DictConfig, out: Path) -> Dic
     with open_dict(sub):
         if spec.get("data"):
             sub.data = _group_config("data", str(spec.data))
-        sub.data.limit_eval_episodes = cfg.shift.get("limit_eval_episodes")
+        sub.data.limits.limit_eval_episodes = cfg.shift.get("limit_eval_episodes")
         apply_overrides(sub, list(spec.get("overrides") or []))
         sub.eval_split = str(spec.get("split") or cfg.shift.split)
         sub.paths.output_dir = str(out / "shifts" / name)
@@ -320,7 +320,7 @@ def _select_fuser_on_val(cfg: DictConfig, shifts, reference_name: str | None, ou
                          "and fuser_selection (configs/fuser_selection/val_grid.yaml)")
     sub = shift_config(cfg, reference_name, shifts[reference_name], out)
     with open_dict(sub):
-        sub.data.limit_eval_episodes = cfg.data.get("limit_eval_episodes")
+        sub.data.limits.limit_eval_episodes = OmegaConf.select(cfg, "data.limits.limit_eval_episodes")
         sub.paths.output_dir = str(out / "fuser_selection")
     dm = instantiate(sub.data)
     dm.prepare_data()

@@ -199,7 +199,7 @@ def test_store_and_datamodule_through_hydra(av2_dir, tmp_path):
     from mpf_train.config_schema import validate_config
     from tests.test_experiments import _cfg
 
-    cfg = _cfg(tmp_path, ["data=av2", f"data.data_dir={av2_dir}", "data.batch_size=8"])
+    cfg = _cfg(tmp_path, ["data=av2", f"data.data_dir={av2_dir}", "data.loader.batch_size=8"])
     validate_config(cfg)
     dm = instantiate(cfg.data)
     dm.prepare_data()

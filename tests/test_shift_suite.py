@@ -15,7 +15,7 @@ from test_experiments import _cfg
 
 SHORT = dict(network="cologne1", duration=200.0, splits={"test": [60.0, 200.0]})
 TINY = ["data.source.network=cologne1", "data.source.duration=240", "data.source.splits.train=[0,150]",
-        "data.source.splits.val=[160,240]", "~data.source.splits.test", "data.eval_batch_size=64", "data.episodes_per_batch=4"]
+        "data.source.splits.val=[160,240]", "~data.source.splits.test", "data.loader.eval_batch_size=64", "data.loader.episodes_per_batch=4"]
 
 
 def _facts(**shift) -> tuple[dict, object]:
@@ -168,7 +168,7 @@ def test_every_default_shift_applies_to_the_default_data(tmp_path):
         sub = shift_config(cfg, name, spec, tmp_path / "out")
         src = instantiate(sub.data.source)
         networks.add(src.network)
-        assert sub.data.limit_eval_episodes == cfg.shift.limit_eval_episodes
+        assert sub.data.limits.limit_eval_episodes == cfg.shift.limit_eval_episodes
         assert sub.paths.output_dir == str(tmp_path / "out" / "shifts" / name)
         for check in spec.get("checks") or []:
             stat = check.stat if not check.stat.startswith("sumo_vehicles_car_follow_") else "sumo_vehicles_car_follow_<model>"
@@ -236,7 +236,7 @@ def test_the_reference_shift_is_a_plain_evaluation_of_the_runs_data(tmp_path):
 
     suite = run(_suite_cfg(tmp_path / "suite", {"in_distribution": SHIFTS["in_distribution"]}))["results"]
     plain = run(_cfg(tmp_path / "plain", ["experiment=evaluate", *TINY, "model.learned=null", "model.fused=[rh,cv]",
-                                          "eval_split=val", "data.limit_eval_episodes=6", "evaluation.num_bootstrap=50",
+                                          "eval_split=val", "data.limits.limit_eval_episodes=6", "evaluation.num_bootstrap=50",
                                           "model.num_samples=4", "+fuser_setting@model.fuser=chosen"]))["results"]
     s = suite["shifts"]["in_distribution"]
     assert s["num_scenes"] == plain["num_scenes"]
@@ -273,7 +273,7 @@ def test_a_users_own_shift_file_extends_the_default_suite(tmp_path):
     sub = shift_config(cfg, "my_city", cfg.shift.shifts.my_city, tmp_path / "out")
     assert sub.data.source._target_ == "mpf_train.data.files_source.FilesSource"
     assert sub.data.path == "/data/my_city" and sub.data.source.path == "/data/my_city"
-    assert sub.data.limit_eval_episodes == 150 and sub.eval_split == "test"
+    assert sub.data.limits.limit_eval_episodes == 150 and sub.eval_split == "test"
     from hydra.errors import InstantiationException
 
     with pytest.raises((DataError, InstantiationException), match="/data/my_city is not a folder"):

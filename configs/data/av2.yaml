@@ -52,17 +52,24 @@ sample:
   max_neighbors: 16
   neighbor_radius: 30.0
   max_lanes: 48
-batch_size: 256
-eval_batch_size: 256
-episodes_per_batch: 16
-num_workers: 0
-pin_memory: false
-seed: ${seed}
 verify_cache: true
-limit_train_samples: null
-limit_eval_samples: null
-limit_eval_episodes: null     # evaluate (MPF over episodes): n episodes evenly spread over the split
-train_windows: null           # finetune_fuser: train on windows of this many steps of the training episodes
-windows_per_batch: 32
-episode_validation: false     # validate on episodes (MPF) instead of sample batches
-eval_episodes: track          # evaluate: MPF over each agent's whole track (the belief restarts where a track starts); piece: the store's episodes (cut at store.max_episode_len)
+# how the data is served, in groups (mpf_train/data/datamodule_config.py: every field's meaning there)
+loader:
+  _target_: mpf_train.data.datamodule_config.DataLoaderConfig
+  batch_size: 256             # the global training batch (each of W processes takes 1/W)
+  eval_batch_size: 256
+  episodes_per_batch: 16
+  num_workers: 0
+  pin_memory: false
+  seed: ${seed}
+limits:                       # n items evenly spread over the split (null: all)
+  _target_: mpf_train.data.datamodule_config.DataLimitsConfig
+  limit_train_samples: null
+  limit_eval_samples: null
+  limit_eval_episodes: null   # evaluate (MPF over episodes): n episodes evenly spread over the split
+episodes:
+  _target_: mpf_train.data.datamodule_config.DataEpisodesConfig
+  train_windows: null         # finetune_fuser: train on windows of this many steps of the training episodes
+  windows_per_batch: 32
+  episode_validation: false   # validate on episodes (MPF) instead of sample batches
+  eval_episodes: track        # evaluate: MPF over each agent's whole track (the belief restarts where a track starts); piece: the store's episodes (cut at store.max_episode_len)
