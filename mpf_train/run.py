@@ -166,6 +166,9 @@ def train_learned(cfg: DictConfig, return_model: bool = False) -> dict:
     last_cb = next((c for c in callbacks if isinstance(c, LastCheckpoint)), None)
     if cfg.get("train", True):
         trainer.fit(model, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    elif cfg.get("ckpt_path"):  # train=false: the checkpoint's trained weights, e.g. the main job's stages after training
+        _print_sources(load_weights(model, cfg.ckpt_path, scope=cfg.get("load_scope", "auto"),
+                                    keep=explicit_model_keys(_task_overrides(cfg))))
     last = str(last_cb.path) if last_cb is not None and last_cb.path.is_file() else ""
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
     if getattr(model, "validated_at_step", None) != trainer.global_step:  # final weights not yet validated
@@ -562,7 +565,9 @@ def pipeline(cfg: DictConfig) -> dict:
     """The README's main job: build the data, train the learned predictor, choose the fuser's
     settings on the validation split from one pass of the predictors (``fuser_selection``),
     then evaluate the test split once, from one pass too: Table 1 with the paper's fuser
-    settings (the run folder) and with the chosen ones (``chosen/``)."""
+    settings (the run folder) and with the chosen ones (``chosen/``). ``train=false
+    ckpt_path=<last.ckpt>`` runs the stages after training on a trained checkpoint's weights
+    (e.g. after a change of the RH predictor, which training does not touch)."""
     import time
 
     clock = {"start": time.perf_counter()}
@@ -570,7 +575,8 @@ def pipeline(cfg: DictConfig) -> dict:
     clock["trained"] = time.perf_counter()
     model, dm = trained.pop("model"), trained.pop("datamodule")
     with open_dict(cfg):
-        cfg.ckpt_path = trained["last_checkpoint"] or None  # for the record: the weights evaluated are in memory
+        # for the record: the weights evaluated are in memory (train=false: the checkpoint they came from)
+        cfg.ckpt_path = trained["last_checkpoint"] or cfg.get("ckpt_path") or None
     selection = None
     if cfg.get("fuser_selection") and model.mpf is not None:
         out = _output_dir(cfg)

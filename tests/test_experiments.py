@@ -246,6 +246,17 @@ def test_pipeline_trains_then_evaluates(tmp_path):
     paper = next(r for r in sel["table"] if r["update"] == "paper" and r["eta"] == 0.1 and r["scale"] == 1.0)
     assert out["results"]["mdb"]["all"]["mpf"] == pytest.approx(paper["mdb_all"], rel=1e-6)
 
+    # train=false ckpt_path=<last.ckpt>: the stages after training on the trained weights give the same tables
+    again = run(_cfg(tmp_path / "again", ["experiment=pipeline", *TINY_DATA, "train=false", f"ckpt_path={out['results']['ckpt_path']}",
+                                          "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=12",
+                                          "eval_split=val", "logger=none", "evaluation.num_bootstrap=20",
+                                          "fuser_selection.grid.eta=[0.1,1.0]", "fuser_selection.grid.gamma=[0.02]",
+                                          "fuser_selection.grid.scale=[1.0,4.0]"]))
+    assert again["results"]["ckpt_path"] == out["results"]["ckpt_path"] and again["selection"]["setting"] == sel["setting"]
+    for key in ("results", "results_chosen"):
+        assert again[key]["mdb"] == out[key]["mdb"]
+        assert again[key]["table"]["learned"]["min_ade"]["mean"] == out[key]["table"]["learned"]["min_ade"]["mean"]
+
 
 def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
     from mpf_train.run import run
