@@ -52,6 +52,14 @@ class AgentBatch:
       ``lane_mask [*b, L]`` (slot used; nearest first), ``lane_speed_limit [*b, L]`` (m/s),
       ``lane_width [*b, L]`` (m), ``lane_succ [*b, L, S]`` successor slots (index into the
       sample's own L lanes, -1 for none or for a successor outside the sample's lane set).
+    - ``lane_side [*b, L, 2]`` (optional, long) the neighbouring lane segments of each slot, on
+      the right (column 0) and the left (column 1): the lanes beside it that drive the same way
+      (slots of the sample's own L lanes, -1 for none or outside the lane set; the store finds
+      them from the map's lane topology, or geometrically where the map has none, see
+      :func:`mpf_train.data.lanes.lane_neighbours`). ``None``: no lane topology (no lane changes).
+    - ``lane_change [*b]`` (optional, bool) ground truth, for evaluation slices only (no
+      predictor reads it): the agent moves onto a neighbouring lane within the horizon
+      (:mod:`mpf_train.data.lane_changes`).
     - ``origin [*b, 3]`` pose (x, y, heading) of the agent frame, positions relative to the
       float64 offset of the sample's map in the store (world = origin + the map's ``OX, OY``;
       for plots and map-frame metrics).
@@ -80,6 +88,8 @@ class AgentBatch:
     agent: Tensor
     t: Tensor
     dt: float = 0.5
+    lane_side: Tensor | None = None
+    lane_change: Tensor | None = None
 
     # ------------------------------------------------------------------ structure
     def tensors(self) -> Iterator[tuple[str, Tensor]]:

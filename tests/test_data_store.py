@@ -378,7 +378,7 @@ def test_changing_the_future_changes_no_input(tmp_path):
     ba = SampleDataset(s_a).__getitems__(ids)
     bb = SampleDataset(s_b).__getitems__(ids)
     for name, va in ba.tensors():
-        if name in ("fut",):
+        if name in ("fut", "lane_change"):  # the ground truth (lane_change: a label for evaluation slices)
             continue
         assert torch.equal(va, getattr(bb, name)), name
     at = torch.from_numpy(samples[ids, 2] == t_star)

@@ -2,13 +2,15 @@
 
 Each lane polyline is cut into ``ceil(length / segment_length)`` equal pieces, each resampled
 to ``P`` points (x, y, heading). Successors link piece k to piece k + 1 of the same lane and
-the last piece to the first piece of each successor lane. A uniform grid (``cell`` metres)
+the last piece to the first piece of each successor lane. Each piece also knows its neighbours,
+the pieces of the lanes beside it that drive the same way (:func:`lane_neighbours`). A uniform grid (``cell`` metres)
 stores, per cell, up to ``C`` candidate segments nearest to the cell centre among those
 within ``radius + cell / sqrt(2)``, so an exact query within ``radius`` of any point of the
 cell only looks at ``C`` candidates.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,3 +176,121 @@ def lane_candidates(cur: np.ndarray, map_idx: np.ndarray, maps: np.ndarray, grid
     dqx = pts[..., 0] - q[:, None, None, 0].astype(np.float32)
     dqy = pts[..., 1] - q[:, None, None, 1].astype(np.float32)
     return cand, pts, min_last(dqx * dqx + dqy * dqy), ok
+
+
+# ---- lane topology: the neighbours of every segment (the lanes beside it, same direction)
+RIGHT, LEFT = 0, 1  # columns of ``lane_side [Ls, 2]``
+_SUMO_LANE_ID = re.compile(r"^(.+)_(\d+)$")
+NEIGHBOUR_SPACING = (0.6, 1.5)  # a neighbour's centre lies these fractions of the mean lane width away
+NEIGHBOUR_MAX_HEADING = 0.35  # rad, between a segment and its neighbour at the segment's middle
+
+
+def sumo_lane_neighbours(ids: list[str]) -> np.ndarray | None:
+    """Lane-level neighbours ``[Lr, 2]`` (right, left; lane index, -1 none) from SUMO lane ids
+    ``<edge>_<index>``: the lanes of one edge are neighbours in index order, index 0 the
+    rightmost. ``None`` when the ids do not follow that scheme (every id ``<edge>_<index>``, the
+    indices of each edge exactly ``0 .. n - 1``, and some edge with two lanes or more)."""
+    edges: dict[str, dict[int, int]] = {}
+    for i, lane_id in enumerate(ids):
+        m = _SUMO_LANE_ID.match(lane_id)
+        if m is None:
+            return None
+        edges.setdefault(m.group(1), {})[int(m.group(2))] = i
+    if not any(len(e) > 1 for e in edges.values()) or any(sorted(e) != list(range(len(e))) for e in edges.values()):
+        return None
+    out = np.full((len(ids), 2), -1, dtype=np.int64)
+    for lanes in edges.values():
+        for k, i in lanes.items():
+            out[i, RIGHT] = lanes.get(k - 1, -1)
+            out[i, LEFT] = lanes.get(k + 1, -1)
+    return out
+
+
+def _side_geometry(points: np.ndarray, width: np.ndarray, rows: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For the segments ``rows [n]`` and their candidates ``cand [n, C]`` (segment indices, -1 none): the
+    signed lateral offset (m, positive left) of the candidate's centre line from segment i's
+    middle point, and whether the candidate is a neighbour there: the middle point projects onto
+    its interior, the headings agree within :data:`NEIGHBOUR_MAX_HEADING` and the offset lies
+    within :data:`NEIGHBOUR_SPACING` of the two lanes' mean width."""
+    P = points.shape[1]
+    mid = points[rows, P // 2].astype(np.float64)  # [n, 3]
+    c = np.where(cand >= 0, cand, 0)
+    poly = points[c].astype(np.float64)  # [n, C, P, 3]
+    a, b = poly[..., :-1, :2], poly[..., 1:, :2]
+    seg = b - a
+    rel = mid[:, None, None, :2] - a
+    len2 = np.maximum((seg * seg).sum(-1), 1e-12)
+    t_raw = (rel * seg).sum(-1) / len2
+    t = np.clip(t_raw, 0.0, 1.0)
+    foot = a + t[..., None] * seg
+    dist = np.linalg.norm(mid[:, None, None, :2] - foot, axis=-1)  # [n, C, P - 1]
+    j = dist.argmin(-1)[..., None]
+    tj, traw = np.take_along_axis(t, j, -1)[..., 0], np.take_along_axis(t_raw, j, -1)[..., 0]
+    sj, rj = np.take_along_axis(seg, j[..., None], -2)[..., 0, :], np.take_along_axis(rel, j[..., None], -2)[..., 0, :]
+    cross = sj[..., 0] * rj[..., 1] - sj[..., 1] * rj[..., 0]
+    lateral = np.sign(cross) * np.take_along_axis(dist, j, -1)[..., 0]  # the middle point, left of the candidate: > 0
+    last = P - 2
+    inside = ~(((j[..., 0] == 0) & (traw < 0)) | ((j[..., 0] == last) & (traw > 1)))
+    ha = np.take_along_axis(poly[..., :-1, 2], j, -1)[..., 0]
+    hb = np.take_along_axis(poly[..., 1:, 2], j, -1)[..., 0]
+    dh = np.angle(np.exp(1j * (hb - ha)))
+    heading = ha + tj * dh
+    aligned = np.abs(np.angle(np.exp(1j * (heading - mid[:, None, 2])))) <= NEIGHBOUR_MAX_HEADING
+    offset = -lateral  # the candidate's centre relative to the segment (positive left)
+    half = 0.5 * (width[rows, None] + width[c])
+    lo, hi = NEIGHBOUR_SPACING
+    ok = (cand >= 0) & (c != rows[:, None]) & inside & aligned & (np.abs(offset) >= lo * half) & (np.abs(offset) <= hi * half)
+    return offset, ok
+
+
+def _nearest_side(offset: np.ndarray, ok: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """``[Ls, 2]`` (right, left): per side the neighbour candidate nearest to the segment, -1 none."""
+    out = np.full((len(cand), 2), -1, dtype=np.int64)
+    for col, sign in ((RIGHT, -1.0), (LEFT, 1.0)):
+        d = np.where(ok & (sign * offset > 0), np.abs(offset), np.inf)
+        k = d.argmin(-1)
+        hit = np.isfinite(d[np.arange(len(d)), k])
+        out[hit, col] = cand[hit, k[hit]]
+    return out
+
+
+def lane_neighbours(segs: LaneSegments, ids: list[str], grid: LaneGrid) -> tuple[np.ndarray, dict[str, int]]:
+    """The neighbours of every segment: ``side [Ls, 2]`` (right, left; segment index, -1 none) and
+    counts for the statistics.
+
+    Where the lane ids follow SUMO's scheme (:func:`sumo_lane_neighbours`), segment k of lane i
+    has as neighbour the piece of the neighbouring lane at the same fraction of its length, kept
+    when the geometry agrees (:func:`_side_geometry`: parallel, about one lane width away;
+    ``lane_neighbour_links_rejected`` counts those that do not). Other maps have no lane
+    topology: a segment's neighbour is the nearest segment among its grid cell's candidates that
+    passes the same geometric test on that side (``lane_neighbour_links_geometric``)."""
+    points, Ls = segs.points, len(segs.points)
+    counts = {"lane_neighbour_links_from_ids": 0, "lane_neighbour_links_rejected": 0, "lane_neighbour_links_geometric": 0}
+    lane_side = sumo_lane_neighbours(ids)
+    if lane_side is not None:
+        first = np.searchsorted(segs.lane_index, np.arange(len(ids)))
+        n = np.bincount(segs.lane_index, minlength=len(ids))
+        k = np.arange(Ls) - first[segs.lane_index]
+        nb_lane = lane_side[segs.lane_index]  # [Ls, 2]
+        has = nb_lane >= 0
+        nl = np.where(has, nb_lane, 0)
+        frac = (k[:, None] + 0.5) / n[segs.lane_index][:, None]
+        cand = np.where(has, first[nl] + np.minimum((frac * n[nl]).astype(np.int64), n[nl] - 1), -1)
+        offset, ok = _side_geometry(points, segs.width, np.arange(Ls), cand)
+        ok &= np.where(np.arange(2) == LEFT, offset > 0, offset < 0)
+        side = np.where(ok, cand, -1)
+        counts["lane_neighbour_links_from_ids"] = int(ok.sum())
+        counts["lane_neighbour_links_rejected"] = int((has & ~ok).sum())
+        return side, counts
+    side = np.full((Ls, 2), -1, dtype=np.int64)
+    mid = points[:, points.shape[1] // 2, :2].astype(np.float64)
+    cx = np.clip(np.floor((mid[:, 0] - grid.origin[0]) / grid.cell).astype(np.int64), 0, grid.shape[0] - 1)
+    cy = np.clip(np.floor((mid[:, 1] - grid.origin[1]) / grid.cell).astype(np.int64), 0, grid.shape[1] - 1)
+    cand_all = grid.cand[cx * grid.shape[1] + cy].astype(np.int64)  # [Ls, C]
+    chunk = 4096
+    for a in range(0, Ls, chunk):  # bounded memory; vectorised within the chunk
+        sl = slice(a, a + chunk)
+        offset, ok = _side_geometry(points, segs.width, np.arange(Ls)[sl], cand_all[sl])
+        side[sl] = _nearest_side(offset, ok, cand_all[sl])
+    counts["lane_neighbour_links_geometric"] = int((side >= 0).sum())
+    return side, counts

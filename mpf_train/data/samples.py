@@ -19,6 +19,7 @@ import torch
 from models.batch import AgentBatch
 from geometry.frames import world_to_agent, wrap_angle
 from mpf_train.data.raw import DataError
+from mpf_train.data.lane_changes import sample_lane_changes
 from mpf_train.data.lanes import coarse_lane_points, lane_candidates, min_last
 from mpf_train.data.store import AGENT_OFF, FRAME_OFF, MAP_COL, SPAN_FIRST, SPAN_LEN, SPAN_ROW, StoreSplit
 
@@ -150,7 +151,7 @@ class SampleAssembler:
         gagent = rec[:, AGENT_OFF]
         cur, origin, hist, present, fut, fut_mask = self._agent_track(gagent + a, t)
         nvalid, neigh_hist, npresent, neigh_extent, neigh_type = self._neighbours(rec, gagent, a, t, origin)
-        lanes, lane_mask, lane_speed, lane_width, lane_succ = self._lanes(cur, rec[:, MAP_COL].astype(np.int64), origin)
+        lanes, lane_mask, lane_speed, lane_width, lane_succ, lane_side = self._lanes(cur, rec[:, MAP_COL].astype(np.int64), origin)
         fields = dict(
             hist=hist,
             hist_mask=present,
@@ -169,6 +170,8 @@ class SampleAssembler:
             lane_width=lane_width,
             lane_succ=lane_succ,
             origin=origin,
+            lane_side=lane_side,
+            lane_change=self._lane_change(ids),
             recording=r,
             agent=a,
             t=t,
@@ -287,7 +290,8 @@ class SampleAssembler:
         S = arr["lane_succ"].shape[1]
         if L == 0:
             z = np.zeros
-            return z((B, 0, Pp, 3), np.float32), z((B, 0), bool), z((B, 0), np.float32), z((B, 0), np.float32), np.full((B, 0, S), -1, np.int64)
+            return (z((B, 0, Pp, 3), np.float32), z((B, 0), bool), z((B, 0), np.float32), z((B, 0), np.float32),
+                    np.full((B, 0, S), -1, np.int64), np.full((B, 0, 2), -1, np.int64))
         candc, coarse, dq, cok = lane_candidates(cur, map_idx, arr["maps"], arr["grid_cand"], self._coarse_lanes(), sp)
         dax = coarse[..., 0] - cur[:, None, None, 0].astype(np.float32)
         day = coarse[..., 1] - cur[:, None, None, 1].astype(np.float32)
@@ -304,7 +308,8 @@ class SampleAssembler:
             sel = np.pad(sel, ((0, 0), (0, pad)))
             valid = np.pad(valid, ((0, 0), (0, pad)))
             lpts = np.pad(lpts, ((0, 0), (0, pad), (0, 0), (0, 0)))
-        succ_g = arr["lane_succ"][sel]  # [B, L, S] pool indices (-1 none)
+        # successors and the neighbours on the right and the left: [B, L, S + 2] pool indices (-1 none)
+        succ_g = np.concatenate((arr["lane_succ"][sel], arr["lane_side"][sel]), -1)
         # successor segments -> slots of this sample's lane set (-1 if not selected): keys
         # row * n_pool + segment, sorted within each row (so globally), looked up by bisection
         n_pool = len(arr["lane_points"]) + 1
@@ -330,4 +335,9 @@ class SampleAssembler:
         lanes[~valid] = 0.0
         speed = arr["lane_speed"][sel] * valid
         width = arr["lane_width"][sel] * valid
-        return lanes, valid, speed, width, succ
+        return lanes, valid, speed, width, succ[..., :S], succ[..., S:]
+
+    def _lane_change(self, ids: np.ndarray) -> np.ndarray:
+        """``[B]`` the samples' agents change lanes within the horizon (ground truth for the
+        evaluation's slices: :func:`mpf_train.data.lane_changes.sample_lane_changes`)."""
+        return sample_lane_changes(self.split, ids)

@@ -20,9 +20,13 @@ samples from many recordings is gathered in one vectorised step:
 - ``samples [S, 3]`` int32 ``(recording, agent, t)``, sorted, so an agent's consecutive
   samples are adjacent; ``episodes [E, 2]`` int64 ``(first sample, length)``.
 - lanes of every map: ``lane_points [Ls, P, 3]``, ``lane_speed [Ls]``, ``lane_width [Ls]``,
-  ``lane_succ [Ls, S]`` (pool indices); ``maps [n, 10]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
+  ``lane_succ [Ls, S]`` (pool indices), ``lane_side [Ls, 2]`` the neighbouring segments on the
+  right and the left (pool indices, -1 none; :func:`mpf_train.data.lanes.lane_neighbours`),
+  ``lane_id [Ls]`` the source lane of each segment (split-global lane index); ``maps [n, 10]`` float64 ``SEG_OFF, N_SEG, X0, Y0,
   CELL, NX, NY, GRID_OFF, OX, OY`` (grid origin relative to the map offset ``OX, OY``, world
   metres); ``grid_cand [cells, C]`` (pool indices, -1 padding).
+- ``track_lane_change [rows]`` bool: at this track row the agent is on a neighbouring lane of
+  the one it was on at the previous frame (:mod:`mpf_train.data.lane_changes`).
 
 The cache key covers the source's description, the store parameters, :data:`STORE_VERSION`
 and a hash of the source code of the modules that build the store (this module, ``raw``,
@@ -48,12 +52,13 @@ from pathlib import Path
 import numpy as np
 
 from mpf_train.atomic import fsync_path, fsync_tree
-from mpf_train.data.lanes import build_grid, coarse_lane_points, lane_candidates, segment_lanes
+from mpf_train.data.lanes import build_grid, coarse_lane_points, lane_candidates, lane_neighbours, segment_lanes
+from mpf_train.data.lane_changes import samples_lane_changes, track_lane_changes
 from mpf_train.data.raw import DataError, RawLanes, SplitData, Source
 
 log = logging.getLogger(__name__)
 
-STORE_VERSION = 2
+STORE_VERSION = 3
 T_COL, A_COL, AGENT_OFF, MAP_COL, FRAME_OFF = range(5)
 SPAN_FIRST, SPAN_LEN, SPAN_ROW = range(3)
 
@@ -120,7 +125,7 @@ def code_hash(source=None) -> str:
     file changes the hash even before a restart re-imports it)."""
     import sys
 
-    mods = {__name__, "mpf_train.data.raw", "mpf_train.data.lanes"}
+    mods = {__name__, "mpf_train.data.raw", "mpf_train.data.lanes", "mpf_train.data.lane_changes"}
     if source is not None:
         mods.add(type(source).__module__)
     h = hashlib.sha256()
@@ -168,6 +173,7 @@ def _pack_split(data: SplitData, params: StoreParams, progress=None) -> tuple[di
     samples_arr = np.concatenate(tracks.samples, 0)
     episodes, n_runs = _episodes(samples_arr, params.max_episode_len)
     arrays = _split_arrays(maps, tracks, samples_arr, episodes)
+    arrays["track_lane_change"] = track_lane_changes(arrays)
     stats = _split_stats(data, arrays, maps, tracks, n_runs, params)
     names = {"recordings": tracks.rec_names, "agents": tracks.agent_names, "maps": maps.names, "dt": data.recordings[0].dt}
     return arrays, names, stats
@@ -189,6 +195,8 @@ class _MapPools:
     speed: list = field(default_factory=list)
     width: list = field(default_factory=list)
     succ: list = field(default_factory=list)
+    side: list = field(default_factory=list)
+    lane_id: list = field(default_factory=list)
     grids: list = field(default_factory=list)
     lanes: int = 0
     segments: int = 0
@@ -221,11 +229,14 @@ def _pack_maps(data: SplitData, params: StoreParams) -> _MapPools:
         pools.offsets.append(off)
         segs = segment_lanes(_shifted(lanes, off), params.segment_length, params.lane_points, params.max_successors)
         grid = build_grid(segs.points, params.lane_radius, params.grid_cell, params.grid_candidates)
+        side, side_counts = lane_neighbours(segs, lanes.ids, grid)
         n = len(segs.points)
         pools.points.append(segs.points)
         pools.speed.append(segs.speed_limit)
         pools.width.append(segs.width)
         pools.succ.append(np.where(segs.succ >= 0, segs.succ + seg_off, -1).astype(np.int32))
+        pools.side.append(np.where(side >= 0, side + seg_off, -1).astype(np.int32))
+        pools.lane_id.append((segs.lane_index + pools.lanes).astype(np.int32))
         pools.grids.append(np.where(grid.cand >= 0, grid.cand + seg_off, -1).astype(np.int32))
         pools.rows.append([seg_off, n, grid.origin[0], grid.origin[1], grid.cell, grid.shape[0], grid.shape[1], grid_off,
                            off[0], off[1]])
@@ -236,6 +247,8 @@ def _pack_maps(data: SplitData, params: StoreParams) -> _MapPools:
         for k, v in lanes.fallbacks.items():
             fallbacks[k] = fallbacks.get(k, 0) + int(v)
         fallbacks["successor_links_truncated"] = fallbacks.get("successor_links_truncated", 0) + segs.succ_truncated
+        for k, v in side_counts.items():
+            fallbacks[k] = fallbacks.get(k, 0) + v
     return pools
 
 
@@ -419,6 +432,8 @@ def _split_arrays(maps: _MapPools, tracks: _TrackPools, samples_arr: np.ndarray,
         "lane_speed": np.concatenate(maps.speed, 0),
         "lane_width": np.concatenate(maps.width, 0),
         "lane_succ": np.concatenate(maps.succ, 0),
+        "lane_side": np.concatenate(maps.side, 0),
+        "lane_id": np.concatenate(maps.lane_id, 0),
         "maps": np.asarray(maps.rows, dtype=np.float64),
         "grid_cand": np.concatenate(maps.grids, 0),
     }
@@ -459,6 +474,7 @@ def _split_stats(data: SplitData, arrays: dict[str, np.ndarray], maps: _MapPools
         "mean_speed": mean_speed,
         "samples_without_lanes": int(no_lane),
         "grid_cells_saturated": int((arrays["grid_cand"][:, -1] >= 0).sum()),
+        **_lane_change_stats(arrays, params),
         "one_sample_tracks": int(tracks.one_sample_tracks),
         "frames_dropped_at_jumps": int(tracks.dropped_at_jumps),
         "agent_steps_unknown_speed": int(tracks.unknown_speed),
@@ -466,6 +482,17 @@ def _split_stats(data: SplitData, arrays: dict[str, np.ndarray], maps: _MapPools
         **tracks.counts,
         **maps.fallbacks,
     }
+
+
+def _lane_change_stats(arrays: dict[str, np.ndarray], params: StoreParams) -> dict[str, int]:
+    """Real lane changes (:mod:`mpf_train.data.lane_changes`): agent-steps onto a neighbouring
+    lane, the agents with one, and the scenes whose agent changes lanes within the horizon."""
+    flags = arrays["track_lane_change"]
+    span = arrays["agent_span"]
+    per_agent = np.bincount(np.repeat(np.arange(len(span)), span[:, SPAN_LEN]), weights=flags, minlength=len(span))
+    scenes = samples_lane_changes(arrays, np.arange(len(arrays["samples"])), params.horizon) if len(arrays["samples"]) else []
+    return {"lane_change_steps": int(flags.sum()), "agents_changing_lanes": int((per_agent > 0).sum()),
+            "scenes_changing_lanes": int(np.sum(scenes))}
 
 
 def track_rows(arrays, r: np.ndarray, a: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -589,7 +616,7 @@ class StoreSplit:
 
 ARRAY_NAMES = (
     "track", "agent_span", "rec", "agent_extent", "agent_type", "frame_ptr", "frame_agents", "frame_xy", "samples", "episodes",
-    "lane_points", "lane_speed", "lane_width", "lane_succ", "maps", "grid_cand",
+    "lane_points", "lane_speed", "lane_width", "lane_succ", "lane_side", "lane_id", "maps", "grid_cand", "track_lane_change",
 )
 
 

@@ -3,7 +3,8 @@
 Every agent drives at constant speed along a circular arc (curvature ``k``; ``k = 0`` is a
 straight road) that passes through the agent-frame origin with heading 0. The arc is also the
 agent's lane, split into consecutive segments that are linked as successors, with a parallel
-neighbouring lane 3.5 m to the left. Neighbours drive along the same arc ahead and behind.
+neighbouring lane 3.5 m to the left (``lane_side``: the left neighbour of every segment of the
+agent's lane; the segment at the agent is its right neighbour). Neighbours drive along the same arc ahead and behind.
 """
 from __future__ import annotations
 
@@ -81,6 +82,10 @@ def make_synthetic_batch(
         left = arc_points((starts[0] + (seg_len * n_own) * u)[None].expand(B, -1), k[:, None], 3.5)
         lanes = torch.cat((lanes, left[:, None]), 1)
     lane_mask = torch.ones(B, L, dtype=torch.bool)
+    side = torch.full((B, L, 2), -1, dtype=torch.long)
+    if L > n_own:
+        side[:, :n_own, 1] = L - 1
+        side[:, L - 1, 0] = min(1, n_own - 1)
 
     return AgentBatch(
         hist=hist,
@@ -104,6 +109,7 @@ def make_synthetic_batch(
         agent=torch.arange(B),
         t=torch.full((B,), num_hist - 1, dtype=torch.long),
         dt=dt,
+        lane_side=side,
     )
 
 
