@@ -14,6 +14,9 @@
 3. :func:`build_route`: each path's centre polylines concatenated and resampled uniformly in
    arc length from ``back`` metres behind the agent's projection to ``length`` metres ahead;
    beyond the path's ends the route continues straight along the end heading.
+4. :func:`side_lanes`: along each hypothesis, the neighbouring lanes on the right and the left of
+   the lanes on its path (the batch's lane topology, ``lane_side``), as lateral offsets of their
+   centre lines at every route point: where a lane change ends and what it is scored against.
 
 Everything is in the agent frame (metres, radians) and uses gathers over fixed-size tensors:
 no Python loop over agents, any device.
@@ -44,9 +47,9 @@ class Route:
     - ``lanes [B, H, D]`` lane slots along each hypothesis (-1 past its end).
     - ``off_map [B, H]`` the hypothesis' lanes end (no successor in the batch's map) before the
       requested length: the route continues straight along the end heading beyond that point.
-    - ``side_offset [B, 2]`` signed lateral offsets (m, positive left) of the adjacent
-      same-direction lanes' centres (right, left) at the agent, ``side_valid [B, 2]`` whether they
-      exist (:func:`adjacent_lanes`).
+    - ``side_offset [B, H, 2, R]`` signed lateral offsets (m, positive left) of the centre lines
+      of the neighbouring lanes on the right and the left (column 0, 1) at every route point,
+      ``side_valid [B, H, 2, R]`` where they exist (:func:`side_lanes`, from the lane topology).
     """
 
     points: Tensor
@@ -67,6 +70,26 @@ class Route:
     @property
     def num_hypotheses(self) -> int:
         return self.points.shape[1]
+
+    def side_at(self, s: Tensor, hypothesis: Tensor, side: Tensor) -> tuple[Tensor, Tensor]:
+        """The lateral offset (m, positive left) of lane ``side`` (0 the neighbour on the right, 1
+        on the left, 2 the followed lane: offset 0) of route ``hypothesis`` at arc lengths ``s``
+        and whether that lane exists there (both route points around ``s`` have it; beyond the
+        route's ends its end value holds). ``s [B, *q]`` (m), ``hypothesis``, ``side`` (long)
+        broadcast against it; returns ``offset, valid [B, *q]``. Needs ``side_offset``."""
+        B, H, _, R = self.side_offset.shape
+        zeros = torch.zeros_like(self.side_offset[:, :, :1])
+        prof = torch.cat((self.side_offset, zeros), 2).reshape(B, H * 3 * R)
+        ok = torch.cat((self.side_valid, self.valid[:, :, None, None].expand(B, H, 1, R)), 2).reshape(B, H * 3 * R)
+        s0 = self.s[:, 0, :1].reshape(B, *([1] * (s.dim() - 1)))
+        ds = ((self.s[:, 0, -1:].reshape(s0.shape) - s0).clamp_min(_EPS)) / (R - 1)
+        u = (s - s0) / ds
+        i0 = u.floor().clamp(0, R - 2).long()
+        w = (u - i0).clamp(0, 1)
+        flat = ((hypothesis * 3 + side) * R + i0).expand_as(i0).reshape(B, -1)
+        o0, o1 = prof.gather(1, flat).reshape(s.shape), prof.gather(1, flat + 1).reshape(s.shape)
+        v = (ok.gather(1, flat) & ok.gather(1, flat + 1)).reshape(s.shape)
+        return o0 + w * (o1 - o0), v
 
     def interpolate(self, s: Tensor) -> Tensor:
         """Route poses ``[B, H, Q, 3]`` at arc lengths ``s [B, H, Q]`` (linear, straight
@@ -112,34 +135,55 @@ def choose_lane(
     return lane, torch.isfinite(flat.values), offset
 
 
-def adjacent_lanes(batch: AgentBatch, route: "Route", max_heading: float = 0.3,
-                   spacing: tuple[float, float] = (0.6, 1.5)) -> tuple[Tensor, Tensor]:
-    """The same-direction lanes beside the followed one at the agent: signed lateral offsets (m,
-    positive left) of the nearest lane centre on the right and on the left of the route's first
-    hypothesis, ``side_offset [B, 2]`` (right, left), and whether there is one, ``side_valid [B, 2]``.
+NEIGHBOUR_MAX_HEADING = 0.35  # rad between a route point's heading and its neighbour lane's
+NEIGHBOUR_SPACING = (0.6, 1.5)  # fractions of the mean lane width between the route and a neighbour's centre
+NOMINAL_LANE_OFFSET = 3.5  # m, the neighbours' offset where the batch carries no lane topology
 
-    A lane slot is a neighbour when the agent projects onto its interior, its heading there is
-    within ``max_heading`` (rad) of the route's, and its centre lies ``spacing`` (fractions) times
-    half the two lanes' widths (``batch.lane_width``, m) from the route's centre: a lane next to
-    the followed one, not that lane itself, nor one two lanes over."""
-    lanes = batch.lanes
-    B, L, P, _ = lanes.shape
-    origin = torch.zeros(B, 1, 2, dtype=lanes.dtype, device=lanes.device)
-    lat_l, index_l, head_l, _ = project_to_polyline(origin, lanes)  # [B, L, 1]
-    lat_r, _, head_r, _ = project_to_polyline(origin, route.points[:, :1])  # [B, 1, 1]
-    d = (lat_r - lat_l)[..., 0]  # [B, L] each lane's centre relative to the route's (positive left)
-    inside = (index_l[..., 0] >= 0) & (index_l[..., 0] <= P - 1)
-    aligned = wrap_angle(head_l[..., 0] - head_r[..., 0]).abs() <= max_heading
-    own = route.lanes[:, 0, 0].clamp(min=0)  # the followed lane's slot
-    half = 0.5 * (batch.lane_width + batch.lane_width.gather(1, own[:, None]))  # [B, L]
-    ok = (batch.lane_mask & inside & aligned & (d.abs() >= spacing[0] * half) & (d.abs() <= spacing[1] * half)
-          & route.valid[:, :1] & torch.isfinite(d))
-    offsets, valid = [], []
-    for sign in (-1.0, 1.0):  # right, left
-        mag = torch.where(ok & (d * sign > 0), d.abs(), torch.full_like(d, math.inf)).amin(-1)
-        valid.append(torch.isfinite(mag))
-        offsets.append(torch.where(valid[-1], sign * mag, torch.zeros_like(mag)))
-    return torch.stack(offsets, -1), torch.stack(valid, -1)
+
+def side_lanes(batch: AgentBatch, route: "Route") -> tuple[Tensor, Tensor]:
+    """The neighbouring lanes along every hypothesis: signed lateral offsets (m, positive left)
+    of the centre lines of the lane on the right and the lane on the left of the followed one,
+    at every route point, ``side_offset [B, H, 2, R]`` (right, left), and where such a lane exists,
+    ``side_valid [B, H, 2, R]``.
+
+    The neighbours come from the lane topology (``batch.lane_side``: the left and right
+    neighbours of every lane slot on the hypothesis' path, ``route.lanes``), not from geometry
+    around the agent: each route point is projected onto the neighbour polylines of every
+    segment of its path on that side, and the nearest one whose interior it projects onto, whose
+    heading agrees within :data:`NEIGHBOUR_MAX_HEADING` and whose centre lies on that side at
+    :data:`NEIGHBOUR_SPACING` times the two lanes' mean width gives the offset. So the offset
+    follows the real neighbour lane (curves, widths that change, a lane that begins or ends),
+    and it is missing where the followed lane has no neighbour on that side. Without lane
+    topology (``batch.lane_side is None``): nominal lanes :data:`NOMINAL_LANE_OFFSET` m to both
+    sides of every valid hypothesis."""
+    B, H, R, _ = route.points.shape
+    dev = route.points.device
+    if batch.lane_side is None:
+        offset = torch.tensor([-NOMINAL_LANE_OFFSET, NOMINAL_LANE_OFFSET], device=dev).view(1, 1, 2, 1)
+        return offset.expand(B, H, 2, R).clone(), route.valid[:, :, None, None].expand(B, H, 2, R).clone()
+    D = route.lanes.shape[-1]
+    L, P = batch.lanes.shape[1:3]
+    on_path = route.lanes >= 0  # [B, H, D]
+    path = route.lanes.clamp(min=0).reshape(B, H * D)
+    nb = batch.lane_side.gather(1, path[..., None].expand(B, H * D, 2)).reshape(B, H, D, 2).permute(0, 1, 3, 2)  # [B, H, 2, D]
+    nb_ok = (nb >= 0) & on_path[:, :, None]
+    nb_idx = nb.clamp(min=0).reshape(B, H * 2 * D)
+    nb_ok = nb_ok & batch.lane_mask.gather(1, nb_idx).reshape(B, H, 2, D)
+    polys = batch.lanes.gather(1, nb_idx[..., None, None].expand(B, H * 2 * D, P, 3)).reshape(B * H, 2 * D, P, 3)
+    lat, index, heading, _ = project_to_polyline(route.points[..., :2].reshape(B * H, R, 2), polys)
+    lat, index, heading = (x.reshape(B, H, 2, D, R) for x in (lat, index, heading))
+    offset = -lat  # the neighbour's centre relative to the route point (positive left)
+    width = batch.lane_width.gather(1, nb_idx).reshape(B, H, 2, D, 1)
+    half = 0.5 * (width + route.width[:, :, None, None])
+    sign = torch.tensor([-1.0, 1.0], device=dev).view(1, 1, 2, 1, 1)
+    ok = (nb_ok[..., None] & (index >= 0) & (index <= P - 1) & (sign * offset > 0)
+          & (offset.abs() >= NEIGHBOUR_SPACING[0] * half) & (offset.abs() <= NEIGHBOUR_SPACING[1] * half)
+          & (wrap_angle(heading - route.points[:, :, None, None, :, 2]).abs() <= NEIGHBOUR_MAX_HEADING))
+    cost = torch.where(ok, offset.abs(), torch.full_like(offset, math.inf))
+    best = cost.argmin(3, keepdim=True)  # [B, H, 2, 1, R] the nearest neighbour segment per route point
+    side_valid = ok.gather(3, best)[:, :, :, 0] & route.valid[:, :, None, None]
+    side_offset = torch.where(side_valid, offset.gather(3, best)[:, :, :, 0], torch.zeros_like(side_valid, dtype=offset.dtype))
+    return side_offset, side_valid
 
 
 def order_successors(lanes: Tensor, lane_succ: Tensor, lane_mask: Tensor | None = None) -> Tensor:
@@ -312,7 +356,7 @@ class LaneRouter:
             raise ValueError("num_hypotheses, depth >= 1 and num_points >= 2 required")
         self.max_distance, self.max_heading, self.heading_weight = max_distance, max_heading, heading_weight
         self.depth, self.num_hypotheses, self.num_points, self.back = depth, num_hypotheses, num_points, back
-        self.adjacent = adjacent  # find the adjacent same-direction lanes (lane-change terminals)
+        self.adjacent = adjacent  # find the neighbouring lanes along the route (lane-change terminals)
 
     def __call__(self, batch: AgentBatch, length: Tensor) -> Route:
         """Routes for ``batch`` (``batch_shape [B]``) covering ``length [B]`` metres ahead."""
@@ -324,8 +368,8 @@ class LaneRouter:
         )
         route = build_route(batch, paths, valid, offset, length, self.num_points, self.back)
         if self.adjacent:
-            route.side_offset, route.side_valid = adjacent_lanes(batch, route)
+            route.side_offset, route.side_valid = side_lanes(batch, route)
         return route
 
 
-__all__ = ["Route", "LaneRouter", "choose_lane", "adjacent_lanes", "order_successors", "enumerate_paths", "build_route"]
+__all__ = ["Route", "LaneRouter", "choose_lane", "side_lanes", "order_successors", "enumerate_paths", "build_route"]

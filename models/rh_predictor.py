@@ -334,8 +334,8 @@ class RHPredictor(nn.Module):
         tree = self.tree.grow(speed, route, T, dt)
         neigh_valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
         neigh_xy, neigh_heading = RuleContext.constant_velocity(batch.neigh_hist[:, :, -1], neigh_valid, T, dt)
-        # the lane rules score each branch against the lane it is in: the hypotheses and their
-        # adjacent lanes (a lane change is scored against the new lane once there)
+        # the lane rules score each branch against its own lanes: the followed one, and for a lane
+        # change the lane it leaves and the lane it enters (the neighbours along the route)
         context = RuleContext(
             ego_extent=batch.agent_extent, neigh_xy=neigh_xy, neigh_heading=neigh_heading,
             neigh_extent=batch.neigh_extent, neigh_valid=neigh_valid,
@@ -343,7 +343,7 @@ class RHPredictor(nn.Module):
             route_side_offset=route.side_offset, route_side_valid=route.side_valid,
             neigh_follower=RuleContext.followers(batch.neigh_hist[:, :, -1], batch.neigh_extent, batch.agent_extent),
         )
-        signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces)
+        signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces, tree.piece_lanes)
         return route, tree, signals
 
     def branch_distribution(self, batch: AgentBatch) -> BranchDistribution:

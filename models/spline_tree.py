@@ -12,11 +12,13 @@ axis between (position, velocity) states, velocity = ``v (cos psi, sin psi)``. C
   had a brake child and a Boltzmann distribution over the leaves put a fixed share on stopping);
 - lane terminals, per route hypothesis: at the arc length reached with each acceleration of
   ``lane_accels`` (m/s^2) from the node's projection onto the route, in each lane of
-  ``lane_changes`` (-1 the adjacent same-direction lane on the right, 0 the followed one, 1 the
-  one on the left: at that lane's centre, found from the batch's lane map with the lane widths,
-  ``Route.side_offset``; a side without such a lane has no terminal), with the route heading;
-  the lanes are absolute (the route's and its neighbours), and each terminal off the followed
-  lane costs ``lane_change_penalty`` of prior;
+  ``lane_changes`` (-1 the neighbouring lane on the right, 0 the followed one, 1 the one on the
+  left: on that lane's centre line at the terminal's arc length, ``Route.side_offset`` from the
+  lane topology along the hypothesis; where that lane does not exist there, there is no such
+  terminal), with the route heading; the lanes are absolute (the route's and its neighbours),
+  and each terminal off the followed lane costs ``lane_change_penalty`` of prior. Each
+  segment remembers its lanes (``TrajectoryTree.piece_lanes``): the lane rules score it against
+  the lane it starts in and the lane it ends in, not against the nearest of all;
 - a body-frame grid: ``grid_offsets`` (m, lateral) x ``grid_accels`` x ``grid_heading_changes``
   (rad), the all-zero combination left out (it equals the constant-speed terminal).
 
@@ -96,6 +98,9 @@ class TrajectoryTree:
     - ``pieces``: per stage, the unique segment samples before expansion to the leaves:
       ``(positions [B, N_s, n_s, 2], headings, speeds [B, N_s, n_s], first step)`` with
       ``N_s`` nodes at the end of stage ``s`` (leaves in parent-major order share them).
+    - ``piece_lanes``: per stage ``[B, N_s, 3 H]`` bool, the lanes of the route each segment is
+      scored against by the lane rules (:meth:`SplineTree._piece_lanes`; lane ``g H + h``: ``g``
+      0 the followed lane of hypothesis h, 1 its right, 2 its left neighbour); ``None`` without a route.
     """
 
     positions: Tensor
@@ -110,6 +115,7 @@ class TrajectoryTree:
     candidate: Tensor
     num_children: tuple[int, ...]
     pieces: list[tuple[Tensor, Tensor, Tensor, int]]
+    piece_lanes: list[Tensor] | None = None
 
     @property
     def num_leaves(self) -> int:
@@ -270,25 +276,20 @@ class SplineTree:
         if route is not None:
             H = route.num_hypotheses
             la, change = self.lane_accel.to(dev), self.lane_change.to(dev)
-            if route.side_offset is not None:  # the adjacent lanes' centres (m), where they exist
-                side = torch.cat((route.side_offset, torch.zeros_like(route.side_offset[:, :1])), 1)  # right, left, 0
-                side_ok = torch.cat((route.side_valid, torch.ones_like(route.side_valid[:, :1])), 1)
-                pick = torch.where(change < 0, 0, torch.where(change > 0, 1, 2))
-                lo, lo_ok = side[:, pick], side_ok[:, pick]  # [B, Cl]
-            else:  # no lane map around: nominal 3.5 m lanes
-                lo = (3.5 * change.float())[None].expand(B, -1)
-                lo_ok = torch.ones_like(lo, dtype=torch.bool)
+            pick = torch.where(change < 0, 0, torch.where(change > 0, 1, 2))  # right, left, the followed lane
             Cl = la.numel()
             dist, v1 = travel(la)  # [B, N, Cl]
             s_node = self._route_position(p, route)  # [B, H, N]
             s_end = s_node[..., None] + dist[:, None]  # [B, H, N, Cl]
             pose = route.interpolate(s_end.reshape(B, H, N * Cl)).reshape(B, H, N, Cl, 3)
             normal = torch.stack((-pose[..., 2].sin(), pose[..., 2].cos()), -1)
-            xy = pose[..., :2] + lo[:, None, None, :, None] * normal
+            lo, lo_ok = self._lane_offset(route, s_end, torch.arange(H, device=dev).view(1, H, 1, 1), pick.view(1, 1, 1, Cl))
+            xy = pose[..., :2] + lo[..., None] * normal
             ends.append(xy.permute(0, 2, 1, 3, 4).reshape(B, N, H * Cl, 2))
             heads.append(pose[..., 2].permute(0, 2, 1, 3).reshape(B, N, H * Cl))
             speeds.append(v1[:, :, None].expand(B, N, H, Cl).reshape(B, N, H * Cl))
-            avail.append((route.valid[:, None, :, None] & lo_ok[:, None, None]).expand(B, N, H, Cl).reshape(B, N, H * Cl))
+            exists = self._side_lanes_exist(route)[:, :, pick]  # [B, H, Cl]
+            avail.append((exists[:, None] & lo_ok.permute(0, 2, 1, 3)).reshape(B, N, H * Cl))
             # ties between hypotheses broken so that they interleave
             tie = 1e-4 * torch.arange(H, device=dev, dtype=torch.float32)[:, None]
             prior.append((self.lane_prior.to(dev)[None] - tie).reshape(-1))
@@ -340,27 +341,37 @@ class SplineTree:
     def _availability(self, route: Route | None, batch_size: int, device) -> Tensor:
         """``[B, C]`` which candidates exist for each agent (the same at every node): the fixed
         and grid terminals always, a lane terminal where its route hypothesis and its lane (the
-        followed one or an adjacent one) exist."""
+        followed one or a neighbour somewhere along the hypothesis) exist; whether the lane exists
+        at a terminal's arc length is checked per terminal (:meth:`_terminals`)."""
         H = route.num_hypotheses if route is not None else 0
         table = self._candidate_table(H, device)
         out = torch.ones(batch_size, table["kind"].numel(), dtype=torch.bool, device=device)
         if route is not None:
             Cl = self.lane_accel.numel()
-            lane_ok = self._side_lanes(route, batch_size, device)[1].gather(1, table["side"][2:2 + Cl][None].expand(batch_size, Cl))
-            out[:, 2:2 + H * Cl] = (route.valid[:, :, None] & lane_ok[:, None]).reshape(batch_size, H * Cl)
+            exists = self._side_lanes_exist(route)  # [B, H, 3]
+            lane_ok = exists.gather(2, table["side"][2:2 + Cl].view(1, 1, Cl).expand(batch_size, H, Cl))
+            out[:, 2:2 + H * Cl] = lane_ok.reshape(batch_size, H * Cl)
         return out
 
     @staticmethod
-    def _side_lanes(route: Route, batch_size: int, device) -> tuple[Tensor, Tensor]:
-        """Lateral offsets ``[B, 3]`` (m) of the lanes a lane terminal can end in (right, left,
-        the followed one: 0) and whether they exist ``[B, 3]``; without a lane map around, nominal
-        3.5 m lanes on both sides."""
+    def _side_lanes_exist(route: Route) -> Tensor:
+        """``[B, H, 3]`` whether hypothesis h has a lane on the right, on the left (somewhere
+        along it: ``Route.side_valid``) and itself (``Route.valid``); without lane topology
+        (``side_offset`` None) nominal lanes on both sides of every valid hypothesis."""
+        valid = route.valid[..., None]
+        if route.side_offset is None:
+            return valid.expand(*route.valid.shape, 3)
+        return torch.cat((route.side_valid.any(-1) & valid, valid), -1)
+
+    @staticmethod
+    def _lane_offset(route: Route, s: Tensor, hypothesis: Tensor, side: Tensor) -> tuple[Tensor, Tensor]:
+        """Lateral offset (m) of lane ``side`` (0 right, 1 left, 2 the followed one) of route
+        ``hypothesis`` at arc lengths ``s`` and whether it exists there (:meth:`Route.side_at`; the
+        same shape as ``s``); without lane topology nominal lanes 3.5 m to either side."""
         if route.side_offset is not None:
-            side = torch.cat((route.side_offset, torch.zeros_like(route.side_offset[:, :1])), 1)
-            ok = torch.cat((route.side_valid, torch.ones_like(route.side_valid[:, :1])), 1)
-            return side, ok
-        side = torch.tensor([-3.5, 3.5, 0.0], device=device).expand(batch_size, 3)
-        return side, torch.ones(batch_size, 3, dtype=torch.bool, device=device)
+            return route.side_at(s, hypothesis, side)
+        nominal = torch.tensor([-3.5, 3.5, 0.0], device=s.device)[side]
+        return (nominal + torch.zeros_like(s)), torch.ones_like(s, dtype=torch.bool)
 
     def _terminals(self, p: Tensor, h: Tensor, v: Tensor, route: Route | None, tau: float, sel: Tensor,
                    s_node: Tensor | None = None, available: Tensor | None = None):
@@ -409,12 +420,13 @@ class SplineTree:
             x0, y0, h0 = at(px, flat), at(py, flat), at(ph, flat)
             x1, y1, h1 = at(px, flat + 1), at(py, flat + 1), at(ph, flat + 1)
             lane_h = wrap_angle(h0 + w.clamp(0, 1) * wrap_angle(h1 - h0))
-            side, _ = self._side_lanes(route, B, dev)
-            lo = side.gather(1, table["side"][:, 0])[:, None]  # [B, 1, C']
+            # the target lane's centre at the terminal's arc length: the followed lane or its neighbour there
+            lo, lo_ok = self._lane_offset(route, s_end, hyp, table["side"])  # [B, N, C']
             lane_x = (x0 + w * (x1 - x0)) + lo * -lane_h.sin()
             lane_y = (y0 + w * (y1 - y0)) + lo * lane_h.cos()
             x, y = torch.where(lane, lane_x, x), torch.where(lane, lane_y, y)
             heading = torch.where(lane, lane_h, heading)
+            avail = avail & (lo_ok | ~lane)
         return x, y, heading, speed, avail
 
     @staticmethod
@@ -718,7 +730,8 @@ class SplineTree:
         v = speed[:, None].float()
         node_valid = torch.ones(B, 1, dtype=torch.bool, device=dev)
         importance = torch.zeros(B, 1, device=dev)
-        stages, kinds, hyps, cands, children = [], [], [], [], []
+        stages, kinds, hyps, cands, children, lanes = [], [], [], [], [], []
+        parent_lane = torch.full((B, 1), -1, dtype=torch.long, device=dev)  # the root: on the followed lane
         sel = None  # [B, C'] the candidates evaluated per agent (rank order), chosen at the first stage
         table = self._candidate_table(route.num_hypotheses if route is not None else 0, dev)
         prior, kind, hyp = table["prior"], table["kind"], table["hyp"]
@@ -739,6 +752,10 @@ class SplineTree:
             hyps.append(hyp[idx].reshape(B, N * k))
             cands.append(idx.reshape(B, N * k))
             children.append(k)
+            if route is not None:
+                code = self._lane_code(table, idx.reshape(B, N * k), route.num_hypotheses)
+                lanes.append(self._piece_lanes(parent_lane.repeat_interleave(k, 1), code, route.num_hypotheses))
+                parent_lane = code
             p, h, v = torch.stack(ends[:2], -1), ends[2], ends[3]
 
         K = node_valid.shape[1]
@@ -758,8 +775,30 @@ class SplineTree:
             kinds=torch.stack([expand(x, s) for s, x in enumerate(kinds)], -1),
             hypothesis=torch.stack([expand(x, s) for s, x in enumerate(hyps)], -1),
             candidate=torch.stack([expand(x, s) for s, x in enumerate(cands)], -1),
-            num_children=tuple(children), pieces=pieces,
+            num_children=tuple(children), pieces=pieces, piece_lanes=lanes if route is not None else None,
         )
+
+    @staticmethod
+    def _lane_code(table: dict[str, Tensor], idx: Tensor, H: int) -> Tensor:
+        """The lane each terminal ``idx`` (candidate indices, any shape) ends in, as an index into
+        the ``3 H`` lanes of a route (``g H + h``: ``g`` 0 the followed lane of hypothesis h, 1 its
+        neighbour on the right, 2 on the left); -1 for fixed and grid terminals (no lane of their own)."""
+        side = table["side"][idx]  # 0 right, 1 left, 2 the followed one
+        code = ((side + 1) % 3) * H + table["hyp"][idx].clamp_min(0)
+        return torch.where(table["kind"][idx] == LANE, code, torch.full_like(code, -1))
+
+    @staticmethod
+    def _piece_lanes(parent: Tensor, code: Tensor, H: int) -> Tensor:
+        """``[B, N, 3 H]`` bool: the lanes a segment is scored against, the lane its parent node
+        ended in and the lane its own terminal ends in (:meth:`_lane_code` of each, ``[B, N]``); a
+        terminal without a lane of its own (and the root) stands for the followed lanes, every
+        hypothesis'. So a lane-keeping branch is scored against the followed lane only and a lane
+        change against the lane it leaves and the lane it enters, never against another lane."""
+        lanes = torch.arange(3 * H, device=code.device)
+        out = torch.zeros(*code.shape, 3 * H, dtype=torch.bool, device=code.device)
+        for c in (parent, code):
+            out |= (lanes == c[..., None]) | ((c[..., None] < 0) & (lanes < H))
+        return out
 
 
 def _route_rows(route: Route | None, rows: Tensor) -> Route | None:

@@ -15,8 +15,10 @@ paper's hierarchy:
   ``candidates`` nearest other agents by a bounding-circle lower bound; the others enter
   through that bound (exact whenever the nearest clearance is below the next bound,
   conservative otherwise).
-- ``lane_keeping``: ``|lateral offset|`` to the centre polyline of the lane the trajectory is in
-  (at each step the nearest of the context's lanes) < ``threshold`` (m).
+- ``lane_keeping``: ``|lateral offset|`` to the centre polyline of the lane the trajectory is
+  scored against < ``threshold`` (m): for a spline tree's branches the lane it follows (a lane
+  change: the lane it leaves and the lane it enters), otherwise at each step the nearest of the
+  context's lanes (:attr:`TrajectorySignals.lane`).
 - ``lane_heading``: ``|heading - lane heading|`` < ``threshold`` (rad).
 - ``speed_limit``: ``speed - lane speed limit`` < ``tolerance`` (m/s).
 
@@ -40,6 +42,7 @@ from geometry.polyline import project_to_valid_polylines
 from rules.stl import Always, Formula, GreaterThan, LessThan
 
 FAR = 1e3  # clearance (m) when there is no other agent
+_FALLBACK = 1e4  # m added to the followed lanes' cost where none of a segment's own lanes exists
 
 
 @dataclass
@@ -53,10 +56,10 @@ class RuleContext:
       [B, H, R]`` (m/s), ``route_valid [B, H]``; ``None`` when there is no lane at all.
     - ``neigh_follower [B, M]`` (optional) the others that follow the ego (see :meth:`followers`),
       left out of the collision rule when it ``ignore_followers``.
-    - ``route_side_offset [B, 2]`` (optional) signed lateral offsets (m, positive left) of the
-      adjacent same-direction lanes' centres on the right and the left of the route,
-      ``route_side_valid [B, 2]`` whether they exist: the lane rules then score a branch against
-      the lane it is in, the route's or an adjacent one (parallel to it).
+    - ``route_side_offset [B, H, 2, R]`` (optional) signed lateral offsets (m, positive left) of
+      the centre lines of the neighbouring lanes on the right and the left of each hypothesis at
+      its route points, ``route_side_valid [B, H, 2, R]`` where they exist
+      (:func:`models.lane_route.side_lanes`): the lane rules then know ``3 H`` lanes.
     """
 
     ego_extent: Tensor
@@ -103,13 +106,17 @@ class TrajectorySignals:
     ``pieces`` (optional, e.g. a spline tree's stages): a list of ``(xy [B, N, n, 2], heading,
     speed [B, N, n], first_step)`` whose parent-major expansion to ``K`` rows and concatenation
     in time gives the trajectories; per-step signals are then computed once per unique sample
-    (a tree's shared stage-1 segment once for all its children).
+    (a tree's shared stage-1 segment once for all its children). ``piece_lanes`` (optional, with
+    ``pieces``): per piece ``[B, N, 3 H]`` bool, the lanes each of its rows is scored against
+    (:attr:`lane`).
     """
 
     def __init__(self, xy: Tensor, heading: Tensor, speed: Tensor, context: RuleContext,
-                 pieces: list[tuple[Tensor, Tensor, Tensor, int]] | None = None):
+                 pieces: list[tuple[Tensor, Tensor, Tensor, int]] | None = None,
+                 piece_lanes: list[Tensor] | None = None):
         self.xy, self.heading, self.speed, self.context = xy, heading, speed, context
         self.pieces = pieces if pieces is not None else [(xy, heading, speed, 0)]
+        self.piece_lanes = piece_lanes if pieces is not None else None
         self._clearance: dict[tuple[int, bool], Tensor] = {}
         self._truncated: dict[int, TrajectorySignals] = {}
 
@@ -131,10 +138,12 @@ class TrajectorySignals:
         if steps < 1:
             raise ValueError(f"TrajectorySignals.truncated: steps must be >= 1, got {steps}")
         if steps not in self._truncated:
+            kept = [i for i, (_, _, _, t0) in enumerate(self.pieces) if t0 < steps]
             pieces = [(xy[:, :, :steps - t0], h[:, :, :steps - t0], v[:, :, :steps - t0], t0)
-                      for xy, h, v, t0 in self.pieces if t0 < steps]
+                      for xy, h, v, t0 in (self.pieces[i] for i in kept)]
+            lanes = None if self.piece_lanes is None else [self.piece_lanes[i] for i in kept]
             self._truncated[steps] = TrajectorySignals(self.xy[:, :, :steps], self.heading[:, :, :steps],
-                                                       self.speed[:, :, :steps], self.context, pieces)
+                                                       self.speed[:, :, :steps], self.context, pieces, lanes)
         return self._truncated[steps]
 
     def _assemble(self, parts: list[Tensor]) -> Tensor:
@@ -220,10 +229,19 @@ class TrajectorySignals:
     @cached_property
     def lane(self) -> tuple[Tensor, Tensor, Tensor]:
         """Lateral offset (m), heading error (rad) and speed limit (m/s) ``[B, K, T]`` w.r.t.
-        the lane the branch is in at each step: the nearest valid lane of the context (route
-        hypotheses and their adjacent lanes, ``route_side_offset``: the lateral offset to a lane
-        parallel to the route at offset ``d`` is ``lateral - d``), so a branch that changes lane or
-        takes a fork is scored against the lane it moves into."""
+        the lane each branch is scored against at each step.
+
+        The context's lanes are ``3 H`` per agent: each route hypothesis' followed lane and its
+        neighbours on the right and the left (``route_side_offset``: the lateral offset to a
+        neighbour whose centre lies ``d`` left of the route at the step's projection is
+        ``lateral - d``; it shares its hypothesis' heading and speed limit). With
+        ``piece_lanes`` (a spline tree's, :meth:`models.spline_tree.SplineTree._piece_lanes`)
+        each segment is scored against the nearest of *its own* lanes, the lane it starts in and
+        the lane it ends in (a lane-keeping branch: the followed lane only, so drifting onto the
+        neighbouring lane costs lane keeping; a lane change: the lane it leaves, then the one it
+        enters); where none of its lanes exists at a step, the nearest followed lane. Without
+        ``piece_lanes`` (e.g. observed trajectories) every step is scored against the nearest
+        valid lane of all ``3 H``."""
         ctx = self.context
         B, K, T, _ = self.xy.shape
         if ctx.route_points is None:
@@ -231,47 +249,66 @@ class TrajectorySignals:
             return z, z, self.xy.new_full((B, K, T), math.inf)
         H = ctx.route_points.shape[1]
         valid = ctx.route_valid if ctx.route_valid is not None else torch.ones(B, H, dtype=torch.bool, device=self.xy.device)
-        side = ctx.route_side_offset is not None
-        if side:  # the adjacent lanes, parallel to each hypothesis: groups (route, right, left) x H
-            d = ctx.route_side_offset.to(self.xy.dtype)
-            valid = torch.cat((valid, valid & ctx.route_side_valid[:, :1], valid & ctx.route_side_valid[:, 1:]), 1)
         # all pieces' unique samples in one projection; the lane choice per unique sample, before
         # the expansion to the K branches (it is pointwise)
         sizes = [xy.shape[1] * xy.shape[2] for xy, _, _, _ in self.pieces]
         points = torch.cat([xy.reshape(B, -1, 2) for xy, _, _, _ in self.pieces], 1)  # [B, Q, 2]
         heading = torch.cat([h.reshape(B, -1) for _, h, _, _ in self.pieces], 1)  # [B, Q]
-        lateral, _, lane_heading, seg = project_to_valid_polylines(points, ctx.route_points, valid[:, :H])  # [B, H, Q]
+        lateral, index, lane_heading, seg = project_to_valid_polylines(points, ctx.route_points, valid)  # [B, H, Q]
         limit = ctx.route_speed_limit.gather(2, seg)
         error = wrap_angle(heading[:, None] - lane_heading)
-        groups = 3 if side else 1
-        if groups * H > 1:  # at every step the lane the branch is in: the nearest valid polyline
-            # a running argmin over the (group, hypothesis) lanes, first minimum on ties; the
-            # adjacent lanes share their hypothesis' heading and speed limit
-            best_cost = best_lat = best_err = best_lim = None
-            any_valid = valid.any(0).tolist()  # lanes valid for no agent are never taken: skipped
-            for g in range(groups):
-                for h in range(H):
-                    if best_cost is not None and not any_valid[g * H + h]:
-                        continue
-                    lat = lateral[:, h] if g == 0 else lateral[:, h] - d[:, g - 1, None]
-                    cost = torch.where(valid[:, g * H + h, None], lat.abs(), torch.full_like(lat, math.inf))
-                    if best_cost is None:
-                        best_cost, best_lat, best_err, best_lim = cost, lat, error[:, h], limit[:, h]
-                        continue
-                    take = cost < best_cost
-                    best_cost = torch.where(take, cost, best_cost)
-                    best_lat = torch.where(take, lat, best_lat)
-                    best_err = torch.where(take, error[:, h], best_err)
-                    best_lim = torch.where(take, limit[:, h], best_lim)
-            lateral, error, limit = best_lat, best_err, best_lim  # [B, Q]
+        lat, ok = self._lane_laterals(lateral, index, valid)  # [B, 3H, Q]
+        allowed = self._allowed_lanes(sizes, lat.shape[1])  # [B, 3H, Q] or None
+        if lat.shape[1] > 1:
+            cost = lat.abs()
+            if allowed is None:
+                cost = torch.where(ok, cost, torch.full_like(cost, math.inf))
+            else:  # its own lanes first; the followed ones where none of its own exists
+                followed = ok & (torch.arange(lat.shape[1], device=ok.device) < H)[:, None]
+                cost = torch.where(ok & allowed, cost, torch.where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
+            pick = cost.argmin(1, keepdim=True)  # [B, 1, Q] first minimum on ties
+            lateral = lat.gather(1, pick)[:, 0]
+            hyp = pick % H
+            error, limit = error.gather(1, hyp)[:, 0], limit.gather(1, hyp)[:, 0]
         else:
-            lateral, error, limit = lateral[:, 0], error[:, 0], limit[:, 0]
+            lateral, error, limit = lat[:, 0], error[:, 0], limit[:, 0]
         parts = []
         for x in (lateral, error, limit):
             chunks = x.split(sizes, 1)
             parts.append(self._assemble([c.reshape(B, xy.shape[1], xy.shape[2])
                                          for c, (xy, _, _, _) in zip(chunks, self.pieces)]))
         return parts[0], parts[1], parts[2]
+
+    def _lane_laterals(self, lateral: Tensor, index: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        """Lateral offsets ``[B, G H, Q]`` to the context's lanes (``G = 3`` with neighbours: the
+        followed lanes, then the right, then the left neighbours; ``G = 1`` without) from the
+        offsets to the hypotheses ``lateral [B, H, Q]`` at route point index ``index [B, H, Q]``
+        (float), and where each lane exists ``[B, G H, Q]``."""
+        ctx = self.context
+        B, H, Q = lateral.shape
+        ok = valid[..., None].expand(B, H, Q)
+        if ctx.route_side_offset is None:
+            return lateral, ok
+        side, side_ok = ctx.route_side_offset.to(lateral.dtype), ctx.route_side_valid  # [B, H, 2, R]
+        R = side.shape[-1]
+        i0 = index.floor().clamp(0, R - 2).long()  # [B, H, Q]
+        w = (index - i0).clamp(0, 1)[:, :, None]
+        at = lambda t, i: t.gather(3, i[:, :, None].expand(B, H, 2, Q))  # noqa: E731
+        d = at(side, i0) + w * (at(side, i0 + 1) - at(side, i0))  # [B, H, 2, Q]
+        d_ok = at(side_ok, i0) & at(side_ok, i0 + 1) & ok[:, :, None]
+        lat = torch.cat((lateral, (lateral[:, :, None] - d).transpose(1, 2).reshape(B, 2 * H, Q)), 1)
+        return lat, torch.cat((ok, d_ok.transpose(1, 2).reshape(B, 2 * H, Q)), 1)
+
+    def _allowed_lanes(self, sizes: list[int], lanes: int) -> Tensor | None:
+        """``[B, lanes, Q]`` the lanes each unique sample may be scored against (its piece's
+        ``piece_lanes`` row repeated over the piece's steps), or ``None``."""
+        if self.piece_lanes is None:
+            return None
+        out = []
+        for allowed, (xy, _, _, _) in zip(self.piece_lanes, self.pieces):
+            B, N, n = xy.shape[:3]
+            out.append(allowed[:, :, None, :lanes].expand(B, N, n, lanes).reshape(B, N * n, lanes))
+        return torch.cat(out, 1).transpose(1, 2)
 
 
 class Rule(nn.Module):

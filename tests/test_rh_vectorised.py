@@ -138,41 +138,68 @@ def test_collision_on_the_steps_its_window_reads():
 
 
 def _lane_reference(sig: TrajectorySignals):
-    """Per branch and step: the nearest valid lane among the hypotheses and their adjacent lanes,
-    with the heading error and speed limit of the hypothesis it belongs to (loops over lanes)."""
+    """Per branch and step (loops over the lanes): the nearest lane among the branch's own lanes
+    (its stage's ``piece_lanes`` row, the followed lanes where none of them exists), the lanes
+    being each hypothesis and its neighbours (offsets interpolated along the route point index
+    with ``np.interp``, existing where both route points around the projection have them), with
+    the heading error and speed limit of the hypothesis it belongs to."""
     ctx = sig.context
     B, K, T, _ = sig.xy.shape
-    H = ctx.route_points.shape[1]
-    lat, _, head, seg = project_to_polyline(sig.xy.reshape(B, K * T, 2), ctx.route_points)
+    H, R = ctx.route_points.shape[1], ctx.route_points.shape[2]
+    lat, index, head, seg = project_to_polyline(sig.xy.reshape(B, K * T, 2), ctx.route_points)
     err = (sig.heading.reshape(B, 1, K * T) - head + math.pi) % (2 * math.pi) - math.pi
     lim = ctx.route_speed_limit.gather(2, seg)
+    # each step's row in its stage's piece_lanes: leaf k's node at stage s is k // (K / N_s)
+    allowed = torch.zeros(B, 3 * H, K, T, dtype=torch.bool)
+    for (xy, _, _, t0), lanes in zip(sig.pieces, sig.piece_lanes):
+        n, N = xy.shape[2], xy.shape[1]
+        node = torch.arange(K) // (K // N)
+        allowed[..., t0:t0 + n] = lanes[:, node].permute(0, 2, 1)[..., None]
+    allowed = allowed.reshape(B, 3 * H, K * T)
+    idx = index.numpy()
+    grid = np.arange(R)
     best = torch.full((B, K * T), math.inf)
     out = [torch.zeros(B, K * T) for _ in range(3)]
-    for g, shift in enumerate((None, 0, 1)):
-        for h in range(H):
-            ok = ctx.route_valid[:, h] & (ctx.route_side_valid[:, shift] if shift is not None else True)
-            x = lat[:, h] if shift is None else lat[:, h] - ctx.route_side_offset[:, shift, None]
-            cost = torch.where(ok[:, None], x.abs(), torch.full_like(x, math.inf))
-            take = cost < best
-            best = torch.where(take, cost, best)
-            for o, v in zip(out, (x, err[:, h], lim[:, h])):
-                o.copy_(torch.where(take, v, o))
+    for lane in range(3 * H):
+        g, h = divmod(lane, H)
+        if g == 0:
+            x, ok = lat[:, h], ctx.route_valid[:, h, None].expand(B, K * T)
+        else:
+            prof = ctx.route_side_offset[:, h, g - 1].numpy()
+            have = ctx.route_side_valid[:, h, g - 1].numpy()
+            q = np.clip(idx[:, h], 0, R - 1)
+            d = np.stack([np.interp(q[b], grid, prof[b]) for b in range(B)])
+            i0 = np.clip(np.floor(idx[:, h]), 0, R - 2).astype(int)
+            both = np.take_along_axis(have, i0, 1) & np.take_along_axis(have, i0 + 1, 1)
+            x = lat[:, h] - torch.tensor(d, dtype=lat.dtype)
+            ok = ctx.route_valid[:, h, None] & torch.tensor(both)
+        cost = torch.where(ok & allowed[:, lane], x.abs(), torch.where(ok & (g == 0), x.abs() + 1e4, torch.full_like(x, math.inf)))
+        take = cost < best
+        best = torch.where(take, cost, best)
+        for o, v in zip(out, (x, err[:, h], lim[:, h])):
+            o.copy_(torch.where(take, v, o))
     return [o.reshape(B, K, T) for o in out]
 
 
 def test_lane_choice_per_unique_sample_matches_the_per_branch_reference():
     route, tree, sig = _signals(seed=3)
     # a second hypothesis that forks off to the left (the synthetic road has none), faster, and
-    # missing for some agents
+    # missing for some agents; its neighbour offsets those of the first, less 0.5 m; every
+    # segment's own lanes drawn at random
     ctx = sig.context
     p0 = ctx.route_points[:, :1]
     c, s = math.cos(0.25), math.sin(0.25)
     p1 = torch.stack((c * p0[..., 0] - s * p0[..., 1], s * p0[..., 0] + c * p0[..., 1], p0[..., 2] + 0.25), -1)
     valid = ctx.route_valid.clone()
     valid[:, 1] = torch.arange(valid.shape[0]) % 3 != 0
-    ctx = dataclasses.replace(ctx, route_points=torch.cat((p0, p1), 1), route_valid=valid,
+    side = torch.cat((ctx.route_side_offset, ctx.route_side_offset - 0.5), 1)
+    side_valid = torch.cat((ctx.route_side_valid, ctx.route_side_valid), 1)
+    ctx = dataclasses.replace(ctx, route_points=torch.cat((p0, p1), 1), route_valid=valid, route_side_offset=side,
+                              route_side_valid=side_valid,
                               route_speed_limit=torch.cat((ctx.route_speed_limit[:, :1], ctx.route_speed_limit[:, :1] + 5), 1))
-    sig = TrajectorySignals(sig.xy, sig.heading, sig.speed, ctx, sig.pieces)
+    g = torch.Generator().manual_seed(0)
+    lanes = [torch.rand(xy.shape[0], xy.shape[1], 6, generator=g) < 0.4 for xy, _, _, _ in sig.pieces]
+    sig = TrajectorySignals(sig.xy, sig.heading, sig.speed, ctx, sig.pieces, lanes)
     assert ctx.route_side_valid.any() and (sig.lane[2] > ctx.route_speed_limit[:, :1].amax(-1)[:, :, None]).any()
     ref = _lane_reference(sig)
     for got, want in zip(sig.lane, ref):
@@ -181,6 +208,10 @@ def test_lane_choice_per_unique_sample_matches_the_per_branch_reference():
         if got is sig.lane[1]:
             diff = torch.minimum(diff, (diff - 2 * math.pi).abs())
         assert float(diff.max()) < 1e-4
+    # a lane-keeping branch is scored against its followed lane only: |lateral| is never smaller
+    # than against the nearest of every lane (the scoring before branches had lanes of their own)
+    nearest = TrajectorySignals(sig.xy, sig.heading, sig.speed, ctx, sig.pieces).lane[0]
+    assert (sig.lane[0].abs() >= nearest.abs() - 1e-5).all() and (sig.lane[0].abs() > nearest.abs() + 1.0).any()
 
 
 def test_polyline_projection_matches_a_brute_force_reference():

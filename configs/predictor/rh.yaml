@@ -32,8 +32,9 @@ lane_accels: [-3.0, -1.5, -0.5, 0.0, 0.5, 1.0, 2.0]  # m/s^2 (the reference tree
                             # fitted objective (below): 4.76 m against 4.89 for [-3, -1.5, -0.5, 0, 0.5, 1.5] and 5.58
                             # for the former [-1, -0.5, 0, 0.5, 1] (records docs/calibration/alternatives/*.json): real
                             # traffic brakes harder than 1 m/s^2 at junctions
-lane_changes: [-1, 0, 1]    # lane terminals in the adjacent lane on the right (-1), the followed one, on the left (1): at
-                            # the lane centres from the batch's lane map (lane widths), none where there is no such lane
+lane_changes: [-1, 0, 1]    # lane terminals in the neighbouring lane on the right (-1), the followed one, on the left (1): on
+                            # the target lane's centre line where the terminal ends (the lane topology along the route),
+                            # none where there is no such lane
 grid_offsets: [-1.5, 0.0, 1.5]                  # m, body frame
 grid_accels: [-1.0, 0.0, 1.0]                   # m/s^2
 grid_heading_changes: [-0.3, 0.0, 0.3]          # rad
