@@ -10,8 +10,9 @@ every evaluation episode (the padding excluded), in episode order:
 - the uniforms the random belief sampler thresholds ``[S, N]`` (drawn after the predictors with
   the batch's generator, so they do not depend on the fuser's settings);
 - what the belief update and the metrics read: ``origin [S, 3]`` (world pose of the agent
-  frame), ``current_state [S, 2]``, ``fut [S, T, 2]``, ``fut_mask [S, T]``, and the identity
-  ``recording, agent, t, episode, step [S]``.
+  frame), ``current_state [S, 2]``, ``fut [S, T, 2]``, ``fut_mask [S, T]``, the identity
+  ``recording, agent, t, episode, step [S]`` and, where the store knows it, ``lane_change [S]``
+  (the agent changes lanes within the horizon: the scene table's column of that name).
 
 :func:`evaluate_from_cache` then runs the fuser (the belief scan, the sampler, the static
 mixture, every row's per-scene errors) on those arrays and returns the per-scene table that
@@ -83,6 +84,8 @@ def batch_arrays(batch, predictions: dict[str, Prediction], fused: list[str], un
         "origin": s.origin[mask], "current_state": s.current_state[..., :2][mask],
         "fut": s.fut[..., :2][mask], "fut_mask": s.fut_mask[mask],
     }
+    if s.lane_change is not None:  # ground truth for the evaluation's lane-change slice
+        out["lane_change"] = s.lane_change[mask]
     for name, p in predictions.items():
         out[f"pred/{name}/positions"] = p.positions[mask]
         out[f"pred/{name}/headings"] = p.headings[mask]
@@ -275,7 +278,7 @@ def evaluate_from_cache(cache: PredictionCache, mpf, static_mixture: bool = True
         for name in cache.names:
             memo["predictor_rows"].update(columns(name, Prediction(torch.from_numpy(np.asarray(a[f"pred/{name}/positions"])),
                                                                    torch.from_numpy(np.asarray(a[f"pred/{name}/headings"])))))
-    table = {k: np.asarray(a[k])[valid] for k in IDENTITY}
+    table = {k: np.asarray(a[k])[valid] for k in IDENTITY + (("lane_change",) if "lane_change" in a else ())}
     table.update(memo["predictor_rows"])
     with torch.no_grad():
         out = mpf.fuse_episode(_Episodes(steps, mask), predictions, uniforms=uniforms)

@@ -218,11 +218,32 @@ def evaluation_results(scenes: dict[str, np.ndarray], rows: list[str], fused: li
             "num_scenes": int(len(scenes.get("episode", []))), "num_episodes": episodes,
             "num_clusters": int(len(np.unique(clusters))) if clusters is not None else None,
             "cvar_alpha": alpha,
+            "slices": {"lane_change": lane_change_slice(scenes, rows)},
             # scenes whose belief update met a NaN Gamma (kept the belief: the other predictors' evidence discarded)
             "fuser_nan_gamma_steps": int(np.count_nonzero(scenes["nan_gamma"])) if "nan_gamma" in scenes else None,
             "interval": (f"95 %: mean +- 1.96 cluster-robust SE; CVaR +- 1.96 bootstrap SE; paired differences: percentile "
                          f"intervals; {num_bootstrap} resamples of the {unit}" if clusters is not None else
                          f"95 %: mean +- 1.96 SE; CVaR +- 1.96 bootstrap SE ({num_bootstrap} resamples of the scenes)")}
+
+
+def lane_change_slice(scenes: dict[str, np.ndarray], rows: list[str]) -> dict | None:
+    """Per row, the mean ADE and minADE (m) on the scenes whose agent changes lanes within the
+    horizon (the scene table's ``lane_change`` column, :mod:`mpf_train.data.lane_changes`) and on
+    the others, with the scene counts; ``None`` for a table without that column."""
+    if "lane_change" not in scenes:
+        return None
+    flag = np.asarray(scenes["lane_change"], dtype=bool)
+    out: dict = {"scenes": {"lane_change": int(flag.sum()), "other": int((~flag).sum())}}
+    for row in rows:
+        out[row] = {}
+        for part, sel in (("lane_change", flag), ("other", ~flag)):
+            cell = {}
+            for metric, key in (("ADE", "ade"), ("minADE", "min_ade")):
+                x = np.asarray(scenes[f"{row}/{key}"], dtype=np.float64)[sel]
+                x = x[np.isfinite(x)]
+                cell[metric] = float(x.mean()) if len(x) else None
+            out[row][part] = cell
+    return out
 
 
 def table_and_claims(values: dict[str, dict[str, np.ndarray]], clusters: np.ndarray, rows: list[str],
@@ -410,7 +431,25 @@ def results_markdown(results: dict, title: str) -> str:
     for name, b in results["belief"].items():
         out.append(f"MPF belief in {ROW_LABELS.get(name, name)}: mean {b['mean']:.3f}, 5-95 % {b['q05']:.3f}-{b['q95']:.3f}, "
                    f"mean range within an evaluation episode {b['mean_episode_range']:.3f}.")
+    out += lane_change_lines(results)
     return "\n".join(out) + "\n"
+
+
+def lane_change_lines(results: dict) -> list[str]:
+    """The lane-change slice of ``results`` (:func:`lane_change_slice`) as Markdown lines (none
+    without it)."""
+    sl = (results.get("slices") or {}).get("lane_change")
+    if not sl:
+        return []
+    n = sl["scenes"]
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    out = ["", f"Lane-change slice: {n['lane_change']:,} scenes whose agent changes lanes within the horizon, "
+               f"{n['other']:,} others (mean ADE / minADE, m):", "",
+           "| row | ADE (lane change) | minADE (lane change) | ADE (others) | minADE (others) |", "|---|---|---|---|---|"]
+    for row in results["rows"]:
+        c, o = sl[row]["lane_change"], sl[row]["other"]
+        out.append(f"| {ROW_LABELS.get(row, row)} | {fmt(c['ADE'])} | {fmt(c['minADE'])} | {fmt(o['ADE'])} | {fmt(o['minADE'])} |")
+    return out
 
 
 def _resampled(p: dict) -> str:
