@@ -20,8 +20,12 @@ agent changes lanes within the horizon and on ``--others`` samples evenly spaced
 (the flags from the store's ``track_lane_change``, or ``--flags`` for a store without them: the
 samples of one source and store parameters are the same in every store version).
 
-Usage: ``python benchmarks/measure_lane_changes.py [--samples 1024] [--store PATH] [--slice]``;
-the last line is one JSON object with every figure.
+With ``--scenes PATH``: only the lane-change slice of an evaluation's ``scenes.parquet`` (every
+row of its table; the scenes flagged through their samples), for an evaluation whose scene table
+has no ``lane_change`` column.
+
+Usage: ``python benchmarks/measure_lane_changes.py [--samples 1024] [--store PATH] [--slice]
+[--scenes PATH]``; the last line is one JSON object with every figure.
 """
 from __future__ import annotations
 
@@ -142,6 +146,26 @@ def slice_figures(model, ds, flags: np.ndarray, others: int, batch_size: int = 2
     return out
 
 
+def scenes_slice(path: str, split, flags: np.ndarray) -> dict:
+    """The lane-change slice (:func:`mpf_train.report.lane_change_slice`) of an evaluation's
+    ``scenes.parquet`` (e.g. one written before the scene table had a ``lane_change`` column),
+    each scene flagged by its sample ``(recording, agent, t)`` in ``split``."""
+    from mpf_train.report import lane_change_slice, read_scenes
+
+    scenes = read_scenes(path)
+    smp = np.asarray(split["samples"]).astype(np.int64)
+    key = lambda r, a, t: (r << 42) | (a << 21) | t  # noqa: E731
+    sample_keys = key(smp[:, 0], smp[:, 1], smp[:, 2])
+    order = np.argsort(sample_keys)
+    want = key(*(np.asarray(scenes[c]).astype(np.int64) for c in ("recording", "agent", "t")))
+    pos = np.searchsorted(sample_keys[order], want)
+    if not (sample_keys[order][np.minimum(pos, len(order) - 1)] == want).all():
+        raise SystemExit(f"{path}: scenes that are no sample of the split")
+    scenes["lane_change"] = flags[order[pos]]
+    rows = sorted({k.split("/")[0] for k in scenes if k.endswith("/min_ade")})
+    return lane_change_slice(scenes, rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--samples", type=int, default=1024)
@@ -150,12 +174,26 @@ def main() -> None:
     ap.add_argument("--slice", action="store_true",
                     help="also the RH ADE / minADE on every validation sample that changes lanes vs --others others")
     ap.add_argument("--others", type=int, default=1024)
+    ap.add_argument("--scenes", default=None,
+                    help="an evaluation's scenes.parquet: print its lane-change slice (every row), the scenes "
+                         "flagged by the validation split's lane changes (of --store's store, or --flags)")
     ap.add_argument("--flags", default=None,
                     help="a .npy of the per-sample lane-change flags to use (a --slice run on a store that carries "
                          "them writes logs/measure_lane_changes/<store>-val-lane_change_flags.npy)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model, cfg = rh_predictor()
+    if args.scenes is not None:
+        _, ds = val_samples(cfg, 1, args.store)
+        split = ds.assembler.split
+        if args.flags is not None:
+            flags = np.load(args.flags)
+        else:
+            from mpf_train.data.lane_changes import sample_lane_changes
+
+            flags = sample_lane_changes(split, np.arange(split.num_samples))
+        print(json.dumps(scenes_slice(args.scenes, split, flags.astype(bool))))
+        return
     batch, ds = val_samples(cfg, args.samples, args.store)
     out = leaf_figures(model, batch)
     out.update(ground_truth(batch))

@@ -199,3 +199,18 @@ def test_successors_ordered_by_heading_continuity():
     mask = torch.tensor([[True, True, False, True]])
     assert order_successors(lanes, succ, mask)[0, 0].tolist() == [3, 1, -1]
     assert math.isclose(turn[1], 0.0, abs_tol=1e-6)
+
+
+def test_the_lane_change_slice_of_the_results():
+    from mpf_train.report import lane_change_lines, lane_change_slice
+
+    scenes = {"lane_change": np.array([True, False, False, True]),
+              "rh/ade": np.array([4.0, 1.0, 2.0, 6.0]), "rh/min_ade": np.array([2.0, 0.5, 0.5, np.nan])}
+    sl = lane_change_slice(scenes, ["rh"])
+    assert sl["scenes"] == {"lane_change": 2, "other": 2}
+    assert sl["rh"]["lane_change"] == {"ADE": 5.0, "minADE": 2.0}  # NaN scenes left out
+    assert sl["rh"]["other"] == {"ADE": 1.5, "minADE": 0.5}
+    assert lane_change_slice({"rh/ade": np.zeros(2)}, ["rh"]) is None
+    lines = lane_change_lines({"rows": ["rh"], "slices": {"lane_change": sl}})
+    assert any("| 5.000 | 2.000 | 1.500 | 0.500 |" in line for line in lines)
+    assert lane_change_lines({"rows": ["rh"], "slices": {"lane_change": None}}) == []
