@@ -176,7 +176,7 @@ def _fork_batch(speed: float = 9.0):
                      arc_points((s - 20).clamp_min(0), torch.tensor(k)) + torch.tensor([20.0, 0.0, 0.0]))
     return dataclasses.replace(b, lanes=lanes, lane_succ=succ, lane_mask=torch.ones(1, 4, dtype=torch.bool),
                                lane_speed_limit=torch.full((1, 4), 13.9), lane_width=torch.full((1, 4), 3.5),
-                               fut=gt[None])
+                               lane_side=torch.full((1, 4, 2), -1), fut=gt[None])  # no neighbouring lanes
 
 
 def test_enumerate_paths_at_a_fork():
