@@ -170,7 +170,13 @@ def side_lanes(batch: AgentBatch, route: "Route") -> tuple[Tensor, Tensor]:
     nb_idx = nb.clamp(min=0).reshape(B, H * 2 * D)
     nb_ok = nb_ok & batch.lane_mask.gather(1, nb_idx).reshape(B, H, 2, D)
     polys = batch.lanes.gather(1, nb_idx[..., None, None].expand(B, H * 2 * D, P, 3)).reshape(B * H, 2 * D, P, 3)
-    lat, index, heading, _ = project_to_polyline(route.points[..., :2].reshape(B * H, R, 2), polys)
+    # projected only for the hypotheses with a neighbour somewhere (most have none)
+    rows = nb_ok.reshape(B * H, -1).any(-1).nonzero()[:, 0]
+    lat, index, heading = (torch.zeros(B * H, 2 * D, R, dtype=route.points.dtype, device=dev) for _ in range(3))
+    if rows.numel():
+        got = project_to_polyline(route.points[..., :2].reshape(B * H, R, 2).index_select(0, rows), polys.index_select(0, rows))
+        for x, g in zip((lat, index, heading), got):
+            x[rows] = g
     lat, index, heading = (x.reshape(B, H, 2, D, R) for x in (lat, index, heading))
     offset = -lat  # the neighbour's centre relative to the route point (positive left)
     width = batch.lane_width.gather(1, nb_idx).reshape(B, H, 2, D, 1)
