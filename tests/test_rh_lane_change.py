@@ -151,6 +151,13 @@ def test_neighbours_from_sumo_lane_ids_and_geometrically():
         assert side[lane == 1, RIGHT].tolist() == list(range(n)) and (side[lane == 1, LEFT] == -1).all()
         assert (side[lane == 2] == -1).all()  # the opposite direction is no neighbour
         assert counts[f"lane_neighbour_links_{source}"] == 2 * n
+    # neighbours the map names (each lane's left, right) come first, checked the same way
+    raw = _arc_lanes(["a", "b", "c"])
+    segs = segment_lanes(raw, 20.0, 10, 4)
+    side, counts = lane_neighbours(segs, raw.ids, build_grid(segs.points, 50.0, 10.0, 64),
+                                   np.array([[1, -1], [-1, 0], [-1, -1]]))
+    assert counts["lane_neighbour_links_from_map"] == 10 and counts["lane_neighbour_links_geometric"] == 0
+    assert side[segs.lane_index == 0, LEFT].tolist() == list(range(5, 10))
     # ids that name neighbours the geometry contradicts (10 m apart) are rejected, and counted
     _, side, counts = _neighbours(_arc_lanes(["e_0", "e_1", "f_0"], lateral=(0.0, 10.0, -3.2)))
     assert (side == -1).all() and counts["lane_neighbour_links_rejected"] == 10

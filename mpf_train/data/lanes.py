@@ -254,19 +254,27 @@ def _nearest_side(offset: np.ndarray, ok: np.ndarray, cand: np.ndarray) -> np.nd
     return out
 
 
-def lane_neighbours(segs: LaneSegments, ids: list[str], grid: LaneGrid) -> tuple[np.ndarray, dict[str, int]]:
+def lane_neighbours(segs: LaneSegments, ids: list[str], grid: LaneGrid,
+                    neighbors: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, int]]:
     """The neighbours of every segment: ``side [Ls, 2]`` (right, left; segment index, -1 none) and
     counts for the statistics.
 
-    Where the lane ids follow SUMO's scheme (:func:`sumo_lane_neighbours`), segment k of lane i
-    has as neighbour the piece of the neighbouring lane at the same fraction of its length, kept
-    when the geometry agrees (:func:`_side_geometry`: parallel, about one lane width away;
-    ``lane_neighbour_links_rejected`` counts those that do not). Other maps have no lane
-    topology: a segment's neighbour is the nearest segment among its grid cell's candidates that
-    passes the same geometric test on that side (``lane_neighbour_links_geometric``)."""
+    Lane-level neighbours come from the map where it has them (``neighbors [Lr, 2]``: each lane's
+    left and right neighbour lane, -1 none; ``lane_neighbour_links_from_map``), else from lane
+    ids that follow SUMO's scheme (:func:`sumo_lane_neighbours`; ``..._from_ids``): segment k of
+    lane i has as neighbour the piece of the neighbouring lane at the same fraction of its
+    length, kept when the geometry agrees (:func:`_side_geometry`: parallel, about one lane
+    width away; ``lane_neighbour_links_rejected`` counts those that do not). Other maps have no
+    lane topology: a segment's neighbour is the nearest segment among its grid cell's candidates
+    that passes the same geometric test on that side (``lane_neighbour_links_geometric``)."""
     points, Ls = segs.points, len(segs.points)
-    counts = {"lane_neighbour_links_from_ids": 0, "lane_neighbour_links_rejected": 0, "lane_neighbour_links_geometric": 0}
-    lane_side = sumo_lane_neighbours(ids)
+    counts = {"lane_neighbour_links_from_map": 0, "lane_neighbour_links_from_ids": 0, "lane_neighbour_links_rejected": 0,
+              "lane_neighbour_links_geometric": 0}
+    if neighbors is not None:
+        nb = np.asarray(neighbors, dtype=np.int64)
+        lane_side, source = np.stack((nb[:, 1], nb[:, 0]), -1), "from_map"  # (left, right) -> (right, left)
+    else:
+        lane_side, source = sumo_lane_neighbours(ids), "from_ids"
     if lane_side is not None:
         first = np.searchsorted(segs.lane_index, np.arange(len(ids)))
         n = np.bincount(segs.lane_index, minlength=len(ids))
@@ -279,7 +287,7 @@ def lane_neighbours(segs: LaneSegments, ids: list[str], grid: LaneGrid) -> tuple
         offset, ok = _side_geometry(points, segs.width, np.arange(Ls), cand)
         ok &= np.where(np.arange(2) == LEFT, offset > 0, offset < 0)
         side = np.where(ok, cand, -1)
-        counts["lane_neighbour_links_from_ids"] = int(ok.sum())
+        counts[f"lane_neighbour_links_{source}"] = int(ok.sum())
         counts["lane_neighbour_links_rejected"] = int((has & ~ok).sum())
         return side, counts
     side = np.full((Ls, 2), -1, dtype=np.int64)

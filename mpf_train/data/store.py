@@ -229,7 +229,7 @@ def _pack_maps(data: SplitData, params: StoreParams) -> _MapPools:
         pools.offsets.append(off)
         segs = segment_lanes(_shifted(lanes, off), params.segment_length, params.lane_points, params.max_successors)
         grid = build_grid(segs.points, params.lane_radius, params.grid_cell, params.grid_candidates)
-        side, side_counts = lane_neighbours(segs, lanes.ids, grid)
+        side, side_counts = lane_neighbours(segs, lanes.ids, grid, getattr(lanes, "neighbors", None))
         n = len(segs.points)
         pools.points.append(segs.points)
         pools.speed.append(segs.speed_limit)
