@@ -464,6 +464,8 @@ class MPFModule(L.LightningModule):
             "episode": batch.episode[:, None].expand(B, W).reshape(-1)[valid],
             "step": torch.arange(W, device=mask.device).expand(B, W).reshape(-1)[valid],
         }
+        if flat_samples.lane_change is not None:  # the ground truth of the lane-change slice (results.json)
+            chunk["lane_change"] = flat_samples.lane_change[valid]
         for row, prediction in rows.items():
             flat = prediction.reshape(B * W)
             self._log_metrics(stage, row, Prediction(flat.positions[flat_mask], flat.headings[flat_mask]),

@@ -70,7 +70,7 @@ def test_every_fuser_setting_from_the_cache_equals_its_full_evaluation(tmp_path,
     table = pc.evaluate_from_cache(cached, module.mpf, static_mixture=True)
     # the cache's table also has the samples' lane_change flag (the lane-change slice), which the
     # module's per-scene table gets once it records it
-    assert set(full) <= set(table) and set(table) - set(full) <= {"lane_change"}
+    assert set(table) == set(full) and "lane_change" in full
     for key in full:
         np.testing.assert_allclose(np.asarray(table[key], dtype=np.float64), np.asarray(full[key], dtype=np.float64),
                                    rtol=1e-6, atol=1e-6, err_msg=key)
