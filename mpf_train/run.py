@@ -548,6 +548,14 @@ def select_fuser(cfg: DictConfig, model, dm, cache_root: Path) -> dict:
             "setting": {k: best[k] for k in ("update", "eta", "gamma", "scale")}, "table": table, "cache": str(cache.meta.get("split"))}
 
 
+def fuser_setting(fuser) -> dict:
+    """A fuser's setting as :func:`_fuser_settings` lists them: update form, eta, gamma and the
+    scale of Gamma (rounded to 6 digits, as the grid writes them)."""
+    return {"update": fuser.update_form, "eta": round(float(fuser.eta.detach()), 6),
+            "gamma": round(float(fuser.gamma.detach()), 6),
+            "scale": round(float(fuser.performance_metric.scale.detach()), 6)}
+
+
 def _selection_table(selection: dict, paper_setting: dict, top: int = 6) -> Table:
     table = Table(title=f"Fuser chosen on the {selection['split']} split by {selection['criterion']} "
                         f"({len(selection['table'])} settings; the best {top} and the paper's)")
@@ -585,10 +593,7 @@ def pipeline(cfg: DictConfig) -> dict:
             cfg.evaluation.prediction_cache = str(cache_root)
         selection = select_fuser(cfg, model, dm, cache_root)
         write_json_atomic(selection, out / "fuser_selection.json")
-        f = model.mpf.fuser
-        paper_setting = {"update": f.update_form, "eta": round(float(f.eta.detach()), 6), "gamma": round(float(f.gamma.detach()), 6),
-                         "scale": round(float(f.performance_metric.scale.detach()), 6)}
-        _console().print(_selection_table(selection, paper_setting))
+        _console().print(_selection_table(selection, fuser_setting(model.mpf.fuser)))
     clock["selected"] = time.perf_counter()
     ev = evaluate(cfg, model=model, dm=dm)
     clock["evaluated"] = time.perf_counter()

@@ -313,7 +313,7 @@ def _select_fuser_on_val(cfg: DictConfig, shifts, reference_name: str | None, ou
     from hydra.utils import instantiate
 
     from mpf_train.atomic import write_json_atomic
-    from mpf_train.run import _console, _fuser_of, _selection_table, select_fuser
+    from mpf_train.run import _console, _fuser_of, _selection_table, fuser_setting, select_fuser
 
     if reference_name is None or not cfg.get("fuser_selection"):
         raise ValueError("shift.select_fuser=true needs shift.reference (its val split is where the fuser is chosen) "
@@ -325,9 +325,7 @@ def _select_fuser_on_val(cfg: DictConfig, shifts, reference_name: str | None, ou
     dm = instantiate(sub.data)
     dm.prepare_data()
     cache_root = Path(str(cfg.evaluation.get("prediction_cache") or out / "prediction_cache"))
-    f = model.mpf.fuser
-    before = {"update": f.update_form, "eta": round(float(f.eta.detach()), 6), "gamma": round(float(f.gamma.detach()), 6),
-              "scale": round(float(f.performance_metric.scale.detach()), 6)}
+    before = fuser_setting(model.mpf.fuser)
     selection = select_fuser(sub, model, dm, cache_root)
     _console().print(_selection_table(selection, before))
     model.mpf.fuser = _fuser_of(cfg, model, selection["setting"])

@@ -372,7 +372,7 @@ def _float_parameter(vehicle, vid: str, key: str) -> float:
     """A numeric SUMO vehicle parameter (NaN where the model has none)."""
     try:
         return float(vehicle.getParameter(vid, key))
-    except (ValueError, Exception):  # '' or libsumo's TraCIException
+    except Exception:  # ValueError for '', or libsumo's TraCIException
         return math.nan
 
 
