@@ -67,6 +67,7 @@ from torch import Tensor, nn
 
 from models.batch import AgentBatch, Prediction, STATE_DIM
 from models.density import TrajectoryMixture, gaussian2d_log_prob
+from models.shard import BatchShard
 from models.dynamics import scale_tril_2d, unicycle_position_gaussian, unicycle_rollout
 from models.trajectron_config import (
     MOVED_KEYS, DecoderConfig, EncoderConfig, LatentConfig, ScheduleConfig, TrainingConfig, as_group, groups_from_flat,
@@ -253,11 +254,11 @@ class Trajectron(nn.Module):
         self.decoder_out = nn.Linear(dec.hidden, 5)  # mu (2), log sigma (2), rho (1)
 
     # ------------------------------------------------------------------ encoder
-    def _normalise(self, states: Tensor, mask: Tensor) -> Tensor:
+    def _normalise(self, states: Tensor, mask: Tensor, shard: BatchShard | None = None) -> Tensor:
         s = torch.where(mask[..., None], states, torch.zeros((), dtype=states.dtype, device=states.device))
         s = s / self.state_scale
         if self.training and self.augment and self.hist_noise_std > 0:
-            s = s + self.hist_noise_std * torch.randn_like(s)
+            s = s + self.hist_noise_std * (torch.randn_like(s) if shard is None else shard.randn(s.shape, s))
         return s
 
     def _autocast(self, device: torch.device):
@@ -282,25 +283,30 @@ class Trajectron(nn.Module):
                     return lstm(seq.float())
         return lstm(seq)
 
-    def encode(self, batch: AgentBatch) -> Tensor:
+    def encode(self, batch: AgentBatch, shard: BatchShard | None = None) -> Tensor:
         """Conditioning ``x [B, x_dim]`` (float32) of a flat batch; with ``autocast`` the
-        encoder runs in that precision and its output is cast back to float32."""
+        encoder runs in that precision and its output is cast back to float32. In training
+        mode the history noise and dropout of the rows of ``shard`` (see :mod:`models.shard`;
+        ``None``: the global RNG)."""
         with self._autocast(batch.hist.device):
-            return self._encode(batch).float()
+            return self._encode(batch, shard).float()
 
-    def _encode(self, batch: AgentBatch) -> Tensor:
+    def _encode(self, batch: AgentBatch, shard: BatchShard | None = None) -> Tensor:
         B, S = batch.hist_mask.shape
-        hist = self._normalise(batch.hist, batch.hist_mask)
+        hist = self._normalise(batch.hist, batch.hist_mask, shard)
         seq, count = _compact(hist, batch.hist_mask)
         h_hist = _read_last(self._lstm(self.hist_lstm, seq)[0], count)
-        h_hist = F.dropout(h_hist, self.hist_dropout.p, training=self.training and self.augment)
+        if shard is None or not (self.training and self.augment):
+            h_hist = F.dropout(h_hist, self.hist_dropout.p, training=self.training and self.augment)
+        else:
+            h_hist = shard.dropout(h_hist, self.hist_dropout.p)
 
         M = batch.neigh_mask.shape[1]
         if M > 0:
             # only the present slots (mask set, at least one observed step) go through the LSTM:
             # gather them, encode the packed set, scatter back (zeros elsewhere; the attention
             # masks those slots out), so the padding never reaches the output
-            neigh = self._normalise(batch.neigh_hist, batch.neigh_hist_mask)  # full shape: the same noise draws as unpacked
+            neigh = self._normalise(batch.neigh_hist, batch.neigh_hist_mask, shard)  # full shape: the same noise draws as unpacked
             present = batch.neigh_mask & batch.neigh_hist_mask.any(-1)  # [B, M]
             rows = present.reshape(B * M).nonzero().squeeze(-1)  # [P]
             b_idx = torch.div(rows, M, rounding_mode="floor")
@@ -463,7 +469,7 @@ class Trajectron(nn.Module):
 
     def future_distribution(
         self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None,
-        joint: bool = False,
+        joint: bool = False, shard: BatchShard | None = None,
     ) -> dict[str, Tensor]:
         """Per-latent Gaussians over future positions for a flat batch, all K latents:
         ``mean [B, K, T, 2]`` (m), ``cov [B, K, T, 2, 2]`` (m^2, each step's marginal),
@@ -471,15 +477,20 @@ class Trajectron(nn.Module):
         ``joint`` also ``joint_cov [B, K, 2T, 2T]`` (m^2, time-major), the joint Gaussian of
         all the steps. Under ``feedback="sample"`` each latent's
         stream is fed one draw of its own controls (``generator``, or the global RNG) and the
-        Gaussians are conditional on that draw (see the module doc)."""
-        x = self.encode(batch) if x is None else x
+        Gaussians are conditional on that draw (see the module doc). ``shard`` (training across
+        processes, :mod:`models.shard`): the encoder's noise and the feedback draws are those of
+        its rows of the global batch (its ``generator`` replaces ``generator``)."""
+        x = self.encode(batch, shard) if x is None else x
         T = batch.horizon if horizon is None else horizon
         B, K = x.shape[0], self.num_latents
         state0, control0 = self.initial_state(batch)
         z = torch.arange(K, device=x.device).expand(B, K)
         noise = None
         if self.feedback == "sample":
-            noise = torch.randn((B, K, T, 2), generator=generator, device=x.device, dtype=x.dtype)
+            if shard is not None and shard.generator is not None:
+                noise = shard.randn((B, K, T, 2), x)
+            else:
+                noise = torch.randn((B, K, T, 2), generator=generator, device=x.device, dtype=x.dtype)
         mu, log_sigma, rho = self.decode(x, z, control0, T, noise=noise)
         out = unicycle_position_gaussian(state0[:, None], mu, scale_tril_2d(log_sigma, rho), batch.dt, joint=joint)
         states, cov = out[0], out[1] + (self.pos_std_floor**2) * torch.eye(2, dtype=out[1].dtype, device=out[1].device)
@@ -493,17 +504,26 @@ class Trajectron(nn.Module):
         """``(kl_weight, logit_clip)`` at optimiser step ``step``."""
         return sigmoid_anneal(step, *self.kl_anneal), sigmoid_anneal(step, *self.clip_anneal)
 
-    def loss(self, batch: AgentBatch, step: int) -> dict[str, Tensor]:
+    def loss(self, batch: AgentBatch, step: int, shard: BatchShard | None = None) -> dict[str, Tensor]:
         """Trajectron++ loss at optimiser ``step`` (see the module doc). Its likelihood term is
         Trajectron++'s per-step form: the log of the q-weighted mixture at each step, capped,
         summed over the steps (each step's marginal; the steps' correlation, which
         :meth:`log_prob` keeps, is left out, as in Trajectron++). Returns scalars ``loss``,
         ``nll`` (minus the capped, q-weighted log-likelihood per sample), ``kl`` (floored),
-        ``kl_raw``, ``mi``, ``kl_weight``, ``logit_clip``."""
+        ``kl_raw``, ``mi``, ``kl_weight``, ``logit_clip``.
+
+        Three terms are statistics of the whole batch: the log-likelihood is averaged over the
+        samples with an observed future, the KL floor applies to the batch mean, and the mutual
+        information uses the batch mean of ``p(z|x)``. With a ``shard`` of several processes
+        (:mod:`models.shard`) they are the global batch's (summed with ``shard.all_sum``): every
+        process returns the global batch's values, and its gradient is W x its own samples'
+        share of the global gradient, so the average DDP applies is the one-process gradient
+        of the global batch (:meth:`_global_terms`). In one process the terms are computed
+        directly."""
         batch = batch.flatten() if len(batch.batch_shape) != 1 else batch
         kl_weight, clip = self.annealed(step)
         self.logit_clip.fill_(clip)
-        dist = self.future_distribution(batch)
+        dist = self.future_distribution(batch, shard=shard)
         fut_xy = torch.nan_to_num(batch.fut[..., :2])
         mask = batch.fut_mask
         log_q = self.q_z_log_probs(dist["x"], fut_xy, mask)
@@ -513,13 +533,15 @@ class Trajectron(nn.Module):
         log_yt = torch.logsumexp(log_n + log_q[..., None], dim=1).clamp(max=self.log_p_yt_max)  # [B, T]
         log_y = torch.where(mask, log_yt, torch.zeros((), dtype=log_yt.dtype, device=log_yt.device)).sum(-1)
         valid = mask.any(-1).to(log_y.dtype)
-        log_likelihood = (log_y * valid).sum() / valid.sum().clamp(min=1.0)
-
-        kl_raw = (log_q.exp() * (log_q - log_p)).sum(-1).mean()
-        kl = kl_raw.clamp(min=self.kl_min)
-        p = log_p.exp()
-        mean_p = p.mean(0)
-        mi = -(mean_p * torch.log(mean_p.clamp(min=1e-12))).sum() + (p * log_p).sum(-1).mean()
+        if shard is not None and shard.distributed:
+            log_likelihood, kl_raw, kl, mi = self._global_terms(shard, log_y, valid, log_q, log_p)
+        else:
+            log_likelihood = (log_y * valid).sum() / valid.sum().clamp(min=1.0)
+            kl_raw = (log_q.exp() * (log_q - log_p)).sum(-1).mean()
+            kl = kl_raw.clamp(min=self.kl_min)
+            p = log_p.exp()
+            mean_p = p.mean(0)
+            mi = -(mean_p * torch.log(mean_p.clamp(min=1e-12))).sum() + (p * log_p).sum(-1).mean()
         loss = -(log_likelihood - kl_weight * kl + self.mi_weight * mi)
         return {
             "loss": loss,
@@ -530,6 +552,36 @@ class Trajectron(nn.Module):
             "kl_weight": loss.new_tensor(kl_weight),
             "logit_clip": loss.new_tensor(clip),
         }
+
+    def _global_terms(self, shard: BatchShard, log_y: Tensor, valid: Tensor, log_q: Tensor, log_p: Tensor) -> tuple[Tensor, ...]:
+        """``(log_likelihood, kl_raw, kl, mi)`` of the global batch from this process's rows
+        (``log_y, valid [b]``, ``log_q, log_p [b, K]``): each is the global value plus a term
+        of value zero whose gradient is W x the gradient of this process's rows' share of it.
+        For a term ``sum_i f_i / n`` (n the global count) that share is ``sum_{i here} f_i / n``;
+        the entropy of the batch-mean ``m`` of ``p(z|x)`` is linear in it to first order, so
+        its share is ``g . sum_{i here} p_i / n`` with ``g = dH/dm`` at the global ``m``."""
+        W = float(shard.world_size)
+        kl_i = (log_q.exp() * (log_q - log_p)).sum(-1)  # [b]
+        p = log_p.exp()
+        plogp_i = (p * log_p).sum(-1)  # [b]
+        ll_sum = (log_y * valid).sum()
+        local = torch.cat((torch.stack((ll_sum, valid.sum(), kl_i.sum(), plogp_i.sum(), valid.new_tensor(float(len(valid))))), p.sum(0)))
+        total = shard.sum(local)
+        n_valid, n = total[1].clamp(min=1.0), total[4].clamp(min=1.0)
+
+        def share(value: Tensor, part: Tensor) -> Tensor:  # value, with the gradient of W x part
+            scaled = W * part
+            return value + (scaled - scaled.detach())
+
+        log_likelihood = share(total[0] / n_valid, ll_sum / n_valid)
+        kl_raw = share(total[2] / n, kl_i.sum() / n)
+        kl = kl_raw if bool(kl_raw.detach() >= self.kl_min) else kl_raw.detach().clamp(min=self.kl_min)
+        m = total[5:] / n
+        m_safe = m.clamp(min=1e-12)
+        g = -(torch.log(m_safe) + (m > 1e-12).to(m.dtype))  # d/dm of -sum m log max(m, 1e-12)
+        entropy = share(-(m * torch.log(m_safe)).sum(), (g * p.sum(0)).sum() / n)
+        mi = entropy + share(total[3] / n, plogp_i.sum() / n)
+        return log_likelihood, kl_raw, kl, mi
 
     # ------------------------------------------------------------------ inference
     def density(

@@ -35,6 +35,7 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
 from models.batch import AgentBatch, EpisodeBatch, Prediction
+from models.shard import BatchShard
 from models.fusion import MPF, Fuser, compact_episodes, sync_clock
 from mpf_train.data.datamodule import global_batch_index
 from mpf_train.metrics import ADE, FDE, MinADE, MinFDE, SCENE_METRICS, displacement_errors
@@ -281,7 +282,7 @@ class MPFModule(L.LightningModule):
                 raise TypeError("train_mode=fused trains on episode windows: set data.episodes.train_windows (experiment=finetune_fuser)")
             return self.fused_loss(batch)["loss"]
         # with learned_init the annealing schedules continue from the checkpoint's step
-        out = self.predictor(self.train_predictor).loss(batch, int(self.learned_step_offset) + self.global_step)
+        out = self._own_loss(self.train_predictor, batch, int(self.learned_step_offset) + self.global_step)
         B = len(batch)
         for key in ("loss", "nll", "kl", "mi"):
             if key in out:
@@ -308,7 +309,7 @@ class MPFModule(L.LightningModule):
         if self.hparams.elbo_weight > 0 and learned_trains:
             compact, _ = compact_episodes(batch)
             step = int(self.learned_step_offset) + self.global_step  # the schedules continue
-            elbo = self.predictor("learned").loss(compact, step)["loss"]
+            elbo = self._own_loss("learned", compact, step, noise=False)["loss"]
             terms["elbo"] = elbo
             loss = loss + self.hparams.elbo_weight * elbo
         terms["loss"] = loss
@@ -320,6 +321,30 @@ class MPFModule(L.LightningModule):
                 self.log(key, value, batch_size=size)
             self.log("train/belief_first", out.belief[..., 0][batch.mask].mean(), batch_size=size)
         return terms
+
+    def _own_loss(self, name: str, batch: AgentBatch, step: int, noise: bool = True) -> dict[str, torch.Tensor]:
+        """Predictor ``name``'s own ``loss(batch, step)``; ``shard=`` (:meth:`_training_shard`)
+        is passed only when there is one, so a predictor whose loss takes no shard trains in
+        one process as before."""
+        shard = self._training_shard(step, noise)
+        if shard is None:
+            return self.predictor(name).loss(batch, step)
+        return self.predictor(name).loss(batch, step, shard=shard)
+
+    def _training_shard(self, step: int, noise: bool = True) -> BatchShard | None:
+        """This process's share of the global training batch (:mod:`models.shard`): the loss's
+        batch statistics summed over the processes and, with ``noise_seed`` (and ``noise``), the
+        training noise drawn for the global batch from a generator seeded by ``(noise_seed,
+        step)``. ``None`` in one process without ``noise_seed`` (the loss as it is)."""
+        world = self.trainer.world_size if self._trainer is not None else 1
+        seed = self.hparams.get("noise_seed")
+        generator = None
+        if noise and seed is not None:
+            generator = torch.Generator(device=self.device).manual_seed(int(seed) * 1_000_003 + int(step))
+        if world == 1 and generator is None:
+            return None
+        all_sum = (lambda t: self.trainer.strategy.reduce(t, reduce_op="sum")) if world > 1 else None
+        return BatchShard(self.trainer.global_rank if world > 1 else 0, world, all_sum, generator)
 
     def learned_scalars(self) -> dict[str, float]:
         """The fuser's and the RH predictor's scalars (as trained in the fused mode)."""

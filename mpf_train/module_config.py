@@ -9,8 +9,8 @@ groups:
 group           fields                                         used by
 ==============  =============================================  ==================================
 ``sampling``    ``sample_kwargs``, ``non_iid``, ``max_batch``  MPF and every predictor's ``sample``
-``training``    ``train_predictor``, ``grad_clip_value``       ``training_step`` (train_learned),
-                                                               ``configure_gradient_clipping``
+``training``    ``train_predictor``, ``grad_clip_value``,      ``training_step`` (train_learned),
+                ``noise_seed``                                 ``configure_gradient_clipping``
 ``evaluation``  ``eval_seed``, ``static_mixture``,             validation / test: the generators,
                 ``num_plot_scenes``                            the evaluated rows, the figures
 ``finetune``    ``train_mode``, ``learned_init``,              ``experiment=finetune_fuser``: the
@@ -61,10 +61,17 @@ class MPFTrainingConfig:
             metrics are logged as ``<stage>/<metric>``, the others' as ``<stage>_<row>/<metric>``.
         grad_clip_value: gradients are clipped by this value unless the Trainer sets its own
             clipping (``None`` / 0: no clipping).
+        noise_seed: where the training noise (history noise, dropout, feedback draws) comes
+            from. ``None``: each process's global RNG (seeded by ``seed``). An int: a generator
+            seeded by ``(noise_seed, optimiser step)`` draws it for the whole global batch and
+            each process keeps its own rows (:mod:`models.shard`), so a sample's noise does not
+            depend on the number of processes: with it, W processes train as one process does
+            (the loss's batch statistics are global in either case), up to float rounding.
     """
 
     train_predictor: Optional[str] = "learned"
     grad_clip_value: Optional[float] = 1.0
+    noise_seed: Optional[int] = None
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from mpf_train.data.datamodule import ShardedBatchSampler, global_batch_index
 
@@ -77,18 +78,37 @@ def _train_py(tmp_path: Path, run_dir: str, overrides: list[str]) -> subprocess.
 
 @pytest.mark.slow
 def test_two_process_training_and_evaluation_match_one_process(tmp_path):
-    """Train one short epoch on 2 gloo processes; evaluate its checkpoint with 1 and with 2
+    """Train 3 steps on 2 gloo processes (``noise_seed`` set): the weights and validation
+    metrics of the same 3 steps in one process. Evaluate its checkpoint with 1 and with 2
     processes: the two results.json are byte-identical, and each scene of the split is in the
     per-scene table exactly once."""
     from mpf_train.data.store import Store
     from mpf_train.report import read_scenes
 
-    _train_py(tmp_path, "train", ["experiment=train_learned", "trainer=ddp_cpu", "+trainer.limit_train_batches=3", "trainer.val_check_interval=1.0",
-                                  "data.limits.limit_eval_samples=128"])
+    train = ["experiment=train_learned", "+trainer.limit_train_batches=3", "trainer.val_check_interval=1.0",
+             "data.limits.limit_eval_samples=128", "model.training.noise_seed=0"]
+    _train_py(tmp_path, "train", [*train, "trainer=ddp_cpu"])
     ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
     assert ckpt.is_file()
     metrics = json.loads((tmp_path / "train" / "metrics.json").read_text())
     assert metrics["global_step"] == 3 and metrics["metrics"]["val/minADE"] > 0
+
+    # the same 3 steps in one process: the same weights and validation metrics, up to float
+    # rounding (measured: <= 1.8e-5 after 3 Adam steps; without noise_seed and the global loss
+    # statistics 1.7e-2, in 46 of the 62 tensors). The attention key biases are left out: the
+    # softmax is invariant to them, so their gradient is rounding noise, which Adam scales up
+    # to steps of the learning rate.
+    _train_py(tmp_path, "train1", train)
+    one_sd = torch.load(tmp_path / "train1" / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
+    two_sd = torch.load(ckpt, weights_only=False)["state_dict"]
+    assert one_sd.keys() == two_sd.keys()
+    compared = [k for k, v in one_sd.items() if v.is_floating_point() and not k.endswith("attention.k.bias")]
+    assert len(compared) > 50
+    for key in compared:
+        torch.testing.assert_close(two_sd[key], one_sd[key], rtol=0, atol=1e-4, msg=key)
+    one_metrics = json.loads((tmp_path / "train1" / "metrics.json").read_text())["metrics"]
+    for key in ("val/minADE", "val/ADE", "val/minFDE", "val/FDE", "val_rh/minADE"):
+        assert metrics["metrics"][key] == pytest.approx(one_metrics[key], rel=1e-5), key
     ev = ["experiment=evaluate", "eval_split=val", f"ckpt_path={ckpt}", "evaluation.num_bootstrap=50",
           "data.loader.episodes_per_batch=8"]
     _train_py(tmp_path, "one", ev)

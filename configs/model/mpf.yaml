@@ -31,6 +31,7 @@ training:
   _target_: mpf_train.module_config.MPFTrainingConfig
   train_predictor: learned  # trained by experiment=train_learned (its own loss)
   grad_clip_value: 1.0
+  noise_seed: null          # null: training noise from each process's RNG; an int: drawn per global batch, so W processes train as one (docs/scale.md)
 evaluation:
   _target_: mpf_train.module_config.MPFEvaluationConfig
   eval_seed: 0
