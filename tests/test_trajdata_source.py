@@ -317,3 +317,42 @@ def test_dt_below_the_native_step_is_refused(built, tmp_path):
     src = _source(root / "data", tmp_path / "cache", dt=0.05)
     with pytest.raises(DataError, match=r"dt = 0.05 s is below interaction_multi's native step 0.1 s"):
         src.build()
+
+
+def test_lane_neighbours_come_from_the_vector_map(tmp_path):
+    """A map's ``adj_lanes_left`` / ``adj_lanes_right`` become :attr:`RawLanes.neighbors` (one
+    per side, listed neighbours outside the map counted), and the store takes its lane
+    topology from them rather than from the geometry; a map listing none keeps ``None``."""
+    pytest.importorskip("trajdata")
+    from trajdata.maps.vec_map import VectorMap
+    from trajdata.maps.vec_map_elements import Polyline, RoadLane
+
+    from mpf_train.data.lanes import build_grid, lane_neighbours, segment_lanes
+    from mpf_train.data.trajdata_source import lanes_from_vector_map
+
+    def lane(lid, y, left=(), right=()):
+        x = np.linspace(0.0, 60.0, 13)
+        return RoadLane(id=lid, center=Polyline(np.stack((x, np.full_like(x, y)), -1)),
+                        adj_lanes_left=set(left), adj_lanes_right=set(right))
+
+    vec = VectorMap(map_id="test:three_lanes")
+    for element in (lane("mid", 0.0, left=("up", "gone"), right=("down",)), lane("up", 3.5, right=("mid",)),
+                    lane("down", -3.5, left=("mid",)), lane("far", 7.0)):  # "far": parallel, listed by nobody
+        vec.add_map_element(element)
+    lanes = lanes_from_vector_map(vec, default_speed_limit=13.9, default_lane_width=3.5)
+    idx = {lid: i for i, lid in enumerate(lanes.ids)}
+    expected = {"mid": ("up", "down"), "up": (None, "mid"), "down": ("mid", None), "far": (None, None)}
+    for lid, sides in expected.items():
+        assert lanes.neighbors[idx[lid]].tolist() == [idx[s] if s else -1 for s in sides], lid
+    assert lanes.fallbacks["lane_neighbors_outside_map"] == 1  # "gone"
+
+    segs = segment_lanes(lanes, 10.0, 10, 4)
+    grid = build_grid(segs.points, 40.0, 10.0, 64)
+    side, counts = lane_neighbours(segs, lanes.ids, grid, lanes.neighbors)
+    assert counts["lane_neighbour_links_from_map"] == 2 * 6 * 2  # mid: 2 sides, up and down: 1 each; 6 segments per lane
+    far = segs.lane_index == idx["far"]
+    assert (side[far] == -1).all()  # geometrically "up" is its right neighbour, but the map lists none
+
+    vec2 = VectorMap(map_id="test:no_topology")
+    vec2.add_map_element(lane("solo", 0.0))
+    assert lanes_from_vector_map(vec2, 13.9, 3.5).neighbors is None

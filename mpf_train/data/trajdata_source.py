@@ -199,11 +199,18 @@ def _point_polyline_distance(points: np.ndarray, poly: np.ndarray) -> np.ndarray
 
 def lanes_from_vector_map(vec_map, default_speed_limit: float, default_lane_width: float, bbox: np.ndarray | None = None) -> RawLanes:
     """A trajdata ``VectorMap``'s road lanes -> :class:`RawLanes` (optionally only the lanes with
-    a centre point inside ``bbox = [xmin, ymin, xmax, ymax]``)."""
+    a centre point inside ``bbox = [xmin, ymin, xmax, ymax]``).
+
+    Lane neighbours come from the map's ``adj_lanes_left`` / ``adj_lanes_right`` where it has
+    any (INTERACTION's lanelet2 routing graph, Waymo, Lyft, nuPlan fill them; nuScenes does not):
+    :attr:`RawLanes.neighbors`, one lane per side (of several, the one whose centre line passes
+    nearest this lane's middle point); a neighbour outside the kept lanes is dropped and counted
+    (``lane_neighbors_outside_map``). A map without any: ``neighbors = None`` (the store then
+    finds neighbours geometrically)."""
     from trajdata.maps.vec_map_elements import MapElementType
 
     lanes = list(vec_map.elements[MapElementType.ROAD_LANE].values())
-    ids, polylines, widths, next_ids = [], [], [], []
+    ids, polylines, widths, next_ids, side_ids = [], [], [], [], []
     n_default_width = n_degenerate = 0
     for lane in lanes:
         pts = np.asarray(lane.center.points[:, :2], dtype=np.float64)
@@ -229,10 +236,12 @@ def lanes_from_vector_map(vec_map, default_speed_limit: float, default_lane_widt
         polylines.append(pts)
         widths.append(width)
         next_ids.append(sorted(str(n) for n in lane.next_lanes))
+        side_ids.append((sorted(str(n) for n in lane.adj_lanes_left), sorted(str(n) for n in lane.adj_lanes_right)))
     if not ids:
         raise DataError(f"vector map {vec_map.map_id!r} has no road lanes" + (f" inside {np.round(bbox, 1).tolist()}" if bbox is not None else ""))
     index = {lid: i for i, lid in enumerate(ids)}
     successors = [[index[n] for n in nxt if n in index] for nxt in next_ids]
+    neighbors, n_nb_out = _map_neighbours(polylines, side_ids, index)
     return RawLanes(
         ids=ids,
         polylines=polylines,
@@ -243,8 +252,28 @@ def lanes_from_vector_map(vec_map, default_speed_limit: float, default_lane_widt
             "lanes_default_speed_limit": len(ids),
             "lanes_default_width": n_default_width,
             "lanes_dropped_degenerate": n_degenerate,
+            "lane_neighbors_outside_map": n_nb_out,
         },
+        neighbors=neighbors,
     )
+
+
+def _map_neighbours(polylines: list[np.ndarray], side_ids: list[tuple[list[str], list[str]]],
+                    index: dict[str, int]) -> tuple[np.ndarray | None, int]:
+    """``([Lr, 2] (left, right) neighbour lane indices, -1 none; or None where the map lists
+    no neighbour at all, the number of listed neighbours outside the kept lanes)``."""
+    if not any(left or right for left, right in side_ids):
+        return None, 0
+    out = np.full((len(polylines), 2), -1, dtype=np.int64)
+    outside = 0
+    for i, sides in enumerate(side_ids):
+        mid = polylines[i][len(polylines[i]) // 2][None]
+        for side, names in enumerate(sides):
+            cand = [index[n] for n in names if n in index and index[n] != i]
+            outside += sum(n not in index for n in names)
+            if cand:
+                out[i, side] = min(cand, key=lambda j: float(_point_polyline_distance(mid, polylines[j])[0]))
+    return out, outside
 
 
 class TrajdataSource:
