@@ -28,6 +28,9 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 FORMER_DEFAULTS = dict(sample_kwargs=None, non_iid="resample", train_predictor="learned", grad_clip_value=1.0, eval_seed=0,
                        static_mixture=True, num_plot_scenes=4, max_batch=256, train_mode="learned", learned_init=None,
                        elbo_weight=0.1, train_groups=("learned", "rh", "fuser"), scalar_lr=0.01, evidence_gradient=False)
+# settings added since, with defaults that keep the former behaviour (a flat argument of from_flat too)
+ADDED_DEFAULTS = dict(noise_seed=None)
+FLAT_DEFAULTS = {**FORMER_DEFAULTS, **ADDED_DEFAULTS}
 
 
 def _parts(seed=0):
@@ -36,9 +39,9 @@ def _parts(seed=0):
 
 
 def test_every_former_argument_is_in_one_group_with_its_default():
-    assert set(MOVED_KEYS) == set(FORMER_DEFAULTS)
+    assert set(MOVED_KEYS) == set(FLAT_DEFAULTS)
     grouped = {f.name: f.default for cls in GROUPS.values() for f in dataclasses.fields(cls)}
-    assert grouped == FORMER_DEFAULTS
+    assert grouped == FLAT_DEFAULTS
     for cls in GROUPS.values():  # every field documented in its group's docstring
         assert all(re.search(rf"\b{f.name}\b", cls.__doc__) for f in dataclasses.fields(cls)), cls
 
@@ -56,12 +59,12 @@ def test_the_groups_build_the_module_of_the_flat_arguments():
                                              scalar_lr=0.05, evidence_gradient=True))
     assert a.state_dict().keys() == b.state_dict().keys()
     assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
-    assert dict(a.hparams) == dict(b.hparams) == {"fused": ["learned", "cv"], "num_samples": 6, **FORMER_DEFAULTS, **flat}
+    assert dict(a.hparams) == dict(b.hparams) == {"fused": ["learned", "cv"], "num_samples": 6, **FLAT_DEFAULTS, **flat}
     assert [n for n, p in a.named_parameters() if p.requires_grad] == [n for n, p in b.named_parameters() if p.requires_grad]
     assert a.rows == b.rows == ["learned", "cv", "mpf"] and a.mpf.max_batch == 64 and a.mpf.evidence_gradient
     assert a.sample_kwargs == {"learned": {"mode": "per_z"}} and a.train_mode == "fused"
     default = MPFModule(**_parts())
-    assert dict(default.hparams) == {"fused": ["learned", "cv"], "num_samples": 20, **FORMER_DEFAULTS}
+    assert dict(default.hparams) == {"fused": ["learned", "cv"], "num_samples": 20, **FLAT_DEFAULTS}
 
 
 def test_an_unknown_key_in_a_group_is_an_error_naming_it():
