@@ -521,86 +521,114 @@ class SplineTree:
         no longer be among the node's first ``needed`` children, which is all :meth:`grow` uses).
         ``row_start`` (with ``needed``): the rows before it are known, ``dup_before [B, N,
         row_start]``, and only the later rows are computed (against every column before them)."""
+        _, B, N, C = seg["x"].shape
+        order, rank_ok = self._rank_order(ok, prior)
+        aug = self._augmented_samples(seg, order, rank_ok)
+        if prior is None or prior.dim() == 1:  # rank order: a candidate outranks every later one
+            if needed is not None:
+                return self._ranked_duplicates_needed(aug, rank_ok, needed, row_start, dup_before).reshape(B, N, C)
+            d2 = self._ranked_gaps(aug, C)
+        else:
+            idx = torch.arange(C, device=seg["x"].device)
+            pj, pi = prior[..., :, None], prior[..., None, :]
+            outranks = (pi > pj) | ((pi == pj) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
+            d2 = self._nearest_gap(aug, slice(0, C), slice(0, C), ~outranks.reshape(-1, C, C))
+        dup = d2.clamp_min_(0).sqrt_() <= self.dedup_tolerance  # [B N, C]
+        if order is not None:
+            dup = dup[:, torch.argsort(order)]
+        return dup.reshape(B, N, C)
+
+    @staticmethod
+    def _rank_order(ok: Tensor, prior: Tensor | None) -> tuple[Tensor | None, Tensor]:
+        """For :meth:`_duplicates`: the column order that puts a shared ``prior [C]`` in rank
+        order (descending, ties: the lower index; ``None`` where the columns stay as they are: no
+        prior, or a per-node one) and ``ok [B, N, C]`` in that order, ``[B N, C]``."""
+        B, N, C = ok.shape
+        if prior is not None and prior.dim() == 1:
+            order = torch.sort(prior, descending=True, stable=True).indices
+            return order, ok[..., order].reshape(B * N, C)
+        return None, ok.reshape(B * N, C)
+
+    @staticmethod
+    def _augmented_samples(seg: dict[str, Tensor], order: Tensor | None, rank_ok: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """cdist's augmented vectors of the segments' middle and end samples (sample 0 is the
+        start ``u = 0``), one pair per sample: ``(-2 x, |x|^2, 1)`` ``[B N, C, 4]`` (a transposed
+        view) and ``(x, 1, |x|^2)`` ``[B N, 4, C]``, the columns in ``order``. At the end sample
+        the second is ``(0, 0, 0, inf)`` for infeasible siblings (not ``rank_ok``), so their
+        squared distance to every candidate is ``inf`` (they never count)."""
         n, B, N, C = seg["x"].shape
         n -= 1  # sample 0 is the start u = 0
-        samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples (sample 0 is u = 0)
-        dev = seg["x"].device
-        idx = torch.arange(C, device=dev)
-        ranked = prior is None or prior.dim() == 1  # rank order: a candidate outranks every later one
-        if prior is None:  # the columns are in rank order already
-            order, rank_ok = None, ok.reshape(B * N, C)
-        elif prior.dim() == 1:
-            order = torch.sort(prior, descending=True, stable=True).indices
-            rank_ok = ok[..., order].reshape(B * N, C)
-        else:
-            order, rank_ok = None, ok.reshape(B * N, C)
-
-        def augmented(j: int, mask_infeasible: bool) -> tuple[Tensor, Tensor]:
-            """cdist's augmented vectors ``(-2 x, |x|^2, 1)`` ``[B N, C, 4]`` (a transposed view)
-            and ``(x, 1, |x|^2)`` ``[B N, 4, C]``; with ``mask_infeasible`` the second is ``(0, 0,
-            0, inf)`` for infeasible siblings, so their squared distance to every candidate is
-            ``inf`` (they never count)."""
+        samples = sorted({(n - 1) // 2 + 1, n})  # the segment's middle and end samples
+        out = []
+        for i, j in enumerate(samples):
             x, y = seg["x"][j].reshape(B * N, C), seg["y"][j].reshape(B * N, C)
             if order is not None:
                 x, y = x[:, order], y[:, order]
             norm = x.pow(2) + y.pow(2)
             pad = torch.ones_like(norm)
             b = torch.stack((x, y, pad, norm), 1)
-            if mask_infeasible:
-                never = torch.tensor([0.0, 0.0, 0.0, math.inf], dtype=b.dtype, device=dev)
+            if i == len(samples) - 1:
+                never = torch.tensor([0.0, 0.0, 0.0, math.inf], dtype=b.dtype, device=x.device)
                 b = torch.where(rank_ok[:, None, :], b, never[:, None])
-            return torch.stack((x.mul(-2), y.mul(-2), norm, pad), 1).transpose(1, 2), b
+            out.append((torch.stack((x.mul(-2), y.mul(-2), norm, pad), 1).transpose(1, 2), b))
+        return out
 
-        aug = [augmented(j, i == len(samples) - 1) for i, j in enumerate(samples)]
+    @staticmethod
+    def _nearest_gap(aug: list[tuple[Tensor, Tensor]], rows: slice, cols: slice, drop: Tensor | None,
+                     r0: int = 0) -> Tensor:
+        """Squared gap ``[B N, rows]`` of each row's nearest counted sibling among ``cols`` (the
+        larger of the samples' squared distances, :meth:`_augmented_samples`); ``drop [.., rows,
+        rows]`` masks the columns ``r0..`` (the diagonal block of the rank order)."""
+        gap = None
+        for a, b in aug:
+            d2 = torch.bmm(a[:, rows], b[:, :, cols])
+            gap = d2 if gap is None else torch.maximum(gap, d2, out=gap)
+        if drop is not None:
+            gap[:, :, r0:].masked_fill_(drop, math.inf)
+        return gap.amin(-1)
 
-        def nearest(rows: slice, cols: slice, drop: Tensor | None, r0: int = 0) -> Tensor:
-            """Squared gap of the nearest counted sibling ``[B N, rows]``; ``drop [.., rows, rows]``
-            masks the columns ``r0..`` (the diagonal block of the rank order)."""
-            gap = None
-            for a, b in aug:
-                d2 = torch.bmm(a[:, rows], b[:, :, cols])
-                gap = d2 if gap is None else torch.maximum(gap, d2, out=gap)
-            if drop is not None:
-                gap[:, :, r0:].masked_fill_(drop, math.inf)
-            return gap.amin(-1)
+    def _row_blocks(self, C: int, device) -> tuple[list[int], Tensor]:
+        """The bounds of the ``_dedup_blocks`` row blocks of ``C`` columns, and ``[j, i]``:
+        column ``i`` is not earlier than row ``j`` in rank order (what a block's diagonal masks)."""
+        idx = torch.arange(C, device=device)
+        return [C * r // self._dedup_blocks for r in range(self._dedup_blocks + 1)], idx[None, :] >= idx[:, None]
 
-        if ranked:  # rows in blocks, each against the columns that outrank some of its rows
-            not_below = idx[None, :] >= idx[:, None]  # [j, i]: i not earlier in rank order
-            bounds = [C * r // self._dedup_blocks for r in range(self._dedup_blocks + 1)]
-            if needed is None:
-                d2 = torch.cat([nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
-                                for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
-            else:  # a block only for the nodes with fewer than `needed` kept candidates before it
-                known = torch.zeros(B * N, C, dtype=torch.bool, device=dev)  # duplicates found so far
-                if row_start:
-                    known[:, :row_start] = dup_before.reshape(B * N, row_start)
-                full = aug
-                for r0, r1 in zip(bounds[:-1], bounds[1:]):
-                    r0 = max(r0, row_start)
-                    if r1 <= r0:
-                        continue
-                    active = None
-                    if r0 > 0:
-                        kept = (rank_ok[:, :r0] & ~known[:, :r0]).sum(-1)
-                        active = (kept < needed).nonzero()[:, 0]
-                        if active.numel() == 0:
-                            break
-                        aug = [(a.index_select(0, active), b.index_select(0, active)) for a, b in full]
-                    block = nearest(slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
-                    block = block.clamp_min_(0).sqrt_() <= self.dedup_tolerance
-                    if active is None:
-                        known[:, r0:r1] = block
-                    else:
-                        known[active, r0:r1] = block
-                return known.reshape(B, N, C)
-        else:
-            pj, pi = prior[..., :, None], prior[..., None, :]
-            outranks = (pi > pj) | ((pi == pj) & (idx[None, :] < idx[:, None]))  # [.., j, i]: i outranks j
-            d2 = nearest(slice(0, C), slice(0, C), ~outranks.reshape(-1, C, C))
-        dup = d2.clamp_min_(0).sqrt_() <= self.dedup_tolerance  # [B N, C]
-        if order is not None:
-            dup = dup[:, torch.argsort(order)]
-        return dup.reshape(B, N, C)
+    def _ranked_gaps(self, aug: list[tuple[Tensor, Tensor]], C: int) -> Tensor:
+        """Rank order: the squared gap ``[B N, C]`` of each candidate's nearest outranking
+        sibling, the rows in blocks, each against the columns up to its last row."""
+        bounds, not_below = self._row_blocks(C, aug[0][0].device)
+        return torch.cat([self._nearest_gap(aug, slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+                          for r0, r1 in zip(bounds[:-1], bounds[1:]) if r1 > r0], -1)
+
+    def _ranked_duplicates_needed(self, aug: list[tuple[Tensor, Tensor]], rank_ok: Tensor, needed: int,
+                                  row_start: int, dup_before: Tensor | None) -> Tensor:
+        """Rank order with ``needed`` (see :meth:`_duplicates`): the duplicates ``[B N, C]``,
+        a row block computed only for the nodes with fewer than ``needed`` kept candidates before
+        it, the rows before ``row_start`` taken from ``dup_before``."""
+        BN, C = rank_ok.shape
+        bounds, not_below = self._row_blocks(C, rank_ok.device)
+        known = torch.zeros(BN, C, dtype=torch.bool, device=rank_ok.device)  # duplicates found so far
+        if row_start:
+            known[:, :row_start] = dup_before.reshape(BN, row_start)
+        rows_aug = aug
+        for r0, r1 in zip(bounds[:-1], bounds[1:]):
+            r0 = max(r0, row_start)
+            if r1 <= r0:
+                continue
+            active = None
+            if r0 > 0:
+                kept = (rank_ok[:, :r0] & ~known[:, :r0]).sum(-1)
+                active = (kept < needed).nonzero()[:, 0]
+                if active.numel() == 0:
+                    break
+                rows_aug = [(a.index_select(0, active), b.index_select(0, active)) for a, b in aug]
+            block = self._nearest_gap(rows_aug, slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
+            block = block.clamp_min_(0).sqrt_() <= self.dedup_tolerance
+            if active is None:
+                known[:, r0:r1] = block
+            else:
+                known[active, r0:r1] = block
+        return known
 
     def _feasible_segments(self, seg: dict[str, Tensor]) -> Tensor:
         """``[B, N, C]``: every sample of the segment, its start ``u = 0`` included, passes the

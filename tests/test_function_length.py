@@ -16,7 +16,6 @@ MAX_LINES = 80
 # written. This list may only shrink: split a function, then remove it here; never add one.
 ALLOWED_LONG = {
     "models/rh_predictor.py::RHPredictor.__init__": 97,
-    "models/spline_tree.py::SplineTree._duplicates": 104,
 }
 
 # Split into one function per check or stage (issue 23): they must stay short.
