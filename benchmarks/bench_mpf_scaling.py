@@ -43,6 +43,7 @@ def one(args) -> dict:
     sys.path.insert(0, str(HERE.parent))
     from bench_mpf import datamodule, episode_batch
     from models.fusion import MPF, Fuser
+    from models.rh_config import RHTreeConfig
     from models.rh_predictor import RHPredictor
     from models.trajectron import Trajectron
     from timing import median_time
@@ -53,7 +54,7 @@ def one(args) -> dict:
     dm = datamodule()
     eb = episode_batch(dm, args.B, args.steps).to(device)
     steps = int(eb.mask.sum())
-    rh = RHPredictor(max_children=CHILDREN[args.K]).eval().to(device)
+    rh = RHPredictor(tree=RHTreeConfig(max_children=CHILDREN[args.K])).eval().to(device)
     mpf = MPF({"learned": Trajectron().eval().to(device), "rh": rh}, Fuser(), num_samples=args.N,
               sample_kwargs={"learned": {"mode": "z_sample"}}, max_batch=256).to(device)
     gen = lambda: torch.Generator(device=device).manual_seed(0)  # noqa: E731

@@ -49,6 +49,10 @@ from models.batch import AgentBatch, Prediction
 from models.branch_prior import FITTED, BranchPrior
 from models.density import TrajectoryMixture, isotropic_cov
 from models.lane_route import LaneRouter, Route
+from models.rh_config import (
+    MOVED_KEYS, BoltzmannConfig, DensityConfig, FeasibilityConfig, ImportanceConfig, RewardConfig, RHTreeConfig,
+    RouteConfig, as_group, groups_from_flat,
+)
 from models.spline_tree import FIXED_CONSTANT, SplineTree, TrajectoryTree
 from rules.hierarchy import RuleHierarchy
 from rules.traffic import RuleContext, TrajectorySignals
@@ -128,132 +132,109 @@ def branch_logits(hierarchy: RuleHierarchy, robustness: Tensor, rewards: Tensor,
 class RHPredictor(nn.Module):
     """Rule-hierarchy predictor with the shared ``sample(batch, num_samples)`` API.
 
-    Args (units: m, s, rad):
-        hierarchy: a :class:`RuleHierarchy`, a YAML path, a config mapping / rule list
-            (see :mod:`rules.hierarchy`), or ``None`` for the paper's four rules.
-        temperature: Boltzmann temperature ``zeta > 0`` (learnable unless ``learn_temperature``
-            is false).
-        num_lane_hypotheses: route hypotheses planned along (1 = the paper).
-        route_depth, route_points, route_back, lane_max_distance, lane_max_heading,
-            lane_heading_weight: see :class:`LaneRouter`.
-        num_stages, max_children, lane_accels, lane_changes, grid_offsets, grid_accels,
-            grid_heading_changes, brake_decel, feasibility limits (``v_min``, ``v_max``,
-            ``max_heading``, ``a_min``, ``a_max``, ``max_yaw_rate``, ``max_lateral_accel``,
-            ``max_curvature``), importance penalties (``accel_penalty``, ``offset_penalty``,
-            ``heading_penalty``, ``lane_change_penalty``): see :class:`SplineTree`.
-        brake_prior: importance of the hard-brake terminal (the constant-speed one has 3, lane
-            terminals 2 - penalties, the grid 1 - penalties); 0 makes it an emergency option
-            that enters the tree only where fewer than ``max_children`` better candidates are
-            feasible (see :class:`SplineTree`).
-        dedup_tolerance: siblings whose segments coincide within this distance (m) are kept once.
-        importance_weight: the prior share ``lambda`` in ``[0, 1]`` (clamped; learnable) of
-            :func:`branch_logits`: the branch's prior ``I`` in ``[0, 1]`` takes that share of the
-            reward's bounded tail (the mean robustness keeps ``1 - lambda``), worth up to ``2
-            lambda / zeta`` nats among branches of equal rank and never enough to reorder two
-            ranks (0 = the paper's ``softmax(R / zeta)``). The default 1.0 is the bound, where the
-            maximum-likelihood fit with the tree's prior ended (record
-            ``docs/calibration/rh_boltzmann.json``).
-        branch_prior: what ``I`` is. ``"fitted"`` (default): :class:`models.branch_prior.BranchPrior`
-            with the shipped weights :data:`models.branch_prior.FITTED`, a log-linear score of the
-            branch's terminals and the agent's acceleration, speed-limit gap and standstill,
-            fitted with the temperature on 4,096 SUMO Cologne training samples for the expected
-            mean ADE + 3 x the expected minADE of 20 samples (record
-            ``docs/calibration/rh_branch_prior.json``); a mapping of weights (see
-            :class:`BranchPrior`); ``"tree"``: the tree's hand-set importance, normalised.
-            The default temperature 0.326 comes from the same fit.
-        smooth_reward: use the smooth step in the reward (for gradients through the step).
-        train_smooth_reward: use the smooth step whenever the module is in training mode (the
-            hard step gives the rule scales a gradient only through the tie-break term), the
-            exact one in evaluation.
-        gumbel_temperature: temperature of the differentiable (Gumbel-softmax) sample.
-        stl_approx, stl_temperature: min/max of the STL ``Always`` (``"true"`` is exact).
-        density_sigma: spread (m) of the Gaussian around each branch in :meth:`density` /
-            :meth:`log_prob` at the first step (learnable unless ``learn_density_sigma`` is false).
-        density_sigma_rate: growth of that spread with the lead time (m/s): step ``k`` (0-based)
-            has ``sigma_k = density_sigma + density_sigma_rate * k * dt``; learnable with it. The
-            defaults 0.175 m and 0.798 m/s are the maximum-likelihood fit over the 4 s horizon on
-            4,096 SUMO Cologne training samples (``python -m mpf_train.rh_calibrate
-            --density-sigma --steps 8``, record in ``docs/calibration/rh_density_sigma.json``).
+    ``hierarchy``: a :class:`RuleHierarchy`, a YAML path, a config mapping / rule list (see
+    :mod:`rules.hierarchy`), or ``None`` for the paper's four rules.
+
+    The other settings come in groups (:mod:`models.rh_config`, each a frozen dataclass with
+    every field documented, units m, s, rad; ``None`` takes a group's defaults, a mapping of its
+    fields works too), one per step of the pipeline (the module doc): ``route``
+    (:class:`RouteConfig`: the route hypotheses and the lane choice of :class:`LaneRouter`),
+    ``tree`` (:class:`RHTreeConfig`: stages, children per node, the candidate terminals, the
+    sibling deduplication), ``feasibility`` (:class:`FeasibilityConfig`: the tree's feasibility
+    filter), ``importance`` (:class:`ImportanceConfig`: the candidates' fixed prior; the brake's
+    ``brake_prior`` 0 makes the hard brake an emergency option), the last three passed on to
+    :class:`SplineTree`; ``reward`` (:class:`RewardConfig`: the exact or smooth step, the STL
+    min / max), ``boltzmann`` (:class:`BoltzmannConfig`: the temperature ``zeta``, the branch
+    prior ``I`` and its share ``lambda`` of :func:`branch_logits`, the Gumbel-softmax
+    temperature), ``density`` (:class:`DensityConfig`: the spread of the Gaussian around each
+    branch in :meth:`density` / :meth:`log_prob`). The defaults are fitted on SUMO Cologne
+    training samples where the groups' docs cite a record (``docs/calibration/``). The former
+    flat keyword arguments: :meth:`from_flat`.
+
+    The settings the methods read are also plain attributes (``smooth_reward``,
+    ``train_smooth_reward``, ``stl_approx``, ``stl_temperature``, ``gumbel_temperature``,
+    ``num_lane_hypotheses``); the learnable ones are parameters (``log_zeta``,
+    ``importance_weight``, ``log_density_sigma``, ``log_density_sigma_rate``, each rule's
+    ``log_scale``, the branch prior's weights), buffers where their ``learn_*`` is false.
     """
+
+    #: the former flat arguments (and config keys) -> their group (the config check names it)
+    MOVED_KEYS = MOVED_KEYS
 
     def __init__(
         self,
         hierarchy: RuleHierarchy | str | Mapping | Sequence | None = None,
-        temperature: float = 0.326,
-        learn_temperature: bool = True,
-        num_lane_hypotheses: int = 2,
-        route_depth: int = 6,
-        route_points: int = 32,
-        route_back: float = 5.0,
-        lane_max_distance: float = 4.0,
-        lane_max_heading: float = 0.8,
-        lane_heading_weight: float = 2.0,
-        num_stages: int = 2,
-        max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-3.0, -1.5, -0.5, 0.0, 0.5, 1.0, 2.0),
-        lane_changes: Sequence[int] = (-1, 0, 1),
-        grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
-        grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
-        grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
-        brake_decel: float = -6.0,
-        v_min: float = -2.0,
-        v_max: float = 30.0,
-        max_heading: float = 0.75 * math.pi,
-        a_min: float = -6.0,
-        a_max: float = 4.0,
-        max_yaw_rate: float = 8.0,
-        max_lateral_accel: float = 10.0,
-        max_curvature: float = 0.25,
-        accel_penalty: float = 0.3,
-        offset_penalty: float = 0.4,
-        heading_penalty: float = 2.0,
-        lane_change_penalty: float = 0.8,
-        brake_prior: float = 0.0,
-        dedup_tolerance: float = 0.2,
-        importance_weight: float = 1.0,
-        branch_prior: str | Mapping | None = "fitted",
-        smooth_reward: bool = False,
-        train_smooth_reward: bool = True,
-        gumbel_temperature: float = 1.0,
-        stl_approx: str = "true",
-        stl_temperature: float = 0.1,
-        density_sigma: float = 0.175,
-        density_sigma_rate: float = 0.798,
-        learn_density_sigma: bool = True,
+        route: RouteConfig | Mapping | None = None,
+        tree: RHTreeConfig | Mapping | None = None,
+        feasibility: FeasibilityConfig | Mapping | None = None,
+        importance: ImportanceConfig | Mapping | None = None,
+        reward: RewardConfig | Mapping | None = None,
+        boltzmann: BoltzmannConfig | Mapping | None = None,
+        density: DensityConfig | Mapping | None = None,
     ):
         super().__init__()
+        self.route_config, self.tree_config = as_group(route, "route"), as_group(tree, "tree")
+        self.feasibility_config, self.importance_config = as_group(feasibility, "feasibility"), as_group(importance, "importance")
+        self.reward_config, self.boltzmann_config = as_group(reward, "reward"), as_group(boltzmann, "boltzmann")
+        self.density_config = as_group(density, "density")
+        self._check_settings()
+        # the parameters and buffers in the order of the former constructor (the same state_dict)
+        self._build_density(self.density_config)
+        self.hierarchy = _as_hierarchy(hierarchy)
+        self._build_temperature(self.boltzmann_config)
+        self.router = self._build_router(self.route_config)
+        self.tree = SplineTree(tree=self.tree_config, feasibility=self.feasibility_config, importance=self.importance_config)
+        self._build_branch_prior(self.boltzmann_config, self.tree_config.num_stages)
+        self._set_settings()
+        self._register_counters()
+
+    @classmethod
+    def from_flat(cls, **flat) -> "RHPredictor":
+        """The predictor of the former flat keyword arguments (``RHPredictor.from_flat(temperature=0.5,
+        max_children=(6, 5))``; :data:`MOVED_KEYS` says where each went)."""
+        return cls(**groups_from_flat(**flat))
+
+    def _check_settings(self) -> None:
+        """The temperature and the density's spread are positive."""
+        temperature = self.boltzmann_config.temperature
         if temperature <= 0:
-            raise ValueError(f"RHPredictor: temperature (zeta) must be > 0, got {temperature}")
-        if density_sigma <= 0 or density_sigma_rate <= 0:
-            raise ValueError(f"RHPredictor: density_sigma (m) and density_sigma_rate (m/s) must be > 0, got "
-                             f"{density_sigma}, {density_sigma_rate}")
-        log_sigma = torch.tensor(math.log(density_sigma))
-        log_rate = torch.tensor(math.log(density_sigma_rate))
-        if learn_density_sigma:
+            raise ValueError(f"RHPredictor: temperature (zeta, boltzmann.temperature) must be > 0, got {temperature}")
+        sigma, rate = self.density_config.sigma, self.density_config.sigma_rate
+        if sigma <= 0 or rate <= 0:
+            raise ValueError(f"RHPredictor: density_sigma (m, density.sigma) and density_sigma_rate (m/s, "
+                             f"density.sigma_rate) must be > 0, got {sigma}, {rate}")
+
+    def _build_density(self, density: DensityConfig) -> None:
+        """``log_density_sigma`` and ``log_density_sigma_rate``: parameters, or buffers unless
+        ``learn_sigma``."""
+        log_sigma = torch.tensor(math.log(density.sigma))
+        log_rate = torch.tensor(math.log(density.sigma_rate))
+        if density.learn_sigma:
             self.log_density_sigma = nn.Parameter(log_sigma)
             self.log_density_sigma_rate = nn.Parameter(log_rate)
         else:
             self.register_buffer("log_density_sigma", log_sigma)
             self.register_buffer("log_density_sigma_rate", log_rate)
-        self.hierarchy = _as_hierarchy(hierarchy)
-        log_zeta = torch.tensor(math.log(temperature))
-        if learn_temperature:
+
+    def _build_temperature(self, boltzmann: BoltzmannConfig) -> None:
+        """``log_zeta``: a parameter, or a buffer unless ``learn_temperature``."""
+        log_zeta = torch.tensor(math.log(boltzmann.temperature))
+        if boltzmann.learn_temperature:
             self.log_zeta = nn.Parameter(log_zeta)
         else:
             self.register_buffer("log_zeta", log_zeta)
-        self.router = LaneRouter(lane_max_distance, lane_max_heading, lane_heading_weight, route_depth,
-                                 num_lane_hypotheses, route_points, route_back)
-        self.tree = SplineTree(
-            num_stages=num_stages, max_children=max_children, lane_accels=lane_accels, lane_changes=lane_changes,
-            grid_offsets=grid_offsets, grid_accels=grid_accels, grid_heading_changes=grid_heading_changes,
-            brake_decel=brake_decel, v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
-            max_yaw_rate=max_yaw_rate, max_lateral_accel=max_lateral_accel, max_curvature=max_curvature,
-            accel_penalty=accel_penalty,
-            offset_penalty=offset_penalty, heading_penalty=heading_penalty, lane_change_penalty=lane_change_penalty,
-            brake_prior=brake_prior,
-            dedup_tolerance=dedup_tolerance,
-        )
-        self.importance_weight = nn.Parameter(torch.tensor(float(importance_weight)))
+
+    @staticmethod
+    def _build_router(route: RouteConfig) -> LaneRouter:
+        """The lane choice and route hypotheses."""
+        return LaneRouter(route.lane_max_distance, route.lane_max_heading, route.lane_heading_weight, route.depth,
+                          route.num_lane_hypotheses, route.num_points, route.back)
+
+    def _build_branch_prior(self, boltzmann: BoltzmannConfig, num_stages: int) -> None:
+        """``importance_weight`` (the prior share, a parameter) and ``branch_prior`` (the
+        fitted :class:`BranchPrior`, one of the given weights, or ``None`` for the tree's)."""
+        self.importance_weight = nn.Parameter(torch.tensor(float(boltzmann.importance_weight)))
+        branch_prior = boltzmann.branch_prior
         if isinstance(branch_prior, str) and branch_prior not in ("fitted", "tree"):
             raise ValueError(f"RHPredictor: branch_prior must be 'fitted', 'tree' or a mapping of weights, got {branch_prior!r}")
         if branch_prior is None or branch_prior == "tree":
@@ -264,11 +245,17 @@ class RHPredictor(nn.Module):
                              "(python -m mpf_train.rh_calibrate --prior)")
         else:
             self.branch_prior = BranchPrior(num_stages, FITTED if branch_prior == "fitted" else branch_prior)
-        self.max_terminal_accel = max(0.0, *lane_accels, *grid_accels)
-        self.smooth_reward, self.gumbel_temperature = smooth_reward, gumbel_temperature
-        self.train_smooth_reward = train_smooth_reward
-        self.stl_approx, self.stl_temperature = stl_approx, stl_temperature
-        # running counters (on the module's device, no host sync)
+
+    def _set_settings(self) -> None:
+        """The plain attributes the methods read, from the groups."""
+        tree, reward = self.tree_config, self.reward_config
+        self.max_terminal_accel = max(0.0, *tree.lane_accels, *tree.grid_accels)
+        self.smooth_reward, self.gumbel_temperature = reward.smooth, self.boltzmann_config.gumbel_temperature
+        self.train_smooth_reward = reward.train_smooth
+        self.stl_approx, self.stl_temperature = reward.stl_approx, reward.stl_temperature
+
+    def _register_counters(self) -> None:
+        """The running fallback counters (on the module's device, no host sync; not saved)."""
         self.register_buffer("agents_seen", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("lane_free_count", torch.zeros((), dtype=torch.long), persistent=False)
         self.register_buffer("no_feasible_count", torch.zeros((), dtype=torch.long), persistent=False)

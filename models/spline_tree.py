@@ -67,7 +67,7 @@ import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping
 
 import torch
 from torch import Tensor
@@ -75,6 +75,9 @@ from torch import Tensor
 from geometry.frames import wrap_angle
 from geometry.polyline import project_to_valid_polylines
 from models.lane_route import Route
+from models.spline_tree_config import (
+    MOVED_KEYS, FeasibilityConfig, ImportanceConfig, TreeConfig, as_group, groups_from_flat,
+)
 
 FIXED_CONSTANT, FIXED_BRAKE, LANE, GRID = range(4)  # terminal kinds
 CANDIDATE_FEATURES = ("constant", "brake", "lane", "grid", "accel", "accel_sq", "lane_change", "other_route",
@@ -139,60 +142,73 @@ def hermite_basis(num_steps: int, duration: float, device=None, include_start: b
 
 
 class SplineTree:
-    """Grows :class:`TrajectoryTree` s (see the module doc for every parameter's meaning)."""
+    """Grows :class:`TrajectoryTree` s (see the module doc for every parameter's meaning).
+
+    Its settings come in groups (:mod:`models.spline_tree_config`, each a frozen dataclass with
+    every field documented; ``None`` takes a group's defaults, a mapping of its fields works
+    too): ``tree`` (:class:`TreeConfig`: stages, children per node, the candidate terminals, the
+    sibling deduplication), ``feasibility`` (:class:`FeasibilityConfig`: the bounds of the
+    feasibility filter), ``importance`` (:class:`ImportanceConfig`: the candidates' fixed prior).
+    The former flat keyword arguments: :meth:`from_flat`. The settings are also plain
+    attributes (``num_stages``, ``max_children``, ``brake_decel``, ``brake_prior``,
+    ``dedup_tolerance``, the bounds in ``limits``)."""
 
     _dedup_blocks = 4  # row blocks of the pairwise distances in :meth:`_duplicates` (speed only)
     compact_candidates = True  # evaluate only the agents' available candidates (speed only, :meth:`_candidate_selection`)
+    #: the former flat arguments -> their group
+    MOVED_KEYS = MOVED_KEYS
 
     def __init__(
         self,
-        num_stages: int = 2,
-        max_children: int | Sequence[int] = 10,
-        lane_accels: Sequence[float] = (-1.0, -0.5, 0.0, 0.5, 1.0),
-        lane_changes: Sequence[int] = (-1, 0, 1),
-        grid_offsets: Sequence[float] = (-1.5, 0.0, 1.5),
-        grid_accels: Sequence[float] = (-1.0, 0.0, 1.0),
-        grid_heading_changes: Sequence[float] = (-0.3, 0.0, 0.3),
-        brake_decel: float = -6.0,
-        v_min: float = -2.0,
-        v_max: float = 30.0,
-        max_heading: float = 0.75 * math.pi,
-        a_min: float = -6.0,
-        a_max: float = 4.0,
-        max_yaw_rate: float = 8.0,
-        max_lateral_accel: float = 10.0,
-        max_curvature: float = 0.25,
-        accel_penalty: float = 0.3,
-        offset_penalty: float = 0.4,
-        heading_penalty: float = 2.0,
-        lane_change_penalty: float = 0.8,
-        brake_prior: float = 0.0,
-        dedup_tolerance: float = 0.2,
+        tree: TreeConfig | Mapping | None = None,
+        feasibility: FeasibilityConfig | Mapping | None = None,
+        importance: ImportanceConfig | Mapping | None = None,
     ):
+        self.tree_config, self.feasibility_config = as_group(tree, "tree"), as_group(feasibility, "feasibility")
+        self.importance_config = as_group(importance, "importance")
+        self._set_shape(self.tree_config)
+        self._feature_cache: dict[tuple[int, str], Tensor] = {}  # candidate_features per (hypotheses, device)
+        self.brake_decel = float(self.tree_config.brake_decel)
+        self.brake_prior = float(self.importance_config.brake_prior)
+        self.dedup_tolerance = float(self.tree_config.dedup_tolerance)
+        self.limits = dataclasses.asdict(self.feasibility_config)
+        self._set_candidates(self.tree_config, self.importance_config)
+
+    @classmethod
+    def from_flat(cls, **flat) -> "SplineTree":
+        """The tree of the former flat keyword arguments (``SplineTree.from_flat(max_children=6,
+        v_max=20.0)``; :data:`MOVED_KEYS` says where each went)."""
+        return cls(**groups_from_flat(**flat))
+
+    def _set_shape(self, tree: TreeConfig) -> None:
+        """``num_stages`` and ``max_children`` (one per stage), checked."""
+        num_stages, max_children = tree.num_stages, tree.max_children
         if num_stages < 1:
             raise ValueError("num_stages must be >= 1")
         mc = [int(max_children)] * num_stages if isinstance(max_children, int) else [int(c) for c in max_children]
         if len(mc) != num_stages or min(mc) < 1:
             raise ValueError(f"max_children must be a positive int or {num_stages} positive ints, got {max_children}")
         self.num_stages, self.max_children = num_stages, tuple(mc)
-        self._feature_cache: dict[tuple[int, str], Tensor] = {}  # candidate_features per (hypotheses, device)
-        self.brake_decel = float(brake_decel)
-        self.brake_prior, self.dedup_tolerance = float(brake_prior), float(dedup_tolerance)
-        self.limits = dict(v_min=v_min, v_max=v_max, max_heading=max_heading, a_min=a_min, a_max=a_max,
-                           max_yaw_rate=max_yaw_rate, max_lateral_accel=max_lateral_accel,
-                           max_curvature=max_curvature)
+
+    def _set_candidates(self, tree: TreeConfig, importance: ImportanceConfig) -> None:
+        """The lane and grid candidates of every node (their accelerations, lane changes,
+        offsets, heading changes) and their fixed prior, in candidate order."""
+        lane_changes = tree.lane_changes
         if any(int(c) != c or abs(c) > 1 for c in lane_changes):
             raise ValueError(f"lane_changes: lanes to the right (-1), the followed one (0), to the left (1); got {lane_changes}")
-        lane = list(itertools.product(lane_accels, [int(c) for c in lane_changes]))
-        grid = [c for c in itertools.product(grid_offsets, grid_accels, grid_heading_changes) if any(x != 0 for x in c)]
+        lane = list(itertools.product(tree.lane_accels, [int(c) for c in lane_changes]))
+        grid = [c for c in itertools.product(tree.grid_offsets, tree.grid_accels, tree.grid_heading_changes)
+                if any(x != 0 for x in c)]
         self.lane_accel = torch.tensor([a for a, _ in lane], dtype=torch.float32)
         self.lane_change = torch.tensor([o for _, o in lane], dtype=torch.long)
         self.grid_offset = torch.tensor([g[0] for g in grid], dtype=torch.float32)
         self.grid_accel = torch.tensor([g[1] for g in grid], dtype=torch.float32)
         self.grid_heading = torch.tensor([g[2] for g in grid], dtype=torch.float32)
-        self.lane_prior = 2.0 - accel_penalty * self.lane_accel.abs() - lane_change_penalty * self.lane_change.abs().float()
-        self.grid_prior = (1.0 - accel_penalty * self.grid_accel.abs() - offset_penalty * self.grid_offset.abs()
-                           - heading_penalty * self.grid_heading.abs())
+        self.lane_prior = (2.0 - importance.accel_penalty * self.lane_accel.abs()
+                           - importance.lane_change_penalty * self.lane_change.abs().float())
+        self.grid_prior = (1.0 - importance.accel_penalty * self.grid_accel.abs()
+                           - importance.offset_penalty * self.grid_offset.abs()
+                           - importance.heading_penalty * self.grid_heading.abs())
         priors = torch.cat((torch.tensor([3.0, self.brake_prior]), self.lane_prior, self.grid_prior))
         self.prior_bounds = (float(priors.min()), float(priors.max()))  # of one terminal
 

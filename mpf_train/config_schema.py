@@ -16,11 +16,14 @@ Two parts, because the tree holds two kinds of nodes:
    ``trainer``, each callback and logger) are checked after composition by
    :func:`validate_config` against the signature of the class or function their ``_target_``
    names (``inspect.signature``; a dataclass target, such as the learned predictor's setting
-   groups ``model.learned.decoder`` of :mod:`models.trajectron_config`, against its fields).
+   groups ``model.learned.decoder`` of :mod:`models.trajectron_config` or the RH predictor's
+   ``model.rh.boltzmann`` of :mod:`models.rh_config`, against its fields).
    The signature is what instantiation accepts, so it cannot disagree with the code. A target
-   whose class lists former argument names in ``MOVED_KEYS`` (``Trajectron``) has such a key
-   named with its new place (``'model.learned.dec_hidden' moved to
-   'model.learned.decoder.hidden'``). A target that accepts ``**kwargs`` is exempt;
+   whose class lists former argument names in ``MOVED_KEYS`` (``Trajectron``, ``RHPredictor``,
+   ``MPFModule``, ``MPFDataModule``) has such a key named with its new place
+   (``'model.learned.dec_hidden' moved to 'model.learned.decoder.hidden'``,
+   ``'model.rh.temperature' moved to 'model.rh.boltzmann.temperature'``). A target that
+   accepts ``**kwargs`` is exempt;
    Hydra's own keys (``_target_``, ``_partial_``, ``_convert_``, ``_recursive_``, ``_args_``)
    are allowed everywhere. Plain mappings passed whole to a constructor are checked where
    their keys are known (:data:`NESTED`: ``data.store`` against ``StoreParams``, ``data.sample``

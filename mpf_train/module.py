@@ -665,12 +665,12 @@ CHECKPOINT_SETTINGS = {
     "fuser.gamma": ("fuser.raw_gamma", None),
     "fuser.performance_metric.scale": ("fuser.performance_metric.log_scale", lambda v: float(v.exp())),
     "fuser.prior": ("fuser.log_prior", lambda v: [round(float(x), 4) for x in v.exp()]),
-    "rh.temperature": ("rh.log_zeta", lambda v: float(v.exp())),
-    "rh.importance_weight": ("rh.importance_weight", float),
-    "rh.density_sigma": ("rh.log_density_sigma", lambda v: float(v.exp())),
-    "rh.density_sigma_rate": ("rh.log_density_sigma_rate", lambda v: float(v.exp())),
+    "rh.boltzmann.temperature": ("rh.log_zeta", lambda v: float(v.exp())),
+    "rh.boltzmann.importance_weight": ("rh.importance_weight", float),
+    "rh.density.sigma": ("rh.log_density_sigma", lambda v: float(v.exp())),
+    "rh.density.sigma_rate": ("rh.log_density_sigma_rate", lambda v: float(v.exp())),
     "rh.hierarchy": ("rh.hierarchy.", None),  # every rule's scale
-    "rh.branch_prior": ("rh.branch_prior.", None),
+    "rh.boltzmann.branch_prior": ("rh.branch_prior.", None),
 }
 
 

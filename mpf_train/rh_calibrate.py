@@ -40,7 +40,7 @@ def _settings(pairs: list[str]) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise SystemExit(f"--set expects key=value (an RHPredictor argument), got {pair!r}")
+            raise SystemExit(f"--set expects key=value (a flat RHPredictor setting, RHPredictor.from_flat), got {pair!r}")
         out[key] = yaml.safe_load(value)
     return out
 
@@ -113,7 +113,8 @@ def main(argv: list[str] | None = None) -> dict:
                     help="with --prior: start from a zero prior (default; I = 0.5 everywhere) or the shipped weights")
     ap.add_argument("--hierarchy", default=None, help="rules YAML (default: the code default)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="an RHPredictor argument for the calibrated model (repeatable), e.g. num_lane_hypotheses=2")
+                    help="a setting of the calibrated model under its flat name (RHPredictor.from_flat; repeatable), "
+                         "e.g. num_lane_hypotheses=2")
     ap.add_argument("--density-sigma", action="store_true",
                     help="fit only the spread of the RH density (density_sigma) by maximum likelihood")
     ap.add_argument("--cv-density", action="store_true",
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
     batch = ds.__getitems__(np.linspace(0, len(ds) - 1, min(args.samples, len(ds))).astype(int))
     if args.cv_density:
         return _cv_record(args, argv_list, settings, batch)
-    model = RHPredictor(hierarchy=args.hierarchy, **init)
+    model = RHPredictor.from_flat(hierarchy=args.hierarchy, **init)
     start = _state(model)
     if args.density_sigma:
         fit = fit_density_sigma(model, batch, steps=args.steps)

@@ -10,6 +10,7 @@ import torch
 
 from models.branch_prior import AGENT_FEATURES, BranchPrior
 from models.rh_calibration import calibrate, expected_min_error
+from models.rh_config import BoltzmannConfig, RHTreeConfig, RouteConfig
 from models.rh_predictor import RHPredictor
 from models.spline_tree import CANDIDATE_FEATURES, FIXED_BRAKE, FIXED_CONSTANT, GRID, LANE
 from mpf_train.data.synthetic import make_synthetic_batch
@@ -43,7 +44,7 @@ def test_candidate_features_describe_the_grown_terminals():
     from geometry.polyline import project_to_polyline
 
     b = make_synthetic_batch(12, seed=3, speed=torch.linspace(4.0, 15.0, 12))
-    model = RHPredictor(branch_prior="tree")
+    model = RHPredictor(boltzmann=BoltzmannConfig(branch_prior="tree"))
     with torch.no_grad():
         route, tree, _ = model.plan(b)
     col = CANDIDATE_FEATURES.index
@@ -80,7 +81,7 @@ def test_other_route_feature_follows_the_hypothesis_at_a_fork():
     from tests.test_rh_predictor import _fork_batch
 
     b = _fork_batch(9.0)
-    model = RHPredictor(branch_prior="tree", num_lane_hypotheses=2)
+    model = RHPredictor(route=RouteConfig(num_lane_hypotheses=2), boltzmann=BoltzmannConfig(branch_prior="tree"))
     with torch.no_grad():
         route, tree, _ = model.plan(b)
     assert route.valid[0].tolist() == [True, True]
@@ -123,7 +124,7 @@ def test_any_prior_weights_keep_the_rank_order_and_stay_finite():
     for scale in (1.0, 50.0):
         weights = {"stage_weights": (torch.randn(S, F, generator=g) * scale).tolist(),
                    "accel_interactions": (torch.randn(S, A, generator=g) * scale).tolist(), "bias": -3.0}
-        model = RHPredictor(branch_prior=weights, temperature=0.2).eval()
+        model = RHPredictor(boltzmann=BoltzmannConfig(branch_prior=weights, temperature=0.2)).eval()
         with torch.no_grad():
             dist = model.branch_distribution(b)
         rank = model.hierarchy.rank(dist.robustness, dist.rule_mask[:, None])
@@ -139,7 +140,7 @@ def test_prior_follows_the_agent_features():
     hist[0, -1, 4], hist[1, -1, 4] = -3.0, 2.0
     b = dataclasses.replace(b, hist=hist)
     weights = {"accel_interactions": [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]}
-    model = RHPredictor(branch_prior=weights).eval()
+    model = RHPredictor(boltzmann=BoltzmannConfig(branch_prior=weights)).eval()
     with torch.no_grad():
         route, tree, _ = model.plan(b)
         prior = model.prior(tree, route, b)
@@ -156,16 +157,16 @@ def test_prior_follows_the_agent_features():
 
 def test_bad_prior_settings_are_clear_errors():
     with pytest.raises(ValueError, match="branch_prior"):
-        RHPredictor(branch_prior="fited")
+        RHPredictor(boltzmann=BoltzmannConfig(branch_prior="fited"))
     with pytest.raises(ValueError, match="stage_weights must be 2 x"):
-        RHPredictor(branch_prior={"stage_weights": [[0.0] * 3]})
+        RHPredictor(boltzmann=BoltzmannConfig(branch_prior={"stage_weights": [[0.0] * 3]}))
     with pytest.raises(ValueError, match="unknown keys"):
-        RHPredictor(branch_prior={"weights": []})
+        RHPredictor(boltzmann=BoltzmannConfig(branch_prior={"weights": []}))
     with pytest.raises(ValueError, match="shipped fitted branch prior is for 2 stages"):
-        RHPredictor(num_stages=3, max_children=[4, 4, 4])
-    RHPredictor(num_stages=3, max_children=[4, 4, 4], branch_prior="tree")
+        RHPredictor(tree=RHTreeConfig(num_stages=3, max_children=[4, 4, 4]))
+    RHPredictor(tree=RHTreeConfig(num_stages=3, max_children=[4, 4, 4]), boltzmann=BoltzmannConfig(branch_prior="tree"))
     with pytest.raises(ValueError, match="fitted branch prior"):
-        calibrate(RHPredictor(branch_prior="tree"), make_synthetic_batch(4), prior=True)
+        calibrate(RHPredictor(boltzmann=BoltzmannConfig(branch_prior="tree")), make_synthetic_batch(4), prior=True)
 
 
 def test_metrics_calibration_lowers_its_loss_and_the_model_reproduces_it():
@@ -174,7 +175,7 @@ def test_metrics_calibration_lowers_its_loss_and_the_model_reproduces_it():
     b = make_synthetic_batch(24, seed=7, num_neighbors=2)
     g = torch.Generator().manual_seed(0)
     b.fut[..., :2] += 0.5 * torch.randn(b.fut[..., :2].shape, generator=g)
-    model = RHPredictor(branch_prior={"bias": 0.0}).eval()
+    model = RHPredictor(boltzmann=BoltzmannConfig(branch_prior={"bias": 0.0})).eval()
     out = calibrate(model, b, prior=True, objective="metrics", beta=2.0, num_samples=5, max_iter=20)
     assert out["loss_after"] < out["loss_before"]
     assert out["branch_prior"]["bias"] == pytest.approx(model.branch_prior.bias.item(), abs=1e-4)

@@ -9,6 +9,7 @@ import torch
 
 from models.constant_velocity import ConstantVelocity
 from models.fusion import ExactLikelihood, ExpNegADE, Fuser
+from models.rh_config import BoltzmannConfig
 from models.rh_predictor import RHPredictor
 from models.trajectron import Trajectron
 from mpf_train.module import MPFModule, explicit_model_keys, load_weights
@@ -19,7 +20,7 @@ SMALL = dict(hist_hidden=16, neigh_hidden=16, attn_dim=16, lane_hidden=16, p_hid
 
 def _module(metric=None, update: str = "paper", eta: float = 0.5, temperature: float = 0.326) -> MPFModule:
     torch.manual_seed(0)
-    return MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(temperature=temperature), cv=ConstantVelocity(),
+    return MPFModule.from_flat(learned=Trajectron.from_flat(**SMALL), rh=RHPredictor(boltzmann=BoltzmannConfig(temperature=temperature)), cv=ConstantVelocity(),
                      fuser=Fuser(metric if metric is not None else ExpNegADE(scale=2.0), eta=eta, gamma=0.05, update=update),
                      num_samples=8, train_mode="fused", optimizer=functools.partial(torch.optim.Adam, lr=1e-3))
 
@@ -37,9 +38,9 @@ def _tuned_checkpoint(path, module: MPFModule, eta: float = 0.3, scale: float = 
 
 
 def test_overrides_name_the_model_keys_they_set():
-    assert explicit_model_keys(["model.fuser.eta=0.7", "seed=3", "+model.rh.temperature=0.5",
+    assert explicit_model_keys(["model.fuser.eta=0.7", "seed=3", "+model.rh.boltzmann.temperature=0.5",
                                 "performance_metric@model.fuser.performance_metric=likelihood", "fuser@model.fuser=paper",
-                                "data.loader.batch_size=8"]) == {"fuser.eta", "rh.temperature", "fuser.performance_metric", "fuser"}
+                                "data.loader.batch_size=8"]) == {"fuser.eta", "rh.boltzmann.temperature", "fuser.performance_metric", "fuser"}
     assert explicit_model_keys(None) == set()
 
 
@@ -65,7 +66,7 @@ def test_an_explicit_setting_wins_over_the_checkpoint_and_each_value_says_where_
     assert float(group.fuser.eta) == pytest.approx(0.5) and float(group.fuser.performance_metric.scale) == pytest.approx(2.0)
     assert float(group.predictor("rh").log_zeta.exp()) == pytest.approx(0.8)
     rh = _module(temperature=0.4)
-    load_weights(rh, str(ckpt), keep={"rh.temperature"})
+    load_weights(rh, str(ckpt), keep={"rh.boltzmann.temperature"})
     assert float(rh.predictor("rh").log_zeta.exp()) == pytest.approx(0.4) and float(rh.fuser.eta) == pytest.approx(0.3)
 
 
@@ -97,4 +98,4 @@ def test_evaluate_with_an_override_of_a_fine_tuned_checkpoint_uses_the_override(
     res = run(_cfg(tmp_path / "e", [*common, f"ckpt_path={ckpt}", "model.fuser.eta=0.9"]))["results"]
     assert res["fuser"]["eta"] == pytest.approx(0.9) and res["fuser"]["metric_scale"] == pytest.approx(5.0)
     assert res["settings_source"]["fuser.eta"]["from"] == "command line"
-    assert res["settings_source"]["rh.temperature"] == {"value": pytest.approx(0.8), "from": "checkpoint"}
+    assert res["settings_source"]["rh.boltzmann.temperature"] == {"value": pytest.approx(0.8), "from": "checkpoint"}

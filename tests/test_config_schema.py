@@ -89,7 +89,8 @@ def test_a_typo_in_a_file_of_the_run_keys_fails_to_compose_naming_key_and_file(t
     ("fuser/paper.yaml", ["experiment=evaluate"], "etaa: 0.3",
      "unknown key 'model.fuser.etaa' (did you mean 'eta'?): not an argument of models.fusion.Fuser [group fuser@model.fuser=paper"),
     ("model/mpf.yaml", [], "num_sample: 5", "unknown key 'model.num_sample' (did you mean 'num_samples'?): not an argument of mpf_train.module.MPFModule"),
-    ("predictor/rh.yaml", [], "temprature: 0.3", "unknown key 'model.rh.temprature' (did you mean 'temperature' or"),
+    ("predictor/rh.yaml", [], ("  temperature: 0.326", "  temprature: 0.326"), "unknown key 'model.rh.boltzmann.temprature' (did you "
+     "mean 'temperature' or"),
     ("data/sumo_cologne8.yaml", [], ("  batch_size: 256", "  batch_sise: 256"), "unknown key 'data.loader.batch_sise' (did you mean 'batch_size' or "
      "'eval_batch_size'?): not an argument of mpf_train.data.datamodule_config.DataLoaderConfig [group data=sumo_cologne8]"),
     ("data/sumo_cologne8.yaml", [], "batch_size: 64", "unknown key 'data.batch_size': 'batch_size' moved to 'data.loader.batch_size' (not an "

@@ -246,7 +246,7 @@ def test_finetune_experiment_then_compare(tmp_path):
     assert ck["global_step"] == 2 and ck["hyper_parameters"]["train_mode"] == "fused"
     assert int(ck["state_dict"]["learned_step_offset"]) == 2  # the learned schedules continue from step 2
     start = torch.load(learned, map_location="cpu", weights_only=True)["state_dict"]
-    assert float(start["mpf.predictors.rh.log_zeta"].exp()) == pytest.approx(cfg.model.rh.temperature, rel=1e-6)  # the config's zeta
+    assert float(start["mpf.predictors.rh.log_zeta"].exp()) == pytest.approx(cfg.model.rh.boltzmann.temperature, rel=1e-6)  # the config's zeta
     # two Adam steps (Adam moves a parameter by at most ~lr a step) of the scalars' lr, scalar_lr =
     # 0.01: log zeta left its start, by more than the learned group's lr (3e-4) could have moved it
     moved = float(ck["state_dict"]["mpf.predictors.rh.log_zeta"] - start["mpf.predictors.rh.log_zeta"])

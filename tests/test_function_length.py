@@ -14,9 +14,7 @@ MAX_LINES = 80
 
 # Functions that are still longer than MAX_LINES, with their length when this test was
 # written. This list may only shrink: split a function, then remove it here; never add one.
-ALLOWED_LONG = {
-    "models/rh_predictor.py::RHPredictor.__init__": 97,
-}
+ALLOWED_LONG: dict[str, int] = {}
 
 # Split into one function per check or stage (issue 23): they must stay short.
 SPLIT = (
@@ -25,6 +23,8 @@ SPLIT = (
     "benchmarks/bench_mpf.py::main",
     "mpf_train/data/samples.py::SampleAssembler.assemble",
     "mpf_train/data/sumo.py::SumoSource.simulate",
+    "models/rh_predictor.py::RHPredictor.__init__",
+    "models/spline_tree.py::SplineTree._duplicates",
 )
 
 
@@ -83,5 +83,5 @@ def test_the_split_functions_stay_short():
     for path in {ROOT / name.split("::")[0] for name in SPLIT}:
         lengths.update(function_lengths(path))
     assert all(name in lengths for name in SPLIT), "a split function was renamed: update SPLIT"
-    # every function of these files is within the limit, not only the five
+    # every function of these files is within the limit, not only the split ones
     assert not {name: n for name, n in lengths.items() if n > MAX_LINES}

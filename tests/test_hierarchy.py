@@ -125,7 +125,7 @@ def test_hydra_config_picks_hierarchy():
         cfg = compose("predictor/rh")
         assert [r["name"] for r in cfg.predictor.hierarchy.rules] == ["collision", "lane_keeping", "lane_heading", "speed_limit"]
         # in the main config: `python train.py rules@model.rh.hierarchy=no_speed_limit`
-        main = compose("train", overrides=["rules@model.rh.hierarchy=no_speed_limit", "model.rh.temperature=0.25"])
+        main = compose("train", overrides=["rules@model.rh.hierarchy=no_speed_limit", "model.rh.boltzmann.temperature=0.25"])
         model = instantiate(main.model.rh)
     assert type(model).__name__ == "RHPredictor"
     assert model.hierarchy.names == ["collision", "lane_keeping", "lane_heading"]
@@ -133,16 +133,22 @@ def test_hydra_config_picks_hierarchy():
 
 
 def test_rh_yaml_lists_every_parameter_with_the_code_defaults():
+    import dataclasses
     import inspect
 
     import yaml
 
+    from models.rh_config import GROUPS
     from models.rh_predictor import RHPredictor
 
     cfg = yaml.safe_load((ROOT / "configs/predictor/rh.yaml").read_text())
-    params = {k: v.default for k, v in inspect.signature(RHPredictor).parameters.items() if k != "hierarchy"}
     assert cfg["_target_"] == "models.rh_predictor.RHPredictor"
-    assert set(params) <= set(cfg), set(params) - set(cfg)
-    for name, default in params.items():
-        value = cfg[name]
-        assert (list(default) if isinstance(default, tuple) else default) == pytest.approx(value), name
+    assert set(inspect.signature(RHPredictor).parameters) == {"hierarchy", *GROUPS}
+    for group, cls in GROUPS.items():  # every group with its dataclass, every field with its default
+        node = cfg[group]
+        assert node.pop("_target_") == f"{cls.__module__}.{cls.__qualname__}", group
+        fields = {f.name: f.default for f in dataclasses.fields(cls)}
+        assert set(node) == set(fields), (group, set(fields) ^ set(node))
+        for name, default in fields.items():
+            value = node[name]
+            assert (list(default) if isinstance(default, tuple) else default) == pytest.approx(value), f"{group}.{name}"

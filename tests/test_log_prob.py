@@ -20,6 +20,7 @@ from torch import Tensor
 from models.batch import AgentBatch
 from models.constant_velocity import ConstantVelocity
 from models.density import TrajectoryMixture
+from models.rh_config import DensityConfig
 from models.rh_predictor import RHPredictor
 from models.trajectron import Trajectron
 from mpf_train.data.synthetic import make_synthetic_batch
@@ -254,7 +255,7 @@ def test_rh_log_prob_matches_a_monte_carlo_estimate_from_its_samples():
     sigma_k^2 I)`` over N samples estimates its density. The estimate's standard error is
     known exactly from the branch probabilities ``p_b`` and kernel values ``k_b``:
     ``sqrt((sum p k^2 / (sum p k)^2 - 1) / N)``; the tolerance is a few of those."""
-    model = RHPredictor(density_sigma=0.8, density_sigma_rate=0.6)
+    model = RHPredictor(density=DensityConfig(sigma=0.8, sigma_rate=0.6))
     batch = make_synthetic_batch(4, num_neighbors=2, seed=7)
     N = 30000
     with torch.no_grad():
@@ -277,13 +278,13 @@ def test_rh_log_prob_matches_a_monte_carlo_estimate_from_its_samples():
 
 
 def test_rh_density_sigma_is_learnable_and_positive():
-    model = RHPredictor(density_sigma=0.5)
+    model = RHPredictor(density=DensityConfig(sigma=0.5))
     assert model.log_density_sigma.requires_grad
     batch = make_synthetic_batch(2, seed=1)
     model.log_prob(batch, batch.fut).sum().backward()
     assert model.log_density_sigma.grad is not None and model.log_density_sigma.grad.abs() > 0
     with pytest.raises(ValueError, match="density_sigma"):
-        RHPredictor(density_sigma=0.0)
+        RHPredictor(density=DensityConfig(sigma=0.0))
 
 
 def test_cv_log_prob_against_scipy():

@@ -367,7 +367,7 @@ def test_a_renamed_key_group_option_target_or_module_fails(tmp_path):
     assert problems("`python -m mpf_train.rh_calibrate --store x --density-sigmas`")
     assert problems("```bash\npython train.py experiment=evaluate hparams_search=eta_sweep \\\n    evaluation.num_bootsrap=10\n```")
     assert not problems(f"{EXAMPLE_MARK}\n```bash\npython train.py data=my_own\n```")
-    assert not problems("`python train.py experiment=evaluate 'hydra.sweeper.params.model.rh.temperature=interval(0.1, 3.0)'`")
-    assert problems("`python train.py experiment=evaluate 'hydra.sweeper.params.model.rh.temprature=interval(0.1, 3.0)'`")
+    assert not problems("`python train.py experiment=evaluate 'hydra.sweeper.params.model.rh.boltzmann.temperature=interval(0.1, 3.0)'`")
+    assert problems("`python train.py experiment=evaluate 'hydra.sweeper.params.model.rh.boltzmann.temprature=interval(0.1, 3.0)'`")
     page.write_text("[a](missing.md) [b](#nowhere)\n\n# Here\n\n[c](#here)")
     assert len(check_links(page)) == 2

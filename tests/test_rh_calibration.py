@@ -5,13 +5,14 @@ import pytest
 import torch
 
 from models.rh_calibration import calibrate, closest_branch
+from models.rh_config import BoltzmannConfig, DensityConfig
 from models.rh_predictor import RHPredictor
 from mpf_train.data.synthetic import make_synthetic_batch
 
 
 def test_closest_branch_and_calibration_lowers_the_nll():
     b = make_synthetic_batch(16, seed=2)
-    model = RHPredictor(temperature=0.05, importance_weight=0.0)
+    model = RHPredictor(boltzmann=BoltzmannConfig(temperature=0.05, importance_weight=0.0))
     with torch.no_grad():
         dist = model.branch_distribution(b)
     target, has = closest_branch(dist.trajectories[..., :2], dist.valid, b)
@@ -35,9 +36,10 @@ def test_closest_branch_and_calibration_lowers_the_nll():
 _CALIBRATE_SCRIPT = """
 import json, torch
 from models.rh_calibration import calibrate
+from models.rh_config import BoltzmannConfig
 from models.rh_predictor import RHPredictor
 from mpf_train.data.synthetic import make_synthetic_batch
-model = RHPredictor(temperature=0.05, importance_weight=0.0)
+model = RHPredictor(boltzmann=BoltzmannConfig(temperature=0.05, importance_weight=0.0))
 print(json.dumps(calibrate(model, make_synthetic_batch(16, seed=2), importance=True, scales=True, max_iter=30)))
 """
 
@@ -150,43 +152,52 @@ def test_calibration_command_line(tmp_path, capsys):
 
 def test_shipped_defaults_cite_their_calibration_record():
     """configs/predictor/rh.yaml cites docs/calibration/ records whose fitted values are the
-    shipped defaults of the Boltzmann distribution and the density."""
+    shipped defaults of the Boltzmann distribution and the density (the records name the settings
+    by their flat names, :data:`models.rh_config.MOVED_KEYS`)."""
     import json
     import re
     from pathlib import Path
 
     import yaml
 
+    from models.rh_config import MOVED_KEYS
+
     root = Path(__file__).resolve().parents[1]
     text = (root / "configs/predictor/rh.yaml").read_text()
     cfg = yaml.safe_load(text)
+
+    def setting(name: str):
+        """The config's value of a setting under its flat name (as the records name them)."""
+        group, field = MOVED_KEYS[name].split(".")
+        return cfg[group][field]
+
     cited = sorted(set(re.findall(r"docs/calibration/[\w.-]+\.json", text)))
     assert {"docs/calibration/rh_boltzmann.json", "docs/calibration/rh_density_sigma.json",
             "docs/calibration/rh_branch_prior.json"} <= set(cited)
     boltzmann = json.loads((root / "docs/calibration/rh_boltzmann.json").read_text())
-    assert cfg["importance_weight"] == pytest.approx(boltzmann["fit"]["importance_weight"], abs=5e-3)
+    assert setting("importance_weight") == pytest.approx(boltzmann["fit"]["importance_weight"], abs=5e-3)
     prior = json.loads((root / "docs/calibration/rh_branch_prior.json").read_text())
     density = json.loads((root / "docs/calibration/rh_density_sigma.json").read_text())
     assert prior["split"] == "train" and prior["fit"]["objective"] == "metrics"
-    assert cfg["temperature"] == pytest.approx(prior["fit"]["temperature"], abs=5e-3)
-    assert cfg["branch_prior"] == "fitted" and cfg["importance_weight"] == prior["fit"]["importance_weight"]
+    assert setting("temperature") == pytest.approx(prior["fit"]["temperature"], abs=5e-3)
+    assert setting("branch_prior") == "fitted" and setting("importance_weight") == prior["fit"]["importance_weight"]
     from models.branch_prior import FITTED
 
     assert FITTED == prior["fit"]["branch_prior"]
     for record in (prior, density):  # the tree they were fitted with is the shipped one
         for key, value in record["settings"].items():
-            assert cfg[key] == value, key
+            assert setting(key) == value, key
         model = record["model"]
-        assert model["lane_accels"] == sorted(cfg["lane_accels"]) and model["lane_changes"] == sorted(cfg["lane_changes"])
-        assert model["num_lane_hypotheses"] == cfg["num_lane_hypotheses"] and model["num_stages"] == cfg["num_stages"]
-        assert model["max_children"] == [cfg["max_children"]] * cfg["num_stages"]
-        assert model["branch_prior"] == cfg["branch_prior"]
+        assert model["lane_accels"] == sorted(setting("lane_accels")) and model["lane_changes"] == sorted(setting("lane_changes"))
+        assert model["num_lane_hypotheses"] == setting("num_lane_hypotheses") and model["num_stages"] == setting("num_stages")
+        assert model["max_children"] == [setting("max_children")] * setting("num_stages")
+        assert model["branch_prior"] == setting("branch_prior")
     # the density was fitted under the shipped Boltzmann distribution
-    assert density["start"]["temperature"] == pytest.approx(cfg["temperature"], abs=1e-4)
+    assert density["start"]["temperature"] == pytest.approx(setting("temperature"), abs=1e-4)
     for key in ("stage_weights", "accel_interactions", "bias"):
         assert torch.allclose(torch.tensor(density["start"]["branch_prior"][key]), torch.tensor(FITTED[key]), atol=1e-5), key
     for key in ("density_sigma", "density_sigma_rate"):
-        assert cfg[key] == pytest.approx(density["fit"][key], abs=5e-3), key
+        assert setting(key) == pytest.approx(density["fit"][key], abs=5e-3), key
 
 
 def test_density_sigma_fit_is_the_likelihood_maximum():
@@ -199,7 +210,7 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
     batch = make_synthetic_batch(32, num_neighbors=2, seed=4)
     g = torch.Generator().manual_seed(0)
     batch.fut[..., :2] += 0.3 * torch.randn(batch.fut[..., :2].shape, generator=g)
-    model = RHPredictor(density_sigma=1.5)
+    model = RHPredictor(density=DensityConfig(sigma=1.5))
     fit = fit_density_sigma(model, batch, steps=2)
     assert fit["log_lik_after"] > fit["log_lik_before"]
     assert float(model.density_sigma) == pytest.approx(fit["density_sigma"])
@@ -207,7 +218,7 @@ def test_density_sigma_fit_is_the_likelihood_maximum():
     rate = fit["density_sigma_rate"]
 
     def mean_ll(sigma, training=False):  # the evaluated predictor's likelihood (eval mode: the hard reward)
-        m = RHPredictor(density_sigma=sigma, density_sigma_rate=rate).train(training)
+        m = RHPredictor(density=DensityConfig(sigma=sigma, sigma_rate=rate)).train(training)
         with torch.no_grad():
             return float(m.log_prob(batch, batch.fut[:, :2]).mean())
 

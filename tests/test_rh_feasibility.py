@@ -12,6 +12,7 @@ from models.batch import AgentBatch
 from models.lane_route import LaneRouter
 from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_CONSTANT, SplineTree
+from models.spline_tree_config import ImportanceConfig, TreeConfig
 from mpf_train.data.synthetic import make_synthetic_batch
 
 
@@ -70,8 +71,9 @@ def test_equal_priors_break_ties_by_candidate_order():
     # constant-speed terminal and the first 9 available lane terminals are kept, in candidate order
     # (0 constant, 1 brake, then (accel, lane) pairs; the synthetic road has no lane on the right,
     # so the terminals 2, 5, 8, ... there are unavailable)
-    tree_gen = SplineTree(accel_penalty=0.0, offset_penalty=0.0, heading_penalty=0.0, lane_change_penalty=0.0,
-                          dedup_tolerance=0.0)
+    tree_gen = SplineTree(tree=TreeConfig(dedup_tolerance=0.0),
+                          importance=ImportanceConfig(accel_penalty=0.0, offset_penalty=0.0, heading_penalty=0.0,
+                                                      lane_change_penalty=0.0))
     b = make_synthetic_batch(3, speed=torch.tensor([8.0, 10.0, 12.0]), curvature=0.0)
     route = LaneRouter()(b, b.current_speed * 4 + 40)
     tree = tree_gen.grow(b.current_speed, route, b.horizon, b.dt)

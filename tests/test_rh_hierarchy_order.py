@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 import torch
 
+from models.rh_config import BoltzmannConfig
 from models.rh_predictor import RHPredictor, branch_logits
 from mpf_train.data.synthetic import make_synthetic_batch
 from rules.hierarchy import RuleHierarchy
@@ -61,7 +62,7 @@ def test_predictor_distribution_follows_the_rank():
     nh[:, 0, :, 6], nh[:, 0, :, 7] = 0.0, 1.0
     b = dataclasses.replace(b, neigh_hist=nh)
     for zeta, lam in ((4.4, 1.0), (0.3, 1.0), (1.0, 0.5)):
-        model = RHPredictor(temperature=zeta, importance_weight=lam).eval()  # the exact step (evaluation)
+        model = RHPredictor(boltzmann=BoltzmannConfig(temperature=zeta, importance_weight=lam)).eval()  # the exact step (evaluation)
         with torch.no_grad():
             dist = model.branch_distribution(b)
         rank = model.hierarchy.rank(dist.robustness, dist.rule_mask[:, None])

@@ -12,8 +12,10 @@ import torch
 
 from models.batch import Prediction
 from models.lane_route import enumerate_paths
+from models.rh_config import BoltzmannConfig, RewardConfig, RHTreeConfig, RouteConfig
 from models.rh_predictor import RHPredictor
 from models.spline_tree import FIXED_BRAKE, FIXED_CONSTANT, LANE, SplineTree
+from models.spline_tree_config import ImportanceConfig, TreeConfig
 from mpf_train.data.synthetic import arc_points, make_synthetic_batch
 from tests.test_rh_reward_reference import reference_reward
 
@@ -89,7 +91,7 @@ def test_tree_structure_and_every_valid_sample_feasible():
     # the reference planner's high brake importance
     assert (tree.kinds[..., 0] == FIXED_CONSTANT).any(-1).all()
     assert ((tree.kinds[..., 0] == FIXED_BRAKE) & tree.valid).any(-1).tolist() == [False, False, False, True]
-    ref = SplineTree(brake_prior=2.9).grow(b.current_speed, route, b.horizon, b.dt)
+    ref = SplineTree(importance=ImportanceConfig(brake_prior=2.9)).grow(b.current_speed, route, b.horizon, b.dt)
     # (at speed 0 the brake is the constant-speed standstill again and is kept once, as that)
     assert ((ref.kinds[..., 0] == FIXED_BRAKE) & ref.valid).any(-1).tolist() == [False, True, True, True]
     tree_brake = ref
@@ -112,7 +114,7 @@ def test_duplicate_siblings_are_kept_once():
     from models.lane_route import LaneRouter
 
     route = LaneRouter()(b, speeds * 4 + 40)
-    plain = SplineTree(dedup_tolerance=0.0).grow(b.current_speed, route, b.horizon, b.dt)
+    plain = SplineTree(tree=TreeConfig(dedup_tolerance=0.0)).grow(b.current_speed, route, b.horizon, b.dt)
     dedup = SplineTree().grow(b.current_speed, route, b.horizon, b.dt)
 
     def copies(tree):  # valid leaves within 0.1 m (every step) of another valid leaf, per agent
@@ -193,7 +195,7 @@ def test_enumerate_paths_at_a_fork():
 
 def test_lane_hypotheses_at_a_fork():
     b = _fork_batch()
-    one, two = RHPredictor(num_lane_hypotheses=1), RHPredictor(num_lane_hypotheses=2)
+    one, two = RHPredictor(route=RouteConfig(num_lane_hypotheses=1)), RHPredictor(route=RouteConfig(num_lane_hypotheses=2))
     with torch.no_grad():
         d1, d2 = one.branch_distribution(b), two.branch_distribution(b)
     assert d1.route.valid.tolist() == [[True]] and d2.route.valid.tolist() == [[True, True]]
@@ -307,7 +309,7 @@ def test_sample_api_and_boltzmann_frequencies(model):
     expected = torch.softmax(energy.masked_fill(~dist.valid, -math.inf), -1)
     assert torch.allclose(probs, expected, atol=1e-6)
     # branch_prior="tree": I the tree's hand-set importance normalised to [0, 1]
-    tree_model = RHPredictor(branch_prior="tree").train(model.training)
+    tree_model = RHPredictor(boltzmann=BoltzmannConfig(branch_prior="tree")).train(model.training)
     with torch.no_grad():
         dt_ = tree_model.branch_distribution(b)
     lo, hi = -0.5, 3.0  # terminal priors: the grid's lowest 1 - 0.3 - 0.4 x 1.5 - 2 x 0.3, the constant's 3
@@ -316,7 +318,7 @@ def test_sample_api_and_boltzmann_frequencies(model):
     expected = torch.softmax(energy.masked_fill(~dt_.valid, -math.inf), -1)
     assert torch.allclose(dt_.log_probs.exp(), expected, atol=1e-6)
     # importance_weight = 0: the paper's softmax(R / zeta), R eq. (1) by hand
-    paper = RHPredictor(importance_weight=0.0).train(model.training)
+    paper = RHPredictor(boltzmann=BoltzmannConfig(importance_weight=0.0)).train(model.training)
     with torch.no_grad():
         d0 = paper.branch_distribution(b)
     expected = torch.softmax(_hand_reward(paper, d0).masked_fill(~d0.valid, -math.inf) / 0.326, -1)
@@ -332,7 +334,7 @@ def test_gradients_reach_zeta_and_rule_scales():
     nh[:, 0, :, 1:6] = 0.0
     b = dataclasses.replace(b, neigh_hist=nh)
     # a prior share below 1 keeps the mean robustness in the logits (with 1 the scales act through the step alone)
-    model = RHPredictor(importance_weight=0.5)
+    model = RHPredictor(boltzmann=BoltzmannConfig(importance_weight=0.5))
     dist = model.branch_distribution(b)
     target = (dist.trajectories[..., :2] - b.fut[:, None, :, :2]).norm(dim=-1).mean(-1)
     target = target.masked_fill(~dist.valid, math.inf).argmin(-1)
@@ -353,13 +355,14 @@ def test_gradients_reach_zeta_and_rule_scales():
 
 
 def test_hierarchy_from_yaml_path_and_smooth_reward():
-    model = RHPredictor(hierarchy=ROOT / "configs/rules/no_speed_limit.yaml", smooth_reward=True, max_children=(6, 5))
+    model = RHPredictor(hierarchy=ROOT / "configs/rules/no_speed_limit.yaml", reward=RewardConfig(smooth=True),
+                        tree=RHTreeConfig(max_children=(6, 5)))
     b = make_synthetic_batch(2, seed=7)
     with torch.no_grad():
         dist = model.branch_distribution(b)
     assert dist.rule_names == ["collision", "lane_keeping", "lane_heading"] and dist.robustness.shape == (2, 30, 3)
     with pytest.raises(ValueError):
-        RHPredictor(temperature=0.0)
+        RHPredictor(boltzmann=BoltzmannConfig(temperature=0.0))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.rh_config import BoltzmannConfig, RewardConfig
 from models.rh_predictor import RHPredictor
 from mpf_train.data.synthetic import make_synthetic_batch
 from rules.hierarchy import RuleHierarchy
@@ -108,8 +109,8 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
 MODES = [
     ({}, "train", True),
     ({}, "eval", False),
-    ({"train_smooth_reward": False}, "train", False),
-    ({"smooth_reward": True}, "eval", True),
+    ({"reward": RewardConfig(train_smooth=False)}, "train", False),
+    ({"reward": RewardConfig(smooth=True)}, "eval", True),
 ]
 
 
@@ -128,7 +129,7 @@ def _dist(model: RHPredictor, mode: str, b):
                                                              for i, (_, m, s) in enumerate(MODES)])
 @pytest.mark.parametrize("lam", [0.0, 0.5])
 def test_rewards_and_probabilities_match_the_paper(batch, kwargs, mode, smooth, lam):
-    model = RHPredictor(temperature=ZETA, importance_weight=lam, branch_prior="tree", **kwargs)
+    model = RHPredictor(boltzmann=BoltzmannConfig(temperature=ZETA, importance_weight=lam, branch_prior="tree"), **kwargs)
     dist = _dist(model, mode, batch)
     assert dist.rule_names == RULE_ORDER
     keep = np.array(dist.rule_mask.tolist(), dtype=bool)
@@ -170,7 +171,7 @@ def test_default_predictor_rewards_follow_the_mode(batch, mode):
 def test_eval_distribution_follows_the_rank(batch):
     """Evaluation mode: a branch of a better rank (by hand) is always strictly more likely (the
     batch has several ranks per agent)."""
-    model = RHPredictor(temperature=ZETA, importance_weight=0.0)
+    model = RHPredictor(boltzmann=BoltzmannConfig(temperature=ZETA, importance_weight=0.0))
     dist = _dist(model, "eval", batch)
     keep = np.array(dist.rule_mask.tolist(), dtype=bool)
     valid = np.array(dist.valid.tolist(), dtype=bool)

@@ -90,7 +90,7 @@ def test_duplicates_skipped_for_nodes_with_enough_children_keep_the_first_childr
 def test_feasibility_reduced_over_samples_matches_the_per_sample_filter():
     g = torch.Generator().manual_seed(0)
     for limits in ({}, {"v_min": 0.5}, {"a_max": 1.0, "max_curvature": 0.05}):
-        tree = SplineTree(**limits)
+        tree = SplineTree(feasibility=limits)
         n, B, N, C = 5, 4, 3, 40
         seg = {k: torch.randn(n, B, N, C, generator=g) * s for k, s in
                (("speed", 10.0), ("accel", 1.5), ("lateral_accel", 2.0), ("yaw_rate", 1.0), ("curvature", 0.02))}

@@ -5,7 +5,7 @@
 # path into the run's results). The predictors run once (evaluation.prediction_cache: the first
 # trial writes their samples, the others run only the fuser). Searching a predictor parameter
 # reruns the predictors in every trial (each value has its own cache), e.g. the RH temperature:
-#   'hydra.sweeper.params.model.rh.temperature=interval(0.1, 3.0)'  (around the fitted 0.326)
+#   'hydra.sweeper.params.model.rh.boltzmann.temperature=interval(0.1, 3.0)'  (around the fitted 0.326)
 #   python train.py experiment=evaluate hparams_search=optuna_fuser ckpt_path=<last.ckpt>
 # Add hydra/launcher=slurm to run the trials as cluster jobs (n_jobs at a time). The best
 # trial is in <sweep dir>/optimization_results.yaml; `python -m mpf_train.sweep <sweep dir>`
