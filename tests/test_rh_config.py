@@ -7,7 +7,7 @@ The reference, tests/rh_reference.json, was recorded with the former flat constr
 ``RHPredictor(**FLAT[name])`` for the three settings of :data:`FLAT`, by :func:`record` (``{name:
 record(RHPredictor(**flat)) for name, flat in FLAT.items()}``, written with ``json.dumps(...,
 indent=1)``): the parameters and buffers (names, order, values); on a synthetic batch with one
-lane-free agent the tree (validity, terminal kinds, candidates), rewards, log-probabilities, the
+lane-free agent the tree (validity, terminal kinds, candidates), the valid branches' trajectories, rewards, log-probabilities, the
 density of the true future, samples and the gradients of the log-likelihood in training mode;
 on a batch of 64 agents (the tree's two-pass stages) the tree and log-probabilities."""
 from __future__ import annotations
@@ -80,6 +80,13 @@ def _per_agent(x: torch.Tensor) -> list[float]:
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).sum(-1).tolist()
 
 
+def _valid_branches(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``x [B, K, ...]`` with the branches that are not ``valid [B, K]`` zeroed (an infeasible
+    branch's values are not outputs: its heading at a stop is atan2 of rounding noise, +-pi
+    apart between processors)."""
+    return torch.where(valid.reshape(*valid.shape, *([1] * (x.dim() - 2))), x, torch.zeros_like(x))
+
+
 def _bits(mask: torch.Tensor) -> list[str]:
     """``[B, K]`` booleans as one string of 0 / 1 per agent."""
     return ["".join("1" if v else "0" for v in row) for row in mask.tolist()]
@@ -104,8 +111,9 @@ def record(model: RHPredictor) -> dict:
         "kinds": ["".join(str(k) for k in row) for row in tree.kinds.reshape(tree.kinds.shape[0], -1).tolist()],
         "candidate_checksum": (tree.candidate * steps * leaves).sum((1, 2)).tolist(),
         "hypothesis_checksum": ((tree.hypothesis + 1) * steps * leaves).sum((1, 2)).tolist(),
-        "trajectories": _per_agent(dist.trajectories), "trajectories_abs": _per_agent(dist.trajectories.abs()),
-        "speeds": _per_agent(dist.speeds), "importance": _per_agent(tree.importance),
+        "trajectories": _per_agent(_valid_branches(dist.trajectories, dist.valid)),
+        "trajectories_abs": _per_agent(_valid_branches(dist.trajectories.abs(), dist.valid)),
+        "speeds": _per_agent(_valid_branches(dist.speeds, dist.valid)), "importance": _per_agent(tree.importance),
         "robustness": _per_agent(dist.robustness), "rewards": _per_agent(dist.rewards),
         "log_probs": _per_agent(dist.log_probs), "log_probs_weighted": _per_agent(dist.log_probs * leaves[:, 0]),
         "log_prob": log_prob.double().tolist(), "samples": _per_agent(pred.positions),
@@ -113,7 +121,7 @@ def record(model: RHPredictor) -> dict:
     }
     with torch.no_grad():
         large = model.branch_distribution(_large_batch())
-    out["large"] = {"valid": _bits(large.valid), "trajectories": _per_agent(large.trajectories),
+    out["large"] = {"valid": _bits(large.valid), "trajectories": _per_agent(_valid_branches(large.trajectories, large.valid)),
                     "log_probs": _per_agent(large.log_probs),
                     "kinds": ["".join(str(k) for k in row) for row in large.tree.kinds.reshape(64, -1).tolist()]}
     model.train()
