@@ -15,6 +15,16 @@
 Usage: ``python benchmarks/bench_rules.py [--threads 2] [--repeats 7] [--no-real]``. The last
 line is one JSON object with every figure (medians of ``--repeats`` runs, the two variants
 timed alternately so that a drifting machine speed affects both alike).
+
+Against another revision (``--baseline <rev>``, e.g. ``f839f78``): the whole RH predictor of that
+revision and of this tree, each in its own fresh process with its own store of the default data
+config (the revision's built in a temporary folder, :mod:`side_by_side`), timed call by call
+alternately for ``--rounds`` pairs, on the real validation batch (the headline: 256 samples of
+the default store, the same samples on both sides, checked field by field) and on the
+synthetic batch; each side's median agents/s, every round's ratio and their median. With
+``--baseline`` nothing else runs::
+
+    python benchmarks/bench_rules.py --baseline f839f78 --rounds 9
 """
 from __future__ import annotations
 
@@ -27,7 +37,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from models.rh_predictor import RHPredictor  # noqa: E402
 from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
@@ -203,13 +215,48 @@ def rh_real(model: RHPredictor, B: int, num_samples: int, repeats: int) -> dict:
     }
 
 
+def baseline_comparison(rev: str, rounds: int, threads: int, B: int) -> dict:
+    """Part 4 (``--baseline``): the RH predictor of revision ``rev`` and of this tree side by side
+    (:mod:`side_by_side`), real batch first, then the synthetic one."""
+    from side_by_side import Worker, alternate, revision_tree, same_samples, summary
+
+    args = ["--what", "rh", "--batch", str(B)]
+    with revision_tree(rev) as tmp:
+        workers = {"baseline": Worker(tmp, args, threads), "current": Worker(ROOT, args, threads)}
+        try:
+            result: dict = {"baseline_rev": rev, "threads": threads, "rounds": rounds,
+                            "sides": {k: w.info for k, w in workers.items()}}
+            samples = same_samples(workers["baseline"].info["real_fingerprint"], workers["current"].info["real_fingerprint"])
+            result["real_batch_fields"] = samples
+            print(f"real batch: {B} validation samples; fields equal on both sides: {', '.join(samples['equal'])}; "
+                  f"different: {samples['different'] or 'none'}; only in this tree: {samples['only_current'] or 'none'}")
+            for name in ("real", "synthetic"):
+                rates = alternate(workers, f"rh {name}", rounds, key="rate")
+                got = summary(rates["baseline"], rates["current"])
+                result[f"rh_{name}"] = got
+                info = {k: w.info for k, w in workers.items()}
+                print(f"RH predictor, {name} batch (B={B}, N=20, K=100, {threads} threads), {rounds} alternated pairs: "
+                      f"{rev} median {got['baseline']:.0f} agents/s (valid leaves {info['baseline'][name + '_valid_fraction']:.0%}), "
+                      f"this tree {got['current']:.0f} (valid leaves {info['current'][name + '_valid_fraction']:.0%}): "
+                      f"{got['ratio_of_medians']:.2f}x (per-round ratios {got['round_ratios']}, median {got['median_round_ratio']:.2f}x)")
+        finally:
+            for w in workers.values():
+                w.close()
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
+    ap.add_argument("--baseline", default=None, help="git revision timed side by side with this tree (only that runs)")
+    ap.add_argument("--rounds", type=int, default=9, help="alternated pairs of calls with --baseline")
     args = ap.parse_args()
+    if args.baseline:
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch)))
+        return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     B, N, M = args.batch, 20, 16
