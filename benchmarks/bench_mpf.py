@@ -17,6 +17,16 @@ Trajectron++-sized learned model (random weights: speed does not depend on them)
 
 Usage: ``python benchmarks/bench_mpf.py [--threads 2] [--repeats 5] [--batch 256] [--steps 8]``.
 The last line is one JSON object with every figure (medians of ``--repeats`` runs).
+
+Against another revision (``--baseline <rev>``, e.g. ``f839f78``): section 5, the evaluation loop
+(the default data config's validation episode loader, 6 batches after one untimed, learned + RH
++ constant velocity + fuser, every row's metrics), of that revision and of this tree, each in its
+own fresh process with its own store (:mod:`side_by_side`), alternated for ``--rounds`` pairs;
+each side's median agent-steps/s, every round's ratio and their median. Each side runs its own
+default evaluation (its episodes: whole tracks here since ``data.episodes.eval_episodes: track``,
+the store's pieces of at most 40 steps before it). With ``--baseline`` nothing else runs::
+
+    python benchmarks/bench_mpf.py --baseline f839f78 --rounds 5
 """
 from __future__ import annotations
 
@@ -73,6 +83,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--single-agent-steps", type=int, default=48)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--max-batch", type=int, default=256, help="MPF.max_batch (0: one call for the whole batch)")
+    ap.add_argument("--baseline", default=None, help="git revision whose evaluation loop is timed side by side (only that runs)")
+    ap.add_argument("--rounds", type=int, default=5, help="alternated pairs with --baseline")
     return ap.parse_args(argv)
 
 
@@ -255,6 +267,26 @@ def bench_finetune(dm, device: torch.device, repeats: int, max_batch) -> dict:
             "finetune_window_batch": [int(wb.mask.shape[0]), int(wb.mask.shape[1])]}
 
 
+def baseline_comparison(rev: str, rounds: int, threads: int) -> dict:
+    """Section 5 of revision ``rev`` and of this tree, side by side (:mod:`side_by_side`)."""
+    from side_by_side import Worker, alternate, revision_tree, summary
+
+    with revision_tree(rev) as tmp:
+        workers = {"baseline": Worker(tmp, ["--what", "evaluate"], threads), "current": Worker(ROOT, ["--what", "evaluate"], threads)}
+        try:
+            rates = alternate(workers, "evaluate", rounds, key="rate")
+            info = {k: w.info for k, w in workers.items()}
+        finally:
+            for w in workers.values():
+                w.close()
+    got = summary(rates["baseline"], rates["current"])
+    print(f"evaluation loop ({threads} threads, 6 validation batches of 16 episodes each side, {rounds} alternated pairs): "
+          f"{rev} median {got['baseline']:.0f} agent-steps/s ({info['baseline']['agent_steps']} agent-steps), this tree "
+          f"{got['current']:.0f} ({info['current']['agent_steps']} agent-steps): {got['ratio_of_medians']:.2f}x "
+          f"(per-round ratios {got['round_ratios']}, median {got['median_round_ratio']:.2f}x)")
+    return {"baseline_rev": rev, "threads": threads, "rounds": rounds, "sides": info, "evaluate_loop": got}
+
+
 def print_summary(out: dict) -> None:
     """The human-readable table of the figures in ``out``."""
     B, W, steps = out["B"], out["W"], out["agent_steps_per_call"]
@@ -280,6 +312,9 @@ def print_summary(out: dict) -> None:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    if args.baseline:
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads)))
+        return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)

@@ -146,10 +146,58 @@ def _mpf_module(learned, rh, max_batch):
                      **kwargs).eval()
 
 
+def _rh_side(args, dm, rh, info: dict) -> dict:
+    """The ``rh`` worker's batches (synthetic and real), each called once untimed; ``info`` gets
+    their first-call times, valid-leaf fractions and the real batch's fingerprint."""
+    import torch
+
+    from mpf_train.data.synthetic import make_synthetic_batch
+
+    batches = {"synthetic": make_synthetic_batch(args.batch, num_neighbors=args.neighbours, horizon=8, seed=0),
+               "real": _real_batch(dm, args.batch)}
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for name, b in batches.items():
+            t0 = time.perf_counter()
+            dist = rh.branch_distribution(b)
+            rh.sample(b, args.num_samples, generator=gen)
+            info[f"{name}_first_call_seconds"] = round(time.perf_counter() - t0, 3)
+            info[f"{name}_valid_fraction"] = round(float(dist.valid.float().mean()), 4)
+            valid = dist.route.valid
+            info[f"{name}_second_hypothesis_valid"] = round(float(valid[:, 1:].float().mean()), 4) if valid.shape[1] > 1 else 0.0
+    info["real_fingerprint"] = _fingerprint(batches["real"])
+    info["real_lanes"] = int(batches["real"].lanes.shape[1])
+    return batches
+
+
+def _evaluate_side(args, dm, rh):
+    """The ``evaluate`` worker's loop: ``evaluate()`` times ``--eval-batches`` batches of the
+    validation episode loader (after one untimed) through ``MPFModule.evaluate_episodes``."""
+    import torch
+
+    from models.trajectron import Trajectron
+
+    module = _mpf_module(Trajectron().eval(), rh, 256)
+    loader = dm.episode_dataloader("val")
+
+    def evaluate() -> dict:
+        with torch.no_grad():
+            it = iter(loader)
+            next(it)
+            t0, seen = time.perf_counter(), 0
+            for i in range(args.eval_batches):
+                batch = next(it)
+                module.evaluate_episodes(batch, i)
+                seen += int(batch.mask.sum())
+            return {"seconds": time.perf_counter() - t0, "agent_steps": seen}
+
+    return evaluate
+
+
 def worker_main(argv=None) -> None:
-    """The worker: load the code under ``--root``, its batches and predictors, reply ``READY``, then
-    answer ``rh real`` / ``rh synthetic`` (one timed ``RHPredictor.sample``) and ``evaluate``
-    (one timed evaluation loop over ``--eval-batches`` batches after one untimed) until ``quit``."""
+    """The worker: load the code under ``--root``, its batches and predictors, reply with its
+    settings, then answer ``rh real`` / ``rh synthetic`` (one timed ``RHPredictor.sample``) and
+    ``evaluate`` (one timed evaluation loop) until ``quit``."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--root", required=True)
     ap.add_argument("--threads", type=int, default=2)
@@ -175,39 +223,9 @@ def worker_main(argv=None) -> None:
     info: dict = {"root": str(root), "data_seconds": round(time.perf_counter() - t0, 1), "threads": torch.get_num_threads()}
     rh = RHPredictor().eval()
     if args.what == "rh":
-        from mpf_train.data.synthetic import make_synthetic_batch
-
-        batches = {"synthetic": make_synthetic_batch(args.batch, num_neighbors=args.neighbours, horizon=8, seed=0),
-                   "real": _real_batch(dm, args.batch)}
-        gen = torch.Generator().manual_seed(0)
-        with torch.no_grad():
-            for name, b in batches.items():
-                t0 = time.perf_counter()
-                dist = rh.branch_distribution(b)
-                rh.sample(b, args.num_samples, generator=gen)
-                info[f"{name}_first_call_seconds"] = round(time.perf_counter() - t0, 3)
-                info[f"{name}_valid_fraction"] = round(float(dist.valid.float().mean()), 4)
-                info[f"{name}_second_hypothesis_valid"] = round(float(dist.route.valid[:, 1:].float().mean()), 4) \
-                    if dist.route.valid.shape[1] > 1 else 0.0
-        info["real_fingerprint"] = _fingerprint(batches["real"])
-        info["real_lanes"] = int(batches["real"].lanes.shape[1])
+        batches = _rh_side(args, dm, rh, info)
     else:
-        from models.trajectron import Trajectron
-
-        module = _mpf_module(Trajectron().eval(), rh, 256)
-        loader = dm.episode_dataloader("val")
-
-        def evaluate() -> dict:
-            with torch.no_grad():
-                it = iter(loader)
-                next(it)
-                t0, seen = time.perf_counter(), 0
-                for i in range(args.eval_batches):
-                    batch = next(it)
-                    module.evaluate_episodes(batch, i)
-                    seen += int(batch.mask.sum())
-                return {"seconds": time.perf_counter() - t0, "agent_steps": seen}
-
+        evaluate = _evaluate_side(args, dm, rh)
         first = evaluate()  # warm-up
         info.update(first_loop_seconds=round(first["seconds"], 2), agent_steps=first["agent_steps"])
     print("REPLY " + json.dumps(info), flush=True)
