@@ -186,7 +186,9 @@ def side_lanes(batch: AgentBatch, route: "Route") -> tuple[Tensor, Tensor]:
           & (offset.abs() >= NEIGHBOUR_SPACING[0] * half) & (offset.abs() <= NEIGHBOUR_SPACING[1] * half)
           & (wrap_angle(heading - route.points[:, :, None, None, :, 2]).abs() <= NEIGHBOUR_MAX_HEADING))
     cost = torch.where(ok, offset.abs(), torch.full_like(offset, math.inf))
-    best = cost.argmin(3, keepdim=True)  # [B, H, 2, 1, R] the nearest neighbour segment per route point
+    # [B, H, 2, 1, R] the nearest neighbour segment per route point (first on ties: min's indices are
+    # argmin's, several times faster over a middle dim on CPU)
+    best = cost.min(3, keepdim=True).indices
     side_valid = ok.gather(3, best)[:, :, :, 0] & route.valid[:, :, None, None]
     side_offset = torch.where(side_valid, offset.gather(3, best)[:, :, :, 0], torch.zeros_like(side_valid, dtype=offset.dtype))
     return side_offset, side_valid

@@ -266,7 +266,8 @@ class TrajectorySignals:
             else:  # its own lanes first; the followed ones where none of its own exists
                 followed = ok & (torch.arange(lat.shape[1], device=ok.device) < H)[:, None]
                 cost = torch.where(ok & allowed, cost, torch.where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
-            pick = cost.argmin(1, keepdim=True)  # [B, 1, Q] first minimum on ties
+            # [B, 1, Q] first minimum on ties (min's indices: argmin's, several times faster over a middle dim on CPU)
+            pick = cost.min(1, keepdim=True).indices
             lateral = lat.gather(1, pick)[:, 0]
             hyp = pick % H
             error, limit = error.gather(1, hyp)[:, 0], limit.gather(1, hyp)[:, 0]
