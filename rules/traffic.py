@@ -257,22 +257,11 @@ class TrajectorySignals:
         lateral, index, lane_heading, seg = project_to_valid_polylines(points, ctx.route_points, valid)  # [B, H, Q]
         limit = ctx.route_speed_limit.gather(2, seg)
         error = wrap_angle(heading[:, None] - lane_heading)
-        lat, ok = self._lane_laterals(lateral, index, valid)  # [B, 3H, Q]
-        allowed = self._allowed_lanes(sizes, lat.shape[1])  # [B, 3H, Q] or None
-        if lat.shape[1] > 1:
-            cost = lat.abs()
-            if allowed is None:
-                cost = torch.where(ok, cost, torch.full_like(cost, math.inf))
-            else:  # its own lanes first; the followed ones where none of its own exists
-                followed = ok & (torch.arange(lat.shape[1], device=ok.device) < H)[:, None]
-                cost = torch.where(ok & allowed, cost, torch.where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
-            # [B, 1, Q] first minimum on ties (min's indices: argmin's, several times faster over a middle dim on CPU)
-            pick = cost.min(1, keepdim=True).indices
-            lateral = lat.gather(1, pick)[:, 0]
-            hyp = pick % H
-            error, limit = error.gather(1, hyp)[:, 0], limit.gather(1, hyp)[:, 0]
+        lateral, hyp = self._nearest_own_lane(lateral, index, valid, sizes)  # [B, Q], [B, 1, Q] or None
+        if hyp is None:
+            error, limit = error[:, 0], limit[:, 0]
         else:
-            lateral, error, limit = lat[:, 0], error[:, 0], limit[:, 0]
+            error, limit = error.gather(1, hyp)[:, 0], limit.gather(1, hyp)[:, 0]
         parts = []
         for x in (lateral, error, limit):
             chunks = x.split(sizes, 1)
@@ -280,17 +269,58 @@ class TrajectorySignals:
                                          for c, (xy, _, _, _) in zip(chunks, self.pieces)]))
         return parts[0], parts[1], parts[2]
 
-    def _lane_laterals(self, lateral: Tensor, index: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    def _nearest_own_lane(self, lateral: Tensor, index: Tensor, valid: Tensor, sizes: list[int]) -> tuple[Tensor, Tensor | None]:
+        """The lateral offset ``[B, Q]`` to the lane each unique sample is scored against (see
+        :attr:`lane`) and that lane's hypothesis ``[B, 1, Q]`` (``None``: the only one), from the
+        offsets to the hypotheses ``lateral [B, H, Q]`` at route point index ``index [B, H, Q]``.
+
+        With ``piece_lanes`` the neighbouring lanes can only be picked by the samples of pieces
+        that list one (a lane change): the others choose among the followed lanes (the
+        neighbours' costs are infinite for them), so the ``3 H`` lanes are compared only for the
+        agents with such a piece (on SUMO Cologne val about one in four; the same choice)."""
+        ctx = self.context
+        B, H, Q = lateral.shape
+        lanes = H if ctx.route_side_offset is None else 3 * H
+        if lanes == 1:
+            return lateral[:, 0], None
+        if self.piece_lanes is None:  # every step against the nearest valid lane of all
+            lat, ok = self._lane_laterals(lateral, index, valid)
+            pick = torch.where(ok, lat.abs(), torch.full_like(lat, math.inf)).min(1, keepdim=True).indices
+            return lat.gather(1, pick)[:, 0], pick % H
+        pick = self._own_lane_choice(lateral, valid[..., None].expand(B, H, Q), self._allowed_lanes(sizes, H), H)
+        out, hyp = lateral.gather(1, pick)[:, 0], pick
+        if lanes > H:  # the agents with a piece that lists a neighbouring lane: all 3 H lanes
+            rows = torch.cat([a[..., H:].any(-1) for a in self.piece_lanes], 1).any(1).nonzero()[:, 0]
+            if rows.numel():
+                lat, ok = self._lane_laterals(lateral[rows], index[rows], valid[rows], rows)
+                pick = self._own_lane_choice(lat, ok, self._allowed_lanes(sizes, lanes, rows), H)
+                out[rows], hyp[rows] = lat.gather(1, pick)[:, 0], pick % H
+        return out, hyp
+
+    @staticmethod
+    def _own_lane_choice(lat: Tensor, ok: Tensor, allowed: Tensor, H: int) -> Tensor:
+        """``[B, 1, Q]`` the lane (of ``lat [B, lanes, Q]``, the ``H`` followed ones first) each
+        sample is scored against: the nearest of its own lanes (``allowed``) that exist there
+        (``ok``); where none does, the nearest followed lane (first minimum on ties: min's indices,
+        argmin's, several times faster over a middle dim on CPU)."""
+        cost = lat.abs()
+        followed = ok if lat.shape[1] == H else ok & (torch.arange(lat.shape[1], device=ok.device) < H)[:, None]
+        cost = torch.where(ok & allowed, cost, torch.where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
+        return cost.min(1, keepdim=True).indices
+
+    def _lane_laterals(self, lateral: Tensor, index: Tensor, valid: Tensor, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Lateral offsets ``[B, G H, Q]`` to the context's lanes (``G = 3`` with neighbours: the
         followed lanes, then the right, then the left neighbours; ``G = 1`` without) from the
         offsets to the hypotheses ``lateral [B, H, Q]`` at route point index ``index [B, H, Q]``
-        (float), and where each lane exists ``[B, G H, Q]``."""
+        (float), and where each lane exists ``[B, G H, Q]``; ``rows``: the inputs are those agents'."""
         ctx = self.context
         B, H, Q = lateral.shape
         ok = valid[..., None].expand(B, H, Q)
         if ctx.route_side_offset is None:
             return lateral, ok
         side, side_ok = ctx.route_side_offset.to(lateral.dtype), ctx.route_side_valid  # [B, H, 2, R]
+        if rows is not None:
+            side, side_ok = side[rows], side_ok[rows]
         R = side.shape[-1]
         i0 = index.floor().clamp(0, R - 2).long()  # [B, H, Q]
         w = (index - i0).clamp(0, 1)[:, :, None]
@@ -300,15 +330,16 @@ class TrajectorySignals:
         lat = torch.cat((lateral, (lateral[:, :, None] - d).transpose(1, 2).reshape(B, 2 * H, Q)), 1)
         return lat, torch.cat((ok, d_ok.transpose(1, 2).reshape(B, 2 * H, Q)), 1)
 
-    def _allowed_lanes(self, sizes: list[int], lanes: int) -> Tensor | None:
-        """``[B, lanes, Q]`` the lanes each unique sample may be scored against (its piece's
-        ``piece_lanes`` row repeated over the piece's steps), or ``None``."""
+    def _allowed_lanes(self, sizes: list[int], lanes: int, rows: Tensor | None = None) -> Tensor | None:
+        """``[B, lanes, Q]`` the first ``lanes`` lanes each unique sample may be scored against (its
+        piece's ``piece_lanes`` row repeated over the piece's steps; ``rows``: those agents'), or ``None``."""
         if self.piece_lanes is None:
             return None
         out = []
         for allowed, (xy, _, _, _) in zip(self.piece_lanes, self.pieces):
-            B, N, n = xy.shape[:3]
-            out.append(allowed[:, :, None, :lanes].expand(B, N, n, lanes).reshape(B, N * n, lanes))
+            allowed = allowed[..., :lanes] if rows is None else allowed[rows, :, :lanes]
+            B, N, n = allowed.shape[0], xy.shape[1], xy.shape[2]
+            out.append(allowed[:, :, None, :].expand(B, N, n, lanes).reshape(B, N * n, lanes))
         return torch.cat(out, 1).transpose(1, 2)
 
 
