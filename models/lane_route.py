@@ -162,35 +162,45 @@ def side_lanes(batch: AgentBatch, route: "Route") -> tuple[Tensor, Tensor]:
         offset = torch.tensor([-NOMINAL_LANE_OFFSET, NOMINAL_LANE_OFFSET], device=dev).view(1, 1, 2, 1)
         return offset.expand(B, H, 2, R).clone(), route.valid[:, :, None, None].expand(B, H, 2, R).clone()
     D = route.lanes.shape[-1]
-    L, P = batch.lanes.shape[1:3]
     on_path = route.lanes >= 0  # [B, H, D]
     path = route.lanes.clamp(min=0).reshape(B, H * D)
     nb = batch.lane_side.gather(1, path[..., None].expand(B, H * D, 2)).reshape(B, H, D, 2).permute(0, 1, 3, 2)  # [B, H, 2, D]
     nb_ok = (nb >= 0) & on_path[:, :, None]
     nb_idx = nb.clamp(min=0).reshape(B, H * 2 * D)
     nb_ok = nb_ok & batch.lane_mask.gather(1, nb_idx).reshape(B, H, 2, D)
-    polys = batch.lanes.gather(1, nb_idx[..., None, None].expand(B, H * 2 * D, P, 3)).reshape(B * H, 2 * D, P, 3)
-    # projected only for the hypotheses with a neighbour somewhere (most have none)
+    # computed only for the hypotheses with a neighbour somewhere (most have none: no neighbour lane there)
     rows = nb_ok.reshape(B * H, -1).any(-1).nonzero()[:, 0]
-    lat, index, heading = (torch.zeros(B * H, 2 * D, R, dtype=route.points.dtype, device=dev) for _ in range(3))
+    side_offset = torch.zeros(B * H, 2, R, dtype=route.points.dtype, device=dev)
+    side_valid = torch.zeros(B * H, 2, R, dtype=torch.bool, device=dev)
     if rows.numel():
-        got = project_to_polyline(route.points[..., :2].reshape(B * H, R, 2).index_select(0, rows), polys.index_select(0, rows))
-        for x, g in zip((lat, index, heading), got):
-            x[rows] = g
-    lat, index, heading = (x.reshape(B, H, 2, D, R) for x in (lat, index, heading))
+        side_offset[rows], side_valid[rows] = _side_lanes_of(batch, route, rows, nb_idx.reshape(B * H, 2 * D).index_select(0, rows),
+                                                             nb_ok.reshape(B * H, 2, D).index_select(0, rows))
+    return side_offset.reshape(B, H, 2, R), side_valid.reshape(B, H, 2, R)
+
+
+def _side_lanes_of(batch: AgentBatch, route: "Route", rows: Tensor, nb_idx: Tensor, nb_ok: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`side_lanes` of the hypotheses ``rows`` (flat ``b H + h``): their neighbour slots
+    ``nb_idx [n, 2 D]`` (right ones, then left ones, along the path) and where they exist ``nb_ok
+    [n, 2, D]`` -> ``side_offset, side_valid [n, 2, R]``."""
+    B, H, R, _ = route.points.shape
+    n, D, P = rows.shape[0], nb_ok.shape[-1], batch.lanes.shape[2]
+    agent = (rows // H)[:, None]
+    points = route.points.reshape(B * H, R, 3).index_select(0, rows)
+    lat, index, heading = project_to_polyline(points[..., :2], batch.lanes[agent, nb_idx])[:3]  # [n, 2 D, R]
+    lat, index, heading = (x.reshape(n, 2, D, R) for x in (lat, index, heading))
     offset = -lat  # the neighbour's centre relative to the route point (positive left)
-    width = batch.lane_width.gather(1, nb_idx).reshape(B, H, 2, D, 1)
-    half = 0.5 * (width + route.width[:, :, None, None])
-    sign = torch.tensor([-1.0, 1.0], device=dev).view(1, 1, 2, 1, 1)
+    width = batch.lane_width[agent, nb_idx].reshape(n, 2, D, 1)
+    half = 0.5 * (width + route.width.reshape(B * H, R).index_select(0, rows)[:, None, None])
+    sign = torch.tensor([-1.0, 1.0], device=rows.device).view(1, 2, 1, 1)
     ok = (nb_ok[..., None] & (index >= 0) & (index <= P - 1) & (sign * offset > 0)
           & (offset.abs() >= NEIGHBOUR_SPACING[0] * half) & (offset.abs() <= NEIGHBOUR_SPACING[1] * half)
-          & (wrap_angle(heading - route.points[:, :, None, None, :, 2]).abs() <= NEIGHBOUR_MAX_HEADING))
+          & (wrap_angle(heading - points[:, None, None, :, 2]).abs() <= NEIGHBOUR_MAX_HEADING))
     cost = torch.where(ok, offset.abs(), torch.full_like(offset, math.inf))
-    # [B, H, 2, 1, R] the nearest neighbour segment per route point (first on ties: min's indices are
+    # [n, 2, 1, R] the nearest neighbour segment per route point (first on ties: min's indices are
     # argmin's, several times faster over a middle dim on CPU)
-    best = cost.min(3, keepdim=True).indices
-    side_valid = ok.gather(3, best)[:, :, :, 0] & route.valid[:, :, None, None]
-    side_offset = torch.where(side_valid, offset.gather(3, best)[:, :, :, 0], torch.zeros_like(side_valid, dtype=offset.dtype))
+    best = cost.min(2, keepdim=True).indices
+    side_valid = ok.gather(2, best)[:, :, 0] & route.valid.reshape(B * H).index_select(0, rows)[:, None, None]
+    side_offset = torch.where(side_valid, offset.gather(2, best)[:, :, 0], torch.zeros_like(side_valid, dtype=offset.dtype))
     return side_offset, side_valid
 
 
