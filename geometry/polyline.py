@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from geometry.frames import wrap_angle
+from geometry.select import where
 
 _EPS = 1e-6
 
@@ -63,7 +64,7 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     a = a.reshape(B, H, 2, Q)
     index = a.float() + t
     take = dist2[:, :, 1] < dist2[:, :, 0]  # the later segment only when strictly nearer
-    lateral, index, a = (torch.where(take, x[:, :, 1], x[:, :, 0]) for x in (lateral, index, a))
+    lateral, index, a = (where(take, x[:, :, 1], x[:, :, 0]) for x in (lateral, index, a))  # an unpredictable choice
     heading = wrap_angle(head.gather(2, a) + (index - a).clamp(0, 1) * turn.gather(2, a))
     return lateral, index, heading, a
 

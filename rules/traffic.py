@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from geometry.frames import wrap_angle
 from geometry.polyline import project_to_valid_polylines
+from geometry.select import where
 from rules.stl import Always, Formula, GreaterThan, LessThan
 
 FAR = 1e3  # clearance (m) when there is no other agent
@@ -305,7 +306,7 @@ class TrajectorySignals:
         argmin's, several times faster over a middle dim on CPU)."""
         cost = lat.abs()
         followed = ok if lat.shape[1] == H else ok & (torch.arange(lat.shape[1], device=ok.device) < H)[:, None]
-        cost = torch.where(ok & allowed, cost, torch.where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
+        cost = where(ok & allowed, cost, where(followed, cost + _FALLBACK, torch.full_like(cost, math.inf)))
         return cost.min(1, keepdim=True).indices
 
     def _lane_laterals(self, lateral: Tensor, index: Tensor, valid: Tensor, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
