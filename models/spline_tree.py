@@ -449,27 +449,34 @@ class SplineTree:
         basis = self._feature_cache[key]
         shape = p1.shape
         c0, s0, c1, s1 = h0.cos(), h0.sin(), h1.cos(), h1.sin()
-        # [4, 2 * B N C] coefficients (p0, tau m0, p1, tau m1), coordinate-major, m = v (cos, sin)
-        coeffs = torch.cat([torch.stack((p0[..., i, None].expand(shape[:-1]), tau * (v0 * ci)[..., None].expand(shape[:-1]),
-                                         p1[..., i], tau * (v1 * cj)), 0).reshape(4, -1)
-                            for i, ci, cj in ((0, c0, c1), (1, s0, s1))], 1)
-        out = (basis @ coeffs).reshape(3, n + 1, 2, *shape[:-1])  # [quantity, n + 1, xy, B, N, C]
+        # [4, 2, B N C] coefficients (p0, tau m0, p1, tau m1), coordinate-major, m = v (cos, sin),
+        # each written once into its slot
+        coeffs = p1.new_empty(4, 2, *shape[:-1])
+        for i, ci, cj in ((0, c0, c1), (1, s0, s1)):
+            coeffs[0, i] = p0[..., i, None]
+            coeffs[1, i] = tau * (v0 * ci)[..., None]
+            coeffs[2, i] = p1[..., i]
+            coeffs[3, i] = tau * (v1 * cj)
+        out = (basis @ coeffs.reshape(4, -1)).reshape(3, n + 1, 2, *shape[:-1])  # [quantity, n + 1, xy, B, N, C]
         x, y = out[0, :, 0], out[0, :, 1]
         vx, vy = out[1, :, 0], out[1, :, 1]
         ax, ay = out[2, :, 0], out[2, :, 1]
         u = (torch.arange(0, n + 1, device=p0.device, dtype=torch.float32) / n).reshape(n + 1, 1, 1, 1)
-        h_lin = h0[None, ..., None] + u * wrap_angle(h1 - h0[..., None])[None]  # [n + 1, B, N, C]
+        # the same arithmetic as the plain expressions in the comments, with fewer temporaries (in
+        # place only on products and sums autograd does not keep)
+        h_lin = (u * wrap_angle(h1 - h0[..., None])[None]).add_(h0[None, ..., None])  # h0 + u dh, [n + 1, B, N, C]
         cl, sl = h_lin.cos(), h_lin.sin()
-        speed_abs = torch.sqrt(vx * vx + vy * vy)
-        sign = torch.where(vx * cl + vy * sl < 0, -1.0, 1.0)  # moving against the interpolated heading
+        speed_abs = (vx * vx).add_(vy * vy).sqrt_()  # sqrt(vx^2 + vy^2)
+        sign = torch.where((vx * cl).add_(vy * sl) < 0, -1.0, 1.0)  # moving against the interpolated heading
+        speed = sign * speed_abs
         slow = speed_abs < 0.1
         inv = sign / speed_abs.clamp_min(1e-6)
         c = torch.where(slow, cl, vx * inv)
         s = torch.where(slow, sl, vy * inv)
         v_safe = speed_abs.clamp_min(0.5)
-        lateral = ay * c - ax * s  # acceleration normal to the direction of motion (m/s^2)
+        lateral = (ay * c).sub_(ax * s)  # acceleration normal to the direction of motion (m/s^2)
         yaw = lateral / v_safe
-        return dict(x=x, y=y, cos=c, sin=s, speed=sign * speed_abs, accel=ax * c + ay * s, lateral_accel=lateral,
+        return dict(x=x, y=y, cos=c, sin=s, speed=speed, accel=(ax * c).add_(ay * s), lateral_accel=lateral,
                     yaw_rate=yaw, curvature=yaw / v_safe)
 
     def _check(self, heading_ok: Tensor, speed: Tensor, accel: Tensor, lateral_accel: Tensor, yaw_rate: Tensor,
@@ -611,16 +618,18 @@ class SplineTree:
 
         Every bound holds at all samples iff it holds for the samples' minimum / maximum, so each
         quantity is reduced over the samples first (one pass) and compared once per segment (the
-        same result as :meth:`feasible` per sample, NaN included: it fails either way)."""
+        same result as :meth:`feasible` per sample, NaN included: it fails either way). The
+        minimum and maximum are ``amin`` and ``amax`` (the same values as ``aminmax``, whose CPU
+        kernel over the leading dim is about ten times slower than the two)."""
         lim, eps = self.limits, 1e-3
-        v_lo, v_hi = torch.aminmax(seg["speed"][1:], dim=0)  # u = 0: the parent's speed
-        a_lo, a_hi = torch.aminmax(seg["accel"], dim=0)
+        v_lo, v_hi = _amin_amax(seg["speed"][1:])  # u = 0: the parent's speed
+        a_lo, a_hi = _amin_amax(seg["accel"])
         ok = ((v_lo >= lim["v_min"] - eps) & (v_hi <= lim["v_max"] + eps)
               & (seg["cos"][1:].amin(0) >= math.cos(lim["max_heading"]) - 1e-6)
               & (a_lo >= lim["a_min"] - eps) & (a_hi <= lim["a_max"] + eps))
         for key, bound in (("lateral_accel", "max_lateral_accel"), ("yaw_rate", "max_yaw_rate"),
                            ("curvature", "max_curvature")):
-            lo, hi = torch.aminmax(seg[key], dim=0)
+            lo, hi = _amin_amax(seg[key])
             ok &= torch.maximum(-lo, hi) <= lim[bound] + eps  # max |x|
         if not (lim["v_min"] - eps <= 0.0 <= lim["v_max"] + eps):  # the start sample's speed counts as 0
             ok = torch.zeros_like(ok)
@@ -799,6 +808,11 @@ class SplineTree:
         for c in (parent, code):
             out |= (lanes == c[..., None]) | ((c[..., None] < 0) & (lanes < H))
         return out
+
+
+def _amin_amax(x: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.aminmax(x, dim=0)`` (NaN propagated the same way), as ``amin`` and ``amax``."""
+    return x.amin(0), x.amax(0)
 
 
 def _route_rows(route: Route | None, rows: Tensor) -> Route | None:
