@@ -24,6 +24,9 @@ def _xp(x):
 
 def wrap_angle(angle: Tensor) -> Tensor:
     """Wrap radians to (-pi, pi]."""
+    if isinstance(angle, Tensor):  # the same arithmetic, on one temporary (in place: less memory traffic)
+        turns = angle - math.pi
+        return angle - turns.div_(2.0 * math.pi).ceil_().mul_(2.0 * math.pi)
     return angle - 2.0 * math.pi * _xp(angle).ceil((angle - math.pi) / (2.0 * math.pi))
 
 

@@ -114,12 +114,14 @@ def choose_lane(
     arc length (m) of the agent's projection along that lane ``[B]``."""
     lanes = batch.lanes  # [B, L, P, 3]
     B, L, P, _ = lanes.shape
-    pa, pb = lanes[..., :-1, :2], lanes[..., 1:, :2]
-    seg = pb - pa
-    seg_len2 = (seg * seg).sum(-1).clamp_min(_EPS)
-    t = ((-pa) * seg).sum(-1).div(seg_len2).clamp(0, 1)  # the agent is at the origin
-    dist = torch.linalg.vector_norm(pa + t[..., None] * seg, dim=-1)  # [B, L, P-1]
-    ha, hb = lanes[..., :-1, 2], lanes[..., 1:, 2]
+    # x, y and heading as contiguous tensors: the arithmetic on strided [..., 2] views of the
+    # polylines ran several times slower (the same values: every product and sum as before)
+    lx, ly, lh = (c.contiguous() for c in lanes.unbind(-1))
+    ax, ay, sx, sy = lx[..., :-1], ly[..., :-1], lx[..., 1:] - lx[..., :-1], ly[..., 1:] - ly[..., :-1]
+    seg_len2 = (sx * sx + sy * sy).clamp_min(_EPS)
+    t = ((-ax) * sx + (-ay) * sy).div(seg_len2).clamp(0, 1)  # the agent is at the origin
+    dist = torch.linalg.vector_norm(torch.stack((ax + t * sx, ay + t * sy), -1), dim=-1)  # [B, L, P-1]
+    ha, hb = lh[..., :-1], lh[..., 1:]
     heading_diff = wrap_angle(ha + t * wrap_angle(hb - ha)).abs()  # the agent's heading is 0
     score = dist + heading_weight * heading_diff
     in_reach = (dist <= max_distance) & (heading_diff <= max_heading) & batch.lane_mask[..., None]

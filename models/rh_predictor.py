@@ -457,8 +457,9 @@ class RHPredictor(nn.Module):
         shape = (B, num_samples, K)
         gen_device = generator.device if generator is not None else log_probs.device
         u = torch.rand(shape, generator=generator, device=gen_device).to(log_probs.device)
-        gumbel = -torch.log(-torch.log(u.clamp(1e-10, 1.0 - 1e-7)))
-        scores = log_probs[:, None] + gumbel  # -inf on unusable branches
+        # -log(-log(u)) on the draws' own memory (the same values; gradients never flow through u)
+        gumbel = u.clamp_(1e-10, 1.0 - 1e-7).log_().neg_().log_().neg_()
+        scores = gumbel.add_(log_probs[:, None]) if not log_probs.requires_grad else log_probs[:, None] + gumbel  # -inf on unusable branches
         index = scores.argmax(-1)  # [B, N]
         traj = dist.trajectories
         if not differentiable:
