@@ -116,6 +116,7 @@ class TrajectoryTree:
     num_children: tuple[int, ...]
     pieces: list[tuple[Tensor, Tensor, Tensor, int]]
     piece_lanes: list[Tensor] | None = None
+    _states: Tensor | None = dataclasses.field(default=None, repr=False)  # [B, K, T, 3] where grown so
 
     @property
     def num_leaves(self) -> int:
@@ -123,7 +124,10 @@ class TrajectoryTree:
 
     @property
     def states(self) -> Tensor:
-        """``[B, K, T, 3]`` x, y, heading."""
+        """``[B, K, T, 3]`` x, y, heading (:meth:`SplineTree.grow` builds it once, ``positions`` and
+        ``headings`` being its views)."""
+        if self._states is not None:
+            return self._states
         return torch.cat((self.positions, self.headings[..., None]), -1)
 
 
@@ -755,7 +759,8 @@ class SplineTree:
             idx = sel.gather(1, loc.reshape(B, N * k)).reshape(B, N, k)  # candidate indices
             node_valid = (node_valid[..., None] & keep.gather(2, loc)).reshape(B, N * k)
             x, y, sin, cos, speed_s, accel, yaw = samples  # [B, N k, n] each
-            stages.append((torch.stack((x, y), -1), torch.atan2(sin, cos), speed_s, accel, yaw))
+            heading = torch.atan2(sin, cos)
+            stages.append((torch.stack((x, y), -1), heading, speed_s, accel, yaw, torch.stack((x, y, heading), -1)))
             importance = (importance[..., None] + prior[idx]).reshape(B, N * k)
             kinds.append(kind[idx].reshape(B, N * k))
             hyps.append(hyp[idx].reshape(B, N * k))
@@ -773,7 +778,9 @@ class SplineTree:
             later = K // x.shape[1]
             return x[:, :, None].expand(B, x.shape[1], later, *x.shape[2:]).reshape(B, K, *x.shape[2:])
 
-        fields = [torch.cat([expand(st[i], s) for s, st in enumerate(stages)], 2) for i in range(5)]
+        states = torch.cat([expand(st[5], s) for s, st in enumerate(stages)], 2)  # [B, K, T, 3] x, y, heading
+        fields = [states[..., :2], states[..., 2]] + [torch.cat([expand(st[i], s) for s, st in enumerate(stages)], 2)
+                                                      for i in range(2, 5)]
         first = [0]
         for st in stages[:-1]:
             first.append(first[-1] + st[0].shape[2])
@@ -785,6 +792,7 @@ class SplineTree:
             hypothesis=torch.stack([expand(x, s) for s, x in enumerate(hyps)], -1),
             candidate=torch.stack([expand(x, s) for s, x in enumerate(cands)], -1),
             num_children=tuple(children), pieces=pieces, piece_lanes=lanes if route is not None else None,
+            _states=states,
         )
 
     @staticmethod

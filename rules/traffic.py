@@ -338,10 +338,10 @@ class TrajectorySignals:
             return None
         out = []
         for allowed, (xy, _, _, _) in zip(self.piece_lanes, self.pieces):
-            allowed = allowed[..., :lanes] if rows is None else allowed[rows, :, :lanes]
+            allowed = (allowed[..., :lanes] if rows is None else allowed[rows, :, :lanes]).transpose(1, 2)  # [B, lanes, N]
             B, N, n = allowed.shape[0], xy.shape[1], xy.shape[2]
-            out.append(allowed[:, :, None, :].expand(B, N, n, lanes).reshape(B, N * n, lanes))
-        return torch.cat(out, 1).transpose(1, 2)
+            out.append(allowed[..., None].expand(B, lanes, N, n).reshape(B, lanes, N * n))
+        return torch.cat(out, 2)  # [B, lanes, Q], contiguous like the masks it is combined with
 
 
 class Rule(nn.Module):
