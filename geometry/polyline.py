@@ -33,10 +33,12 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     px, py = poly[..., 0].contiguous(), poly[..., 1].contiguous()  # [B, H, R]
     qx, qy = points[..., 0], points[..., 1]  # [B, Q]
     # nearest vertex: |q - r|^2 up to the per-query constant |q|^2 is |r|^2 - 2 q.r, one bmm
-    # of the augmented vectors (-2 q, 1) . (r, |r|^2) over every polyline's vertices at once
-    qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), -1)  # [B, Q, 3]
-    ra = torch.stack((px, py, px * px + py * py), 1).reshape(B, 3, H * R)  # [B, 3, H R]
-    j = torch.bmm(qa, ra).reshape(B, Q, H, R).min(-1).indices.transpose(1, 2)  # [B, H, Q]
+    # of the augmented vectors (r, |r|^2) . (-2 q, 1) over every polyline's vertices at once, laid
+    # out [B, H R, Q] (the same products as [B, Q, H R]; the queries' stack and the min over R, a
+    # middle dim, are cheaper so, and the indices come out [B, H, Q] contiguous)
+    qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), 1)  # [B, 3, Q]
+    ra = torch.stack((px, py, px * px + py * py), -1).reshape(B, H * R, 3)  # [B, H R, 3]
+    j = torch.bmm(ra, qa).reshape(B, H, R, Q).min(2).indices  # [B, H, Q]
     # per-segment tables [B, H, R - 1], gathered per query (cheaper than per-query arithmetic)
     ex, ey = px[..., 1:] - px[..., :-1], py[..., 1:] - py[..., :-1]
     len2 = (ex * ex + ey * ey).clamp_min(_EPS)
