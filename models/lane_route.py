@@ -175,8 +175,13 @@ def side_lanes(batch: AgentBatch, route: "Route") -> tuple[Tensor, Tensor]:
     side_offset = torch.zeros(B * H, 2, R, dtype=route.points.dtype, device=dev)
     side_valid = torch.zeros(B * H, 2, R, dtype=torch.bool, device=dev)
     if rows.numel():
-        side_offset[rows], side_valid[rows] = _side_lanes_of(batch, route, rows, nb_idx.reshape(B * H, 2 * D).index_select(0, rows),
-                                                             nb_ok.reshape(B * H, 2, D).index_select(0, rows))
+        # per side, only the neighbour slots that exist, in path order (at most a few of the D: the
+        # others never count, and the nearest of the rest is the same first minimum)
+        ok = nb_ok.reshape(B * H, 2, D).index_select(0, rows)
+        keep = int(ok.sum(-1).max())  # one host sync
+        order = torch.sort((~ok).to(torch.uint8), dim=-1, stable=True).indices[..., :keep]  # [n, 2, keep]
+        slots = nb_idx.reshape(B * H, 2, D).index_select(0, rows).gather(2, order).reshape(-1, 2 * keep)
+        side_offset[rows], side_valid[rows] = _side_lanes_of(batch, route, rows, slots, ok.gather(2, order))
     return side_offset.reshape(B, H, 2, R), side_valid.reshape(B, H, 2, R)
 
 
