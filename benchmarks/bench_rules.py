@@ -98,6 +98,56 @@ def rh_timings(model: RHPredictor, batch, num_samples: int, repeats: int):
     return ((runs[True][0], statistics.median(runs[True][1])), (runs[False][0], statistics.median(runs[False][1])))
 
 
+def rh_stages(model: RHPredictor, batch, num_samples: int, repeats: int) -> dict[str, float]:
+    """Median milliseconds of each stage of ``model.sample`` on ``batch`` (``--stages``), called one
+    after the other as :meth:`RHPredictor.branch_distribution` does: the router (lane choice,
+    routes, neighbouring lanes), the tree, the rules' robustness (the lane and collision signals
+    included), the prior and the distribution, the Boltzmann draws."""
+    from rules.traffic import RuleContext, TrajectorySignals
+
+    T, dt = batch.horizon, float(batch.dt)
+    times: dict[str, list[float]] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(name, []).append(time.perf_counter() - t0)
+        return out
+
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            speed = batch.current_speed.float()
+            reach = speed * T * dt + 0.5 * model.max_terminal_accel * (T * dt) ** 2 + 10.0
+            route = timed("router", lambda: model.router(batch, reach))
+            tree = timed("tree", lambda: model.tree.grow(speed, route, T, dt))
+            valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
+            xy, heading = RuleContext.constant_velocity(batch.neigh_hist[:, :, -1], valid, T, dt)
+            context = RuleContext(ego_extent=batch.agent_extent, neigh_xy=xy, neigh_heading=heading,
+                                  neigh_extent=batch.neigh_extent, neigh_valid=valid, route_points=route.points,
+                                  route_speed_limit=route.speed_limit, route_valid=route.valid,
+                                  route_side_offset=route.side_offset, route_side_valid=route.side_valid,
+                                  neigh_follower=RuleContext.followers(batch.neigh_hist[:, :, -1], batch.neigh_extent,
+                                                                       batch.agent_extent))
+            signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces, tree.piece_lanes)
+            raw = timed("rules", lambda: model.hierarchy.raw_robustness(signals, model.stl_approx, model.stl_temperature))
+
+            def distribution():
+                rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
+                return model.distribution_from_raw(raw, model.prior(tree, route, batch), model.usable_branches(tree), rule_mask)
+
+            log_probs = timed("prior_distribution", distribution)[2]
+            timed("draws", lambda: model.sample_branches(_Dist(log_probs, tree.states), num_samples, gen))
+    return {k: 1e3 * statistics.median(v[1:]) for k, v in times.items()}
+
+
+class _Dist:
+    """The two fields of a :class:`models.rh_predictor.BranchDistribution` the draws read."""
+
+    def __init__(self, log_probs, trajectories):
+        self.log_probs, self.trajectories = log_probs, trajectories
+
+
 def real_batch(B: int):
     """``B`` validation samples of the default data config, evenly spaced over the split."""
     import numpy as np
@@ -253,7 +303,15 @@ def main() -> None:
     ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
     ap.add_argument("--baseline", default=None, help="git revision timed side by side with this tree (only that runs)")
     ap.add_argument("--rounds", type=int, default=9, help="alternated pairs of calls with --baseline")
+    ap.add_argument("--stages", action="store_true", help="only the RH predictor's time by stage on the real batch")
     args = ap.parse_args()
+    if args.stages:
+        torch.set_num_threads(args.threads)
+        got = rh_stages(RHPredictor().eval(), real_batch(args.batch), 20, args.repeats)
+        print(f"RH predictor on {args.batch} real validation samples, {torch.get_num_threads()} threads, median ms per stage: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in got.items()) + f" (sum {sum(got.values()):.1f})")
+        print(json.dumps({"threads": torch.get_num_threads(), "stages_ms": got}))
+        return
     if args.baseline:
         print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch)))
         return
