@@ -71,6 +71,9 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     return lateral, index, heading, a
 
 
+_ALL_AT_ONCE = 1 << 18  # points x polylines x vertices below which project_to_valid_polylines projects all at once
+
+
 def project_to_valid_polylines(points: Tensor, poly: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`project_to_polyline` of ``points [B, Q, 2]`` onto ``poly [B, H, R, 3]``, the first
     polyline for every agent and the others only where ``valid [B, H]`` (elsewhere zeros: for
@@ -78,6 +81,12 @@ def project_to_valid_polylines(points: Tensor, poly: Tensor, valid: Tensor) -> t
     B, H = valid.shape
     if H == 1 or bool(valid[:, 1:].all()):
         return project_to_polyline(points, poly)
+    if B * points.shape[1] * H * poly.shape[2] <= _ALL_AT_ONCE:  # few points: every polyline at once, then zeros
+        keep = valid.clone()
+        keep[:, 0] = True
+        keep = keep[..., None]  # [B, H, 1]
+        return tuple(torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
+                     for x in project_to_polyline(points, poly))
     out = [project_to_polyline(points, poly[:, :1])]
     for h in range(1, H):
         rows = valid[:, h].nonzero()[:, 0]
