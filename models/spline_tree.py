@@ -387,7 +387,9 @@ class SplineTree:
         dev = p.device
         B, N = h.shape
         H = route.num_hypotheses if route is not None else 0
-        table = {k: t[sel][:, None] for k, t in self._candidate_table(H, dev).items()}  # [B, 1, C']
+        cols = sel.reshape(-1)
+        table = {k: t.index_select(0, cols).view(B, 1, -1)  # [B, 1, C'], the columns this uses
+                 for k, t in self._candidate_table(H, dev).items() if k in ("kind", "accel", "offset", "turn", "hyp", "side")}
         vp = v.clamp_min(0.0)[..., None]
         v3 = v[..., None]
         c, s = h.cos()[..., None], h.sin()[..., None]
