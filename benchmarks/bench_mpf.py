@@ -56,6 +56,8 @@ def datamodule():
     from hydra import compose, initialize_config_dir
     from hydra.utils import instantiate
 
+    import mpf_train  # noqa: F401  (registers the config schema the train config names, and the resolvers)
+
     with initialize_config_dir(str(ROOT / "configs"), version_base="1.3"):
         cfg = compose("train", overrides=[f"paths.root_dir={ROOT}", "hydra.runtime.output_dir=/tmp"])
     dm = instantiate(cfg.data)
