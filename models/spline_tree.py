@@ -126,8 +126,10 @@ class TrajectoryTree:
     def states(self) -> Tensor:
         """``[B, K, T, 3]`` x, y, heading (:meth:`SplineTree.grow` builds it once, ``positions`` and
         ``headings`` being its views)."""
-        if self._states is not None:
-            return self._states
+        st = self._states
+        if (st is not None and self.positions.data_ptr() == st.data_ptr()  # still its views (not replaced since)
+                and self.headings.data_ptr() == st.data_ptr() + 2 * st.element_size()):
+            return st
         return torch.cat((self.positions, self.headings[..., None]), -1)
 
 

@@ -278,7 +278,7 @@ class TrajectorySignals:
         With ``piece_lanes`` the neighbouring lanes can only be picked by the samples of pieces
         that list one (a lane change): the others choose among the followed lanes (the
         neighbours' costs are infinite for them), so the ``3 H`` lanes are compared only for the
-        agents with such a piece (on SUMO Cologne val about one in four; the same choice)."""
+        agents with such a piece (14 % of the real benchmark batch of bench_rules.py; the same choice)."""
         ctx = self.context
         B, H, Q = lateral.shape
         lanes = H if ctx.route_side_offset is None else 3 * H
