@@ -25,6 +25,9 @@ synthetic batch; each side's median agents/s, every round's ratio and their medi
 ``--baseline`` nothing else runs::
 
     python benchmarks/bench_rules.py --baseline f839f78 --rounds 9
+
+``--stages``: only the RH predictor's time on the real batch by stage (router, tree, rules,
+prior and distribution, draws; medians of ``--repeats``).
 """
 from __future__ import annotations
 
