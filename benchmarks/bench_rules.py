@@ -15,6 +15,19 @@
 Usage: ``python benchmarks/bench_rules.py [--threads 2] [--repeats 7] [--no-real]``. The last
 line is one JSON object with every figure (medians of ``--repeats`` runs, the two variants
 timed alternately so that a drifting machine speed affects both alike).
+
+Against another revision (``--baseline <rev>``, e.g. ``f839f78``): the whole RH predictor of that
+revision and of this tree, each in its own fresh process with its own store of the default data
+config (the revision's built in a temporary folder, :mod:`side_by_side`), timed call by call
+alternately for ``--rounds`` pairs, on the real validation batch (the headline: 256 samples of
+the default store, the same samples on both sides, checked field by field) and on the
+synthetic batch; each side's median agents/s, every round's ratio and their median. With
+``--baseline`` nothing else runs::
+
+    python benchmarks/bench_rules.py --baseline f839f78 --rounds 9
+
+``--stages``: only the RH predictor's time on the real batch by stage (router, tree, rules,
+prior and distribution, draws; medians of ``--repeats``).
 """
 from __future__ import annotations
 
@@ -27,7 +40,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from models.rh_predictor import RHPredictor  # noqa: E402
 from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
@@ -84,6 +99,56 @@ def rh_timings(model: RHPredictor, batch, num_samples: int, repeats: int):
     finally:
         SplineTree.compact_candidates, SplineTree._first_columns = defaults
     return ((runs[True][0], statistics.median(runs[True][1])), (runs[False][0], statistics.median(runs[False][1])))
+
+
+def rh_stages(model: RHPredictor, batch, num_samples: int, repeats: int) -> dict[str, float]:
+    """Median milliseconds of each stage of ``model.sample`` on ``batch`` (``--stages``), called one
+    after the other as :meth:`RHPredictor.branch_distribution` does: the router (lane choice,
+    routes, neighbouring lanes), the tree, the rules' robustness (the lane and collision signals
+    included), the prior and the distribution, the Boltzmann draws."""
+    from rules.traffic import RuleContext, TrajectorySignals
+
+    T, dt = batch.horizon, float(batch.dt)
+    times: dict[str, list[float]] = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        times.setdefault(name, []).append(time.perf_counter() - t0)
+        return out
+
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for _ in range(repeats + 1):
+            speed = batch.current_speed.float()
+            reach = speed * T * dt + 0.5 * model.max_terminal_accel * (T * dt) ** 2 + 10.0
+            route = timed("router", lambda: model.router(batch, reach))
+            tree = timed("tree", lambda: model.tree.grow(speed, route, T, dt))
+            valid = batch.neigh_mask & batch.neigh_hist_mask[:, :, -1]
+            xy, heading = RuleContext.constant_velocity(batch.neigh_hist[:, :, -1], valid, T, dt)
+            context = RuleContext(ego_extent=batch.agent_extent, neigh_xy=xy, neigh_heading=heading,
+                                  neigh_extent=batch.neigh_extent, neigh_valid=valid, route_points=route.points,
+                                  route_speed_limit=route.speed_limit, route_valid=route.valid,
+                                  route_side_offset=route.side_offset, route_side_valid=route.side_valid,
+                                  neigh_follower=RuleContext.followers(batch.neigh_hist[:, :, -1], batch.neigh_extent,
+                                                                       batch.agent_extent))
+            signals = TrajectorySignals(tree.positions, tree.headings, tree.speeds, context, tree.pieces, tree.piece_lanes)
+            raw = timed("rules", lambda: model.hierarchy.raw_robustness(signals, model.stl_approx, model.stl_temperature))
+
+            def distribution():
+                rule_mask = ~(route.lane_free[:, None] & model.hierarchy.needs_lane[None])
+                return model.distribution_from_raw(raw, model.prior(tree, route, batch), model.usable_branches(tree), rule_mask)
+
+            log_probs = timed("prior_distribution", distribution)[2]
+            timed("draws", lambda: model.sample_branches(_Dist(log_probs, tree.states), num_samples, gen))
+    return {k: 1e3 * statistics.median(v[1:]) for k, v in times.items()}
+
+
+class _Dist:
+    """The two fields of a :class:`models.rh_predictor.BranchDistribution` the draws read."""
+
+    def __init__(self, log_probs, trajectories):
+        self.log_probs, self.trajectories = log_probs, trajectories
 
 
 def real_batch(B: int):
@@ -203,13 +268,56 @@ def rh_real(model: RHPredictor, B: int, num_samples: int, repeats: int) -> dict:
     }
 
 
+def baseline_comparison(rev: str, rounds: int, threads: int, B: int) -> dict:
+    """Part 4 (``--baseline``): the RH predictor of revision ``rev`` and of this tree side by side
+    (:mod:`side_by_side`), real batch first, then the synthetic one."""
+    from side_by_side import Worker, alternate, revision_tree, same_samples, summary
+
+    args = ["--what", "rh", "--batch", str(B)]
+    with revision_tree(rev) as tmp:
+        workers = {"baseline": Worker(tmp, args, threads), "current": Worker(ROOT, args, threads)}
+        try:
+            result: dict = {"baseline_rev": rev, "threads": threads, "rounds": rounds,
+                            "sides": {k: w.info for k, w in workers.items()}}
+            samples = same_samples(workers["baseline"].info["real_fingerprint"], workers["current"].info["real_fingerprint"])
+            result["real_batch_fields"] = samples
+            print(f"real batch: {B} validation samples; fields equal on both sides: {', '.join(samples['equal'])}; "
+                  f"different: {samples['different'] or 'none'}; only in this tree: {samples['only_current'] or 'none'}")
+            for name in ("real", "synthetic"):
+                rates = alternate(workers, f"rh {name}", rounds, key="rate")
+                got = summary(rates["baseline"], rates["current"])
+                result[f"rh_{name}"] = got
+                info = {k: w.info for k, w in workers.items()}
+                print(f"RH predictor, {name} batch (B={B}, N=20, K=100, {threads} threads), {rounds} alternated pairs: "
+                      f"{rev} median {got['baseline']:.0f} agents/s (valid leaves {info['baseline'][name + '_valid_fraction']:.0%}), "
+                      f"this tree {got['current']:.0f} (valid leaves {info['current'][name + '_valid_fraction']:.0%}): "
+                      f"{got['ratio_of_medians']:.2f}x (per-round ratios {got['round_ratios']}, median {got['median_round_ratio']:.2f}x)")
+        finally:
+            for w in workers.values():
+                w.close()
+    return result
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--no-real", action="store_true", help="skip part 3 (real validation samples)")
+    ap.add_argument("--baseline", default=None, help="git revision timed side by side with this tree (only that runs)")
+    ap.add_argument("--rounds", type=int, default=9, help="alternated pairs of calls with --baseline")
+    ap.add_argument("--stages", action="store_true", help="only the RH predictor's time by stage on the real batch")
     args = ap.parse_args()
+    if args.stages:
+        torch.set_num_threads(args.threads)
+        got = rh_stages(RHPredictor().eval(), real_batch(args.batch), 20, args.repeats)
+        print(f"RH predictor on {args.batch} real validation samples, {torch.get_num_threads()} threads, median ms per stage: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in got.items()) + f" (sum {sum(got.values()):.1f})")
+        print(json.dumps({"threads": torch.get_num_threads(), "stages_ms": got}))
+        return
+    if args.baseline:
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch)))
+        return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     B, N, M = args.batch, 20, 16

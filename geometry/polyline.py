@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from geometry.frames import wrap_angle
+from geometry.select import where
 
 _EPS = 1e-6
 
@@ -32,10 +33,12 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     px, py = poly[..., 0].contiguous(), poly[..., 1].contiguous()  # [B, H, R]
     qx, qy = points[..., 0], points[..., 1]  # [B, Q]
     # nearest vertex: |q - r|^2 up to the per-query constant |q|^2 is |r|^2 - 2 q.r, one bmm
-    # of the augmented vectors (-2 q, 1) . (r, |r|^2) over every polyline's vertices at once
-    qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), -1)  # [B, Q, 3]
-    ra = torch.stack((px, py, px * px + py * py), 1).reshape(B, 3, H * R)  # [B, 3, H R]
-    j = torch.bmm(qa, ra).reshape(B, Q, H, R).min(-1).indices.transpose(1, 2)  # [B, H, Q]
+    # of the augmented vectors (r, |r|^2) . (-2 q, 1) over every polyline's vertices at once, laid
+    # out [B, H R, Q] (the same products as [B, Q, H R]; the queries' stack and the min over R, a
+    # middle dim, are cheaper so, and the indices come out [B, H, Q] contiguous)
+    qa = torch.stack((-2.0 * qx, -2.0 * qy, torch.ones_like(qx)), 1)  # [B, 3, Q]
+    ra = torch.stack((px, py, px * px + py * py), -1).reshape(B, H * R, 3)  # [B, H R, 3]
+    j = torch.bmm(ra, qa).reshape(B, H, R, Q).min(2).indices  # [B, H, Q]
     # per-segment tables [B, H, R - 1], gathered per query (cheaper than per-query arithmetic)
     ex, ey = px[..., 1:] - px[..., :-1], py[..., 1:] - py[..., :-1]
     len2 = (ex * ex + ey * ey).clamp_min(_EPS)
@@ -63,9 +66,12 @@ def project_to_polyline(points: Tensor, poly: Tensor) -> tuple[Tensor, Tensor, T
     a = a.reshape(B, H, 2, Q)
     index = a.float() + t
     take = dist2[:, :, 1] < dist2[:, :, 0]  # the later segment only when strictly nearer
-    lateral, index, a = (torch.where(take, x[:, :, 1], x[:, :, 0]) for x in (lateral, index, a))
+    lateral, index, a = (where(take, x[:, :, 1], x[:, :, 0]) for x in (lateral, index, a))  # an unpredictable choice
     heading = wrap_angle(head.gather(2, a) + (index - a).clamp(0, 1) * turn.gather(2, a))
     return lateral, index, heading, a
+
+
+_ALL_AT_ONCE = 1 << 18  # points x polylines x vertices below which project_to_valid_polylines projects all at once
 
 
 def project_to_valid_polylines(points: Tensor, poly: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -75,6 +81,12 @@ def project_to_valid_polylines(points: Tensor, poly: Tensor, valid: Tensor) -> t
     B, H = valid.shape
     if H == 1 or bool(valid[:, 1:].all()):
         return project_to_polyline(points, poly)
+    if B * points.shape[1] * H * poly.shape[2] <= _ALL_AT_ONCE:  # few points: every polyline at once, then zeros
+        keep = valid.clone()
+        keep[:, 0] = True
+        keep = keep[..., None]  # [B, H, 1]
+        return tuple(torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
+                     for x in project_to_polyline(points, poly))
     out = [project_to_polyline(points, poly[:, :1])]
     for h in range(1, H):
         rows = valid[:, h].nonzero()[:, 0]
