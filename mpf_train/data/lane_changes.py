@@ -21,6 +21,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from mpf_train.data.lanes import lane_candidates
+from mpf_train.data.layout import AGENT_OFF, SPAN_FIRST, SPAN_LEN, SPAN_ROW
 
 MATCH_MAX_HEADING = 0.6  # rad between the agent's heading and its lane's
 MATCH_MAX_DISTANCE = 0.75  # lane widths from the lane's centre line
@@ -100,8 +101,6 @@ def sample_lane_changes(split, ids: np.ndarray) -> np.ndarray:
 
 def samples_lane_changes(arr: dict, ids: np.ndarray, horizon: int) -> np.ndarray:
     """:func:`sample_lane_changes` on a split's arrays (``arr["track_lane_change"]`` included)."""
-    from mpf_train.data.store import AGENT_OFF, SPAN_FIRST, SPAN_LEN, SPAN_ROW
-
     smp = arr["samples"][ids].astype(np.int64)
     g = arr["rec"][smp[:, 0], AGENT_OFF] + smp[:, 1]
     span = arr["agent_span"][g]

@@ -31,7 +31,8 @@ samples from many recordings is gathered in one vectorised step:
 
 The cache key covers the source's description, the store parameters, :data:`STORE_VERSION`
 and a hash of the source code of the modules that build the store (this module, ``raw``,
-``lanes`` and the source's own module), so a change of that code builds a new store.
+``lanes``, ``lane_changes``, ``layout`` and the source's own module), so a change of that
+code builds a new store.
 
 Writing happens in a temporary folder that is renamed into place only once complete, with the
 manifest (shapes, dtypes, CRC32 of every file) written last; a store whose manifest is
@@ -53,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_train.atomic import fsync_path, fsync_tree
+from mpf_train.data.layout import A_COL, AGENT_OFF, FRAME_OFF, MAP_COL, SPAN_FIRST, SPAN_LEN, SPAN_ROW, T_COL  # noqa: F401 (re-exported)
 from mpf_train.data.lanes import build_grid, coarse_lane_points, lane_candidates, lane_neighbours, segment_lanes
 from mpf_train.data.lane_changes import samples_lane_changes, track_lane_changes
 from mpf_train.data.raw import DataError, RawLanes, SplitData, Source
@@ -60,8 +62,6 @@ from mpf_train.data.raw import DataError, RawLanes, SplitData, Source
 log = logging.getLogger(__name__)
 
 STORE_VERSION = 3
-T_COL, A_COL, AGENT_OFF, MAP_COL, FRAME_OFF = range(5)
-SPAN_FIRST, SPAN_LEN, SPAN_ROW = range(3)
 
 
 class CorruptStoreError(RuntimeError):
@@ -121,12 +121,13 @@ class StoreParams:
 
 
 def code_hash(source=None) -> str:
-    """SHA-256 of the source code of the modules that build a store: ``raw``, ``lanes``, this
-    module, and the module that defines ``type(source)`` (read from their files, so an edited
-    file changes the hash even before a restart re-imports it)."""
+    """SHA-256 of the source code of the modules that build a store: ``raw``, ``lanes``,
+    ``lane_changes``, ``layout``, this module, and the module that defines ``type(source)``
+    (read from their files, so an edited file changes the hash even before a restart re-imports
+    it)."""
     import sys
 
-    mods = {__name__, "mpf_train.data.raw", "mpf_train.data.lanes", "mpf_train.data.lane_changes"}
+    mods = {__name__, "mpf_train.data.raw", "mpf_train.data.lanes", "mpf_train.data.lane_changes", "mpf_train.data.layout"}
     if source is not None:
         mods.add(type(source).__module__)
     h = hashlib.sha256()
