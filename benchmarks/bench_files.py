@@ -14,7 +14,7 @@ and lanes once), ``build`` (``FilesSource.build()``: validation again plus the r
 ``store`` (``mpf_train.data.store.get_or_build``, which builds the source once more, then
 packs and writes the store). Peak memory: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` after
 each phase. The last line printed is one JSON object with every figure.
-Targets (issue 11): validate + build <= 300 s and peak <= 6 GB at 50,000 recordings on 2 cores.
+Targets: validate + build <= 300 s and peak <= 6 GB at 50,000 recordings on 2 cores.
 """
 from __future__ import annotations
 
