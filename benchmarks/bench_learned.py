@@ -146,15 +146,13 @@ def _e2e_in_process(root: Path, steps: int, warmup: int, data: str, feedback: st
 
 def baseline_comparison(rev: str, rounds: int, steps: int, warmup: int, data: str, feedback: str | None, threads: int) -> dict:
     """Samples/s of the real training loop of revision ``rev`` and of this tree, alternated."""
-    import subprocess
-    import tempfile
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from side_by_side import revision_tree
 
-    with tempfile.TemporaryDirectory(prefix="bench_baseline_") as tmp:
-        archive = subprocess.run(["git", "-C", str(ROOT), "archive", rev], capture_output=True, check=True).stdout
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+    with revision_tree(rev) as tmp:
         sides: dict[str, list[float]] = {"baseline": [], "current": []}
         for r in range(rounds):
-            for side, root in (("baseline", Path(tmp)), ("current", ROOT)):
+            for side, root in (("baseline", tmp), ("current", ROOT)):
                 got = _e2e_in_process(root, steps, warmup, data, feedback, threads)["e2e_train_samples_per_s"]
                 sides[side].append(got)
                 print(f"round {r + 1}/{rounds} {side:<8}: {got:8.1f} samples/s (median step)")
