@@ -30,6 +30,12 @@ last line printed is one JSON object with every figure.
 
     python benchmarks/bench_learned.py [--threads 2] [--repeats 7] [--e2e-steps 30]
     python benchmarks/bench_learned.py --e2e-only --baseline a3e766a --rounds 3
+    python benchmarks/bench_learned.py --decoding-only [--checkpoint <run>/checkpoints/last.ckpt]
+
+``--decoding-only``: ``z_sample``'s decoder run on the distinct (agent, latent) pairs of its
+draws against every sample's own stream (the same draws, alternated; the real val batch of the
+default store first, then the synthetic one); ``--checkpoint`` takes the learned weights of a
+trained run (their ``p(z|x)`` is sharper than the initial weights', so fewer pairs are distinct).
 """
 from __future__ import annotations
 
@@ -175,6 +181,12 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--baseline", default=None, help="git revision whose end-to-end loop is timed alternately with this tree's")
     parser.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
     parser.add_argument("--e2e-only", action="store_true", help="only the end-to-end figures (and the baseline's)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="a training checkpoint (last.ckpt of a run) whose learned weights the model-alone figures use "
+                             "(default: the initial weights)")
+    parser.add_argument("--decoding-only", action="store_true",
+                        help="only z_sample's decoding of distinct (agent, latent) pairs against every sample's own "
+                             "stream, on the real val batch and the synthetic one")
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
@@ -269,6 +281,71 @@ def time_inference(model: Trajectron, batch, num_samples: int, repeats: int) -> 
     return results
 
 
+def load_learned(model: Trajectron, path: str) -> None:
+    """The learned predictor's weights of a training checkpoint (an ``MPFModule``'s ``last.ckpt``)."""
+    from mpf_train.module import LEARNED_PREFIXES
+
+    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+    for prefix in LEARNED_PREFIXES:
+        own = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        if own:
+            model.load_state_dict(own)
+            return
+    raise SystemExit(f"{path}: no learned predictor weights (keys under {LEARNED_PREFIXES})")
+
+
+def time_distinct_decoding(model: Trajectron, batch, num_samples: int, repeats: int, label: str) -> dict:
+    """``z_sample`` under ``feedback="mean"``: the decoder run on each distinct (agent, latent)
+    pair once (what ``sample`` does) against every sample's own stream (``decode(x, z)``, the
+    former way), the same draws ``z``, alternated call by call; the two give the same values
+    (checked here to 1e-5). Also the whole ``sample`` call. Median ms of ``repeats``."""
+    model.eval()
+    B, N = len(batch), num_samples
+    with torch.inference_mode():
+        x = model.encode(batch)
+        z = torch.multinomial(model.p_z_log_probs(x).exp(), N, replacement=True, generator=torch.Generator().manual_seed(0))
+        _, control0 = model.initial_state(batch)
+        T = batch.horizon
+        distinct = torch.unique(torch.arange(B)[:, None] * model.num_latents + z).numel()
+        calls = {"every_stream": lambda: model.decode(x, z, control0, T), "distinct": lambda: model._decode_distinct(x, z, control0, T)}
+        for a, b in zip(calls["every_stream"](), calls["distinct"]()):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        times = {k: [] for k in calls}
+        for _ in range(repeats + 1):
+            for k, fn in calls.items():
+                t0 = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t0)
+        ms = {k: 1e3 * statistics.median(v[1:]) for k, v in times.items()}
+        t_sample = median_seconds(lambda: model.sample(batch, N, mode="z_sample"), repeats)
+    out = {f"{label}_distinct_pairs_per_agent": round(distinct / B, 2), f"{label}_decode_every_stream_ms": round(ms["every_stream"], 2),
+           f"{label}_decode_distinct_ms": round(ms["distinct"], 2),
+           f"{label}_decode_speedup": round(ms["every_stream"] / ms["distinct"], 3),
+           f"{label}_z_sample_agents_per_s": round(B / t_sample, 1)}
+    print(f"{label}: z_sample decoding, {distinct / B:.2f} distinct (agent, latent) pairs per agent of N = {N}: "
+          f"{ms['distinct']:.1f} ms against {ms['every_stream']:.1f} ms for every sample's stream "
+          f"({out[f'{label}_decode_speedup']:.2f}x); the whole sample call {B / t_sample:.0f} agents/s")
+    return out
+
+
+def decoding_only(args: argparse.Namespace, model: Trajectron) -> dict:
+    """``--decoding-only``: :func:`time_distinct_decoding` on the real val batch of the default
+    store (when it is built) and on the synthetic batch."""
+    results = {"torch_threads": torch.get_num_threads(), "checkpoint": args.checkpoint, "feedback": model.feedback}
+    if model.feedback != "mean":
+        raise SystemExit("--decoding-only: z_sample decodes distinct pairs under feedback=mean only")
+    try:
+        from bench_rules import real_batch
+
+        real = real_batch(args.batch_size or data_sizes(args.data)["batch_size"])
+    except (FileNotFoundError, RuntimeError) as err:  # no store yet
+        print(f"real batch skipped ({err}); build it with python train.py experiment=prepare_data")
+    else:
+        results.update(time_distinct_decoding(model, real, args.num_samples, args.repeats, "real"))
+    results.update(time_distinct_decoding(model, synthetic_batch(args), args.num_samples, args.repeats, "synthetic"))
+    return results
+
+
 def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
@@ -278,6 +355,11 @@ def main() -> None:
     torch.manual_seed(0)
     batch = synthetic_batch(args)
     model = Trajectron(**predictor_kwargs(args.feedback))
+    if args.checkpoint:
+        load_learned(model, args.checkpoint)
+    if args.decoding_only:
+        print(json.dumps(decoding_only(args, model)))
+        return
     results = describe(args, batch, model)
     results.update(time_training(model, batch, args.repeats))
     results.update(time_inference(model, batch, args.num_samples, args.repeats))

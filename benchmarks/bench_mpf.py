@@ -26,7 +26,10 @@ each side's median agent-steps/s, every round's ratio and their median. Each sid
 default evaluation (its episodes: whole tracks here since ``data.episodes.eval_episodes: track``,
 the store's pieces of at most 40 steps before it). With ``--baseline`` nothing else runs::
 
-    python benchmarks/bench_mpf.py --baseline f839f78 --rounds 5
+    python benchmarks/bench_mpf.py --baseline f839f78 --rounds 5 [--checkpoint <run>/checkpoints/last.ckpt]
+
+(``--checkpoint``: both sides evaluate a trained learned predictor, whose sharper ``p(z|x)``
+makes its ``z_sample`` draws repeat latents more often; default the initial weights.)
 """
 from __future__ import annotations
 
@@ -87,6 +90,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--max-batch", type=int, default=256, help="MPF.max_batch (0: one call for the whole batch)")
     ap.add_argument("--baseline", default=None, help="git revision whose evaluation loop is timed side by side (only that runs)")
     ap.add_argument("--rounds", type=int, default=5, help="alternated pairs with --baseline")
+    ap.add_argument("--checkpoint", default=None,
+                    help="with --baseline: both sides' learned predictors take this training checkpoint's weights "
+                         "(a run's last.ckpt; default the initial weights)")
     return ap.parse_args(argv)
 
 
@@ -269,12 +275,14 @@ def bench_finetune(dm, device: torch.device, repeats: int, max_batch) -> dict:
             "finetune_window_batch": [int(wb.mask.shape[0]), int(wb.mask.shape[1])]}
 
 
-def baseline_comparison(rev: str, rounds: int, threads: int) -> dict:
-    """Section 5 of revision ``rev`` and of this tree, side by side (:mod:`side_by_side`)."""
+def baseline_comparison(rev: str, rounds: int, threads: int, checkpoint: str | None = None) -> dict:
+    """Section 5 of revision ``rev`` and of this tree, side by side (:mod:`side_by_side`); with
+    ``checkpoint`` both sides' learned predictors take that training checkpoint's weights."""
     from side_by_side import Worker, alternate, revision_tree, summary
 
+    args = ["--what", "evaluate"] + (["--learned-checkpoint", str(Path(checkpoint).resolve())] if checkpoint else [])
     with revision_tree(rev) as tmp:
-        workers = {"baseline": Worker(tmp, ["--what", "evaluate"], threads), "current": Worker(ROOT, ["--what", "evaluate"], threads)}
+        workers = {"baseline": Worker(tmp, args, threads), "current": Worker(ROOT, args, threads)}
         try:
             rates = alternate(workers, "evaluate", rounds, key="rate")
             info = {k: w.info for k, w in workers.items()}
@@ -286,7 +294,7 @@ def baseline_comparison(rev: str, rounds: int, threads: int) -> dict:
           f"{rev} median {got['baseline']:.0f} agent-steps/s ({info['baseline']['agent_steps']} agent-steps), this tree "
           f"{got['current']:.0f} ({info['current']['agent_steps']} agent-steps): {got['ratio_of_medians']:.2f}x "
           f"(per-round ratios {got['round_ratios']}, median {got['median_round_ratio']:.2f}x)")
-    return {"baseline_rev": rev, "threads": threads, "rounds": rounds, "sides": info, "evaluate_loop": got}
+    return {"baseline_rev": rev, "threads": threads, "rounds": rounds, "checkpoint": checkpoint, "sides": info, "evaluate_loop": got}
 
 
 def print_summary(out: dict) -> None:
@@ -315,7 +323,7 @@ def print_summary(out: dict) -> None:
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.baseline:
-        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads)))
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.checkpoint)))
         return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -177,7 +177,12 @@ def _evaluate_side(args, dm, rh):
 
     from models.trajectron import Trajectron
 
-    module = _mpf_module(Trajectron().eval(), rh, 256)
+    learned = Trajectron().eval()
+    if args.learned_checkpoint:  # a trained run's weights (the same names in every revision since f839f78)
+        state = torch.load(args.learned_checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+        prefix = next(p for p in ("mpf.predictors.learned.", "others.learned.", "net.") if any(k.startswith(p) for k in state))
+        learned.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+    module = _mpf_module(learned, rh, 256)
     loader = dm.episode_dataloader("val")
 
     def evaluate() -> dict:
@@ -206,6 +211,7 @@ def worker_main(argv=None) -> None:
     ap.add_argument("--neighbours", type=int, default=16)
     ap.add_argument("--what", default="rh", choices=("rh", "evaluate"))
     ap.add_argument("--eval-batches", type=int, default=6)
+    ap.add_argument("--learned-checkpoint", default=None, help="evaluate: the learned weights of this training checkpoint")
     args = ap.parse_args(argv)
     root = Path(args.root).resolve()
     sys.path.insert(0, str(root))

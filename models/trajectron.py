@@ -467,6 +467,22 @@ class Trajectron(nn.Module):
         out = out.to(torch.promote_types(out.dtype, torch.float32))  # dynamics at >= fp32 under autocast
         return self._gaussian_params(out)
 
+    def _decode_distinct(self, x: Tensor, z: Tensor, control0: Tensor, horizon: int) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`decode` of ``z [B, N]`` (long) fed its own means, decoding each distinct
+        (agent, latent) pair once (``z_sample`` draws repeat latents: with ``N = 20`` of ``K =
+        25`` at most 20, often a few, distinct per agent). A stream is a function of its agent's
+        ``x``, ``control0`` and its latent only, so the result is :meth:`decode` ``(x, z, ...)``'s
+        (up to the matrix products' rounding, which may depend on the number of rows): ``mu [B, N,
+        T, 2]``, ``log_sigma [B, N, T, 2]``, ``rho [B, N, T]``."""
+        B, N = z.shape
+        key = (torch.arange(B, device=z.device)[:, None] * self.num_latents + z).reshape(-1)
+        pairs, inverse = torch.unique(key, sorted=True, return_inverse=True)  # [U], [B N]
+        agent, latent = pairs // self.num_latents, pairs % self.num_latents
+        mu, log_sigma, rho = self.decode(x.index_select(0, agent), latent[:, None], control0.index_select(0, agent), horizon)
+        return (mu[:, 0].index_select(0, inverse).reshape(B, N, horizon, 2),
+                log_sigma[:, 0].index_select(0, inverse).reshape(B, N, horizon, 2),
+                rho[:, 0].index_select(0, inverse).reshape(B, N, horizon))
+
     def future_distribution(
         self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None,
         joint: bool = False, shard: BatchShard | None = None,
@@ -672,12 +688,8 @@ class Trajectron(nn.Module):
             elif mode == "most_likely":
                 mu, log_sigma, rho = self.decode(x, z[:, :1], control0, T)
                 mu, log_sigma, rho = mu.expand(B, N, T, 2), log_sigma.expand(B, N, T, 2), rho.expand(B, N, T)
-            elif N >= K:  # decode every latent value once, then pick per sample
-                mu, log_sigma, rho = self.decode(x, every.expand(B, K), control0, T)
-                pick = z[..., None, None].expand(-1, -1, T, 2)
-                mu, log_sigma, rho = mu.gather(1, pick), log_sigma.gather(1, pick), rho.gather(1, pick[..., 0])
-            else:
-                mu, log_sigma, rho = self.decode(x, z, control0, T)
+            else:  # a stream fed its own means depends on (agent, z) only: each distinct pair decoded once
+                mu, log_sigma, rho = self._decode_distinct(x, z, control0, T)
         controls = mu if gmm_mode else self.draw_controls(mu, log_sigma, rho, eps)
         return {"controls": controls, "latents": latents, "log_weights": log_weights, "x": x, "state0": state0}
 

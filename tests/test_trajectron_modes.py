@@ -110,6 +110,33 @@ def test_z_sample_keeps_one_latent_per_trajectory():
     assert ((freq - p).abs() < 5 * (p * (1 - p) / n).sqrt() + 1e-3).all()
 
 
+def test_z_sample_decodes_each_distinct_agent_latent_pair_once_with_each_samples_own_stream():
+    """Under feedback="mean" z_sample decodes every distinct (agent, latent) pair once and hands
+    each sample its pair's stream (N < K with repeated latents, agents with different x):
+    controls and latents equal a GRUCell loop over every sample's own stream, and the decoder
+    ran on the distinct pairs only."""
+    m = small_model()
+    sharpen_prior(m, 0.4)
+    batch = make_synthetic_batch(4, horizon=5)
+    B, N, T = 4, 12, 5
+    rows = []
+    m.decoder_out.register_forward_hook(lambda mod, inp, out: rows.append(out.shape[0]))
+    with torch.no_grad():
+        out = m.sample_controls(batch, N, mode="z_sample", generator=torch.Generator().manual_seed(4))
+        decoded = list(rows)
+        g = torch.Generator().manual_seed(4)  # sample_controls' order: z, then the control noise
+        x = m.encode(batch)
+        z = torch.multinomial(m.p_z_log_probs(x).exp(), N, replacement=True, generator=g)
+        eps = torch.randn(B, N, T, 2, generator=g)
+        _, control0 = m.initial_state(batch)
+        mu, ls, rho = reference_decoder(m, x, z, control0, T)
+    distinct = sum(len(set(r.tolist())) for r in z)
+    assert distinct < B * N  # the case has repeats
+    assert decoded == [distinct] * T
+    assert torch.equal(out["latents"], z[..., None].expand(B, N, T))
+    torch.testing.assert_close(out["controls"], mu + (scale_tril_2d(ls, rho) @ eps[..., None]).squeeze(-1), rtol=1e-5, atol=1e-5)
+
+
 def test_full_dist_first_step_marginal_is_the_mixture_first_step():
     """The first-step position of a full_dist sample is a draw of the model's first-step
     mixture; from the second step on its spread differs from the trajectory mixture's."""
