@@ -652,7 +652,9 @@ class SplineTree:
                 active = (kept < needed).nonzero()[:, 0]
                 if active.numel() == 0:
                     break
-                rows_aug = [(a.index_select(0, active), b.index_select(0, active)) for a, b in aug]
+                # a is a transposed view: rows taken from its contiguous [B N, 4, C] base (4-10x faster
+                # than index_select on the view), transposed back
+                rows_aug = [(a.transpose(1, 2).index_select(0, active).transpose(1, 2), b.index_select(0, active)) for a, b in aug]
             block = self._nearest_gap(rows_aug, slice(r0, r1), slice(0, r1), not_below[None, r0:r1, r0:r1], r0)
             block = block.clamp_min_(0).sqrt_() <= self.dedup_tolerance
             if active is None:
