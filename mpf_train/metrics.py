@@ -87,8 +87,10 @@ class _DisplacementMetric(Metric):
         self.add_state("sum", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("count", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, prediction: Prediction, batch: AgentBatch) -> None:
-        errors = displacement_errors(prediction, batch)
+    def update(self, prediction: Prediction | None, batch: AgentBatch | None, errors: dict[str, Tensor] | None = None) -> None:
+        """Add the agents of ``(prediction, batch)``; ``errors`` (their
+        :func:`displacement_errors`, when the caller has them) replaces the computation."""
+        errors = displacement_errors(prediction, batch) if errors is None else errors
         valid = errors["valid"]
         self.sum += errors[self.key][valid].to(torch.float64).sum()
         self.count += valid.sum()

@@ -413,9 +413,13 @@ class MPFModule(L.LightningModule):
                 torch.cuda.set_rng_state(state["cuda"], self.device)
 
     # ------------------------------------------------------------------ sample-level evaluation
-    def _log_metrics(self, stage: str, row: str, prediction: Prediction, batch: AgentBatch, size: int) -> None:
+    def _log_metrics(self, stage: str, row: str, prediction: Prediction, batch: AgentBatch, size: int,
+                     errors: dict[str, torch.Tensor] | None = None) -> None:
+        """Update and log ``row``'s metrics with ``(prediction, batch)``; ``errors``: their
+        :func:`displacement_errors` when already computed (the four metrics share them)."""
+        errors = displacement_errors(prediction, batch) if errors is None else errors
         for name, metric in self.metrics[stage][row].items():
-            metric.update(prediction, batch)
+            metric.update(prediction, batch, errors=errors)
             if self._trainer is None:  # used outside a Trainer (benchmarks, notebooks): nothing to log to
                 continue
             self.log(f"{self._prefix(stage, row)}/{name}", metric, batch_size=size,
@@ -493,9 +497,9 @@ class MPFModule(L.LightningModule):
             chunk["lane_change"] = flat_samples.lane_change[valid]
         for row, prediction in rows.items():
             flat = prediction.reshape(B * W)
+            errors = displacement_errors(flat, flat_samples)  # per agent: the masked rows' are errors[flat_mask]
             self._log_metrics(stage, row, Prediction(flat.positions[flat_mask], flat.headings[flat_mask]),
-                              flat_samples.index(flat_mask), n_valid)
-            errors = displacement_errors(flat, flat_samples)
+                              flat_samples.index(flat_mask), n_valid, errors={k: v[flat_mask] for k, v in errors.items()})
             for key in SCENE_METRICS:
                 chunk[f"{row}/{key}"] = errors[key][valid]
         belief = out.belief.reshape(B * W, -1)[valid]
