@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 from models.trajectron import SAMPLE_MODES, Trajectron  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import median_time  # noqa: E402
+from timing import allocator_as_users_run, median_time  # noqa: E402
 from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
 
 
@@ -181,6 +181,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--baseline", default=None, help="git revision whose end-to-end loop is timed alternately with this tree's")
     parser.add_argument("--rounds", type=int, default=3, help="alternations with --baseline")
     parser.add_argument("--e2e-only", action="store_true", help="only the end-to-end figures (and the baseline's)")
+    parser.add_argument("--default-malloc", action="store_true",
+                        help="glibc's default malloc thresholds, not the ones python train.py sets (tune_malloc)")
     parser.add_argument("--checkpoint", default=None,
                         help="a training checkpoint (last.ckpt of a run) whose learned weights the model-alone figures use "
                              "(default: the initial weights)")
@@ -348,6 +350,8 @@ def decoding_only(args: argparse.Namespace, model: Trajectron) -> dict:
 
 def main() -> None:
     args = parse_args()
+    malloc = allocator_as_users_run(args.default_malloc)
+    print(f"malloc: {'tuned (tune_malloc)' if malloc['tune_malloc'] else 'glibc defaults'}")
     torch.set_num_threads(args.threads)
     if args.e2e_only:
         print(json.dumps(end_to_end_only(args)))

@@ -52,7 +52,7 @@ from models.rh_predictor import RHPredictor  # noqa: E402
 from models.trajectron import Trajectron  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import median_time, synced  # noqa: E402
+from timing import allocator_as_users_run, median_time, synced  # noqa: E402
 
 
 def datamodule():
@@ -90,6 +90,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--max-batch", type=int, default=256, help="MPF.max_batch (0: one call for the whole batch)")
     ap.add_argument("--baseline", default=None, help="git revision whose evaluation loop is timed side by side (only that runs)")
     ap.add_argument("--rounds", type=int, default=5, help="alternated pairs with --baseline")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="glibc's default malloc thresholds, not the ones python train.py sets (tune_malloc)")
     ap.add_argument("--checkpoint", default=None,
                     help="with --baseline: both sides' learned predictors take this training checkpoint's weights "
                          "(a run's last.ckpt; default the initial weights)")
@@ -275,12 +277,14 @@ def bench_finetune(dm, device: torch.device, repeats: int, max_batch) -> dict:
             "finetune_window_batch": [int(wb.mask.shape[0]), int(wb.mask.shape[1])]}
 
 
-def baseline_comparison(rev: str, rounds: int, threads: int, checkpoint: str | None = None) -> dict:
+def baseline_comparison(rev: str, rounds: int, threads: int, checkpoint: str | None = None, default_malloc: bool = False) -> dict:
     """Section 5 of revision ``rev`` and of this tree, side by side (:mod:`side_by_side`); with
-    ``checkpoint`` both sides' learned predictors take that training checkpoint's weights."""
+    ``checkpoint`` both sides' learned predictors take that training checkpoint's weights; each
+    side's malloc as that revision's ``train.py`` sets it (unless ``default_malloc``)."""
     from side_by_side import Worker, alternate, revision_tree, summary
 
     args = ["--what", "evaluate"] + (["--learned-checkpoint", str(Path(checkpoint).resolve())] if checkpoint else [])
+    args += ["--default-malloc"] if default_malloc else []
     with revision_tree(rev) as tmp:
         workers = {"baseline": Worker(tmp, args, threads), "current": Worker(ROOT, args, threads)}
         try:
@@ -323,8 +327,9 @@ def print_summary(out: dict) -> None:
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.baseline:
-        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.checkpoint)))
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.checkpoint, args.default_malloc)))
         return
+    malloc = allocator_as_users_run(args.default_malloc)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     device = torch.device(args.device)
@@ -336,6 +341,7 @@ def main(argv=None) -> None:
     mpf = MPF({"learned": learned, "rh": rh}, Fuser(), num_samples=20, sample_kwargs={"learned": {"mode": "z_sample"}},
               max_batch=max_batch).to(device)
     out = run_sizes(args, device, eb, rh, max_batch)
+    out["tune_malloc"] = malloc["tune_malloc"]
     out.update(bench_mpf_calls(mpf, eb, device, args, max_batch))
     out.update(bench_evaluate_loop(dm, learned, rh, device, max_batch))
     out.update(bench_finetune(dm, device, args.repeats, max_batch))

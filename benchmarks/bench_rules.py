@@ -47,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from models.rh_predictor import RHPredictor  # noqa: E402
 from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
 from rules import stl  # noqa: E402
+from timing import allocator_as_users_run  # noqa: E402
 
 
 def timings(fn, repeats: int) -> tuple[list[float], float]:
@@ -268,12 +269,13 @@ def rh_real(model: RHPredictor, B: int, num_samples: int, repeats: int) -> dict:
     }
 
 
-def baseline_comparison(rev: str, rounds: int, threads: int, B: int) -> dict:
+def baseline_comparison(rev: str, rounds: int, threads: int, B: int, default_malloc: bool = False) -> dict:
     """Part 4 (``--baseline``): the RH predictor of revision ``rev`` and of this tree side by side
-    (:mod:`side_by_side`), real batch first, then the synthetic one."""
+    (:mod:`side_by_side`), real batch first, then the synthetic one; each side's malloc as that
+    revision's ``train.py`` sets it (unless ``default_malloc``)."""
     from side_by_side import Worker, alternate, revision_tree, same_samples, summary
 
-    args = ["--what", "rh", "--batch", str(B)]
+    args = ["--what", "rh", "--batch", str(B)] + (["--default-malloc"] if default_malloc else [])
     with revision_tree(rev) as tmp:
         workers = {"baseline": Worker(tmp, args, threads), "current": Worker(ROOT, args, threads)}
         try:
@@ -307,16 +309,20 @@ def main() -> None:
     ap.add_argument("--baseline", default=None, help="git revision timed side by side with this tree (only that runs)")
     ap.add_argument("--rounds", type=int, default=9, help="alternated pairs of calls with --baseline")
     ap.add_argument("--stages", action="store_true", help="only the RH predictor's time by stage on the real batch")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="glibc's default malloc thresholds, not the ones python train.py sets (tune_malloc)")
     args = ap.parse_args()
+    if args.baseline:
+        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch, args.default_malloc)))
+        return
+    malloc = allocator_as_users_run(args.default_malloc)
+    print(f"malloc: {'tuned (tune_malloc)' if malloc['tune_malloc'] else 'glibc defaults'}")
     if args.stages:
         torch.set_num_threads(args.threads)
         got = rh_stages(RHPredictor().eval(), real_batch(args.batch), 20, args.repeats)
         print(f"RH predictor on {args.batch} real validation samples, {torch.get_num_threads()} threads, median ms per stage: "
               + ", ".join(f"{k} {v:.1f}" for k, v in got.items()) + f" (sum {sum(got.values()):.1f})")
         print(json.dumps({"threads": torch.get_num_threads(), "stages_ms": got}))
-        return
-    if args.baseline:
-        print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch)))
         return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -212,9 +212,13 @@ def worker_main(argv=None) -> None:
     ap.add_argument("--what", default="rh", choices=("rh", "evaluate"))
     ap.add_argument("--eval-batches", type=int, default=6)
     ap.add_argument("--learned-checkpoint", default=None, help="evaluate: the learned weights of this training checkpoint")
+    ap.add_argument("--default-malloc", action="store_true", help="glibc's defaults even where the revision's train.py tunes them")
     args = ap.parse_args(argv)
     root = Path(args.root).resolve()
     sys.path.insert(0, str(root))
+    from timing import allocator_as_users_run
+
+    malloc = allocator_as_users_run(args.default_malloc)  # the revision's own setting (none before it existed)
     import torch
 
     torch.set_num_threads(args.threads)
@@ -226,7 +230,8 @@ def worker_main(argv=None) -> None:
         raise RuntimeError(f"the worker for {root} imported {models.rh_predictor.__file__}")
     t0 = time.perf_counter()
     dm = _datamodule(root)
-    info: dict = {"root": str(root), "data_seconds": round(time.perf_counter() - t0, 1), "threads": torch.get_num_threads()}
+    info: dict = {"root": str(root), "data_seconds": round(time.perf_counter() - t0, 1), "threads": torch.get_num_threads(),
+                  "tune_malloc": malloc["tune_malloc"]}
     rh = RHPredictor().eval()
     if args.what == "rh":
         batches = _rh_side(args, dm, rh, info)

@@ -32,3 +32,17 @@ def synced(fn, device):
         return out
 
     return call
+
+
+def allocator_as_users_run(default_malloc: bool = False) -> dict:
+    """The C allocator as ``python train.py`` sets it (``tune_malloc: true``,
+    :mod:`mpf_train.allocator`), unless ``default_malloc`` (the benchmarks' ``--default-malloc``)
+    or the code has no such setting (a revision before it). Returns what was done."""
+    if default_malloc:
+        return {"tune_malloc": False, "reason": "--default-malloc"}
+    try:
+        from mpf_train.allocator import tune_malloc
+    except ImportError:
+        return {"tune_malloc": False, "reason": "this code has no mpf_train.allocator"}
+    got = tune_malloc()
+    return {"tune_malloc": got["applied"], "reason": got["reason"]}

@@ -35,6 +35,7 @@ load_scope: auto
 # a hyper-parameter sweeper's objective (hparams_search=optuna_fuser): a dotted path into what the
 # task returns, e.g. results.mdb.paper.mpf or metrics.val/minADE; null: the task returns its dict
 optimized_metric: null
+tune_malloc: true       # glibc keeps freed blocks up to 256 MiB for reuse (fewer page faults; the same values): mpf_train/allocator.py, docs/benchmarks.md
 evaluation:
   cvar_alpha: 0.1       # CVaR of the worst 10 % of scenes
   num_bootstrap: 1000   # resamples of the agent tracks for the CVaR and paired intervals

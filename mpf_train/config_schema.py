@@ -128,6 +128,7 @@ class TrainConfig:
     eval_split: str = MISSING
     load_scope: str = MISSING
     optimized_metric: Optional[str] = MISSING
+    tune_malloc: bool = MISSING
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     paths: PathsConfig = field(default_factory=PathsConfig)
     # experiment=pipeline

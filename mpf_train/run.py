@@ -745,6 +745,12 @@ def run(cfg: DictConfig) -> dict:
 
     validate_config(cfg)  # unknown keys (a typo in any config file) named before any data is touched
     check_config(cfg)  # out-of-range values named before any data is touched
+    if cfg.get("tune_malloc", True):
+        from mpf_train.allocator import tune_malloc
+
+        got = tune_malloc()
+        if not got["applied"]:
+            log.info("tune_malloc: glibc's defaults kept (%s)", got["reason"])
     if task in ("pipeline", "compare_finetune"):
         _refuse_processes(cfg, task)
     L.seed_everything(cfg.seed, workers=True)
