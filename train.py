@@ -7,7 +7,7 @@ import mpf_train  # noqa: F401  (registers the ${mpf_cwd:} resolver the paths co
 
 @hydra.main(version_base="1.3", config_path="configs", config_name="train")
 def main(cfg: DictConfig):
-    from mpf_train.run import optimized_value, run
+    from mpf_train.entry import optimized_value, run
 
     # a sweeper (hparams_search=optuna_fuser) minimises the number at cfg.optimized_metric
     return optimized_value(run(cfg), cfg.get("optimized_metric"))

@@ -34,7 +34,7 @@ Two parts, because the tree holds two kinds of nodes:
    part 1 against the dataclasses as well (a key added with ``+key=...`` on the command line).
 
 Errors read ``config: unknown key 'model.fuser.etaa' (did you mean 'eta'?) ...`` with
-suggestions from :mod:`difflib`. :func:`mpf_train.run.run` calls :func:`validate_config` first,
+suggestions from :mod:`difflib`. :func:`mpf_train.entry.run` calls :func:`validate_config` first,
 before the value checks (:mod:`mpf_train.config_check`) and before any data is built; a
 multirun calls ``run`` once per job, on that job's composed config.
 

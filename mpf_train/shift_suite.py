@@ -36,6 +36,9 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from mpf_train.run import (_console, _fuser_of, _output_dir, _selection_table, evaluate, evaluation_model, fuser_setting,
+                            select_fuser)
+
 log = logging.getLogger(__name__)
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -270,8 +273,6 @@ def plot_robustness(suite: dict, rows: list[str], fused: list[str], beliefs: dic
 def _load_model(cfg: DictConfig):
     """The suite's model: instantiated once, the checkpoint's weights loaded once
     (:func:`mpf_train.run.evaluation_model`)."""
-    from mpf_train.run import evaluation_model
-
     model, load_info = evaluation_model(cfg)
     if model.mpf is None:
         raise ValueError("experiment=shift_suite needs MPF (at least two predictors in model.fused)")
@@ -283,7 +284,6 @@ def _evaluate_shift(cfg: DictConfig, name: str, spec: DictConfig, out: Path, mod
     from hydra.utils import instantiate
 
     from mpf_train.report import read_scenes
-    from mpf_train.run import _console, evaluate
 
     sub = shift_config(cfg, name, spec, out)
     dm = instantiate(sub.data)
@@ -313,7 +313,6 @@ def _select_fuser_on_val(cfg: DictConfig, shifts, reference_name: str | None, ou
     from hydra.utils import instantiate
 
     from mpf_train.atomic import write_json_atomic
-    from mpf_train.run import _console, _fuser_of, _selection_table, fuser_setting, select_fuser
 
     if reference_name is None or not cfg.get("fuser_selection"):
         raise ValueError("shift.select_fuser=true needs shift.reference (its val split is where the fuser is chosen) "
@@ -343,7 +342,6 @@ def shift_suite(cfg: DictConfig) -> dict:
 
     from mpf_train.atomic import publish_set, write_json_atomic, write_text_atomic
     from mpf_train.report import save_figure
-    from mpf_train.run import _console, _output_dir
 
     shifts = cfg.shift.get("shifts") or {}
     if not shifts:

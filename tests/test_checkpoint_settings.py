@@ -89,7 +89,7 @@ def test_evaluate_with_an_override_of_a_fine_tuned_checkpoint_uses_the_override(
     eta evaluated (results.json's fuser and settings_source say so), the scale is the checkpoint's."""
     from hydra.utils import instantiate
 
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = ["experiment=evaluate", "eval_split=val", *TINY_DATA, "data.limits.limit_eval_episodes=2", "logger=none",
               "evaluation.num_bootstrap=5", "evaluation.figures=false"]

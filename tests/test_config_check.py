@@ -30,7 +30,7 @@ BAD = [
 
 @pytest.mark.parametrize("override,key", BAD)
 def test_out_of_range_values_are_named_before_any_work(tmp_path, override, key):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "logger=none", override])
     with pytest.raises(ValueError, match=rf"config: {key.replace('.', '[.]')} = "):
@@ -70,7 +70,7 @@ def test_an_unknown_key_fails_to_compose(tmp_path):
 
 @pytest.mark.parametrize("override,key", [("ckpt_path={missing}", "ckpt_path"), ("model.finetune.learned_init={missing}", "model.finetune.learned_init")])
 def test_a_missing_checkpoint_path_is_named_before_any_work(tmp_path, override, key):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     missing = tmp_path / "nowhere" / "last.ckpt"
     task = "experiment=finetune_fuser" if "learned_init" in key else "experiment=evaluate"
@@ -106,7 +106,7 @@ def test_a_run_writes_only_inside_its_run_and_data_folders(tmp_path):
 
 
 def test_the_pipeline_checks_its_evaluation_split_before_training(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "logger=none", "eval_split=test"])  # tiny data: no test split
     with pytest.raises(ValueError, match="eval_split='test': the store .* has no 'test' split"):
@@ -118,7 +118,7 @@ def test_the_pipeline_checks_its_evaluation_split_before_training(tmp_path):
 def test_fused_training_without_episode_windows_is_refused_before_any_data(tmp_path, windows):
     """train_mode=fused trains on episode windows: data.episodes.train_windows 0 / null (sample batches,
     a TypeError at the first step after the data was built) or negative is named at start-up."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=finetune_fuser", *TINY_DATA, "logger=none", "model.finetune.learned_init=null",
                           f"data.episodes.train_windows={windows}"])

@@ -158,7 +158,7 @@ def test_a_correct_key_in_the_same_place_passes(tmp_path, configs, text, key, va
 
 
 def test_run_names_a_typo_before_any_data_is_built(tmp_path, configs):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     _append(configs / "experiment" / "pipeline.yaml", "model:\n  fuser:\n    etaa: 0.3")
     cfg = _compose(configs, ["experiment=pipeline", *TINY_DATA, "logger=none"], tmp_path)

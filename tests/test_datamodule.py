@@ -73,7 +73,7 @@ def test_episode_loader(tmp_path):
 
 def test_prepare_data_experiment(tmp_path):
     """`python train.py experiment=prepare_data` on a short SUMO window: table, JSON, plots."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         cfg = compose(

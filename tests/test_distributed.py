@@ -137,7 +137,7 @@ def test_two_process_training_and_evaluation_match_one_process(tmp_path):
 def test_evaluate_refuses_a_spawning_strategy(tmp_path):
     from tests.test_experiments import _cfg
 
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=evaluate", *TINY, "model.learned=null", "model.fused=[rh,cv]", "trainer=ddp_sim"])
     with pytest.raises(ValueError, match="spawning strategy"):
@@ -205,7 +205,7 @@ def test_the_real_flows_read_the_store_checksums_once(tmp_path, monkeypatch, exp
     an existing store: every store file's CRC is computed exactly once in the run (the eval
     split's check before the Trainer reads the manifest only)."""
     import mpf_train.data.store as store_mod
-    from mpf_train.run import run
+    from mpf_train.entry import run
     from tests.test_experiments import TINY_DATA, _cfg
 
     run(_cfg(tmp_path / "prep", ["experiment=prepare_data", *TINY_DATA, "logger=none", "num_scene_plots=0"]))
@@ -258,7 +258,7 @@ def test_the_training_batch_is_global_and_the_processes_share_each_one(tmp_path)
 
 
 def test_pipeline_and_compare_finetune_are_refused_across_processes(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
     from tests.test_experiments import TINY_DATA, _cfg
 
     for experiment in ("pipeline", "compare_finetune"):

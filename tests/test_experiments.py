@@ -62,7 +62,7 @@ def _datamodule(cfg):
 
 
 def test_train_learned_short_run_logs_metrics_and_figures(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limits.limit_eval_samples=128"])
     out = run(cfg)
@@ -83,7 +83,7 @@ def test_last_checkpoint_holds_the_final_weights(tmp_path):
     last.ckpt still holds step 3 (the weights evaluate and the pipeline use)."""
     import torch
 
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     out = run(_cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer.max_steps=3", "trainer.val_check_interval=2",
                               "data.limits.limit_eval_samples=64", "logger=none"]))
@@ -96,7 +96,7 @@ def test_train_learned_fast_dev_run(tmp_path):
     i.e. all 128 limited val samples (constant velocity's ADE there, computed independently)."""
     import numpy as np
 
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "+trainer.fast_dev_run=2", "data.limits.limit_eval_samples=128"])
     out = run(cfg)
@@ -118,7 +118,7 @@ def test_train_then_resume_and_evaluate_agree(tmp_path):
     three (``model.scheduler.T_max=5``: extending a cosine run means saying where it ends)."""
     import torch
 
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     base = ["experiment=train_learned", *TINY_DATA, "trainer.val_check_interval=3", "data.limits.limit_eval_samples=64", "logger=none",
             "model.scheduler.T_max=5"]
@@ -143,7 +143,7 @@ def test_train_then_resume_and_evaluate_agree(tmp_path):
 
 
 def test_unknown_task_is_a_clear_error(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["task=nonsense"])
     with pytest.raises(ValueError, match="unknown task 'nonsense'"):
@@ -152,7 +152,7 @@ def test_unknown_task_is_a_clear_error(tmp_path):
 
 @pytest.mark.slow
 def test_train_learned_ddp_spawn_two_cpu_processes(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=train_learned", *TINY_DATA, "trainer=ddp_sim", "trainer.max_steps=2", "trainer.val_check_interval=2", "data.limits.limit_eval_samples=128", "logger=none"])
     out = run(cfg)
@@ -168,7 +168,7 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
     per-scene table holds every sample of the split once, and the two results.json are
     byte-identical."""
     from mpf_train.report import read_scenes
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = [*TINY_DATA, "logger=none"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=2",
@@ -207,7 +207,7 @@ def test_train_then_evaluate_mpf_writes_table_1_and_is_deterministic(tmp_path):
 def test_evaluate_fast_dev_run(tmp_path):
     """fast_dev_run=1: only the first batch of val episodes (16) is evaluated: its steps are the
     scenes, and constant velocity's ADE is that of those samples."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=evaluate", *TINY_DATA, "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
                           "+trainer.fast_dev_run=1", "logger=none", "evaluation.num_bootstrap=20"])
@@ -223,7 +223,7 @@ def test_evaluate_fast_dev_run(tmp_path):
 
 
 def test_pipeline_trains_then_evaluates(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     out = run(_cfg(tmp_path, ["experiment=pipeline", *TINY_DATA, "trainer.max_steps=2", "trainer.val_check_interval=2",
                               "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=12", "eval_split=val", "logger=none",
@@ -259,7 +259,7 @@ def test_pipeline_trains_then_evaluates(tmp_path):
 
 
 def test_evaluate_needs_a_checkpoint_for_the_learned_model(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     with pytest.raises(ValueError, match="needs ckpt_path"):
         run(_cfg(tmp_path, ["experiment=evaluate", *TINY_DATA]))
@@ -277,7 +277,7 @@ def test_evaluate_loads_only_the_learned_weights(tmp_path, monkeypatch):
     from hydra.utils import instantiate
 
     import mpf_train.run as run_module
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = [*TINY_DATA, "data.limits.limit_eval_samples=64", "data.limits.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "trainer.max_steps=2", "trainer.val_check_interval=2"]))
@@ -312,7 +312,7 @@ def test_evaluate_loads_only_the_learned_weights(tmp_path, monkeypatch):
 
 
 def test_evaluate_without_a_learned_predictor_needs_no_checkpoint(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     res = run(_cfg(tmp_path, ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", *TINY_DATA, "eval_split=val",
                               "data.limits.limit_eval_episodes=8", "logger=none", "evaluation.num_bootstrap=20"]))["results"]
@@ -355,7 +355,7 @@ def test_evaluate_is_byte_identical_with_0_and_2_workers(tmp_path):
     """The same seed gives the same results.json whether the episodes are assembled in the main
     process or in 2 DataLoader workers (the draws come from per-batch generators in the main
     process, not from the workers' seeds)."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = [*TINY_DATA, "logger=none", "eval_split=val", "model.learned=null", "model.fused=[rh,cv]",
               "data.limits.limit_eval_episodes=24", "data.loader.episodes_per_batch=4", "evaluation.num_bootstrap=50"]

@@ -222,7 +222,7 @@ def test_evidence_gradient_switch(episodes, evidence_gradient):
 def test_finetune_experiment_then_compare(tmp_path):
     """train_learned (2 steps) -> finetune_fuser (fast_dev_run and 2 steps with a checkpoint) ->
     evaluate loads the fine-tuned RH / fuser values -> compare_finetune writes the table."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
     from tests.test_experiments import _cv_ade, _datamodule
 
     common = [*TINY_DATA, "logger=none", "evaluation.num_bootstrap=20"]
@@ -274,7 +274,7 @@ def test_finetune_fuser_resumed_from_a_mid_run_checkpoint_ends_at_the_uninterrup
     offset), so the resumed run repeats the uninterrupted one's arithmetic: equal to 1e-6 (bit for
     bit on one processor; 1e-6 leaves room for the last bits that MKL's compatible code path can
     change with a process's allocation history, docs/reliability.md)."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = [*TINY_DATA, "logger=none"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=1",
@@ -307,7 +307,7 @@ def test_finetune_fuser_resumed_from_a_mid_run_checkpoint_ends_at_the_uninterrup
 
 
 def test_mismatched_learned_checkpoint_is_a_clear_error(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     common = [*TINY_DATA, "logger=none"]
     run(_cfg(tmp_path / "a", ["experiment=train_learned", *common, "data.limits.limit_eval_samples=64", "trainer.max_steps=1",

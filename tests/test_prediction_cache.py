@@ -178,7 +178,7 @@ def test_evaluate_with_the_cache_gives_the_tables_of_full_runs(tmp_path):
     """experiment=evaluate with evaluation.prediction_cache: the first run writes the cache (the
     predictors run), a second run with other fuser settings only reads it; each run's Table 1
     (every row, MDB, the paired differences) equals that of a run without the cache."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
     from tests.test_experiments import TINY_DATA, _cfg
 
     common = ["experiment=evaluate", "model.learned=null", "model.fused=[rh,cv]", "eval_split=val", *TINY_DATA,

@@ -177,7 +177,7 @@ def test_every_default_shift_applies_to_the_default_data(tmp_path):
 
 
 def test_a_typo_in_a_shift_is_an_error_naming_it(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _cfg(tmp_path, ["experiment=shift_suite", "+shift.shifts.idm.overides=[]"])
     with pytest.raises(ValueError, match=r"shift\.shifts\.idm\.overides"):
@@ -204,7 +204,7 @@ SHIFTS = {
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_the_suite_evaluates_each_shift_unchanged_and_tabulates_it(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     out = run(_suite_cfg(tmp_path, SHIFTS))["results"]
     folder = tmp_path / "out"
@@ -232,7 +232,7 @@ def test_the_suite_evaluates_each_shift_unchanged_and_tabulates_it(tmp_path):
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_the_reference_shift_is_a_plain_evaluation_of_the_runs_data(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     suite = run(_suite_cfg(tmp_path / "suite", {"in_distribution": SHIFTS["in_distribution"]}))["results"]
     plain = run(_cfg(tmp_path / "plain", ["experiment=evaluate", *TINY, "model.learned=null", "model.fused=[rh,cv]",
@@ -247,7 +247,7 @@ def test_the_reference_shift_is_a_plain_evaluation_of_the_runs_data(tmp_path):
 
 
 def test_a_strict_suite_stops_at_a_shift_that_does_not_change_what_it_claims(tmp_path):
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     cfg = _suite_cfg(tmp_path, {"in_distribution": SHIFTS["in_distribution"], "trucks": SHIFTS["trucks"]}, ["shift.strict=true"])
     with pytest.raises(ValueError, match="shift 'trucks' does not change what it claims.*sumo_vehicles_truck"):
@@ -284,7 +284,7 @@ def test_a_users_own_shift_file_extends_the_default_suite(tmp_path):
 def test_the_suite_can_choose_its_fuser_on_the_reference_val_split_first(tmp_path):
     """shift.select_fuser=true: the main job's selection (fuser_selection grid, MDB over all rows)
     on the reference's val split, then every shift evaluated with the chosen setting."""
-    from mpf_train.run import run
+    from mpf_train.entry import run
 
     TEST_WINDOW = ["+data.source.splits.test=[250,330]", "data.source.duration=330"]
     cfg = _suite_cfg(tmp_path, {"in_distribution": SHIFTS["in_distribution"]},

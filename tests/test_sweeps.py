@@ -13,7 +13,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
-from mpf_train.run import optimized_value
+from mpf_train.entry import optimized_value
 from tests.test_experiments import TINY_DATA
 
 
