@@ -2,7 +2,7 @@
 
 ``train.py`` calls :func:`run`; the tasks themselves live below it: :mod:`mpf_train.run` (prepare
 data, train, evaluate, the main job, compare fine-tuning) and :mod:`mpf_train.shift_suite` (which
-uses the evaluation of :mod:`mpf_train.run`), so neither imports the other's caller.
+uses the evaluation of :mod:`mpf_train.run`); no module imports the one that dispatches to it.
 """
 from __future__ import annotations
 
