@@ -54,7 +54,7 @@ sys.path.insert(0, str(ROOT))
 from models.trajectron import SAMPLE_MODES, Trajectron  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from timing import allocator_as_users_run, median_time  # noqa: E402
+from timing import allocator_as_users_run, load_learned_weights, median_time  # noqa: E402
 from mpf_train.data.synthetic import make_synthetic_batch  # noqa: E402
 
 
@@ -283,19 +283,6 @@ def time_inference(model: Trajectron, batch, num_samples: int, repeats: int) -> 
     return results
 
 
-def load_learned(model: Trajectron, path: str) -> None:
-    """The learned predictor's weights of a training checkpoint (an ``MPFModule``'s ``last.ckpt``)."""
-    from mpf_train.module import LEARNED_PREFIXES
-
-    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
-    for prefix in LEARNED_PREFIXES:
-        own = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-        if own:
-            model.load_state_dict(own)
-            return
-    raise SystemExit(f"{path}: no learned predictor weights (keys under {LEARNED_PREFIXES})")
-
-
 def time_distinct_decoding(model: Trajectron, batch, num_samples: int, repeats: int, label: str) -> dict:
     """``z_sample`` under ``feedback="mean"``: the decoder run on each distinct (agent, latent)
     pair once (what ``sample`` does) against every sample's own stream (``decode(x, z)``, the
@@ -360,7 +347,7 @@ def main() -> None:
     batch = synthetic_batch(args)
     model = Trajectron(**predictor_kwargs(args.feedback))
     if args.checkpoint:
-        load_learned(model, args.checkpoint)
+        load_learned_weights(model, args.checkpoint)
     if args.decoding_only:
         print(json.dumps(decoding_only(args, model)))
         return

@@ -179,9 +179,9 @@ def _evaluate_side(args, dm, rh):
 
     learned = Trajectron().eval()
     if args.learned_checkpoint:  # a trained run's weights (the same names in every revision since f839f78)
-        state = torch.load(args.learned_checkpoint, map_location="cpu", weights_only=False)["state_dict"]
-        prefix = next(p for p in ("mpf.predictors.learned.", "others.learned.", "net.") if any(k.startswith(p) for k in state))
-        learned.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+        from timing import load_learned_weights
+
+        load_learned_weights(learned, args.learned_checkpoint)
     module = _mpf_module(learned, rh, 256)
     loader = dm.episode_dataloader("val")
 

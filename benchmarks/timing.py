@@ -46,3 +46,18 @@ def allocator_as_users_run(default_malloc: bool = False) -> dict:
         return {"tune_malloc": False, "reason": "this code has no mpf_train.allocator"}
     got = tune_malloc()
     return {"tune_malloc": got["applied"], "reason": got["reason"]}
+
+
+def load_learned_weights(model, path: str) -> None:
+    """Load the learned predictor's weights of a training checkpoint (an ``MPFModule``'s
+    ``last.ckpt``) into ``model``, by the key prefixes of the code on the path
+    (``mpf_train.module.LEARNED_PREFIXES``: this tree's, or a side-by-side revision's)."""
+    import torch
+
+    from mpf_train.module import LEARNED_PREFIXES
+
+    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
+    prefix = next((p for p in LEARNED_PREFIXES if any(k.startswith(p) for k in state)), None)
+    if prefix is None:
+        raise SystemExit(f"{path}: no learned predictor weights (keys under {LEARNED_PREFIXES})")
+    model.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})

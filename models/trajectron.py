@@ -478,10 +478,8 @@ class Trajectron(nn.Module):
         key = (torch.arange(B, device=z.device)[:, None] * self.num_latents + z).reshape(-1)
         pairs, inverse = torch.unique(key, sorted=True, return_inverse=True)  # [U], [B N]
         agent, latent = pairs // self.num_latents, pairs % self.num_latents
-        mu, log_sigma, rho = self.decode(x.index_select(0, agent), latent[:, None], control0.index_select(0, agent), horizon)
-        return (mu[:, 0].index_select(0, inverse).reshape(B, N, horizon, 2),
-                log_sigma[:, 0].index_select(0, inverse).reshape(B, N, horizon, 2),
-                rho[:, 0].index_select(0, inverse).reshape(B, N, horizon))
+        streams = self.decode(x.index_select(0, agent), latent[:, None], control0.index_select(0, agent), horizon)
+        return tuple(s[:, 0].index_select(0, inverse).reshape(B, N, *s.shape[2:]) for s in streams)
 
     def future_distribution(
         self, batch: AgentBatch, x: Tensor | None = None, horizon: int | None = None, generator: torch.Generator | None = None,

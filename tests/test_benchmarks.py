@@ -28,10 +28,11 @@ def test_the_mpf_benchmark_batch_is_episodes_of_the_asked_length(tmp_path, eval_
 
 
 def test_the_decoding_benchmark_loads_a_checkpoints_learned_weights_and_counts_distinct_pairs(tmp_path):
-    """bench_learned.load_learned takes the learned weights of an MPFModule checkpoint (and
+    """timing.load_learned_weights takes the learned weights of an MPFModule checkpoint (and
     refuses a checkpoint without them); time_distinct_decoding counts the distinct (agent,
     latent) pairs of its draws (at most B N, fewer for a sharp p(z|x))."""
-    from bench_learned import load_learned, time_distinct_decoding
+    from bench_learned import time_distinct_decoding
+    from timing import load_learned_weights as load_learned
 
     from models.trajectron import Trajectron
     from mpf_train.data.synthetic import make_synthetic_batch
