@@ -495,11 +495,12 @@ class MPFModule(L.LightningModule):
         }
         if flat_samples.lane_change is not None:  # the ground truth of the lane-change slice (results.json)
             chunk["lane_change"] = flat_samples.lane_change[valid]
+        masked_samples = flat_samples.index(flat_mask)  # one copy of the valid steps' samples for every row
         for row, prediction in rows.items():
             flat = prediction.reshape(B * W)
             errors = displacement_errors(flat, flat_samples)  # per agent: the masked rows' are errors[flat_mask]
             self._log_metrics(stage, row, Prediction(flat.positions[flat_mask], flat.headings[flat_mask]),
-                              flat_samples.index(flat_mask), n_valid, errors={k: v[flat_mask] for k, v in errors.items()})
+                              masked_samples, n_valid, errors={k: v[flat_mask] for k, v in errors.items()})
             for key in SCENE_METRICS:
                 chunk[f"{row}/{key}"] = errors[key][valid]
         belief = out.belief.reshape(B * W, -1)[valid]
