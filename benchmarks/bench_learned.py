@@ -152,7 +152,6 @@ def _e2e_in_process(root: Path, steps: int, warmup: int, data: str, feedback: st
 
 def baseline_comparison(rev: str, rounds: int, steps: int, warmup: int, data: str, feedback: str | None, threads: int) -> dict:
     """Samples/s of the real training loop of revision ``rev`` and of this tree, alternated."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from side_by_side import revision_tree
 
     with revision_tree(rev) as tmp:
@@ -337,8 +336,7 @@ def decoding_only(args: argparse.Namespace, model: Trajectron) -> dict:
 
 def main() -> None:
     args = parse_args()
-    malloc = allocator_as_users_run(args.default_malloc)
-    print(f"malloc: {'tuned (tune_malloc)' if malloc['tune_malloc'] else 'glibc defaults'}")
+    allocator_as_users_run(args.default_malloc, announce=True)
     torch.set_num_threads(args.threads)
     if args.e2e_only:
         print(json.dumps(end_to_end_only(args)))

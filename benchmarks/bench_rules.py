@@ -315,8 +315,7 @@ def main() -> None:
     if args.baseline:
         print(json.dumps(baseline_comparison(args.baseline, args.rounds, args.threads, args.batch, args.default_malloc)))
         return
-    malloc = allocator_as_users_run(args.default_malloc)
-    print(f"malloc: {'tuned (tune_malloc)' if malloc['tune_malloc'] else 'glibc defaults'}")
+    allocator_as_users_run(args.default_malloc, announce=True)
     if args.stages:
         torch.set_num_threads(args.threads)
         got = rh_stages(RHPredictor().eval(), real_batch(args.batch), 20, args.repeats)

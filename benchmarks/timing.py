@@ -34,18 +34,24 @@ def synced(fn, device):
     return call
 
 
-def allocator_as_users_run(default_malloc: bool = False) -> dict:
+def allocator_as_users_run(default_malloc: bool = False, announce: bool = False) -> dict:
     """The C allocator as ``python train.py`` sets it (``tune_malloc: true``,
     :mod:`mpf_train.allocator`), unless ``default_malloc`` (the benchmarks' ``--default-malloc``)
-    or the code has no such setting (a revision before it). Returns what was done."""
+    or the code has no such setting (a revision before it). Returns what was done; ``announce``
+    prints it in one line."""
     if default_malloc:
-        return {"tune_malloc": False, "reason": "--default-malloc"}
-    try:
-        from mpf_train.allocator import tune_malloc
-    except ImportError:
-        return {"tune_malloc": False, "reason": "this code has no mpf_train.allocator"}
-    got = tune_malloc()
-    return {"tune_malloc": got["applied"], "reason": got["reason"]}
+        got = {"tune_malloc": False, "reason": "--default-malloc"}
+    else:
+        try:
+            from mpf_train.allocator import tune_malloc
+        except ImportError:
+            got = {"tune_malloc": False, "reason": "this code has no mpf_train.allocator"}
+        else:
+            report = tune_malloc()
+            got = {"tune_malloc": report["applied"], "reason": report["reason"]}
+    if announce:
+        print(f"malloc: {'tuned (tune_malloc)' if got['tune_malloc'] else 'glibc defaults'}")
+    return got
 
 
 def load_learned_weights(model, path: str) -> None:
